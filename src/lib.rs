@@ -1,0 +1,11 @@
+//! gpcr: generative point cloud registration.
+//!
+//! Layers, arrows pointing down: `server` -> `engine` -> (`generate`, `features`, `register`)
+//! -> `cloud`, `camera` -> `error`.
+
+pub mod camera;
+pub mod cloud;
+pub mod error;
+pub mod register;
+
+pub use error::{Error, ErrorCode, Result};

@@ -1,0 +1,3 @@
+fn main() {
+    eprintln!("gpcr: command line being built");
+}

@@ -1,0 +1,19 @@
+//! Geometric registration: descriptors, matching, robust estimation, refinement, verdict.
+
+pub mod robust;
+
+use nalgebra::Matrix4;
+
+/// A rigid transform as a 4x4 homogeneous matrix mapping source points into the target frame.
+pub type Transform = Matrix4<f64>;
+
+/// Apply a rigid transform to one point.
+#[inline]
+pub fn transform_point(t: &Transform, p: [f32; 3]) -> [f32; 3] {
+    let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
+    [
+        (t[(0, 0)] * x + t[(0, 1)] * y + t[(0, 2)] * z + t[(0, 3)]) as f32,
+        (t[(1, 0)] * x + t[(1, 1)] * y + t[(1, 2)] * z + t[(1, 3)]) as f32,
+        (t[(2, 0)] * x + t[(2, 1)] * y + t[(2, 2)] * z + t[(2, 3)]) as f32,
+    ]
+}

@@ -1,1 +1,253 @@
-//! (being written)
+//! Voxel-grid downsampling and the automatic choice of a voxel size.
+
+use super::PointCloud;
+use rayon::prelude::*;
+
+/// A downsampled cloud that remembers where its points came from.
+#[derive(Debug, Clone)]
+pub struct Downsampled {
+    /// One point per occupied voxel: the centroid (normals averaged and renormalised,
+    /// colours averaged), like Open3D's `voxel_down_sample`.
+    pub cloud: PointCloud,
+    /// For each downsampled point, the input point nearest to its centroid, so results can
+    /// name correspondences by indices into the clouds the user gave.
+    pub representative: Vec<u32>,
+}
+
+/// Bits per axis in the packed voxel key: 21 bits x 3 = 63, enough for 2M voxels an axis.
+const KEY_BITS: u32 = 21;
+const KEY_MAX: i64 = (1 << KEY_BITS) - 1;
+
+/// Packed voxel coordinates for every point, or None when the grid would exceed 2^21 cells
+/// on some axis (then the caller must use a larger voxel).
+fn voxel_keys(points: &[[f32; 3]], origin: [f32; 3], voxel: f32) -> Option<Vec<u64>> {
+    let inv = 1.0 / voxel as f64;
+    let keys: Vec<Option<u64>> = points
+        .par_iter()
+        .map(|p| {
+            let mut key = 0u64;
+            for a in 0..3 {
+                let c = ((p[a] - origin[a]) as f64 * inv).floor() as i64;
+                if !(0..=KEY_MAX).contains(&c) {
+                    return None;
+                }
+                key = (key << KEY_BITS) | c as u64;
+            }
+            Some(key)
+        })
+        .collect();
+    keys.into_iter().collect()
+}
+
+/// The smallest voxel size that keeps every axis within the packed-key range.
+pub fn min_voxel_for(cloud: &PointCloud) -> f32 {
+    let (lo, hi) = cloud.bounds();
+    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f32, f32::max);
+    (extent / (KEY_MAX as f32 - 2.0)).max(f32::MIN_POSITIVE)
+}
+
+/// Voxel-grid downsampling. `voxel` must be positive and finite; it is raised to
+/// [`min_voxel_for`] when the cloud is too large for the grid.
+pub fn downsample(cloud: &PointCloud, voxel: f32) -> Downsampled {
+    let voxel = voxel.max(min_voxel_for(cloud));
+    if cloud.is_empty() {
+        return Downsampled { cloud: PointCloud { camera: cloud.camera, ..Default::default() }, representative: vec![] };
+    }
+    let (lo, _) = cloud.bounds();
+    // Half a voxel of margin, as Open3D does, so points on the minimum face are not on a boundary.
+    let origin = [lo[0] - voxel * 0.5, lo[1] - voxel * 0.5, lo[2] - voxel * 0.5];
+    let keys = voxel_keys(&cloud.points, origin, voxel).expect("voxel raised to fit the key range");
+    let mut order: Vec<u32> = (0..cloud.len() as u32).collect();
+    order.par_sort_unstable_by_key(|&i| (keys[i as usize], i));
+
+    // Group boundaries in the sorted order: one group per occupied voxel.
+    let mut starts: Vec<usize> = Vec::with_capacity(cloud.len() / 4 + 1);
+    for (k, w) in order.windows(2).enumerate() {
+        if k == 0 {
+            starts.push(0);
+        }
+        if keys[w[0] as usize] != keys[w[1] as usize] {
+            starts.push(k + 1);
+        }
+    }
+    if order.len() == 1 {
+        starts.push(0);
+    }
+    starts.push(order.len());
+
+    let groups: Vec<&[u32]> = starts.windows(2).map(|s| &order[s[0]..s[1]]).collect();
+    let reduced: Vec<([f32; 3], Option<[f32; 3]>, Option<[u8; 3]>, u32)> =
+        groups.par_iter().map(|g| reduce_group(cloud, g)).collect();
+
+    let mut out = PointCloud { camera: cloud.camera, ..Default::default() };
+    out.points = reduced.iter().map(|r| r.0).collect();
+    if cloud.normals.is_some() {
+        out.normals = Some(reduced.iter().map(|r| r.1.unwrap_or([0.0, 0.0, 1.0])).collect());
+    }
+    if cloud.colors.is_some() {
+        out.colors = Some(reduced.iter().map(|r| r.2.unwrap_or([0, 0, 0])).collect());
+    }
+    Downsampled { cloud: out, representative: reduced.iter().map(|r| r.3).collect() }
+}
+
+fn reduce_group(cloud: &PointCloud, g: &[u32]) -> ([f32; 3], Option<[f32; 3]>, Option<[u8; 3]>, u32) {
+    let n = g.len() as f64;
+    let mut c = [0.0f64; 3];
+    for &i in g {
+        let p = cloud.points[i as usize];
+        for a in 0..3 {
+            c[a] += p[a] as f64;
+        }
+    }
+    let c = [(c[0] / n) as f32, (c[1] / n) as f32, (c[2] / n) as f32];
+    let rep = *g
+        .iter()
+        .min_by(|&&a, &&b| dist2(cloud.points[a as usize], c).total_cmp(&dist2(cloud.points[b as usize], c)))
+        .expect("groups are never empty");
+    let normal = cloud.normals.as_ref().map(|ns| {
+        let mut s = [0.0f64; 3];
+        for &i in g {
+            for a in 0..3 {
+                s[a] += ns[i as usize][a] as f64;
+            }
+        }
+        let len = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt();
+        if len > 1e-12 {
+            [(s[0] / len) as f32, (s[1] / len) as f32, (s[2] / len) as f32]
+        } else {
+            ns[rep as usize]
+        }
+    });
+    let color = cloud.colors.as_ref().map(|cs| {
+        let mut s = [0u64; 3];
+        for &i in g {
+            for a in 0..3 {
+                s[a] += cs[i as usize][a] as u64;
+            }
+        }
+        let m = g.len() as u64;
+        [((s[0] + m / 2) / m) as u8, ((s[1] + m / 2) / m) as u8, ((s[2] + m / 2) / m) as u8]
+    });
+    (c, normal, color, rep)
+}
+
+#[inline]
+fn dist2(a: [f32; 3], b: [f32; 3]) -> f32 {
+    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
+}
+
+/// How a default voxel size was chosen, reported with results.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct VoxelChoice {
+    pub voxel: f32,
+    /// "given" or "auto".
+    pub source: &'static str,
+    /// The downsampled point count the automatic rule aimed at.
+    pub target_points: usize,
+}
+
+/// Choose a voxel size from the cloud's extent and density: the size at which the cloud
+/// keeps about `target_points` occupied voxels, rounded to a "nice" value (1, 2, 2.5, 5 x 10^k).
+///
+/// Why a point budget rather than a fraction of the extent: descriptor quality depends on how
+/// many points describe the surface, and run time on how many points there are; both are fixed
+/// by the count, whatever the units or the sensor. For a 640x480 Kinect frame this picks 5 cm,
+/// the size Open3D's tutorials and the peers use on indoor RGB-D data.
+pub fn auto_voxel(cloud: &PointCloud, target_points: usize) -> VoxelChoice {
+    let (lo, hi) = cloud.bounds();
+    let extent = (0..3).map(|a| (hi[a] - lo[a]) as f64).fold(0.0, f64::max).max(1e-6);
+    // Occupied-voxel count falls monotonically (in practice) with voxel size: bisect in log space.
+    let sample: Vec<[f32; 3]> = if cloud.len() > 200_000 {
+        let step = cloud.len().div_ceil(200_000);
+        cloud.points.iter().step_by(step).copied().collect()
+    } else {
+        cloud.points.clone()
+    };
+    let sample = PointCloud::from_points(sample);
+    let count = |v: f64| occupied_voxels(&sample, v as f32);
+    let (mut a, mut b) = ((extent / 4096.0).ln(), (extent / 2.0).ln());
+    for _ in 0..24 {
+        let m = 0.5 * (a + b);
+        if count(m.exp()) > target_points {
+            a = m;
+        } else {
+            b = m;
+        }
+    }
+    let voxel = nice_round(b.exp()) as f32;
+    VoxelChoice { voxel, source: "auto", target_points }
+}
+
+fn occupied_voxels(cloud: &PointCloud, voxel: f32) -> usize {
+    let voxel = voxel.max(min_voxel_for(cloud));
+    let (lo, _) = cloud.bounds();
+    let Some(mut keys) = voxel_keys(&cloud.points, lo, voxel) else { return cloud.len() };
+    keys.par_sort_unstable();
+    keys.dedup();
+    keys.len()
+}
+
+/// Round to the nearest of 1, 2, 2.5, 5 times a power of ten (in log distance).
+fn nice_round(v: f64) -> f64 {
+    let p = 10f64.powf(v.log10().floor());
+    let m = v / p;
+    let best = [1.0, 2.0, 2.5, 5.0, 10.0]
+        .into_iter()
+        .min_by(|a: &f64, b: &f64| (m.ln() - a.ln()).abs().total_cmp(&(m.ln() - b.ln()).abs()))
+        .unwrap_or(1.0);
+    best * p
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn centroids_and_representatives() {
+        let mut c = PointCloud::from_points(vec![[0.01, 0.01, 0.01], [0.03, 0.03, 0.03], [1.0, 1.0, 1.0]]);
+        c.colors = Some(vec![[10, 20, 30], [30, 40, 50], [200, 200, 200]]);
+        let d = downsample(&c, 0.1);
+        assert_eq!(d.cloud.len(), 2);
+        let first = d.cloud.points[0];
+        assert!((first[0] - 0.02).abs() < 1e-6, "{first:?}");
+        assert_eq!(d.cloud.colors.as_ref().unwrap()[0], [20, 30, 40]);
+        assert_eq!(d.representative.len(), 2);
+        assert!(d.representative.contains(&2));
+    }
+
+    #[test]
+    fn grid_of_points_keeps_one_per_cell() {
+        // 10x10x10 lattice at 1 cm, voxel 2 cm -> 5x5x5 cells.
+        let pts: Vec<[f32; 3]> =
+            (0..1000).map(|i| [(i % 10) as f32 * 0.01, ((i / 10) % 10) as f32 * 0.01, (i / 100) as f32 * 0.01]).collect();
+        let d = downsample(&PointCloud::from_points(pts), 0.02);
+        assert_eq!(d.cloud.len(), 125);
+    }
+
+    #[test]
+    fn single_point_and_huge_extent_do_not_panic() {
+        let d = downsample(&PointCloud::from_points(vec![[1.0, 2.0, 3.0]]), 0.05);
+        assert_eq!(d.cloud.len(), 1);
+        let d = downsample(&PointCloud::from_points(vec![[0.0; 3], [1e30, 0.0, 0.0]]), 1e-6);
+        assert_eq!(d.cloud.len(), 2);
+    }
+
+    #[test]
+    fn nice_rounding() {
+        assert_eq!(nice_round(0.047), 0.05);
+        assert!((nice_round(0.023) - 0.025).abs() < 1e-12);
+        assert_eq!(nice_round(1.3), 1.0);
+    }
+
+    #[test]
+    fn auto_voxel_scales_with_units() {
+        let pts: Vec<[f32; 3]> =
+            (0..40_000).map(|i| [(i % 200) as f32 * 0.01, (i / 200) as f32 * 0.01, 0.0]).collect();
+        let metres = auto_voxel(&PointCloud::from_points(pts.clone()), 2000);
+        let mm: Vec<[f32; 3]> = pts.iter().map(|p| [p[0] * 1000.0, p[1] * 1000.0, 0.0]).collect();
+        let millimetres = auto_voxel(&PointCloud::from_points(mm), 2000);
+        assert!((millimetres.voxel / metres.voxel - 1000.0).abs() < 1.0, "{metres:?} {millimetres:?}");
+        // 2 m x 2 m plane, 2000 cells -> about 4.5 cm, rounded to 5 cm.
+        assert!((metres.voxel - 0.05).abs() < 1e-6, "{metres:?}");
+    }
+}

@@ -1,5 +1,6 @@
 //! Geometric registration: descriptors, matching, robust estimation, refinement, verdict.
 
+pub mod fpfh;
 pub mod robust;
 
 use nalgebra::Matrix4;

@@ -1,6 +1,8 @@
 //! Geometric registration: descriptors, matching, robust estimation, refinement, verdict.
 
 pub mod fpfh;
+pub mod matching;
+pub mod refine;
 pub mod robust;
 
 use nalgebra::Matrix4;

@@ -1,0 +1,271 @@
+//! Local refinement: point-to-plane ICP and generalized ICP (GICP), Gauss-Newton on SE(3).
+//!
+//! Both share one loop: find each transformed source point's nearest target point within the
+//! correspondence distance, linearise the residual around the current pose (left perturbation
+//! [omega, t]), solve the 6x6 normal equations, compose. A Tukey-style weight (zero beyond the
+//! distance, smooth inside) keeps the late iterations from being pulled by wrong pairs.
+
+use super::{Transform, transform_point};
+use crate::cloud::index::SpatialIndex;
+use nalgebra::{Matrix3, Matrix6, Rotation3, SymmetricEigen, Vector3, Vector6};
+use rayon::prelude::*;
+use serde::Serialize;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RefineMethod {
+    PointToPlane,
+    Gicp,
+    None,
+}
+
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct IcpParams {
+    pub method: RefineMethod,
+    pub max_correspondence_distance: f64,
+    pub max_iterations: usize,
+    /// Stop when the update's rotation (rad) and translation (m, scaled by the distance) are below this.
+    pub epsilon: f64,
+}
+
+/// Target-side data refinement needs: points, normals (point-to-plane) or covariances (GICP).
+pub struct RefineTarget<'a> {
+    pub points: &'a [[f32; 3]],
+    pub normals: Option<&'a [[f32; 3]]>,
+    pub covariances: Option<&'a [Matrix3<f64>]>,
+    pub index: &'a SpatialIndex,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct IcpResult {
+    #[serde(skip)]
+    pub transform: Transform,
+    /// Fraction of source points with a target within the correspondence distance, at the end.
+    pub fitness: f64,
+    /// RMS distance over those pairs (m).
+    pub inlier_rmse: f64,
+    pub iterations: usize,
+    pub converged: bool,
+}
+
+/// Regularised plane covariances for GICP (Segal et al.; small_gicp's "plane" rule):
+/// eigenvalues replaced by (1e-3, 1, 1) so every point is a thin disc along its surface.
+pub fn plane_covariances(points: &[[f32; 3]], index: &SpatialIndex, k: usize) -> Vec<Matrix3<f64>> {
+    points
+        .par_iter()
+        .map(|p| {
+            let nb = index.knn(p, k);
+            let (cov, n) = crate::cloud::normals::covariance(nb.iter().map(|n| points[n.index as usize]));
+            if n < 3 {
+                return Matrix3::identity();
+            }
+            let eig = SymmetricEigen::new(cov);
+            let mut order = [0usize, 1, 2];
+            order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+            let mut c = Matrix3::zeros();
+            for (rank, &i) in order.iter().enumerate() {
+                let v = eig.eigenvectors.column(i);
+                let w = if rank == 0 { 1e-3 } else { 1.0 };
+                c += w * v * v.transpose();
+            }
+            c
+        })
+        .collect()
+}
+
+fn v3(p: [f32; 3]) -> Vector3<f64> {
+    Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+}
+
+fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// Compose a left update exp([omega, t]) with `t0`.
+fn apply_update(delta: &Vector6<f64>, t0: &Transform) -> Transform {
+    let rot = Rotation3::new(Vector3::new(delta[0], delta[1], delta[2]));
+    let mut up = Transform::identity();
+    up.fixed_view_mut::<3, 3>(0, 0).copy_from(rot.matrix());
+    up[(0, 3)] = delta[3];
+    up[(1, 3)] = delta[4];
+    up[(2, 3)] = delta[5];
+    up * t0
+}
+
+struct Accum {
+    h: Matrix6<f64>,
+    b: Vector6<f64>,
+    count: usize,
+    sq: f64,
+}
+
+impl Accum {
+    fn zero() -> Self {
+        Accum { h: Matrix6::zeros(), b: Vector6::zeros(), count: 0, sq: 0.0 }
+    }
+    fn merge(mut self, o: Accum) -> Self {
+        self.h += o.h;
+        self.b += o.b;
+        self.count += o.count;
+        self.sq += o.sq;
+        self
+    }
+}
+
+/// Refine `init` so that `source` (optionally with covariances for GICP) aligns to `target`.
+pub fn refine(
+    source: &[[f32; 3]],
+    source_cov: Option<&[Matrix3<f64>]>,
+    target: &RefineTarget,
+    init: &Transform,
+    p: &IcpParams,
+) -> IcpResult {
+    let mut t = *init;
+    let mut iterations = 0;
+    let mut converged = false;
+    let d_max = p.max_correspondence_distance;
+    if p.method != RefineMethod::None {
+        for _ in 0..p.max_iterations {
+            iterations += 1;
+            let acc = linearise(source, source_cov, target, &t, p.method, d_max);
+            if acc.count < 6 {
+                break;
+            }
+            let Some(delta) = acc.h.cholesky().map(|c| c.solve(&(-acc.b))) else { break };
+            t = apply_update(&delta, &t);
+            let rot = Vector3::new(delta[0], delta[1], delta[2]).norm();
+            let trans = Vector3::new(delta[3], delta[4], delta[5]).norm();
+            if rot < p.epsilon && trans < p.epsilon * d_max {
+                converged = true;
+                break;
+            }
+        }
+    }
+    let (fitness, inlier_rmse) = evaluate(source, target, &t, d_max);
+    IcpResult { transform: t, fitness, inlier_rmse, iterations, converged }
+}
+
+fn linearise(
+    source: &[[f32; 3]],
+    source_cov: Option<&[Matrix3<f64>]>,
+    target: &RefineTarget,
+    t: &Transform,
+    method: RefineMethod,
+    d_max: f64,
+) -> Accum {
+    let rot = t.fixed_view::<3, 3>(0, 0).into_owned();
+    let d2_max = (d_max * d_max) as f32;
+    source
+        .par_iter()
+        .enumerate()
+        .fold(Accum::zero, |mut acc, (i, p)| {
+            let q = transform_point(t, *p);
+            let Some(nn) = target.index.nearest(&q) else { return acc };
+            if nn.dist2 > d2_max {
+                return acc;
+            }
+            let j = nn.index as usize;
+            let (qv, tv) = (v3(q), v3(target.points[j]));
+            // Tukey biweight on the point distance: smooth, and zero at the correspondence distance.
+            let u = (nn.dist2 as f64) / (d_max * d_max);
+            let w = (1.0 - u) * (1.0 - u);
+            match method {
+                RefineMethod::PointToPlane => {
+                    let Some(ns) = target.normals else { return acc };
+                    let n = v3(ns[j]);
+                    let r = (qv - tv).dot(&n);
+                    let mut jac = Vector6::zeros();
+                    jac.fixed_rows_mut::<3>(0).copy_from(&qv.cross(&n));
+                    jac.fixed_rows_mut::<3>(3).copy_from(&n);
+                    acc.h += w * jac * jac.transpose();
+                    acc.b += w * r * jac;
+                }
+                RefineMethod::Gicp => {
+                    let (Some(tc), Some(sc)) = (target.covariances, source_cov) else { return acc };
+                    let c = tc[j] + rot * sc[i] * rot.transpose();
+                    let Some(m) = c.try_inverse() else { return acc };
+                    let e = qv - tv;
+                    // e(delta) = q + omega x q + t - target: de/domega = -[q]x, de/dt = I.
+                    let mut jac = nalgebra::Matrix3x6::zeros();
+                    jac.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&qv)));
+                    jac.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
+                    let jm = jac.transpose() * m;
+                    acc.h += w * jm * jac;
+                    acc.b += w * jm * e;
+                }
+                RefineMethod::None => {}
+            }
+            acc.count += 1;
+            acc.sq += nn.dist2 as f64;
+            acc
+        })
+        .reduce(Accum::zero, Accum::merge)
+}
+
+/// Fitness (fraction of source points with a target neighbour within `d_max`) and inlier RMSE.
+pub fn evaluate(source: &[[f32; 3]], target: &RefineTarget, t: &Transform, d_max: f64) -> (f64, f64) {
+    if source.is_empty() {
+        return (0.0, 0.0);
+    }
+    let d2_max = (d_max * d_max) as f32;
+    let (count, sq) = source
+        .par_iter()
+        .map(|p| match target.index.nearest(&transform_point(t, *p)) {
+            Some(nn) if nn.dist2 <= d2_max => (1usize, nn.dist2 as f64),
+            _ => (0, 0.0),
+        })
+        .reduce(|| (0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+    let rmse = if count > 0 { (sq / count as f64).sqrt() } else { 0.0 };
+    (count as f64 / source.len() as f64, rmse)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cloud::normals::estimate_normals;
+
+    /// A box corner (three planes) so all six degrees of freedom are constrained.
+    fn corner() -> Vec<[f32; 3]> {
+        let mut pts = Vec::new();
+        for i in 0..40 {
+            for j in 0..40 {
+                let (a, b) = (i as f32 * 0.025, j as f32 * 0.025);
+                pts.push([a, b, 0.0]);
+                pts.push([a, 0.0, b]);
+                pts.push([0.0, a, b]);
+            }
+        }
+        pts
+    }
+
+    fn small_motion() -> Transform {
+        let r = Rotation3::from_euler_angles(0.03, -0.02, 0.04);
+        let mut t = Transform::identity();
+        t.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+        t[(0, 3)] = 0.03;
+        t[(1, 3)] = -0.02;
+        t[(2, 3)] = 0.025;
+        t
+    }
+
+    #[test]
+    fn both_methods_recover_a_small_motion() {
+        let target = corner();
+        let truth = small_motion();
+        let inv = truth.try_inverse().unwrap();
+        let source: Vec<[f32; 3]> = target.iter().map(|p| transform_point(&inv, *p)).collect();
+        let index = SpatialIndex::new(&target);
+        let normals = estimate_normals(&target, &index, 0.06, 30, [1.0, 1.0, 1.0]);
+        let tc = plane_covariances(&target, &index, 20);
+        let sidx = SpatialIndex::new(&source);
+        let sc = plane_covariances(&source, &sidx, 20);
+        let tgt = RefineTarget { points: &target, normals: Some(&normals), covariances: Some(&tc), index: &index };
+        for method in [RefineMethod::PointToPlane, RefineMethod::Gicp] {
+            let p = IcpParams { method, max_correspondence_distance: 0.15, max_iterations: 50, epsilon: 1e-6 };
+            let r = refine(&source, Some(&sc), &tgt, &Transform::identity(), &p);
+            let err = (r.transform - truth).abs().max();
+            assert!(err < 1e-3, "{method:?}: error {err}, {r:?}");
+            assert!(r.fitness > 0.99, "{r:?}");
+        }
+    }
+}

@@ -1,3 +1,48 @@
+//! The `gpcr` command line: a thin layer over the library; each subcommand lives in `cli/`.
+
+mod cli;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "gpcr", version, about = "Generative point cloud registration: register, evaluate, serve")]
+struct Cli {
+    /// Worker threads for the geometry (default: all cores).
+    #[arg(long, global = true)]
+    threads: Option<usize>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Register SOURCE onto TARGET and print the transform with its verdict.
+    Register(cli::register::RegisterArgs),
+    /// Register every pair of a benchmark folder and write results.jsonl.
+    Eval(cli::eval::EvalArgs),
+}
+
 fn main() {
-    eprintln!("gpcr: command line being built");
+    let args = Cli::parse();
+    if let Some(n) = args.threads
+        && let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).build_global()
+    {
+        eprintln!("gpcr: cannot start {n} threads: {e}");
+        std::process::exit(1);
+    }
+    let outcome = match args.command {
+        Command::Register(a) => cli::register::run(a),
+        Command::Eval(a) => cli::eval::run(a),
+    };
+    match outcome {
+        Ok(code) => std::process::exit(code),
+        Err(e) => {
+            eprintln!("gpcr: error: {}", e.message);
+            if !e.details.is_empty() {
+                eprintln!("  details: {}", serde_json::Value::Object(e.details.clone()));
+            }
+            eprintln!("  code: {}", e.code.as_str());
+            std::process::exit(e.code.exit_code());
+        }
+    }
 }

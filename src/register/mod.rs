@@ -2,7 +2,11 @@
 
 pub mod fpfh;
 pub mod matching;
+pub mod params;
+pub mod pipeline;
+pub mod quality;
 pub mod refine;
+pub mod result;
 pub mod robust;
 
 use nalgebra::Matrix4;

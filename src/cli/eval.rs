@@ -1,0 +1,112 @@
+//! `gpcr eval PAIRS_DIR --out results.jsonl`: every pair of a benchmark folder, one JSON line
+//! each in the format `shared/bench/score.py` reads.
+
+use super::args::RegistrationFlags;
+use clap::Args;
+use gpcr::cloud::io::{ReadOptions, read_cloud};
+use gpcr::error::{Error, Result};
+use gpcr::eval::{PairEntry, list_pairs, pose_errors, read_camera, read_matrix, score};
+use gpcr::register::Transform;
+use gpcr::register::pipeline::{Quiet, register};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use std::io::Write;
+use std::path::PathBuf;
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Folder with pairs.tsv and one sub-folder per pair.
+    pub pairs: PathBuf,
+    /// Where to write one JSON line per pair.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Print the protocol's scores when the pairs carry gt.txt.
+    #[arg(long)]
+    pub summary: bool,
+    /// Only the first N pairs.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    #[command(flatten)]
+    pub reg: RegistrationFlags,
+}
+
+struct Outcome {
+    line: serde_json::Value,
+    transform: Option<Transform>,
+    seconds: Option<f64>,
+}
+
+fn run_pair(pair: &PairEntry, a: &EvalArgs) -> Result<Outcome> {
+    let params = a.reg.params()?;
+    let camera = read_camera(&pair.dir)?;
+    let opts = ReadOptions {
+        intrinsics: camera.map(|c| c.0),
+        depth_scale: camera.map_or(1000.0, |c| c.1),
+        max_points: a.reg.max_points,
+        ..Default::default()
+    };
+    let (source, _) = read_cloud(&pair.dir.join("source.ply"), &opts)?;
+    let (target, _) = read_cloud(&pair.dir.join("target.ply"), &opts)?;
+    let r = register(&source, &target, &params, &Quiet)?;
+    let line = serde_json::json!({
+        "id": pair.id,
+        "transform": r.transform,
+        "seconds": r.timings.total,
+        "success": r.success,
+        "reason": r.reason,
+        "estimator": r.estimator,
+        "inliers": r.inliers,
+        "fitness": r.fitness,
+        "voxel": r.voxel.voxel,
+        "seed": r.seed,
+        "timings": r.timings,
+    });
+    Ok(Outcome { line, transform: Some(Transform::from_fn(|i, j| r.transform[i][j])), seconds: Some(r.timings.total) })
+}
+
+pub fn run(a: EvalArgs) -> Result<i32> {
+    let mut pairs = list_pairs(&a.pairs)?;
+    if let Some(n) = a.limit {
+        pairs.truncate(n);
+    }
+    let mut out = std::fs::File::create(&a.out).map_err(|e| Error::io(&a.out, &e))?;
+    let bar = ProgressBar::with_draw_target(Some(pairs.len() as u64), ProgressDrawTarget::stderr());
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} pairs  {elapsed} elapsed, ~{eta} left  {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut errors = Vec::new();
+    let mut seconds = Vec::new();
+    for pair in &pairs {
+        bar.set_message(pair.id.clone());
+        let outcome = run_pair(pair, &a).unwrap_or_else(|e| Outcome {
+            line: serde_json::json!({"id": pair.id, "error": e.to_string()}),
+            transform: None,
+            seconds: None,
+        });
+        writeln!(out, "{}", outcome.line).map_err(|e| Error::io(&a.out, &e))?;
+        out.flush().map_err(|e| Error::io(&a.out, &e))?;
+        let gt = pair.dir.join("gt.txt");
+        if gt.exists() {
+            let gt = read_matrix(&gt)?;
+            errors.push(outcome.transform.map(|t| pose_errors(&t, &gt)));
+        }
+        seconds.extend(outcome.seconds);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if a.summary {
+        if errors.len() == pairs.len() {
+            let s = score(&errors, &seconds);
+            println!("pairs {}  failed {}", s.pairs, s.failed);
+            println!("Rot@5/10/45    {:5.1} {:5.1} {:5.1}   median {:.2} deg", s.rot5, s.rot10, s.rot45, s.rot_median_deg);
+            println!(
+                "Trans@5/10/25  {:5.1} {:5.1} {:5.1}   median {:.2} cm",
+                s.trans5, s.trans10, s.trans25, s.trans_median_cm
+            );
+            println!("RR(15deg,30cm) {:5.1}   seconds/pair median {:.3}", s.rr, s.seconds_median);
+        } else {
+            println!("no summary: {} of {} pairs have gt.txt", errors.len(), pairs.len());
+        }
+    }
+    Ok(0)
+}

@@ -1,0 +1,5 @@
+//! Subcommands of the `gpcr` binary.
+
+pub mod args;
+pub mod eval;
+pub mod register;

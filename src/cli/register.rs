@@ -1,0 +1,107 @@
+//! `gpcr register SOURCE TARGET`: one pair, printed as JSON or a readable summary.
+
+use super::args::{CloudFlags, RegistrationFlags};
+use clap::{Args, ValueEnum};
+use gpcr::cloud::PointCloud;
+use gpcr::cloud::io::{LoadReport, read_cloud, write_ply};
+use gpcr::error::Result;
+use gpcr::register::pipeline::{Quiet, register};
+use gpcr::register::result::RegistrationResult;
+use gpcr::register::{Transform, transform_point};
+use std::path::PathBuf;
+
+/// Exit code when the registration ran but its verdict is "not trusted" (success: false).
+pub const EXIT_UNTRUSTED: i32 = 8;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum OutputFormat {
+    Text,
+    Json,
+}
+
+#[derive(Args, Debug)]
+pub struct RegisterArgs {
+    /// Source cloud (PLY, PCD, XYZ/CSV, NPY, or 16-bit depth PNG with --intrinsics).
+    pub source: PathBuf,
+    /// Target cloud, same formats.
+    pub target: PathBuf,
+    #[arg(long, value_enum, default_value = "text")]
+    pub format: OutputFormat,
+    /// Write both clouds, the source moved into the target frame, as one coloured PLY
+    /// (source orange, target blue).
+    #[arg(long)]
+    pub write_aligned: Option<PathBuf>,
+    #[command(flatten)]
+    pub reg: RegistrationFlags,
+    #[command(flatten)]
+    pub clouds: CloudFlags,
+}
+
+pub fn run(a: RegisterArgs) -> Result<i32> {
+    let params = a.reg.params()?;
+    let (source, src_report) = read_cloud(&a.source, &a.clouds.read_options(true, a.reg.max_points)?)?;
+    let (target, tgt_report) = read_cloud(&a.target, &a.clouds.read_options(false, a.reg.max_points)?)?;
+    let result = register(&source, &target, &params, &Quiet)?;
+    if let Some(path) = &a.write_aligned {
+        write_ply(path, &aligned_cloud(&source, &target, &result))?;
+    }
+    match a.format {
+        OutputFormat::Json => {
+            let doc = serde_json::json!({
+                "source": {"file": a.source.display().to_string(), "load": src_report},
+                "target": {"file": a.target.display().to_string(), "load": tgt_report},
+                "result": result,
+            });
+            println!("{}", serde_json::to_string_pretty(&doc).unwrap_or_default());
+        }
+        OutputFormat::Text => print_summary(&a, &src_report, &tgt_report, &result),
+    }
+    Ok(if result.success { 0 } else { EXIT_UNTRUSTED })
+}
+
+/// Both clouds in the target frame, tinted so a viewer tells them apart at a glance.
+pub fn aligned_cloud(source: &PointCloud, target: &PointCloud, r: &RegistrationResult) -> PointCloud {
+    let t = Transform::from_fn(|i, j| r.transform[i][j]);
+    let mut points: Vec<[f32; 3]> = source.points.iter().map(|p| transform_point(&t, *p)).collect();
+    points.extend_from_slice(&target.points);
+    let mut colors = vec![[255u8, 140, 0]; source.len()];
+    colors.extend(std::iter::repeat_n([0u8, 110, 255], target.len()));
+    PointCloud { points, normals: None, colors: Some(colors), camera: target.camera }
+}
+
+fn print_summary(a: &RegisterArgs, s: &LoadReport, t: &LoadReport, r: &RegistrationResult) {
+    let verdict = if r.success { "SUCCESS".to_string() } else { format!("NOT TRUSTED: {}", r.reason.as_deref().unwrap_or("")) };
+    println!("{verdict}");
+    println!(
+        "source  {} ({:?}, {} points, {} dropped as NaN/Inf)",
+        a.source.display(),
+        s.format,
+        s.sanitize.points_out,
+        s.sanitize.dropped_non_finite
+    );
+    println!(
+        "target  {} ({:?}, {} points, {} dropped as NaN/Inf)",
+        a.target.display(),
+        t.format,
+        t.sanitize.points_out,
+        t.sanitize.dropped_non_finite
+    );
+    println!("voxel   {} ({}), seed {}, estimator {}", r.voxel.voxel, r.voxel.source, r.seed, r.estimator);
+    println!("transform (source -> target):");
+    for row in &r.transform {
+        println!("  [{:>10.6} {:>10.6} {:>10.6} {:>10.6}]", row[0], row[1], row[2], row[3]);
+    }
+    println!(
+        "inliers {} of {} putative ({:.1}%), fitness {:.3}, inlier RMSE {:.4}",
+        r.inliers,
+        r.putative_correspondences,
+        100.0 * r.inlier_ratio,
+        r.fitness,
+        r.inlier_rmse
+    );
+    let tm = &r.timings;
+    println!(
+        "seconds: total {:.3} (downsample {:.3}, normals {:.3}, features {:.3}, matching {:.3}, estimation {:.3}, refinement {:.3})",
+        tm.total, tm.downsample, tm.normals, tm.features, tm.matching, tm.estimation, tm.refinement
+    );
+}

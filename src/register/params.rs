@@ -1,0 +1,94 @@
+//! Every knob of a registration, in one struct, with defaults that work on depth-camera frames,
+//! scans and LiDAR sweeps alike (all radii scale with the voxel size).
+
+use super::matching::MatchParams;
+use super::refine::RefineMethod;
+use serde::{Deserialize, Serialize};
+
+/// Which robust estimator turns putative matches into a transform.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// Consistency graph, maximum k-core, GNC-TLS rotation, robust translation.
+    Kcore,
+    /// Open3D-style RANSAC with edge-length and distance checkers.
+    Ransac,
+    /// Both, keeping the estimate that explains the data better after refinement.
+    Auto,
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "kcore" => Ok(Method::Kcore),
+            "ransac" => Ok(Method::Ransac),
+            "auto" => Ok(Method::Auto),
+            _ => Err(format!("unknown method {s:?}: expected kcore, ransac or auto")),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RegistrationParams {
+    /// Voxel size in the clouds' units; `None` chooses one from extent and density.
+    pub voxel: Option<f32>,
+    /// Downsampled point count the automatic voxel size aims at.
+    pub auto_voxel_points: usize,
+    pub method: Method,
+    pub seed: u64,
+    /// Normals: radius = factor x voxel, at most `normal_max_nn` neighbours (Open3D: 2, 30).
+    pub normal_radius_factor: f32,
+    pub normal_max_nn: usize,
+    /// FPFH: radius = factor x voxel, at most `fpfh_max_nn` neighbours (Open3D: 5, 100).
+    pub fpfh_radius_factor: f32,
+    pub fpfh_max_nn: usize,
+    /// Inlier distance of the estimators = factor x voxel (Open3D and KISS-Matcher: 1.5).
+    pub inlier_factor: f64,
+    pub ransac_max_iterations: usize,
+    pub ransac_confidence: f64,
+    pub matching: MatchParams,
+    pub refine: RefineMethod,
+    /// Refinement runs on the clouds downsampled at factor x voxel (Open3D's recipe: 0.5).
+    pub refine_voxel_factor: f32,
+    /// Correspondence distances of the refinement stages, as factors of the voxel size.
+    pub refine_distance_factors: Vec<f64>,
+    pub refine_max_iterations: usize,
+    /// Where the sensor was: normals are flipped to face it. Clouds in their sensor's frame
+    /// (depth frames, scans) have it at the origin.
+    pub viewpoint: [f32; 3],
+    /// Verdict: at least this many estimator inliers.
+    pub min_inliers: usize,
+    /// Verdict: at least this fraction of source points within the final inlier distance.
+    pub min_fitness: f64,
+    /// How many supporting correspondences a result lists (best first).
+    pub max_reported_correspondences: usize,
+}
+
+impl Default for RegistrationParams {
+    fn default() -> Self {
+        RegistrationParams {
+            voxel: None,
+            auto_voxel_points: 2500,
+            method: Method::Auto,
+            seed: 0,
+            normal_radius_factor: 2.0,
+            normal_max_nn: 30,
+            fpfh_radius_factor: 5.0,
+            fpfh_max_nn: 100,
+            inlier_factor: 1.5,
+            ransac_max_iterations: 100_000,
+            ransac_confidence: 0.999,
+            matching: MatchParams::default(),
+            refine: RefineMethod::PointToPlane,
+            refine_voxel_factor: 0.5,
+            refine_distance_factors: vec![1.0, 0.4],
+            refine_max_iterations: 30,
+            viewpoint: [0.0, 0.0, 0.0],
+            min_inliers: 12,
+            min_fitness: 0.08,
+            max_reported_correspondences: 200,
+        }
+    }
+}

@@ -1,0 +1,346 @@
+//! The geometric registration pipeline: downsample -> normals -> FPFH -> matching ->
+//! robust estimation -> refinement -> verdict. Each stage is parallel inside; the two clouds
+//! are processed side by side with `rayon::join`.
+
+use super::fpfh::compute_fpfh;
+use super::matching::{Features, Match, nearest_table, select_matches};
+use super::params::{Method, RegistrationParams};
+use super::quality::{self, Verdict};
+use super::refine::{IcpParams, RefineMethod, RefineTarget, plane_covariances, refine};
+use super::result::{Candidate, CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
+use super::robust::{self, KcoreParams, RansacParams};
+use super::{Transform, transform_point};
+use crate::cloud::PointCloud;
+use crate::cloud::index::SpatialIndex;
+use crate::cloud::normals::estimate_normals;
+use crate::cloud::voxel::{Downsampled, VoxelChoice, auto_voxel, downsample};
+use crate::error::{Error, ErrorCode, Result};
+use nalgebra::Matrix3;
+use std::time::Instant;
+
+/// Where a registration is, for progress reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    Downsampling,
+    Normals,
+    Features,
+    Matching,
+    Estimating,
+    Refining,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 6] =
+        [Stage::Downsampling, Stage::Normals, Stage::Features, Stage::Matching, Stage::Estimating, Stage::Refining];
+}
+
+/// Progress and cancellation, supplied by the caller (CLI progress bar, server job).
+pub trait Observer: Sync {
+    fn stage(&self, _stage: Stage) {}
+    fn canceled(&self) -> bool {
+        false
+    }
+}
+
+/// An observer that ignores everything.
+pub struct Quiet;
+impl Observer for Quiet {}
+
+/// One cloud at the descriptor resolution.
+pub struct Prepared {
+    pub down: Downsampled,
+    pub normals: Vec<[f32; 3]>,
+    pub features: Features,
+    pub index: SpatialIndex,
+}
+
+/// One cloud at the refinement resolution.
+struct Fine {
+    points: Vec<[f32; 3]>,
+    index: SpatialIndex,
+    normals: Option<Vec<[f32; 3]>>,
+    covariances: Option<Vec<Matrix3<f64>>>,
+}
+
+fn check_canceled(obs: &dyn Observer) -> Result<()> {
+    if obs.canceled() { Err(Error::new(ErrorCode::Canceled, "registration canceled")) } else { Ok(()) }
+}
+
+fn timed<T>(slot: &mut f64, f: impl FnOnce() -> T) -> T {
+    let t0 = Instant::now();
+    let out = f();
+    *slot += t0.elapsed().as_secs_f64();
+    out
+}
+
+/// Validate parameters that would make the pipeline meaningless.
+pub fn validate(p: &RegistrationParams) -> Result<()> {
+    if let Some(v) = p.voxel
+        && !(v.is_finite() && v > 0.0)
+    {
+        return Err(Error::invalid_argument("voxel", v, "must be a positive number"));
+    }
+    let factors = [
+        ("normal_radius_factor", p.normal_radius_factor as f64),
+        ("fpfh_radius_factor", p.fpfh_radius_factor as f64),
+        ("inlier_factor", p.inlier_factor),
+        ("refine_voxel_factor", p.refine_voxel_factor as f64),
+    ];
+    for (name, f) in factors {
+        if !(f.is_finite() && f > 0.0) {
+            return Err(Error::invalid_argument(name, f, "must be a positive number"));
+        }
+    }
+    if p.refine_distance_factors.iter().any(|f| !(f.is_finite() && *f > 0.0)) {
+        return Err(Error::invalid_argument(
+            "refine_distance_factors",
+            format!("{:?}", p.refine_distance_factors),
+            "every factor must be positive",
+        ));
+    }
+    if !(0.0..1.0).contains(&p.ransac_confidence) {
+        return Err(Error::invalid_argument("ransac_confidence", p.ransac_confidence, "must be in [0, 1)"));
+    }
+    if p.normal_max_nn < 3 || p.fpfh_max_nn < 2 {
+        return Err(Error::invalid_argument("normal_max_nn/fpfh_max_nn", p.normal_max_nn, "too small"));
+    }
+    Ok(())
+}
+
+/// The voxel size a registration of these two clouds uses.
+pub fn choose_voxel(source: &PointCloud, target: &PointCloud, p: &RegistrationParams) -> VoxelChoice {
+    match p.voxel {
+        Some(v) => VoxelChoice { voxel: v, source: "given", target_points: 0 },
+        None => {
+            // The denser cloud decides, so both get at least the target resolution.
+            let a = auto_voxel(source, p.auto_voxel_points);
+            let b = auto_voxel(target, p.auto_voxel_points);
+            if a.voxel <= b.voxel { a } else { b }
+        }
+    }
+}
+
+/// Register `source` onto `target`: the transform maps source points into the target frame.
+pub fn register(
+    source: &PointCloud,
+    target: &PointCloud,
+    p: &RegistrationParams,
+    obs: &dyn Observer,
+) -> Result<RegistrationResult> {
+    validate(p)?;
+    if source.is_empty() || target.is_empty() {
+        return Err(Error::new(ErrorCode::InvalidPointCloud, "both clouds need at least one point"));
+    }
+    let t_start = Instant::now();
+    let mut tm = Timings::default();
+    let voxel = choose_voxel(source, target, p);
+    let v = voxel.voxel;
+
+    obs.stage(Stage::Downsampling);
+    let fine_voxel = v * p.refine_voxel_factor;
+    let ((ds, dt), (fs, ft)) = timed(&mut tm.downsample, || {
+        rayon::join(
+            || rayon::join(|| downsample(source, v), || downsample(target, v)),
+            || rayon::join(|| downsample(source, fine_voxel), || downsample(target, fine_voxel)),
+        )
+    });
+    check_canceled(obs)?;
+
+    obs.stage(Stage::Normals);
+    let (sp, tp) = timed(&mut tm.normals, || {
+        let idx = |d: &Downsampled| SpatialIndex::new(&d.cloud.points);
+        let (si, ti) = rayon::join(|| idx(&ds), || idx(&dt));
+        let r = v * p.normal_radius_factor;
+        let (sn, tn) = rayon::join(
+            || estimate_normals(&ds.cloud.points, &si, r, p.normal_max_nn, p.viewpoint),
+            || estimate_normals(&dt.cloud.points, &ti, r, p.normal_max_nn, p.viewpoint),
+        );
+        ((si, sn), (ti, tn))
+    });
+    check_canceled(obs)?;
+
+    obs.stage(Stage::Features);
+    let (src, tgt) = timed(&mut tm.features, || {
+        let r = v * p.fpfh_radius_factor;
+        let feat = |d: Downsampled, (index, normals): (SpatialIndex, Vec<[f32; 3]>)| {
+            let f = compute_fpfh(&d.cloud.points, &normals, &index, r, p.fpfh_max_nn);
+            Prepared { down: d, normals, features: Features::from_rows(&f), index }
+        };
+        rayon::join(|| feat(ds, sp), || feat(dt, tp))
+    });
+    check_canceled(obs)?;
+
+    obs.stage(Stage::Matching);
+    let matches = timed(&mut tm.matching, || {
+        let table = nearest_table(&src.features, &tgt.features);
+        select_matches(&table, &p.matching)
+    });
+    check_canceled(obs)?;
+    let result = register_matches(source, target, &src, &tgt, &matches, (fs, ft), voxel, p, obs, &mut tm)?;
+    tm.total = t_start.elapsed().as_secs_f64();
+    Ok(RegistrationResult { timings: tm, ..result })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn register_matches(
+    source: &PointCloud,
+    target: &PointCloud,
+    src: &Prepared,
+    tgt: &Prepared,
+    matches: &[Match],
+    (fs, ft): (Downsampled, Downsampled),
+    voxel: VoxelChoice,
+    p: &RegistrationParams,
+    obs: &dyn Observer,
+    tm: &mut Timings,
+) -> Result<RegistrationResult> {
+    let v = voxel.voxel as f64;
+    let sx: Vec<[f32; 3]> = matches.iter().map(|m| src.down.cloud.points[m.source as usize]).collect();
+    let tx: Vec<[f32; 3]> = matches.iter().map(|m| tgt.down.cloud.points[m.target as usize]).collect();
+    let inlier_dist = p.inlier_factor * v;
+
+    obs.stage(Stage::Estimating);
+    let estimates = timed(&mut tm.estimation, || {
+        let kcore = || {
+            let t0 = Instant::now();
+            let mut kp = KcoreParams::for_voxel(v, p.seed);
+            kp.noise_bound = inlier_dist;
+            ("kcore", robust::estimate_kcore(&sx, &tx, &kp), t0.elapsed().as_secs_f64())
+        };
+        let ransac = || {
+            let t0 = Instant::now();
+            let mut rp = RansacParams::for_voxel(v, p.seed);
+            rp.max_correspondence_distance = inlier_dist;
+            rp.max_iterations = p.ransac_max_iterations;
+            rp.confidence = p.ransac_confidence;
+            ("ransac", robust::estimate_ransac(&sx, &tx, &rp), t0.elapsed().as_secs_f64())
+        };
+        match p.method {
+            Method::Kcore => vec![kcore()],
+            Method::Ransac => vec![ransac()],
+            Method::Auto => {
+                let (a, b) = rayon::join(kcore, ransac);
+                vec![a, b]
+            }
+        }
+    });
+    check_canceled(obs)?;
+
+    obs.stage(Stage::Refining);
+    let (candidates, finals) = timed(&mut tm.refinement, || {
+        let fine = prepare_fine(fs, ft, v, p);
+        let target_view = RefineTarget {
+            points: &fine.1.points,
+            normals: fine.1.normals.as_deref(),
+            covariances: fine.1.covariances.as_deref(),
+            index: &fine.1.index,
+        };
+        let mut candidates = Vec::new();
+        let mut finals = Vec::new();
+        for (name, est, secs) in estimates {
+            match est {
+                Ok(e) => {
+                    let mut t = e.transform;
+                    let mut last = None;
+                    for &f in &p.refine_distance_factors {
+                        let ip = IcpParams {
+                            method: p.refine,
+                            max_correspondence_distance: f * v,
+                            max_iterations: p.refine_max_iterations,
+                            epsilon: 1e-5,
+                        };
+                        let r = refine(&fine.0.points, fine.0.covariances.as_deref(), &target_view, &t, &ip);
+                        t = r.transform;
+                        last = Some(r);
+                    }
+                    let (fitness, rmse) = match last {
+                        Some(r) => (r.fitness, r.inlier_rmse),
+                        None => super::refine::evaluate(&fine.0.points, &target_view, &t, inlier_dist),
+                    };
+                    candidates.push(Candidate {
+                        estimator: name,
+                        ok: true,
+                        error: None,
+                        inliers: e.inliers.len(),
+                        fitness,
+                        inlier_rmse: rmse,
+                        seconds: secs,
+                        stats: e.stats.clone(),
+                        transform: matrix_rows(&t),
+                    });
+                    finals.push(Some(t));
+                }
+                Err(f) => {
+                    candidates.push(Candidate {
+                        estimator: name,
+                        ok: false,
+                        error: Some(f.to_string()),
+                        inliers: 0,
+                        fitness: 0.0,
+                        inlier_rmse: 0.0,
+                        seconds: secs,
+                        stats: serde_json::Value::Null,
+                        transform: matrix_rows(&Transform::identity()),
+                    });
+                    finals.push(None);
+                }
+            }
+        }
+        (candidates, (finals, fine.0.points.len(), fine.1.points.len()))
+    });
+    let (finals, src_fine, tgt_fine) = finals;
+
+    let verdict: Verdict = quality::judge(&candidates, &finals, &sx, &tx, inlier_dist, v, p);
+    let t = verdict.transform;
+    let mut support: Vec<SupportingPair> = verdict
+        .inlier_indices
+        .iter()
+        .map(|&k| {
+            let m = matches[k];
+            let si = src.down.representative[m.source as usize];
+            let ti = tgt.down.representative[m.target as usize];
+            let (a, b) = (source.points[si as usize], target.points[ti as usize]);
+            let q = transform_point(&t, a);
+            let residual = ((q[0] - b[0]).powi(2) + (q[1] - b[1]).powi(2) + (q[2] - b[2]).powi(2)).sqrt();
+            SupportingPair { source_index: si, target_index: ti, source: a, target: b, residual }
+        })
+        .collect();
+    support.sort_by(|a, b| a.residual.total_cmp(&b.residual).then(a.source_index.cmp(&b.source_index)));
+    support.truncate(p.max_reported_correspondences);
+
+    Ok(RegistrationResult {
+        success: verdict.success,
+        reason: verdict.reason,
+        transform: matrix_rows(&t),
+        estimator: verdict.estimator,
+        inliers: verdict.inlier_indices.len(),
+        inlier_ratio: if matches.is_empty() { 0.0 } else { verdict.inlier_indices.len() as f64 / matches.len() as f64 },
+        putative_correspondences: matches.len(),
+        fitness: verdict.fitness,
+        inlier_rmse: verdict.inlier_rmse,
+        correspondences: support,
+        candidates,
+        voxel,
+        seed: p.seed,
+        threads: rayon::current_num_threads(),
+        source: CloudSummary { points: source.len(), downsampled: src.down.cloud.len(), refine_points: src_fine },
+        target: CloudSummary { points: target.len(), downsampled: tgt.down.cloud.len(), refine_points: tgt_fine },
+        timings: tm.clone(),
+        params: p.clone(),
+    })
+}
+
+/// Refinement-resolution clouds with what the refinement method needs.
+fn prepare_fine(fs: Downsampled, ft: Downsampled, v: f64, p: &RegistrationParams) -> (Fine, Fine) {
+    let build = |d: Downsampled, is_target: bool| {
+        let points = d.cloud.points;
+        let index = SpatialIndex::new(&points);
+        let normals = (is_target && p.refine == RefineMethod::PointToPlane).then(|| {
+            estimate_normals(&points, &index, (v * p.normal_radius_factor as f64) as f32, p.normal_max_nn, p.viewpoint)
+        });
+        let covariances = (p.refine == RefineMethod::Gicp).then(|| plane_covariances(&points, &index, 20));
+        Fine { points, index, normals, covariances }
+    };
+    rayon::join(|| build(fs, false), || build(ft, true))
+}

@@ -1,0 +1,126 @@
+//! The verdict: pick the best candidate and decide, with a reason, whether to trust it.
+//! A failed registration still returns the best transform found, but never as a success.
+
+use super::params::{Method, RegistrationParams};
+use super::result::Candidate;
+use super::{Transform, transform_point};
+use crate::cloud::normals::covariance;
+use nalgebra::{Rotation3, SymmetricEigen};
+
+pub struct Verdict {
+    pub success: bool,
+    pub reason: Option<String>,
+    pub transform: Transform,
+    pub estimator: &'static str,
+    /// Indices into the putative correspondences that the final transform explains.
+    pub inlier_indices: Vec<usize>,
+    pub fitness: f64,
+    pub inlier_rmse: f64,
+}
+
+/// Rotation angle (degrees) and translation distance between two transforms.
+pub fn pose_difference(a: &Transform, b: &Transform) -> (f64, f64) {
+    let d = a.try_inverse().unwrap_or_else(Transform::identity) * b;
+    let r = Rotation3::from_matrix(&d.fixed_view::<3, 3>(0, 0).into_owned());
+    let t = (d[(0, 3)].powi(2) + d[(1, 3)].powi(2) + d[(2, 3)].powi(2)).sqrt();
+    (r.angle().to_degrees(), t)
+}
+
+pub fn inliers_under(t: &Transform, sx: &[[f32; 3]], tx: &[[f32; 3]], dist: f64) -> Vec<usize> {
+    let d2 = (dist * dist) as f32;
+    (0..sx.len())
+        .filter(|&i| {
+            let q = transform_point(t, sx[i]);
+            let b = tx[i];
+            (q[0] - b[0]).powi(2) + (q[1] - b[1]).powi(2) + (q[2] - b[2]).powi(2) <= d2
+        })
+        .collect()
+}
+
+pub fn judge(
+    candidates: &[Candidate],
+    finals: &[Option<Transform>],
+    sx: &[[f32; 3]],
+    tx: &[[f32; 3]],
+    inlier_dist: f64,
+    voxel: f64,
+    p: &RegistrationParams,
+) -> Verdict {
+    // Best = highest refined fitness; equal fitness prefers more estimator inliers.
+    let best = (0..candidates.len()).filter(|&i| finals[i].is_some()).max_by(|&a, &b| {
+        let (ca, cb) = (&candidates[a], &candidates[b]);
+        ca.fitness.total_cmp(&cb.fitness).then(ca.inliers.cmp(&cb.inliers)).then(b.cmp(&a))
+    });
+    let Some(best) = best else {
+        let why: Vec<String> =
+            candidates.iter().map(|c| format!("{}: {}", c.estimator, c.error.as_deref().unwrap_or("failed"))).collect();
+        return Verdict {
+            success: false,
+            reason: Some(format!("no estimate: {}", why.join("; "))),
+            transform: Transform::identity(),
+            estimator: "none",
+            inlier_indices: vec![],
+            fitness: 0.0,
+            inlier_rmse: 0.0,
+        };
+    };
+    let t = finals[best].expect("filtered above");
+    let c = &candidates[best];
+    let inliers = inliers_under(&t, sx, tx, inlier_dist);
+    let fail = |reason: String| Some(reason);
+    let reason = if inliers.len() < p.min_inliers {
+        fail(format!("too few inliers: {} correspondences support the transform, {} needed", inliers.len(), p.min_inliers))
+    } else if c.fitness < p.min_fitness {
+        fail(format!("too little overlap after refinement: fitness {:.3} < {:.3}", c.fitness, p.min_fitness))
+    } else if let Some(why) = degenerate(&inliers, sx, voxel) {
+        fail(why)
+    } else if p.method == Method::Auto {
+        disagreement(candidates, finals, best, voxel)
+    } else {
+        None
+    };
+    Verdict {
+        success: reason.is_none(),
+        reason,
+        transform: t,
+        estimator: c.estimator,
+        inlier_indices: inliers,
+        fitness: c.fitness,
+        inlier_rmse: c.inlier_rmse,
+    }
+}
+
+/// Inliers that all lie near one line leave a rotation about it unconstrained.
+fn degenerate(inliers: &[usize], sx: &[[f32; 3]], voxel: f64) -> Option<String> {
+    let (cov, n) = covariance(inliers.iter().map(|&i| sx[i]));
+    if n < 3 {
+        return Some("degenerate geometry: fewer than 3 inliers".into());
+    }
+    let mut ev: Vec<f64> = SymmetricEigen::new(cov).eigenvalues.iter().copied().collect();
+    ev.sort_by(|a, b| b.total_cmp(a));
+    let spread = ev[1].max(0.0).sqrt();
+    (spread < voxel).then(|| {
+        format!("degenerate geometry: the inliers lie along a line (spread {spread:.3} across it, voxel {voxel:.3})")
+    })
+}
+
+/// When both estimators produced different poses that explain the data about equally well,
+/// nothing says which one is right.
+fn disagreement(candidates: &[Candidate], finals: &[Option<Transform>], best: usize, voxel: f64) -> Option<String> {
+    let tb = finals[best]?;
+    for (i, f) in finals.iter().enumerate() {
+        let Some(ti) = f else { continue };
+        if i == best {
+            continue;
+        }
+        let (deg, dist) = pose_difference(&tb, ti);
+        let (fb, fi) = (candidates[best].fitness, candidates[i].fitness);
+        if (deg > 10.0 || dist > 4.0 * voxel) && fi > 0.85 * fb {
+            return Some(format!(
+                "estimators disagree: {} and {} differ by {deg:.1} deg and {dist:.3} with fitness {fb:.3} vs {fi:.3}",
+                candidates[best].estimator, candidates[i].estimator
+            ));
+        }
+    }
+    None
+}

@@ -1,0 +1,179 @@
+#!/usr/bin/env bash
+# One command: run gpcr and both peers (Open3D, KISS-Matcher) on the shared 7-Scenes suites, score
+# everything with the shared score.py and print a side-by-side table per suite.
+#
+#   bench/registration.sh [--suites 50,100,200] [--methods gpcr,open3d,kiss] [--gpcr-args "..."] [--out DIR]
+#
+# Environment:
+#   GPCR_SHARED      shared folder (default: <repo>/../shared); its bench/ and data/ are read-only
+#   GPCR_BENCH_VENV  python venv with open3d/kiss-matcher/small_gicp (default /tmp/o3d; made if missing)
+#   GPCR_PAIRS       where the suites live (default /tmp/pairs; built if missing)
+#   GPCR_CRATE       the gpcr crate to build (default: <repo>)
+#   OMP_NUM_THREADS  threads for the peers (default 2)
+#
+# Outputs in DIR: <method>-<gap>.jsonl (results), .log (stderr), .time (GNU time -v),
+# .score.json / .score.txt (score.py), summary.md, summary.json.
+# Timings are wall times per pair as the methods report them; compare ratios within one run only.
+set -euo pipefail
+
+REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+SHARED="${GPCR_SHARED:-$REPO/../shared}"
+BENCH="$SHARED/bench"
+DATA="$SHARED/data/7scenes-redkitchen"
+VENV="${GPCR_BENCH_VENV:-/tmp/o3d}"
+PAIRS="${GPCR_PAIRS:-/tmp/pairs}"
+CRATE="${GPCR_CRATE:-$REPO}"
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
+
+SUITES="50,100,200"
+METHODS="gpcr,open3d,kiss"
+GPCR_ARGS=""
+OUT=""
+
+die() { echo "registration.sh: $*" >&2; exit 1; }
+usage() { sed -n '2,17p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; }
+
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --suites) SUITES="${2:?--suites needs a value}"; shift 2 ;;
+    --suites=*) SUITES="${1#*=}"; shift ;;
+    --methods) METHODS="${2:?--methods needs a value}"; shift 2 ;;
+    --methods=*) METHODS="${1#*=}"; shift ;;
+    --gpcr-args) GPCR_ARGS="${2-}"; shift 2 ;;
+    --gpcr-args=*) GPCR_ARGS="${1#*=}"; shift ;;
+    --out) OUT="${2:?--out needs a value}"; shift 2 ;;
+    --out=*) OUT="${1#*=}"; shift ;;
+    -h|--help) usage; exit 0 ;;
+    *) usage >&2; die "unknown argument: $1" ;;
+  esac
+done
+OUT="${OUT:-/tmp/gpcr-bench/$(date +%Y%m%d-%H%M%S)}"
+
+IFS=, read -r -a SUITE_LIST <<< "$SUITES"
+IFS=, read -r -a METHOD_LIST <<< "$METHODS"
+[ ${#SUITE_LIST[@]} -gt 0 ] || die "no suites given"
+[ ${#METHOD_LIST[@]} -gt 0 ] || die "no methods given"
+for g in "${SUITE_LIST[@]}"; do [[ "$g" =~ ^[0-9]+$ ]] || die "suite must be a frame gap number, got '$g'"; done
+for m in "${METHOD_LIST[@]}"; do
+  case "$m" in gpcr|open3d|kiss) ;; *) die "unknown method '$m' (gpcr, open3d, kiss)" ;; esac
+done
+has_method() { local m; for m in "${METHOD_LIST[@]}"; do [ "$m" = "$1" ] && return 0; done; return 1; }
+
+[ -f "$BENCH/score.py" ] || die "shared bench kit not found at $BENCH (set GPCR_SHARED)"
+mkdir -p "$OUT"
+OUT="$(cd "$OUT" && pwd)"
+echo "== output: $OUT" >&2
+
+# ---------------------------------------------------------------- tools
+apt_install() {
+  command -v apt-get >/dev/null || die "need to install $* but apt-get is not available"
+  echo "== apt-get install $*" >&2
+  if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
+  $SUDO apt-get update -qq >&2 && $SUDO apt-get install -y -qq "$@" >&2
+}
+
+TIME=/usr/bin/time
+if [ ! -x "$TIME" ]; then apt_install time || true; fi
+[ -x "$TIME" ] || { echo "== /usr/bin/time unavailable: no peak-memory column" >&2; TIME=""; }
+
+# ---------------------------------------------------------------- (a) python venv
+PY="$VENV/bin/python"
+py_ok() { "$PY" -c 'import numpy, scipy, PIL, open3d, kiss_matcher, small_gicp' >/dev/null 2>&1; }
+if ! { [ -x "$PY" ] && py_ok; }; then
+  if [ ! -x "$PY" ]; then
+    echo "== making venv $VENV" >&2
+    python3 -m venv "$VENV" >&2 || { apt_install python3-venv && python3 -m venv "$VENV" >&2; } \
+      || die "cannot create venv $VENV"
+  fi
+  "$VENV/bin/pip" install -q numpy pillow scipy open3d-cpu==0.20.0 kiss-matcher==1.0.2 small_gicp==1.0.1 >&2 \
+    || die "pip install into $VENV failed"
+  if ! "$PY" -c 'import open3d' >/dev/null 2>&1; then
+    apt_install libusb-1.0-0 || die "open3d import fails and libusb-1.0-0 could not be installed"
+  fi
+  py_ok || { "$PY" -c 'import numpy, scipy, PIL, open3d, kiss_matcher, small_gicp' >&2 || true; die "venv $VENV still cannot import the peers' packages"; }
+fi
+
+# ---------------------------------------------------------------- (b) suites
+for g in "${SUITE_LIST[@]}"; do
+  d="$PAIRS/7s-gap$g"
+  if [ -f "$d/pairs.tsv" ] && [ "$(tail -n +2 "$d/pairs.tsv" | wc -l)" -gt 0 ] \
+     && [ -f "$d/$(tail -n 1 "$d/pairs.tsv" | cut -f1)/target.ply" ]; then
+    continue
+  fi
+  [ -d "$DATA/frames" ] || die "data not found at $DATA"
+  echo "== building suite gap $g into $d" >&2
+  "$PY" "$BENCH/rgbd_pairs.py" --data "$DATA" --gap "$g" --stride 25 --out "$d" >&2 \
+    || die "rgbd_pairs.py failed for gap $g"
+done
+
+# ---------------------------------------------------------------- (c) gpcr build
+GPCR_BIN=""
+if has_method gpcr; then
+  [ -f "$CRATE/Cargo.toml" ] || die "gpcr: no Cargo.toml in $CRATE (set GPCR_CRATE), cannot build"
+  command -v cargo >/dev/null || die "gpcr: cargo not found"
+  echo "== cargo build --release in $CRATE" >&2
+  if ! (cd "$CRATE" && cargo build --release) > "$OUT/gpcr-build.log" 2>&1; then
+    tail -n 20 "$OUT/gpcr-build.log" >&2
+    die "gpcr: cargo build --release failed (full log: $OUT/gpcr-build.log)"
+  fi
+  TARGET_DIR="$(cd "$CRATE" && cargo metadata --no-deps --format-version 1 2>/dev/null \
+    | "$PY" -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])' 2>/dev/null || echo "$CRATE/target")"
+  GPCR_BIN="$TARGET_DIR/release/gpcr"
+  [ -x "$GPCR_BIN" ] || die "gpcr: build succeeded but $GPCR_BIN does not exist"
+  # the interface is `gpcr eval PAIRS_DIR --out FILE.jsonl [args]`: its help must exist and name --out
+  if ! help_txt="$("$GPCR_BIN" eval --help 2>&1)" || ! grep -q -- "--out" <<< "$help_txt"; then
+    echo "$help_txt" | head -n 5 >&2
+    die "gpcr: $GPCR_BIN has no 'eval' subcommand with --out yet (expected: gpcr eval PAIRS_DIR --out FILE.jsonl ...)"
+  fi
+fi
+
+# ---------------------------------------------------------------- (d) run
+timed() {  # timed NAME cmd...   (stderr -> NAME.log, GNU time -> NAME.time, exit code -> NAME.rc)
+  local name="$1"; shift
+  local rc=0
+  if [ -n "$TIME" ]; then
+    "$TIME" -v -o "$OUT/$name.time" "$@" 2> "$OUT/$name.log" || rc=$?
+  else
+    "$@" 2> "$OUT/$name.log" || rc=$?
+  fi
+  echo "$rc" > "$OUT/$name.rc"
+  return 0
+}
+
+FAILED=0
+for g in "${SUITE_LIST[@]}"; do
+  d="$PAIRS/7s-gap$g"
+  for m in "${METHOD_LIST[@]}"; do
+    res="$OUT/$m-$g.jsonl"
+    rm -f "$res" "$OUT/$m-$g.score.json" "$OUT/$m-$g.score.txt"
+    echo "== $m on gap $g" >&2
+    t0=$(date +%s)
+    case "$m" in
+      gpcr)
+        # shellcheck disable=SC2086  # GPCR_ARGS is split on purpose
+        timed "$m-$g" "$GPCR_BIN" eval "$d" --out "$res" $GPCR_ARGS ;;
+      open3d)
+        timed "$m-$g" "$PY" "$BENCH/peer_open3d.py" "$d" "$res" --voxel 0.05 --icp ;;
+      kiss)
+        timed "$m-$g" "$PY" "$BENCH/peer_kiss.py" "$d" "$res" --gicp ;;
+    esac
+    rc=$(cat "$OUT/$m-$g.rc")
+    echo "   exit $rc, $(( $(date +%s) - t0 )) s wall" >&2
+    if [ "$rc" != 0 ]; then
+      FAILED=1
+      tail -n 5 "$OUT/$m-$g.log" >&2 || true
+    fi
+    if [ -s "$res" ]; then
+      "$PY" "$BENCH/score.py" "$d" "$res" --json > "$OUT/$m-$g.score.json" || FAILED=1
+      "$PY" "$BENCH/score.py" "$d" "$res" > "$OUT/$m-$g.score.txt" || true
+    else
+      echo "   no results from $m on gap $g" >&2
+      FAILED=1
+    fi
+  done
+done
+
+# ---------------------------------------------------------------- (e) table
+"$PY" "$REPO/bench/table.py" "$OUT" --suites "$SUITES" --methods "$METHODS"
+echo "== summary: $OUT/summary.md, $OUT/summary.json" >&2
+exit "$FAILED"

@@ -1,0 +1,267 @@
+//! NumPy .npy reader: float32/float64 in either byte order, C or Fortran order, shape (N, 3)
+//! for xyz or (N, 6) for xyz + rgb (0..1 or 0..255, decided per file as for text).
+//!
+//! Hand-written rather than built on `npyz` (0.9.1, evaluated): the header is one short Python
+//! dict literal and the data one flat array, so a reader is ~150 lines, whereas `npyz` multiplies
+//! shape entries without overflow checks (a hostile shape panics in debug builds), its
+//! `NpyData::to_vec` path unwraps per-item reads, and its errors are `io::Error`s that carry no
+//! byte offset. Owning the code keeps the no-panic guarantee checkable by our property tests.
+
+use super::common::{ExpectedFound, Scalar, at_offset, check_declared, colors_from_numbers};
+use crate::cloud::PointCloud;
+use crate::error::Result;
+
+const MAGIC: &[u8] = b"\x93NUMPY";
+
+#[derive(Debug, PartialEq)]
+enum Val {
+    Str(String),
+    Bool(bool),
+    Tuple(Vec<u64>),
+}
+
+/// A minimal parser for the header dict: `{'descr': '<f4', 'fortran_order': False, 'shape': (N, 3), }`.
+/// `Err(i)` is the character index where it stopped making sense.
+fn parse_dict(s: &str) -> std::result::Result<Vec<(String, Val)>, usize> {
+    let b = s.as_bytes();
+    let mut i = 0usize;
+    let ws = |i: &mut usize| {
+        while b.get(*i).is_some_and(|c| c.is_ascii_whitespace()) {
+            *i += 1;
+        }
+    };
+    let eat = |i: &mut usize, c: u8| -> std::result::Result<(), usize> {
+        if b.get(*i) == Some(&c) {
+            *i += 1;
+            Ok(())
+        } else {
+            Err(*i)
+        }
+    };
+    let string = |i: &mut usize| -> std::result::Result<String, usize> {
+        let q = *b.get(*i).filter(|&&q| q == b'\'' || q == b'"').ok_or(*i)?;
+        let start = *i + 1;
+        let len = b.get(start..).and_then(|r| r.iter().position(|&c| c == q)).ok_or(*i)?;
+        *i = start + len + 1;
+        s.get(start..start + len).map(str::to_string).ok_or(start)
+    };
+    let mut out = Vec::new();
+    ws(&mut i);
+    eat(&mut i, b'{')?;
+    loop {
+        ws(&mut i);
+        if eat(&mut i, b'}').is_ok() {
+            return Ok(out);
+        }
+        let key = string(&mut i)?;
+        ws(&mut i);
+        eat(&mut i, b':')?;
+        ws(&mut i);
+        let val = match b.get(i) {
+            Some(b'\'' | b'"') => Val::Str(string(&mut i)?),
+            Some(b'T') if s.get(i..i + 4) == Some("True") => {
+                i += 4;
+                Val::Bool(true)
+            }
+            Some(b'F') if s.get(i..i + 5) == Some("False") => {
+                i += 5;
+                Val::Bool(false)
+            }
+            Some(b'(') => {
+                i += 1;
+                let mut dims = Vec::new();
+                loop {
+                    ws(&mut i);
+                    if eat(&mut i, b')').is_ok() {
+                        break;
+                    }
+                    let start = i;
+                    while b.get(i).is_some_and(u8::is_ascii_digit) {
+                        i += 1;
+                    }
+                    dims.push(s.get(start..i).and_then(|d| d.parse::<u64>().ok()).ok_or(start)?);
+                    ws(&mut i);
+                    if eat(&mut i, b',').is_err() {
+                        eat(&mut i, b')')?;
+                        break;
+                    }
+                }
+                Val::Tuple(dims)
+            }
+            _ => return Err(i),
+        };
+        out.push((key, val));
+        ws(&mut i);
+        if eat(&mut i, b',').is_err() {
+            ws(&mut i);
+            eat(&mut i, b'}')?;
+            return Ok(out);
+        }
+    }
+}
+
+pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<PointCloud> {
+    if !bytes.starts_with(MAGIC) {
+        return Err(at_offset(file, 0, "not an NPY file").expected_found("\\x93NUMPY", "other bytes"));
+    }
+    let major = bytes.get(6).copied().unwrap_or(0);
+    let (len_size, header_len) = match major {
+        1 => (2, Scalar::U16.read(bytes.get(8..).unwrap_or_default(), false)),
+        2 | 3 => (4, Scalar::U32.read(bytes.get(8..).unwrap_or_default(), false)),
+        v => {
+            return Err(at_offset(file, 6, format!("unknown NPY version {v}")).expected_found("1, 2 or 3", v));
+        }
+    };
+    let start: usize = 8 + len_size;
+    let header = header_len
+        .map(|n| n as usize)
+        .and_then(|n| bytes.get(start..start.checked_add(n)?).map(|h| (h, start + n)));
+    let Some((header, data_start)) = header else {
+        return Err(at_offset(file, 8, "NPY header runs past the end of the file")
+            .expected_found("a complete header", format!("{} bytes", bytes.len())));
+    };
+    let text = String::from_utf8_lossy(header);
+    let dict = parse_dict(&text).map_err(|i| {
+        at_offset(file, start + i, "malformed NPY header dict")
+            .expected_found("{'descr': ..., 'fortran_order': ..., 'shape': (...)}", text.trim())
+    })?;
+    let get = |k: &str| dict.iter().find(|(key, _)| key == k).map(|(_, v)| v);
+    let missing = |k: &str| {
+        at_offset(file, start, format!("NPY header has no valid {k:?}")).expected_found(k, text.trim())
+    };
+    let Some(Val::Str(descr)) = get("descr") else { return Err(missing("descr")) };
+    let (ty, big) = match descr.as_str() {
+        "<f4" | "=f4" => (Scalar::F32, false),
+        ">f4" => (Scalar::F32, true),
+        "<f8" | "=f8" => (Scalar::F64, false),
+        ">f8" => (Scalar::F64, true),
+        other => {
+            return Err(at_offset(
+                file,
+                start,
+                format!("unsupported dtype {other:?}: expected float32 or float64"),
+            )
+            .expected_found("<f4, >f4, <f8 or >f8", other));
+        }
+    };
+    let Some(Val::Bool(fortran)) = get("fortran_order") else { return Err(missing("fortran_order")) };
+    let Some(Val::Tuple(shape)) = get("shape") else { return Err(missing("shape")) };
+    let (rows, cols) = match shape[..] {
+        [n, c @ (3 | 6)] => (n, c as usize),
+        _ => {
+            let found = format!("{shape:?}");
+            return Err(at_offset(
+                file,
+                start,
+                format!("shape {found}: expected (N, 3) xyz or (N, 6) xyz+rgb"),
+            )
+            .expected_found("(N, 3) or (N, 6)", found));
+        }
+    };
+    let n = check_declared(file, rows, max_points)?;
+    let data = bytes.get(data_start..).unwrap_or_default();
+    let need = n.checked_mul(cols * ty.size()).filter(|&need| need <= data.len());
+    let Some(data) = need.and_then(|need| data.get(..need)) else {
+        let row = cols * ty.size();
+        let done = if *fortran { 0 } else { data.len() / row };
+        return Err(at_offset(
+            file,
+            bytes.len(),
+            format!(
+                "data ends after {} of {} bytes ({done} of {n} rows complete)",
+                data.len(),
+                n.saturating_mul(row)
+            ),
+        )
+        .with("index", done)
+        .expected_found(format!("{n} rows of {cols} values"), format!("{} bytes", data.len())));
+    };
+    let size = ty.size();
+    let value = |r: usize, c: usize| {
+        let k = if *fortran { c * n + r } else { r * cols + c };
+        data.get(k * size..).and_then(|b| ty.read(b, big)).unwrap_or(f64::NAN)
+    };
+    let points = (0..n).map(|r| [0, 1, 2].map(|c| value(r, c) as f32)).collect();
+    let colors = (cols == 6).then(|| {
+        let raw: Vec<[f64; 3]> = (0..n).map(|r| [3, 4, 5].map(|c| value(r, c))).collect();
+        colors_from_numbers(&raw)
+    });
+    Ok(PointCloud { points, normals: None, colors, camera: None })
+}
+
+#[cfg(test)]
+pub(super) mod tests {
+    use super::*;
+    use crate::error::ErrorCode;
+
+    /// Build an .npy file from row-major values.
+    pub(crate) fn npy(descr: &str, fortran: bool, shape: (usize, usize), rows: &[f64]) -> Vec<u8> {
+        let mut dict = format!(
+            "{{'descr': '{descr}', 'fortran_order': {}, 'shape': ({}, {}), }}",
+            if fortran { "True" } else { "False" },
+            shape.0,
+            shape.1
+        );
+        while (10 + dict.len() + 1) % 64 != 0 {
+            dict.push(' ');
+        }
+        dict.push('\n');
+        let mut out = MAGIC.to_vec();
+        out.extend_from_slice(&[1, 0]);
+        out.extend_from_slice(&(dict.len() as u16).to_le_bytes());
+        out.extend_from_slice(dict.as_bytes());
+        let order: Vec<f64> = if fortran {
+            (0..shape.1).flat_map(|c| (0..shape.0).map(move |r| rows[r * shape.1 + c])).collect()
+        } else {
+            rows.to_vec()
+        };
+        for v in order {
+            match descr {
+                "<f4" => out.extend_from_slice(&(v as f32).to_le_bytes()),
+                ">f4" => out.extend_from_slice(&(v as f32).to_be_bytes()),
+                "<f8" => out.extend_from_slice(&v.to_le_bytes()),
+                ">f8" => out.extend_from_slice(&v.to_be_bytes()),
+                _ => out.extend_from_slice(&(v as i32).to_le_bytes()),
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn reads_all_dtypes_and_orders() {
+        let rows = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        for descr in ["<f4", ">f4", "<f8", ">f8"] {
+            for fortran in [false, true] {
+                let c = parse("a.npy", &npy(descr, fortran, (2, 3), &rows), 10).unwrap();
+                assert_eq!(c.points, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], "{descr} {fortran}");
+            }
+        }
+    }
+
+    #[test]
+    fn six_columns_are_colours() {
+        let c = parse("a.npy", &npy("<f8", false, (1, 6), &[1.0, 2.0, 3.0, 0.0, 0.5, 1.0]), 10).unwrap();
+        assert_eq!(c.colors.unwrap(), vec![[0, 128, 255]]);
+    }
+
+    #[test]
+    fn rejects_bad_dtype_shape_and_truncation() {
+        let e = parse("a.npy", &npy("<i4", false, (2, 3), &[0.0; 6]), 10).unwrap_err();
+        assert!(e.message.contains("dtype \"<i4\""), "{}", e.message);
+        let e = parse("a.npy", &npy("<f4", false, (3, 2), &[0.0; 6]), 10).unwrap_err();
+        assert!(e.message.contains("shape [3, 2]"), "{}", e.message);
+        let mut f = npy("<f4", false, (2, 3), &[0.0; 6]);
+        f.truncate(f.len() - 5);
+        let e = parse("a.npy", &f, 10).unwrap_err();
+        assert!(e.message.contains("1 of 2 rows complete"), "{}", e.message);
+        let e = parse("a.npy", &npy("<f4", false, (11, 3), &[0.0; 33]), 10).unwrap_err();
+        assert_eq!(e.code, ErrorCode::PayloadTooLarge);
+    }
+
+    #[test]
+    fn huge_shape_does_not_allocate() {
+        let f = npy("<f4", false, (99_999_999_999_999_999, 3), &[0.0; 6]);
+        let e = parse("a.npy", &f, usize::MAX).unwrap_err();
+        assert!(e.message.contains("data ends"), "{}", e.message);
+    }
+}

@@ -135,7 +135,8 @@ fn reads_a_7scenes_depth_frame_with_colour() {
     let (c, r) = parse_cloud("frame-000000.depth.png", &depth, &o).unwrap();
     assert_eq!(r.format, Format::DepthPng);
     assert!(r.has_colors && c.colors.as_ref().unwrap().len() == c.len());
-    assert!((240_000..307_200).contains(&c.len()), "{} points", c.len());
+    // 273943 non-zero pixels, the count /work/shared/bench/rgbd_pairs.py writes for this frame.
+    assert_eq!(c.len(), 273_943);
     let (lo, hi) = c.bounds();
     assert!(lo[2] >= 0.5 && hi[2] <= 5.0, "depth {}..{}", lo[2], hi[2]);
     assert_eq!(c.camera.unwrap().width, 640);
@@ -147,10 +148,28 @@ fn reads_a_7scenes_depth_frame_with_colour() {
     assert!(t.len() < c.len() && t.bounds().1[2] <= 1.5);
 }
 
-/// `cargo test --release --lib cloud::io::tests::bench_binary_ply -- --ignored --nocapture`
+fn time_parse(name: &str, bytes: &[u8]) -> (f64, usize) {
+    let mut best = f64::MAX;
+    let mut n = 0;
+    for _ in 0..20 {
+        let t = std::time::Instant::now();
+        let (c, _) = parse_cloud(name, bytes, &opts()).unwrap();
+        best = best.min(t.elapsed().as_secs_f64());
+        n = c.len();
+    }
+    (best * 1e3, n)
+}
+
+/// `cargo test --release --lib cloud::io::tests::bench_binary_ply -- --ignored --nocapture`;
+/// set GPCR_BENCH_PLY to a file (e.g. one written by shared/bench/rgbd_pairs.py) to time it too.
 #[test]
 #[ignore]
 fn bench_binary_ply() {
+    if let Ok(path) = std::env::var("GPCR_BENCH_PLY") {
+        let bytes = std::fs::read(&path).unwrap();
+        let (ms, n) = time_parse(&path, &bytes);
+        println!("{path}: {n} points, best of 20 = {ms:.2} ms");
+    }
     let n = 270_000;
     let cloud = PointCloud {
         points: (0..n).map(|i| [i as f32 * 1e-3, (i % 640) as f32, 1.0 + (i % 97) as f32]).collect(),
@@ -158,14 +177,9 @@ fn bench_binary_ply() {
         ..Default::default()
     };
     let bytes = encode_ply(&cloud);
-    let mut best = f64::MAX;
-    for _ in 0..20 {
-        let t = std::time::Instant::now();
-        let (c, _) = parse_cloud("bench.ply", &bytes, &opts()).unwrap();
-        best = best.min(t.elapsed().as_secs_f64());
-        assert_eq!(c.len(), n);
-    }
-    println!("270k-point binary PLY ({} bytes): best of 20 = {:.2} ms", bytes.len(), best * 1e3);
+    let (ms, read) = time_parse("bench.ply", &bytes);
+    assert_eq!(read, n);
+    println!("270k-point binary PLY ({} bytes, encode_ply): best of 20 = {ms:.2} ms", bytes.len());
 }
 
 /// Valid files of every format, with the length of their header, for the property tests.

@@ -3,6 +3,11 @@ use crate::error::ErrorCode;
 
 const MAX: usize = 1_000_000;
 
+/// 64 grid points with normals and colours, written by Open3D 0.20 as binary_compressed: a real
+/// LZF stream with back references, which `lzf_literals` below never produces.
+pub(crate) const OPEN3D_COMPRESSED: &[u8] =
+    include_bytes!("../../../tests/fixtures/io/grid64_open3d_compressed.pcd");
+
 /// LZF stream of literal runs only: valid input for the decoder, no compressor needed.
 pub(crate) fn lzf_literals(data: &[u8]) -> Vec<u8> {
     let mut out = Vec::new();
@@ -137,4 +142,16 @@ fn ascii_errors_locate_the_value() {
     assert!(e.message.contains("line 8, column 5"), "{}", e.message);
     let e = parse("a.pcd", format!("{base}1 2 3\n").as_bytes(), MAX).unwrap_err();
     assert!(e.message.contains("after 1 of 2 points"), "{}", e.message);
+}
+
+#[test]
+fn reads_open3d_binary_compressed() {
+    let c = parse("grid.pcd", OPEN3D_COMPRESSED, MAX).unwrap();
+    assert_eq!(c.points.len(), 64);
+    for (i, (p, rgb)) in c.points.iter().zip(c.colors.as_ref().unwrap()).enumerate() {
+        let expected = [(i % 4) as f32 * 0.1, ((i / 4) % 4) as f32 * 0.1, (i / 16) as f32 * 0.1];
+        assert!((0..3).all(|a| (p[a] - expected[a]).abs() < 1e-6), "{i}: {p:?}");
+        assert_eq!(*rgb, [i as u8 * 4, 255 - i as u8 * 4, 128]);
+    }
+    assert!(c.normals.unwrap().iter().all(|n| *n == [0.0, 0.0, 1.0]));
 }

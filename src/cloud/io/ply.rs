@@ -1,11 +1,11 @@
 //! PLY reader: ascii, binary_little_endian and binary_big_endian.
 //!
-//! Hand-written rather than built on `ply-rs-bw` (4.0.1, evaluated): its errors carry at most a
-//! header line, never the byte offset, element or record index a user needs to find a broken
-//! binary body; each property of each vertex goes through a string-keyed `set_property` call
-//! with a `Property` enum, which is slow at 10^5..10^6 points; and it reads every element into
-//! memory where we only want three to nine vertex columns. The subset needed here is small, and
-//! owning it lets every size be checked against the byte length before anything is allocated.
+//! Hand-written rather than built on `ply-rs-bw` (4.0.1, evaluated): its errors carry a line
+//! index at most (for a binary body, a record count), never the byte offset of the damage; each
+//! property of each record goes through a name-keyed setter (`set_float("x", v)`) over a `Read`
+//! stream, and every element, faces included, is collected into a `Vec`, where we want three to
+//! nine vertex columns at memory speed. The subset needed here is small, and owning it lets every
+//! size be checked against the byte length before anything is allocated.
 
 use super::common::{
     ExpectedFound, Scalar, as_text, at_column, at_line, at_offset, channel_from, check_declared, column_of,

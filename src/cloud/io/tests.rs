@@ -221,6 +221,8 @@ static SEEDS: LazyLock<Vec<(&'static str, Vec<u8>, usize)>> = LazyLock::new(|| {
     v.push(("b.pcd", packed.clone(), data(&packed)));
     let ascii_pcd = b"# .PCD v0.7\nFIELDS x y z rgba\nSIZE 4 4 4 4\nTYPE F F F U\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n1 2 3 4278190335\n4 5 6 0\n";
     v.push(("c.pcd", ascii_pcd.to_vec(), data(ascii_pcd)));
+    let open3d = crate::cloud::io::pcd::tests::OPEN3D_COMPRESSED;
+    v.push(("d.pcd", open3d.to_vec(), data(open3d)));
     v.push(("a.xyz", b"x y z nx ny nz\n1 2 3 0 0 1\n4 5 6 0 1 0\n".to_vec(), 15));
     v.push(("b.csv", b"# c\n1,2,3,255,0,0\n4,5,6,0,255,0\n".to_vec(), 4));
     let f = npy("<f4", false, (3, 6), &[1.0; 18]);

@@ -30,6 +30,8 @@ pub struct SanitizeReport {
     pub points_in: usize,
     pub dropped_non_finite: usize,
     pub points_out: usize,
+    /// The file's normals held NaN/Inf values and were discarded (points kept).
+    pub normals_dropped: bool,
 }
 
 impl PointCloud {
@@ -45,17 +47,18 @@ impl PointCloud {
         self.points.is_empty()
     }
 
-    /// Drop points with a NaN/Inf coordinate (or normal), then enforce the point limits.
+    /// Drop points with a NaN/Inf coordinate, then enforce the point limits.
+    /// Non-finite normals do not cost the point (PCL and Open3D write NaN normals where they could
+    /// not estimate one, and gpcr estimates its own): the file's normals are discarded instead.
     /// `name` is the file or upload part named in errors.
     pub fn sanitize(&mut self, name: &str, max_points: usize) -> Result<SanitizeReport> {
         let points_in = self.points.len();
-        let keep: Vec<bool> = (0..points_in)
-            .map(|i| {
-                let finite = self.points[i].iter().all(|c| c.is_finite());
-                let normal_ok = self.normals.as_ref().is_none_or(|n| n[i].iter().all(|c| c.is_finite()));
-                finite && normal_ok
-            })
-            .collect();
+        let normals_dropped =
+            self.normals.as_ref().is_some_and(|ns| ns.iter().any(|n| n.iter().any(|c| !c.is_finite())));
+        if normals_dropped {
+            self.normals = None;
+        }
+        let keep: Vec<bool> = self.points.iter().map(|p| p.iter().all(|c| c.is_finite())).collect();
         let dropped = keep.iter().filter(|k| !**k).count();
         if dropped > 0 {
             retain_by(&mut self.points, &keep);
@@ -66,7 +69,8 @@ impl PointCloud {
                 retain_by(c, &keep);
             }
         }
-        let report = SanitizeReport { points_in, dropped_non_finite: dropped, points_out: self.points.len() };
+        let report =
+            SanitizeReport { points_in, dropped_non_finite: dropped, points_out: self.points.len(), normals_dropped };
         if self.points.is_empty() {
             return Err(Error::invalid_cloud(
                 name,
@@ -120,8 +124,16 @@ mod tests {
             PointCloud::from_points(vec![[0.0, 0.0, 1.0], [f32::NAN, 0.0, 0.0], [1.0, f32::INFINITY, 0.0]]);
         c.colors = Some(vec![[1, 2, 3], [4, 5, 6], [7, 8, 9]]);
         let r = c.sanitize("x.ply", 10).unwrap();
-        assert_eq!(r, SanitizeReport { points_in: 3, dropped_non_finite: 2, points_out: 1 });
+        assert_eq!(r, SanitizeReport { points_in: 3, dropped_non_finite: 2, points_out: 1, normals_dropped: false });
         assert_eq!(c.colors.unwrap(), vec![[1, 2, 3]]);
+    }
+
+    #[test]
+    fn nan_normals_cost_the_normals_not_the_points() {
+        let mut c = PointCloud::from_points(vec![[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]]);
+        c.normals = Some(vec![[0.0, 0.0, 1.0], [f32::NAN; 3]]);
+        let r = c.sanitize("x.pcd", 10).unwrap();
+        assert!(r.normals_dropped && c.normals.is_none() && c.len() == 2);
     }
 
     #[test]

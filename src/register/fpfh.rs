@@ -154,3 +154,50 @@ mod tests {
         assert!(centre[11 + 5] > 150.0 && centre[22 + 5] > 150.0, "{centre:?}");
     }
 }
+
+/// Parity with Open3D 0.20 on a real Kinect crop (fixture made by `bench/make_fpfh_fixture.py`):
+/// same points and normals in, descriptors must agree to 1e-4 (f32 output of f64 sums).
+#[cfg(test)]
+mod open3d_parity {
+    use super::*;
+
+    fn fixture() -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<Vec<f64>>, serde_json::Value) {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/fpfh/");
+        let ply = std::fs::read_to_string(format!("{dir}cloud.ply")).unwrap();
+        let body = ply.split("end_header").nth(1).unwrap();
+        let (mut pts, mut nrm) = (Vec::new(), Vec::new());
+        for line in body.lines().filter(|l| !l.trim().is_empty()) {
+            let v: Vec<f32> = line.split_whitespace().map(|t| t.parse().unwrap()).collect();
+            pts.push([v[0], v[1], v[2]]);
+            nrm.push([v[3], v[4], v[5]]);
+        }
+        let csv = std::fs::read_to_string(format!("{dir}fpfh.csv")).unwrap();
+        let rows: Vec<Vec<f64>> = csv
+            .lines()
+            .filter(|l| !l.trim().is_empty() && !l.starts_with('#'))
+            .map(|l| l.split(',').map(|t| t.trim().parse().unwrap()).collect())
+            .collect();
+        let params: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(format!("{dir}params.json")).unwrap()).unwrap();
+        (pts, nrm, rows, params)
+    }
+
+    #[test]
+    fn matches_open3d_fpfh() {
+        let (pts, nrm, want, params) = fixture();
+        assert_eq!(pts.len(), params["points"].as_u64().unwrap() as usize);
+        assert_eq!(want.len(), pts.len());
+        let idx = SpatialIndex::new(&pts);
+        let radius = params["fpfh_radius"].as_f64().unwrap() as f32;
+        let max_nn = params["fpfh_max_nn"].as_u64().unwrap() as usize;
+        let got = compute_fpfh(&pts, &nrm, &idx, radius, max_nn);
+        let mut worst = 0.0f64;
+        for (g, w) in got.iter().zip(&want) {
+            assert_eq!(w.len(), FPFH_DIM);
+            for j in 0..FPFH_DIM {
+                worst = worst.max((g[j] as f64 - w[j]).abs());
+            }
+        }
+        assert!(worst < 1e-4, "max abs difference to Open3D: {worst}");
+    }
+}

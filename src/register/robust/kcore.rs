@@ -19,38 +19,24 @@ impl Graph {
     /// only looks at j > i, so the N^2/2 distance pairs are computed once and memory is O(E).
     pub(crate) fn build(src: &[V3], tgt: &[V3], bound: f64) -> Graph {
         let n = src.len();
-        // Structure-of-arrays so the inner loop streams six contiguous arrays.
-        let col = |p: &[V3], k: usize| p.iter().map(|v| v[k]).collect::<Vec<f64>>();
-        let (sx, sy, sz) = (col(src, 0), col(src, 1), col(src, 2));
-        let (tx, ty, tz) = (col(tgt, 0), col(tgt, 1), col(tgt, 2));
-
+        let cols = Cols::new(src, tgt);
+        // |sqrt(a) - sqrt(b)| <= e  <=>  a + b <= e^2  or  (a - b)^2 + e^4 <= 2 e^2 (a + b):
+        // squaring a + b - e^2 <= 2 sqrt(ab) twice, with the difference expanded so nothing
+        // cancels. No square roots in the N^2/2 loop, only multiply-adds that vectorise.
+        let (e2, e4) = (bound * bound, bound * bound * bound * bound);
         let upper: Vec<Vec<u32>> = (0..n)
             .into_par_iter()
             // Rows shrink with i; small grains let work stealing balance the triangle.
             .with_min_len(16)
-            .map(|i| {
-                let mut out = Vec::new();
-                let mut j0 = i + 1;
-                while j0 < n {
-                    let j1 = (j0 + 64).min(n);
-                    // Build a 64-bit mask first: branch-free, so the distance math vectorises.
-                    let mut mask = 0u64;
-                    for j in j0..j1 {
-                        let (a, b, c) = (sx[j] - sx[i], sy[j] - sy[i], sz[j] - sz[i]);
-                        let (d, e, f) = (tx[j] - tx[i], ty[j] - ty[i], tz[j] - tz[i]);
-                        let ds = (a * a + b * b + c * c).sqrt();
-                        let dt = (d * d + e * e + f * f).sqrt();
-                        // Positive test: NaN coordinates never produce an edge.
-                        mask |= (((ds - dt).abs() <= bound) as u64) << (j - j0);
-                    }
-                    while mask != 0 {
-                        out.push((j0 + mask.trailing_zeros() as usize) as u32);
-                        mask &= mask - 1;
-                    }
-                    j0 = j1;
-                }
-                out
-            })
+            .map_init(
+                // Per-thread scratch: flags of one block, and room for a whole row so the hot
+                // loop writes through a local slice and each row is allocated once, exactly.
+                || (vec![0u8; BLK], vec![0u32; n]),
+                |(flags, scratch), i| {
+                    let k = upper_row(&cols, i, e2, e4, flags, scratch);
+                    scratch[..k].to_vec()
+                },
+            )
             .collect();
 
         let mut deg = vec![0usize; n];
@@ -96,6 +82,78 @@ impl Graph {
     pub(crate) fn edges(&self) -> usize {
         self.adj.len() / 2
     }
+}
+
+/// Columns per block of the row scan: the flags buffer stays in L1.
+const BLK: usize = 256; // a multiple of 8 (the flag scan reads 8 at a time)
+
+/// The two clouds as six coordinate columns, so the row scan streams contiguous arrays.
+struct Cols {
+    c: [Vec<f64>; 6],
+}
+
+impl Cols {
+    fn new(src: &[V3], tgt: &[V3]) -> Cols {
+        let col = |p: &[V3], k: usize| p.iter().map(|v| v[k]).collect::<Vec<f64>>();
+        Cols { c: [col(src, 0), col(src, 1), col(src, 2), col(tgt, 0), col(tgt, 1), col(tgt, 2)] }
+    }
+}
+
+/// Neighbours j > i of row i, written ascending to the front of `out`; returns their count.
+fn upper_row(cols: &Cols, i: usize, e2: f64, e4: f64, flags: &mut [u8], out: &mut [u32]) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above. The AVX2 build computes exactly
+        // the same IEEE operations (Rust never contracts to FMA), so results do not depend on it.
+        return unsafe { upper_row_avx2(cols, i, e2, e4, flags, out) };
+    }
+    upper_row_generic(cols, i, e2, e4, flags, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn upper_row_avx2(cols: &Cols, i: usize, e2: f64, e4: f64, flags: &mut [u8], out: &mut [u32]) -> usize {
+    upper_row_generic(cols, i, e2, e4, flags, out)
+}
+
+#[inline(always)]
+fn upper_row_generic(cols: &Cols, i: usize, e2: f64, e4: f64, flags: &mut [u8], out: &mut [u32]) -> usize {
+    let c = &cols.c;
+    let n = c[0].len();
+    let p: [f64; 6] = std::array::from_fn(|k| c[k][i]);
+    let mut j0 = i + 1;
+    let mut cnt = 0;
+    while j0 < n {
+        let j1 = (j0 + BLK).min(n);
+        let len = j1 - j0;
+        let (sx, sy, sz) = (&c[0][j0..j1], &c[1][j0..j1], &c[2][j0..j1]);
+        let (tx, ty, tz) = (&c[3][j0..j1], &c[4][j0..j1], &c[5][j0..j1]);
+        let fl = &mut flags[..len];
+        // Branch-free flags first so this loop vectorises; indices are collected after.
+        for k in 0..len {
+            let (a, b, d) = (sx[k] - p[0], sy[k] - p[1], sz[k] - p[2]);
+            let (e, f, g) = (tx[k] - p[3], ty[k] - p[4], tz[k] - p[5]);
+            let ds2 = a * a + b * b + d * d;
+            let dt2 = e * e + f * f + g * g;
+            let (sum, diff) = (ds2 + dt2, ds2 - dt2);
+            // Positive tests: NaN coordinates never produce an edge.
+            fl[k] = (((sum <= e2) | (diff * diff + e4 <= 2.0 * e2 * sum)) as u8).wrapping_neg();
+        }
+        // Scan eight flags at a time (edges are sparse), zero-padding the last group.
+        let padded = len.div_ceil(8) * 8;
+        flags[len..padded].fill(0);
+        for (w, ch) in flags[..padded].chunks_exact(8).enumerate() {
+            let mut word = u64::from_le_bytes(ch.try_into().unwrap());
+            while word != 0 {
+                let b = word.trailing_zeros() as usize / 8;
+                out[cnt] = (j0 + w * 8 + b) as u32;
+                cnt += 1;
+                word &= !(0xFFu64 << (b * 8));
+            }
+        }
+        j0 = j1;
+    }
+    cnt
 }
 
 /// Core number of every vertex (the largest k such that the vertex belongs to a subgraph in

@@ -101,3 +101,69 @@ pub(crate) fn line_scene(n: usize) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
 pub(crate) fn with_threads<T: Send>(k: usize, f: impl FnOnce() -> T + Send) -> T {
     rayon::ThreadPoolBuilder::new().num_threads(k).build().unwrap().install(f)
 }
+
+/// Timings and accuracy on larger problems: `cargo test --release --lib bench_robust -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn bench_robust() {
+    use super::{KcoreParams, RansacParams, estimate_kcore, estimate_ransac, kabsch, kcore};
+    use std::time::Instant;
+    let time = |f: &mut dyn FnMut()| {
+        let mut v: Vec<f64> = (0..15)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v[0] // the minimum: this 2-core machine is shared, slower runs measure the neighbours
+    };
+    for (n, ratio, clique) in [(3000, 0.05, true), (3000, 0.05, false), (3000, 0.01, true), (5000, 0.05, true), (5000, 0.5, true)] {
+        let sc = scene(n, ratio, 0.01, 30.0, 7);
+        let p = KcoreParams { noise_bound: 0.05, max_clique: clique, ..KcoreParams::for_voxel(0.03, 7) };
+        let (s, g) = (kabsch::to_f64(&sc.src), kabsch::to_f64(&sc.tgt));
+        let tg = time(&mut || {
+            std::hint::black_box(kcore::Graph::build(&s, &g, 0.1));
+        });
+        let graph = kcore::Graph::build(&s, &g, 0.1);
+        let tc = time(&mut || {
+            std::hint::black_box(kcore::core_numbers(&graph));
+        });
+        let core = kcore::core_numbers(&graph);
+        let tq = time(&mut || {
+            std::hint::black_box(super::clique::max_clique(&graph, &core));
+        });
+        let mut res = None;
+        let t = time(&mut || res = Some(estimate_kcore(&sc.src, &sc.tgt, &p)));
+        match res.unwrap() {
+            Ok(e) => {
+                let (dr, dt, rec) = errors(&e, &sc);
+                println!(
+                    "kcore N={n} inliers={ratio} clique={clique}: {t:.1} ms (graph {tg:.1}, cores {tc:.2}, clique {tq:.2}) \
+                     rot {dr:.3} deg, trans {:.1} mm, recall {rec:.3}, stats {}",
+                    dt * 1e3,
+                    e.stats
+                );
+            }
+            Err(f) => println!("kcore N={n} inliers={ratio} clique={clique}: {t:.1} ms FAILED {f}"),
+        }
+    }
+    for (n, ratio) in [(1000, 0.1), (1000, 0.05), (5000, 0.1)] {
+        let sc = scene(n, ratio, 0.01, 30.0, 8);
+        let p = RansacParams { max_correspondence_distance: 0.05, ..RansacParams::for_voxel(0.03, 8) };
+        let mut res = None;
+        let t = time(&mut || res = Some(estimate_ransac(&sc.src, &sc.tgt, &p)));
+        match res.unwrap() {
+            Ok(e) => {
+                let (dr, dt, rec) = errors(&e, &sc);
+                println!(
+                    "ransac N={n} inliers={ratio}: {t:.1} ms rot {dr:.3} deg, trans {:.1} mm, recall {rec:.3}, stats {}",
+                    dt * 1e3,
+                    e.stats
+                );
+            }
+            Err(f) => println!("ransac N={n} inliers={ratio}: {t:.1} ms FAILED {f}"),
+        }
+    }
+}

@@ -123,7 +123,8 @@ pub(crate) fn gnc_tls_rotation(
             }
         }
         if it == 0 {
-            let (.., mx) = pass(vs, vt, &mut w, &r, None, c2);
+            let (_, c0, _, mx) = pass(vs, vt, &mut w, &r, None, c2);
+            cost = c0;
             mu = 1.0 / (2.0 * mx / c2 - 1.0);
             // Largest residual already below c/sqrt(2): everything is an inlier, the plain
             // least-squares rotation is the answer (TEASER stops here too).

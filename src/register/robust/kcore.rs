@@ -353,7 +353,7 @@ mod estimate_tests {
 
     #[test]
     fn same_seed_same_bits_for_any_thread_count() {
-        // 2500 consensus members exceed max_tims, so the seeded TIM draw is exercised.
+        // A 90-member clique has 4005 pairs > max_tims, so the seeded TIM draw is exercised.
         let sc = scene(300, 0.3, 0.01, 30.0, 31);
         let p = KcoreParams { max_tims: 1000, ..params(31) };
         let a = with_threads(1, || estimate_kcore(&sc.src, &sc.tgt, &p).unwrap());

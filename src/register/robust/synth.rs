@@ -119,7 +119,17 @@ fn bench_robust() {
         v.sort_by(f64::total_cmp);
         v[0] // the minimum: this 2-core machine is shared, slower runs measure the neighbours
     };
-    for (n, ratio, clique) in [(3000, 0.05, true), (3000, 0.05, false), (3000, 0.01, true), (5000, 0.05, true), (5000, 0.5, true)] {
+    for (n, ratio, clique) in [
+        (500, 0.05, true),
+        (500, 0.05, false),
+        (3000, 0.05, true),
+        (3000, 0.05, false),
+        (3000, 0.01, true),
+        (3000, 0.01, false),
+        (5000, 0.05, true),
+        (5000, 0.5, true),
+        (500, 0.0, true),
+    ] {
         let sc = scene(n, ratio, 0.01, 30.0, 7);
         let p = KcoreParams { noise_bound: 0.05, max_clique: clique, ..KcoreParams::for_voxel(0.03, 7) };
         let (s, g) = (kabsch::to_f64(&sc.src), kabsch::to_f64(&sc.tgt));
@@ -149,7 +159,7 @@ fn bench_robust() {
             Err(f) => println!("kcore N={n} inliers={ratio} clique={clique}: {t:.1} ms FAILED {f}"),
         }
     }
-    for (n, ratio) in [(1000, 0.1), (1000, 0.05), (5000, 0.1)] {
+    for (n, ratio) in [(1000, 0.1), (1000, 0.05), (5000, 0.1), (500, 0.0)] {
         let sc = scene(n, ratio, 0.01, 30.0, 8);
         let p = RansacParams { max_correspondence_distance: 0.05, ..RansacParams::for_voxel(0.03, 8) };
         let mut res = None;

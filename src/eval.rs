@@ -38,12 +38,16 @@ pub fn read_camera(dir: &Path) -> Result<Option<(Intrinsics, f64)>> {
     let path = dir.join("camera.json");
     let Ok(text) = std::fs::read_to_string(&path) else { return Ok(None) };
     let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| {
-        Error::new(ErrorCode::InvalidArgument, format!("{}: {e}", path.display())).with("file", path.display().to_string())
+        Error::new(ErrorCode::InvalidArgument, format!("{}: {e}", path.display()))
+            .with("file", path.display().to_string())
     })?;
     let num = |k: &str| v.get(k).and_then(|x| x.as_f64());
     let (Some(fx), Some(fy), Some(cx), Some(cy)) = (num("fx"), num("fy"), num("cx"), num("cy")) else {
-        return Err(Error::new(ErrorCode::InvalidArgument, format!("{}: needs fx, fy, cx, cy", path.display()))
-            .with("file", path.display().to_string()));
+        return Err(Error::new(
+            ErrorCode::InvalidArgument,
+            format!("{}: needs fx, fy, cx, cy", path.display()),
+        )
+        .with("file", path.display().to_string()));
     };
     let k = Intrinsics {
         fx,
@@ -77,8 +81,10 @@ pub fn pose_errors(est: &Transform, gt: &Transform) -> (f64, f64) {
     let ra = est.fixed_view::<3, 3>(0, 0);
     let rb = gt.fixed_view::<3, 3>(0, 0);
     let c = (((ra.transpose() * rb).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
-    let dt = ((est[(0, 3)] - gt[(0, 3)]).powi(2) + (est[(1, 3)] - gt[(1, 3)]).powi(2) + (est[(2, 3)] - gt[(2, 3)]).powi(2))
-        .sqrt();
+    let dt = ((est[(0, 3)] - gt[(0, 3)]).powi(2)
+        + (est[(1, 3)] - gt[(1, 3)]).powi(2)
+        + (est[(2, 3)] - gt[(2, 3)]).powi(2))
+    .sqrt();
     (c.acos().to_degrees(), dt)
 }
 
@@ -102,8 +108,11 @@ pub struct Scores {
 /// Scores from per-pair (rotation deg, translation m) errors; `None` = failed pair (180 deg, 10 m).
 pub fn score(errors: &[Option<(f64, f64)>], seconds: &[f64]) -> Scores {
     let n = errors.len();
-    let e: Vec<(f64, f64)> = errors.iter().map(|x| x.map_or((180.0, 1000.0), |(r, t)| (r, t * 100.0))).collect();
-    let pct = |f: &dyn Fn(&(f64, f64)) -> bool| if n == 0 { 0.0 } else { 100.0 * e.iter().filter(|x| f(x)).count() as f64 / n as f64 };
+    let e: Vec<(f64, f64)> =
+        errors.iter().map(|x| x.map_or((180.0, 1000.0), |(r, t)| (r, t * 100.0))).collect();
+    let pct = |f: &dyn Fn(&(f64, f64)) -> bool| {
+        if n == 0 { 0.0 } else { 100.0 * e.iter().filter(|x| f(x)).count() as f64 / n as f64 }
+    };
     let median = |mut v: Vec<f64>| {
         if v.is_empty() {
             return 0.0;

@@ -87,14 +87,25 @@ impl CloudFlags {
         } else {
             (&self.target_intrinsics, &self.target_color)
         };
-        let intrinsics = own.as_ref().or(self.intrinsics.as_ref()).map(|s| Intrinsics::parse(s)).transpose()?;
+        let intrinsics =
+            own.as_ref().or(self.intrinsics.as_ref()).map(|s| Intrinsics::parse(s)).transpose()?;
         if !(self.depth_scale.is_finite() && self.depth_scale > 0.0) {
-            return Err(Error::invalid_argument("depth-scale", self.depth_scale, "must be a positive number"));
+            return Err(Error::invalid_argument(
+                "depth-scale",
+                self.depth_scale,
+                "must be a positive number",
+            ));
         }
         let color_image = match color {
             Some(p) => Some(std::fs::read(p).map_err(|e| Error::io(p, &e))?),
             None => None,
         };
-        Ok(ReadOptions { intrinsics, depth_scale: self.depth_scale, depth_trunc: self.depth_trunc, color_image, max_points })
+        Ok(ReadOptions {
+            intrinsics,
+            depth_scale: self.depth_scale,
+            depth_trunc: self.depth_trunc,
+            color_image,
+            max_points,
+        })
     }
 }

@@ -60,7 +60,11 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs) -> Result<Outcome> {
         "seed": r.seed,
         "timings": r.timings,
     });
-    Ok(Outcome { line, transform: Some(Transform::from_fn(|i, j| r.transform[i][j])), seconds: Some(r.timings.total) })
+    Ok(Outcome {
+        line,
+        transform: Some(Transform::from_fn(|i, j| r.transform[i][j])),
+        seconds: Some(r.timings.total),
+    })
 }
 
 pub fn run(a: EvalArgs) -> Result<i32> {
@@ -98,7 +102,10 @@ pub fn run(a: EvalArgs) -> Result<i32> {
         if errors.len() == pairs.len() {
             let s = score(&errors, &seconds);
             println!("pairs {}  failed {}", s.pairs, s.failed);
-            println!("Rot@5/10/45    {:5.1} {:5.1} {:5.1}   median {:.2} deg", s.rot5, s.rot10, s.rot45, s.rot_median_deg);
+            println!(
+                "Rot@5/10/45    {:5.1} {:5.1} {:5.1}   median {:.2} deg",
+                s.rot5, s.rot10, s.rot45, s.rot_median_deg
+            );
             println!(
                 "Trans@5/10/25  {:5.1} {:5.1} {:5.1}   median {:.2} cm",
                 s.trans5, s.trans10, s.trans25, s.trans_median_cm

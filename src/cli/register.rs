@@ -70,7 +70,11 @@ pub fn aligned_cloud(source: &PointCloud, target: &PointCloud, r: &RegistrationR
 }
 
 fn print_summary(a: &RegisterArgs, s: &LoadReport, t: &LoadReport, r: &RegistrationResult) {
-    let verdict = if r.success { "SUCCESS".to_string() } else { format!("NOT TRUSTED: {}", r.reason.as_deref().unwrap_or("")) };
+    let verdict = if r.success {
+        "SUCCESS".to_string()
+    } else {
+        format!("NOT TRUSTED: {}", r.reason.as_deref().unwrap_or(""))
+    };
     println!("{verdict}");
     println!(
         "source  {} ({:?}, {} points, {} dropped as NaN/Inf)",

@@ -84,8 +84,9 @@ mod tests {
 
     #[test]
     fn hybrid_matches_brute_force() {
-        let pts: Vec<[f32; 3]> =
-            (0..500).map(|i| [(i % 10) as f32 * 0.1, ((i / 10) % 10) as f32 * 0.1, (i / 100) as f32 * 0.1]).collect();
+        let pts: Vec<[f32; 3]> = (0..500)
+            .map(|i| [(i % 10) as f32 * 0.1, ((i / 10) % 10) as f32 * 0.1, (i / 100) as f32 * 0.1])
+            .collect();
         let idx = SpatialIndex::new(&pts);
         let q = [0.43, 0.51, 0.22];
         let got: Vec<u32> = idx.hybrid(&q, 0.25, 1000).iter().map(|n| n.index).collect();

@@ -69,8 +69,12 @@ impl PointCloud {
                 retain_by(c, &keep);
             }
         }
-        let report =
-            SanitizeReport { points_in, dropped_non_finite: dropped, points_out: self.points.len(), normals_dropped };
+        let report = SanitizeReport {
+            points_in,
+            dropped_non_finite: dropped,
+            points_out: self.points.len(),
+            normals_dropped,
+        };
         if self.points.is_empty() {
             return Err(Error::invalid_cloud(
                 name,
@@ -124,7 +128,10 @@ mod tests {
             PointCloud::from_points(vec![[0.0, 0.0, 1.0], [f32::NAN, 0.0, 0.0], [1.0, f32::INFINITY, 0.0]]);
         c.colors = Some(vec![[1, 2, 3], [4, 5, 6], [7, 8, 9]]);
         let r = c.sanitize("x.ply", 10).unwrap();
-        assert_eq!(r, SanitizeReport { points_in: 3, dropped_non_finite: 2, points_out: 1, normals_dropped: false });
+        assert_eq!(
+            r,
+            SanitizeReport { points_in: 3, dropped_non_finite: 2, points_out: 1, normals_dropped: false }
+        );
         assert_eq!(c.colors.unwrap(), vec![[1, 2, 3]]);
     }
 

@@ -68,7 +68,9 @@ pub fn estimate_normals(
         .par_iter()
         .map(|p| {
             let nb = index.hybrid(p, radius, max_nn);
-            let n = plane_normal(nb.iter().map(|n| points[n.index as usize])).map(|r| r.0).unwrap_or([0.0, 0.0, 1.0]);
+            let n = plane_normal(nb.iter().map(|n| points[n.index as usize]))
+                .map(|r| r.0)
+                .unwrap_or([0.0, 0.0, 1.0]);
             orient_toward(n, *p, viewpoint)
         })
         .collect()

@@ -51,7 +51,10 @@ pub fn min_voxel_for(cloud: &PointCloud) -> f32 {
 pub fn downsample(cloud: &PointCloud, voxel: f32) -> Downsampled {
     let voxel = voxel.max(min_voxel_for(cloud));
     if cloud.is_empty() {
-        return Downsampled { cloud: PointCloud { camera: cloud.camera, ..Default::default() }, representative: vec![] };
+        return Downsampled {
+            cloud: PointCloud { camera: cloud.camera, ..Default::default() },
+            representative: vec![],
+        };
     }
     let (lo, _) = cloud.bounds();
     // Half a voxel of margin, as Open3D does, so points on the minimum face are not on a boundary.
@@ -218,8 +221,9 @@ mod tests {
     #[test]
     fn grid_of_points_keeps_one_per_cell() {
         // 10x10x10 lattice at 1 cm, voxel 2 cm -> 5x5x5 cells.
-        let pts: Vec<[f32; 3]> =
-            (0..1000).map(|i| [(i % 10) as f32 * 0.01, ((i / 10) % 10) as f32 * 0.01, (i / 100) as f32 * 0.01]).collect();
+        let pts: Vec<[f32; 3]> = (0..1000)
+            .map(|i| [(i % 10) as f32 * 0.01, ((i / 10) % 10) as f32 * 0.01, (i / 100) as f32 * 0.01])
+            .collect();
         let d = downsample(&PointCloud::from_points(pts), 0.02);
         assert_eq!(d.cloud.len(), 125);
     }

@@ -79,7 +79,8 @@ pub fn compute_fpfh(
 ) -> Vec<Fpfh> {
     assert_eq!(points.len(), normals.len(), "one normal per point");
     // One search per point serves both passes (the SPFH of i and the FPFH sum around i).
-    let neighbours: Vec<Vec<Neighbour>> = points.par_iter().map(|p| index.hybrid(p, radius, max_nn)).collect();
+    let neighbours: Vec<Vec<Neighbour>> =
+        points.par_iter().map(|p| index.hybrid(p, radius, max_nn)).collect();
     let spfhs: Vec<[f64; FPFH_DIM]> =
         (0..points.len()).into_par_iter().map(|i| spfh(points, normals, i, &neighbours[i])).collect();
     (0..points.len())
@@ -139,8 +140,9 @@ mod tests {
 
     #[test]
     fn flat_plane_histograms_are_normalised() {
-        let pts: Vec<[f32; 3]> =
-            (0..900).map(|i| [(i % 30) as f32 * 0.01 + (i / 30) as f32 * 1e-4, (i / 30) as f32 * 0.01, 1.0]).collect();
+        let pts: Vec<[f32; 3]> = (0..900)
+            .map(|i| [(i % 30) as f32 * 0.01 + (i / 30) as f32 * 1e-4, (i / 30) as f32 * 0.01, 1.0])
+            .collect();
         let normals = vec![[0.0, 0.0, -1.0]; pts.len()];
         let idx = SpatialIndex::new(&pts);
         let f = compute_fpfh(&pts, &normals, &idx, 0.05, 100);

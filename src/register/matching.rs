@@ -110,7 +110,8 @@ pub fn nearest_table(src: &Features, tgt: &Features) -> NearestTable {
 }
 
 /// How putative correspondences are chosen from the nearest-neighbour table.
-#[derive(Debug, Clone, Copy, Serialize)]
+#[derive(Debug, Clone, Copy, Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct MatchParams {
     /// Lowe's ratio test on distances (not squared): keep one-way matches with
     /// d1 / d2 below this. Mutual matches are always kept.
@@ -191,7 +192,10 @@ mod tests {
         let s = [[0.0, 0.0], [1.0, 0.0], [5.0, 5.0]];
         let t = [[0.01, 0.0], [1.02, 0.0], [1.03, 0.0]];
         let tab = nearest_table(&features(&s), &features(&t));
-        let m = select_matches(&tab, &MatchParams { ratio: 0.5, min_correspondences: 10, max_correspondences: 10 });
+        let m = select_matches(
+            &tab,
+            &MatchParams { ratio: 0.5, min_correspondences: 10, max_correspondences: 10 },
+        );
         assert!(m.iter().any(|m| m.source == 0 && m.target == 0 && m.mutual));
         assert!(m.iter().any(|m| m.source == 1 && m.target == 1 && m.mutual));
         // Point 2 is far from everything and ambiguous between targets 1 and 2: rejected.

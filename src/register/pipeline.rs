@@ -31,8 +31,14 @@ pub enum Stage {
 }
 
 impl Stage {
-    pub const ALL: [Stage; 6] =
-        [Stage::Downsampling, Stage::Normals, Stage::Features, Stage::Matching, Stage::Estimating, Stage::Refining];
+    pub const ALL: [Stage; 6] = [
+        Stage::Downsampling,
+        Stage::Normals,
+        Stage::Features,
+        Stage::Matching,
+        Stage::Estimating,
+        Stage::Refining,
+    ];
 }
 
 /// Progress and cancellation, supplied by the caller (CLI progress bar, server job).
@@ -315,7 +321,11 @@ fn register_matches(
         transform: matrix_rows(&t),
         estimator: verdict.estimator,
         inliers: verdict.inlier_indices.len(),
-        inlier_ratio: if matches.is_empty() { 0.0 } else { verdict.inlier_indices.len() as f64 / matches.len() as f64 },
+        inlier_ratio: if matches.is_empty() {
+            0.0
+        } else {
+            verdict.inlier_indices.len() as f64 / matches.len() as f64
+        },
         putative_correspondences: matches.len(),
         fitness: verdict.fitness,
         inlier_rmse: verdict.inlier_rmse,
@@ -324,8 +334,16 @@ fn register_matches(
         voxel,
         seed: p.seed,
         threads: rayon::current_num_threads(),
-        source: CloudSummary { points: source.len(), downsampled: src.down.cloud.len(), refine_points: src_fine },
-        target: CloudSummary { points: target.len(), downsampled: tgt.down.cloud.len(), refine_points: tgt_fine },
+        source: CloudSummary {
+            points: source.len(),
+            downsampled: src.down.cloud.len(),
+            refine_points: src_fine,
+        },
+        target: CloudSummary {
+            points: target.len(),
+            downsampled: tgt.down.cloud.len(),
+            refine_points: tgt_fine,
+        },
         timings: tm.clone(),
         params: p.clone(),
     })
@@ -337,7 +355,13 @@ fn prepare_fine(fs: Downsampled, ft: Downsampled, v: f64, p: &RegistrationParams
         let points = d.cloud.points;
         let index = SpatialIndex::new(&points);
         let normals = (is_target && p.refine == RefineMethod::PointToPlane).then(|| {
-            estimate_normals(&points, &index, (v * p.normal_radius_factor as f64) as f32, p.normal_max_nn, p.viewpoint)
+            estimate_normals(
+                &points,
+                &index,
+                (v * p.normal_radius_factor as f64) as f32,
+                p.normal_max_nn,
+                p.viewpoint,
+            )
         });
         let covariances = (p.refine == RefineMethod::Gicp).then(|| plane_covariances(&points, &index, 20));
         Fine { points, index, normals, covariances }

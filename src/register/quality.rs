@@ -52,8 +52,10 @@ pub fn judge(
         ca.fitness.total_cmp(&cb.fitness).then(ca.inliers.cmp(&cb.inliers)).then(b.cmp(&a))
     });
     let Some(best) = best else {
-        let why: Vec<String> =
-            candidates.iter().map(|c| format!("{}: {}", c.estimator, c.error.as_deref().unwrap_or("failed"))).collect();
+        let why: Vec<String> = candidates
+            .iter()
+            .map(|c| format!("{}: {}", c.estimator, c.error.as_deref().unwrap_or("failed")))
+            .collect();
         return Verdict {
             success: false,
             reason: Some(format!("no estimate: {}", why.join("; "))),
@@ -69,7 +71,11 @@ pub fn judge(
     let inliers = inliers_under(&t, sx, tx, inlier_dist);
     let fail = |reason: String| Some(reason);
     let reason = if inliers.len() < p.min_inliers {
-        fail(format!("too few inliers: {} correspondences support the transform, {} needed", inliers.len(), p.min_inliers))
+        fail(format!(
+            "too few inliers: {} correspondences support the transform, {} needed",
+            inliers.len(),
+            p.min_inliers
+        ))
     } else if c.fitness < p.min_fitness {
         fail(format!("too little overlap after refinement: fitness {:.3} < {:.3}", c.fitness, p.min_fitness))
     } else if let Some(why) = degenerate(&inliers, sx, voxel) {
@@ -106,7 +112,12 @@ fn degenerate(inliers: &[usize], sx: &[[f32; 3]], voxel: f64) -> Option<String> 
 
 /// When both estimators produced different poses that explain the data about equally well,
 /// nothing says which one is right.
-fn disagreement(candidates: &[Candidate], finals: &[Option<Transform>], best: usize, voxel: f64) -> Option<String> {
+fn disagreement(
+    candidates: &[Candidate],
+    finals: &[Option<Transform>],
+    best: usize,
+    voxel: f64,
+) -> Option<String> {
     let tb = finals[best]?;
     for (i, f) in finals.iter().enumerate() {
         let Some(ti) = f else { continue };

@@ -259,9 +259,11 @@ mod tests {
         let tc = plane_covariances(&target, &index, 20);
         let sidx = SpatialIndex::new(&source);
         let sc = plane_covariances(&source, &sidx, 20);
-        let tgt = RefineTarget { points: &target, normals: Some(&normals), covariances: Some(&tc), index: &index };
+        let tgt =
+            RefineTarget { points: &target, normals: Some(&normals), covariances: Some(&tc), index: &index };
         for method in [RefineMethod::PointToPlane, RefineMethod::Gicp] {
-            let p = IcpParams { method, max_correspondence_distance: 0.15, max_iterations: 50, epsilon: 1e-6 };
+            let p =
+                IcpParams { method, max_correspondence_distance: 0.15, max_iterations: 50, epsilon: 1e-6 };
             let r = refine(&source, Some(&sc), &tgt, &Transform::identity(), &p);
             let err = (r.transform - truth).abs().max();
             assert!(err < 1e-3, "{method:?}: error {err}, {r:?}");

@@ -149,8 +149,8 @@ pub struct VoxelChoice {
     pub target_points: usize,
 }
 
-/// Choose a voxel size from the cloud's extent and density: the size at which the cloud
-/// keeps about `target_points` occupied voxels, rounded to a "nice" value (1, 2, 2.5, 5 x 10^k).
+/// Choose a voxel size from the cloud's extent and density: the "nice" size (1, 2, 2.5 or 5 x
+/// 10^k) whose occupied-voxel count is closest, in ratio, to `target_points`.
 ///
 /// Why a point budget rather than a fraction of the extent: descriptor quality depends on how
 /// many points describe the surface, and run time on how many points there are; both are fixed
@@ -159,26 +159,52 @@ pub struct VoxelChoice {
 pub fn auto_voxel(cloud: &PointCloud, target_points: usize) -> VoxelChoice {
     let (lo, hi) = cloud.bounds();
     let extent = (0..3).map(|a| (hi[a] - lo[a]) as f64).fold(0.0, f64::max).max(1e-6);
-    // Occupied-voxel count falls monotonically (in practice) with voxel size: bisect in log space.
-    let sample: Vec<[f32; 3]> = if cloud.len() > 200_000 {
-        let step = cloud.len().div_ceil(200_000);
-        cloud.points.iter().step_by(step).copied().collect()
+    // Counting on a regular subsample is enough: at the sizes considered each voxel holds many
+    // input points, so thinning the input barely changes which voxels are occupied.
+    let keep = (target_points * 12).max(20_000);
+    let sample = if cloud.len() > keep {
+        let step = cloud.len().div_ceil(keep);
+        PointCloud::from_points(cloud.points.iter().step_by(step).copied().collect())
     } else {
-        cloud.points.clone()
+        PointCloud::from_points(cloud.points.clone())
     };
-    let sample = PointCloud::from_points(sample);
-    let count = |v: f64| occupied_voxels(&sample, v as f32);
-    let (mut a, mut b) = ((extent / 4096.0).ln(), (extent / 2.0).ln());
-    for _ in 0..24 {
-        let m = 0.5 * (a + b);
-        if count(m.exp()) > target_points {
-            a = m;
-        } else {
-            b = m;
+    let candidates = nice_sizes(extent / 4096.0, extent / 2.0);
+    let target = target_points.max(1) as f64;
+    // Counts fall as the voxel grows: binary search for the first size at or under the target,
+    // then take whichever neighbour is closer in log ratio.
+    let (mut a, mut b) = (0usize, candidates.len() - 1);
+    while a < b {
+        let m = (a + b) / 2;
+        if occupied_voxels(&sample, candidates[m] as f32) as f64 > target { a = m + 1 } else { b = m }
+    }
+    let mut best = a;
+    if a > 0 {
+        let under = occupied_voxels(&sample, candidates[a] as f32).max(1) as f64;
+        let over = occupied_voxels(&sample, candidates[a - 1] as f32).max(1) as f64;
+        if (over / target).ln().abs() < (target / under).ln().abs() {
+            best = a - 1;
         }
     }
-    let voxel = nice_round(b.exp()) as f32;
-    VoxelChoice { voxel, source: "auto", target_points }
+    VoxelChoice { voxel: candidates[best] as f32, source: "auto", target_points }
+}
+
+/// The values 1, 2, 2.5, 5 x 10^k between `lo` and `hi`, ascending (at least one).
+fn nice_sizes(lo: f64, hi: f64) -> Vec<f64> {
+    let mut out = Vec::new();
+    let mut p = 10f64.powf(lo.log10().floor());
+    while p <= hi * 10.0 {
+        for m in [1.0, 2.0, 2.5, 5.0] {
+            let v = m * p;
+            if v >= lo && v <= hi {
+                out.push(v);
+            }
+        }
+        p *= 10.0;
+    }
+    if out.is_empty() {
+        out.push(hi);
+    }
+    out
 }
 
 fn occupied_voxels(cloud: &PointCloud, voxel: f32) -> usize {
@@ -188,17 +214,6 @@ fn occupied_voxels(cloud: &PointCloud, voxel: f32) -> usize {
     keys.par_sort_unstable();
     keys.dedup();
     keys.len()
-}
-
-/// Round to the nearest of 1, 2, 2.5, 5 times a power of ten (in log distance).
-fn nice_round(v: f64) -> f64 {
-    let p = 10f64.powf(v.log10().floor());
-    let m = v / p;
-    let best = [1.0, 2.0, 2.5, 5.0, 10.0]
-        .into_iter()
-        .min_by(|a: &f64, b: &f64| (m.ln() - a.ln()).abs().total_cmp(&(m.ln() - b.ln()).abs()))
-        .unwrap_or(1.0);
-    best * p
 }
 
 #[cfg(test)]
@@ -237,10 +252,11 @@ mod tests {
     }
 
     #[test]
-    fn nice_rounding() {
-        assert_eq!(nice_round(0.047), 0.05);
-        assert!((nice_round(0.023) - 0.025).abs() < 1e-12);
-        assert_eq!(nice_round(1.3), 1.0);
+    fn nice_sizes_cover_the_range() {
+        let v = nice_sizes(0.003, 0.3);
+        assert_eq!(v.first().copied(), Some(0.005));
+        assert!(v.iter().any(|x| (x - 0.025).abs() < 1e-12) && v.iter().any(|x| (x - 0.05).abs() < 1e-12));
+        assert!(v.windows(2).all(|w| w[0] < w[1]));
     }
 
     #[test]

@@ -52,8 +52,13 @@ pub struct RegistrationParams {
     pub refine: RefineMethod,
     /// Refinement runs on the clouds downsampled at factor x voxel (Open3D's recipe: 0.5).
     pub refine_voxel_factor: f32,
-    /// Correspondence distances of the refinement stages, as factors of the voxel size.
-    pub refine_distance_factors: Vec<f64>,
+    /// Correspondence distance of the per-candidate point-to-plane pass at the descriptor
+    /// resolution, as a factor of the voxel size.
+    pub refine_coarse_distance_factor: f64,
+    /// Correspondence distance of the final refinement at the refinement resolution.
+    pub refine_distance_factor: f64,
+    /// At most this many source points take part in the final refinement (regular subsample).
+    pub refine_max_points: usize,
     pub refine_max_iterations: usize,
     /// Where the sensor was: normals are flipped to face it. Clouds in their sensor's frame
     /// (depth frames, scans) have it at the origin.
@@ -83,7 +88,9 @@ impl Default for RegistrationParams {
             matching: MatchParams::default(),
             refine: RefineMethod::PointToPlane,
             refine_voxel_factor: 0.5,
-            refine_distance_factors: vec![1.0, 0.4],
+            refine_coarse_distance_factor: 1.0,
+            refine_distance_factor: 0.4,
+            refine_max_points: 6000,
             refine_max_iterations: 30,
             viewpoint: [0.0, 0.0, 0.0],
             min_inliers: 12,

@@ -92,18 +92,13 @@ pub fn validate(p: &RegistrationParams) -> Result<()> {
         ("fpfh_radius_factor", p.fpfh_radius_factor as f64),
         ("inlier_factor", p.inlier_factor),
         ("refine_voxel_factor", p.refine_voxel_factor as f64),
+        ("refine_coarse_distance_factor", p.refine_coarse_distance_factor),
+        ("refine_distance_factor", p.refine_distance_factor),
     ];
     for (name, f) in factors {
         if !(f.is_finite() && f > 0.0) {
             return Err(Error::invalid_argument(name, f, "must be a positive number"));
         }
-    }
-    if p.refine_distance_factors.iter().any(|f| !(f.is_finite() && *f > 0.0)) {
-        return Err(Error::invalid_argument(
-            "refine_distance_factors",
-            format!("{:?}", p.refine_distance_factors),
-            "every factor must be positive",
-        ));
     }
     if !(0.0..1.0).contains(&p.ransac_confidence) {
         return Err(Error::invalid_argument("ransac_confidence", p.ransac_confidence, "must be in [0, 1)"));
@@ -120,8 +115,10 @@ pub fn choose_voxel(source: &PointCloud, target: &PointCloud, p: &RegistrationPa
         Some(v) => VoxelChoice { voxel: v, source: "given", target_points: 0 },
         None => {
             // The denser cloud decides, so both get at least the target resolution.
-            let a = auto_voxel(source, p.auto_voxel_points);
-            let b = auto_voxel(target, p.auto_voxel_points);
+            let (a, b) = rayon::join(
+                || auto_voxel(source, p.auto_voxel_points),
+                || auto_voxel(target, p.auto_voxel_points),
+            );
             if a.voxel <= b.voxel { a } else { b }
         }
     }
@@ -140,7 +137,7 @@ pub fn register(
     }
     let t_start = Instant::now();
     let mut tm = Timings::default();
-    let voxel = choose_voxel(source, target, p);
+    let voxel = timed(&mut tm.downsample, || choose_voxel(source, target, p));
     let v = voxel.voxel;
 
     obs.stage(Stage::Downsampling);
@@ -234,51 +231,46 @@ fn register_matches(
     check_canceled(obs)?;
 
     obs.stage(Stage::Refining);
-    let (candidates, finals) = timed(&mut tm.refinement, || {
-        let fine = prepare_fine(fs, ft, v, p);
-        let target_view = RefineTarget {
-            points: &fine.1.points,
-            normals: fine.1.normals.as_deref(),
-            covariances: fine.1.covariances.as_deref(),
-            index: &fine.1.index,
+    let (candidates, finals, verdict, fine_counts) = timed(&mut tm.refinement, || {
+        // Every candidate gets a cheap point-to-plane pass at the descriptor resolution, which
+        // is enough to tell a right pose from a wrong one; only the chosen one is polished at the
+        // refinement resolution.
+        let coarse_target = RefineTarget {
+            points: &tgt.down.cloud.points,
+            normals: Some(&tgt.normals),
+            covariances: None,
+            index: &tgt.index,
         };
-        let mut candidates = Vec::new();
-        let mut finals = Vec::new();
-        for (name, est, secs) in estimates {
-            match est {
+        let coarse = IcpParams {
+            method: if p.refine == RefineMethod::None {
+                RefineMethod::None
+            } else {
+                RefineMethod::PointToPlane
+            },
+            max_correspondence_distance: p.refine_coarse_distance_factor * v,
+            max_iterations: p.refine_max_iterations,
+            epsilon: 1e-4,
+        };
+        let (candidates, finals): (Vec<Candidate>, Vec<Option<Transform>>) = estimates
+            .into_iter()
+            .map(|(name, est, secs)| match est {
                 Ok(e) => {
-                    let mut t = e.transform;
-                    let mut last = None;
-                    for &f in &p.refine_distance_factors {
-                        let ip = IcpParams {
-                            method: p.refine,
-                            max_correspondence_distance: f * v,
-                            max_iterations: p.refine_max_iterations,
-                            epsilon: 1e-5,
-                        };
-                        let r = refine(&fine.0.points, fine.0.covariances.as_deref(), &target_view, &t, &ip);
-                        t = r.transform;
-                        last = Some(r);
-                    }
-                    let (fitness, rmse) = match last {
-                        Some(r) => (r.fitness, r.inlier_rmse),
-                        None => super::refine::evaluate(&fine.0.points, &target_view, &t, inlier_dist),
-                    };
-                    candidates.push(Candidate {
+                    let r = refine(&src.down.cloud.points, None, &coarse_target, &e.transform, &coarse);
+                    let c = Candidate {
                         estimator: name,
                         ok: true,
                         error: None,
                         inliers: e.inliers.len(),
-                        fitness,
-                        inlier_rmse: rmse,
+                        fitness: r.fitness,
+                        inlier_rmse: r.inlier_rmse,
                         seconds: secs,
                         stats: e.stats.clone(),
-                        transform: matrix_rows(&t),
-                    });
-                    finals.push(Some(t));
+                        transform: matrix_rows(&r.transform),
+                    };
+                    (c, Some(r.transform))
                 }
                 Err(f) => {
-                    candidates.push(Candidate {
+                    let c = Candidate {
                         estimator: name,
                         ok: false,
                         error: Some(f.to_string()),
@@ -288,16 +280,37 @@ fn register_matches(
                         seconds: secs,
                         stats: serde_json::Value::Null,
                         transform: matrix_rows(&Transform::identity()),
-                    });
-                    finals.push(None);
+                    };
+                    (c, None)
                 }
-            }
+            })
+            .unzip();
+        let mut verdict = quality::judge(&candidates, &finals, &sx, &tx, inlier_dist, v, p);
+        let (fine_src, fine_tgt) = prepare_fine(fs, ft, v, p);
+        if verdict.estimator != "none" && p.refine != RefineMethod::None {
+            let view = RefineTarget {
+                points: &fine_tgt.points,
+                normals: fine_tgt.normals.as_deref(),
+                covariances: fine_tgt.covariances.as_deref(),
+                index: &fine_tgt.index,
+            };
+            let ip = IcpParams {
+                method: p.refine,
+                max_correspondence_distance: p.refine_distance_factor * v,
+                max_iterations: p.refine_max_iterations,
+                epsilon: 1e-5,
+            };
+            let r = refine(&fine_src.points, fine_src.covariances.as_deref(), &view, &verdict.transform, &ip);
+            verdict.transform = r.transform;
+            verdict.fitness = r.fitness;
+            verdict.inlier_rmse = r.inlier_rmse;
+            verdict.inlier_indices = quality::inliers_under(&r.transform, &sx, &tx, inlier_dist);
         }
-        (candidates, (finals, fine.0.points.len(), fine.1.points.len()))
+        (candidates, finals, verdict, (fine_src.points.len(), fine_tgt.points.len()))
     });
-    let (finals, src_fine, tgt_fine) = finals;
-
-    let verdict: Verdict = quality::judge(&candidates, &finals, &sx, &tx, inlier_dist, v, p);
+    let _ = finals;
+    let (src_fine, tgt_fine) = fine_counts;
+    let verdict: Verdict = verdict;
     let t = verdict.transform;
     let mut support: Vec<SupportingPair> = verdict
         .inlier_indices
@@ -352,7 +365,13 @@ fn register_matches(
 /// Refinement-resolution clouds with what the refinement method needs.
 fn prepare_fine(fs: Downsampled, ft: Downsampled, v: f64, p: &RegistrationParams) -> (Fine, Fine) {
     let build = |d: Downsampled, is_target: bool| {
-        let points = d.cloud.points;
+        let mut points = d.cloud.points;
+        // The source side only feeds residuals: a regular subsample bounds the cost without
+        // losing the target's density, which is what sets the precision.
+        if !is_target && points.len() > p.refine_max_points {
+            let step = points.len().div_ceil(p.refine_max_points.max(1));
+            points = points.into_iter().step_by(step).collect();
+        }
         let index = SpatialIndex::new(&points);
         let normals = (is_target && p.refine == RefineMethod::PointToPlane).then(|| {
             estimate_normals(

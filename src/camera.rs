@@ -73,6 +73,94 @@ impl Intrinsics {
     }
 }
 
+/// A z-buffer: per pixel, the depth (m, along the optical axis) of the nearest point, or
+/// `f32::INFINITY` where no point projects.
+#[derive(Debug, Clone)]
+pub struct DepthImage {
+    pub width: u32,
+    pub height: u32,
+    pub depth: Vec<f32>,
+    /// The intrinsics of this image's pixel grid (scaled when rendered at a reduced size).
+    pub intrinsics: Intrinsics,
+}
+
+impl DepthImage {
+    #[inline]
+    pub fn at(&self, u: u32, v: u32) -> f32 {
+        self.depth[(v * self.width + u) as usize]
+    }
+
+    /// The pixel a camera-frame point falls in, with its depth; `None` outside the image or behind.
+    #[inline]
+    pub fn pixel_of(&self, p: [f32; 3]) -> Option<(u32, u32, f32)> {
+        let (u, v, z) = self.intrinsics.project(p)?;
+        // Pixel centres sit at integer coordinates: pixel k covers [k - 0.5, k + 0.5).
+        let (u, v) = ((u + 0.5).floor(), (v + 0.5).floor());
+        if u < 0.0 || v < 0.0 || u >= self.width as f64 || v >= self.height as f64 {
+            return None;
+        }
+        Some((u as u32, v as u32, z as f32))
+    }
+
+    pub fn valid_pixels(&self) -> usize {
+        self.depth.iter().filter(|d| d.is_finite()).count()
+    }
+}
+
+impl Intrinsics {
+    /// The same camera on an image `factor` times smaller (factor >= 1): pixel centres map as
+    /// u' = (u + 0.5) / factor - 0.5.
+    pub fn downscaled(&self, factor: u32) -> Intrinsics {
+        let f = factor.max(1) as f64;
+        Intrinsics {
+            fx: self.fx / f,
+            fy: self.fy / f,
+            cx: (self.cx + 0.5) / f - 0.5,
+            cy: (self.cy + 0.5) / f - 0.5,
+            width: self.width.div_ceil(factor.max(1)),
+            height: self.height.div_ceil(factor.max(1)),
+        }
+    }
+
+    /// The image size: the stored one, or, when unknown (0), the smallest that holds every
+    /// point of `points` (capped at 8192 pixels a side).
+    pub fn size_for(&self, points: &[[f32; 3]]) -> (u32, u32) {
+        if self.width > 0 && self.height > 0 {
+            return (self.width, self.height);
+        }
+        let (mut w, mut h) = (1.0f64, 1.0f64);
+        for p in points {
+            if let Some((u, v, _)) = self.project(*p) {
+                w = w.max(u + 1.5);
+                h = h.max(v + 1.5);
+            }
+        }
+        (w.min(8192.0) as u32, h.min(8192.0) as u32)
+    }
+}
+
+/// Render camera-frame points into a z-buffer, keeping the nearest point per pixel, on an image
+/// `downscale` times smaller than the camera's (1 = full size).
+pub fn render_depth(points: &[[f32; 3]], camera: &Intrinsics, downscale: u32) -> DepthImage {
+    let (w, h) = camera.size_for(points);
+    let k = camera.with_size(w, h).downscaled(downscale);
+    let mut img = DepthImage {
+        width: k.width,
+        height: k.height,
+        depth: vec![f32::INFINITY; (k.width * k.height) as usize],
+        intrinsics: k,
+    };
+    for p in points {
+        if let Some((u, v, z)) = img.pixel_of(*p) {
+            let slot = &mut img.depth[(v * img.width + u) as usize];
+            if z < *slot {
+                *slot = z;
+            }
+        }
+    }
+    img
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -84,6 +172,23 @@ mod tests {
         let (u, v, z) = k.project(p).unwrap();
         assert!((u - 100.0).abs() < 1e-3 && (v - 50.0).abs() < 1e-3 && (z - 2.0).abs() < 1e-6);
         assert!(k.project([0.0, 0.0, -1.0]).is_none());
+    }
+
+    #[test]
+    fn z_buffer_keeps_the_nearest_point() {
+        let k = Intrinsics { fx: 100.0, fy: 100.0, cx: 50.0, cy: 40.0, width: 100, height: 80 };
+        let pts = [k.unproject(10.0, 20.0, 2.0), k.unproject(10.0, 20.0, 1.5), k.unproject(70.0, 60.0, 3.0)];
+        let img = render_depth(&pts, &k, 1);
+        assert_eq!((img.width, img.height), (100, 80));
+        assert!((img.at(10, 20) - 1.5).abs() < 1e-6);
+        assert!((img.at(70, 60) - 3.0).abs() < 1e-6);
+        assert_eq!(img.valid_pixels(), 2);
+        let small = render_depth(&pts, &k, 4);
+        assert_eq!((small.width, small.height), (25, 20));
+        assert!((small.at(2, 5) - 1.5).abs() < 1e-6, "pixel 10,20 lands in 2,5 at 1/4 size");
+        // Unknown size: derived from the points.
+        let img = render_depth(&pts, &k.with_size(0, 0), 1);
+        assert!(img.width >= 71 && img.height >= 61);
     }
 
     #[test]

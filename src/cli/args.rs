@@ -19,7 +19,7 @@ pub struct RegistrationFlags {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Refinement: point-to-plane, gicp or none.
-    #[arg(long, default_value = "point-to-plane", value_parser = parse_refine)]
+    #[arg(long, default_value = "gicp", value_parser = parse_refine)]
     pub refine: RefineMethod,
     /// How many supporting correspondences to report.
     #[arg(long, default_value_t = 200)]
@@ -27,6 +27,10 @@ pub struct RegistrationFlags {
     /// Refuse clouds with more points than this.
     #[arg(long, default_value_t = 5_000_000)]
     pub max_points: usize,
+    /// Override any registration parameter by name, e.g. `--set fpfh_radius_factor=6`
+    /// (repeatable; names as in the result's `params`).
+    #[arg(long = "set", value_name = "NAME=VALUE")]
+    pub overrides: Vec<String>,
 }
 
 fn parse_refine(s: &str) -> std::result::Result<RefineMethod, String> {
@@ -48,6 +52,7 @@ impl RegistrationFlags {
             max_reported_correspondences: self.correspondences,
             ..Default::default()
         };
+        let p = apply_overrides(p, &self.overrides)?;
         gpcr::register::pipeline::validate(&p)?;
         Ok(p)
     }
@@ -108,4 +113,31 @@ impl CloudFlags {
             max_points,
         })
     }
+}
+
+/// Apply `NAME=VALUE` overrides through the parameters' serde form, so every field is reachable
+/// and a wrong name or type is reported with the accepted names.
+fn apply_overrides(p: RegistrationParams, overrides: &[String]) -> Result<RegistrationParams> {
+    if overrides.is_empty() {
+        return Ok(p);
+    }
+    let mut doc = serde_json::to_value(&p).map_err(|e| Error::internal(e.to_string()))?;
+    for o in overrides {
+        let Some((name, value)) = o.split_once('=') else {
+            return Err(Error::invalid_argument("set", o, "expected NAME=VALUE"));
+        };
+        let map = doc.as_object_mut().ok_or_else(|| Error::internal("parameters are not an object"))?;
+        if !map.contains_key(name) {
+            let names: Vec<&str> = map.keys().map(String::as_str).collect();
+            return Err(Error::invalid_argument(
+                "set",
+                o,
+                format!("unknown parameter; known: {}", names.join(", ")),
+            ));
+        }
+        let parsed =
+            serde_json::from_str(value).unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
+        map.insert(name.to_string(), parsed);
+    }
+    serde_json::from_value(doc).map_err(|e| Error::invalid_argument("set", overrides.join(" "), e))
 }

@@ -59,6 +59,7 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs) -> Result<Outcome> {
         "voxel": r.voxel.voxel,
         "seed": r.seed,
         "timings": r.timings,
+        "candidates": r.candidates,
     });
     Ok(Outcome {
         line,

@@ -42,17 +42,35 @@ impl SpatialIndex {
         Some(Neighbour { index: n.item, dist2: n.distance })
     }
 
+    /// The nearest point within `radius`, if any. Much cheaper than [`Self::nearest`] for
+    /// queries far from every point: the search never leaves the radius.
+    pub fn nearest_within(&self, q: &[f32; 3], radius: f32) -> Option<Neighbour> {
+        if self.len == 0 {
+            return None;
+        }
+        let one = NonZero::new(1).expect("1 is not zero");
+        self.tree
+            .nearest_n_within::<SquaredEuclidean>(q, radius * radius, one, false)
+            .first()
+            .map(|n| Neighbour { index: n.item, dist2: n.distance })
+    }
+
     /// Up to `max_nn` nearest points within `radius`, nearest first (Open3D's hybrid search).
     /// Equal distances are ordered by index so results never depend on the tree's layout.
     pub fn hybrid(&self, q: &[f32; 3], radius: f32, max_nn: usize) -> Vec<Neighbour> {
-        let Some(k) = NonZero::new(max_nn.min(self.len)) else { return Vec::new() };
+        if max_nn == 0 || self.len == 0 {
+            return Vec::new();
+        }
+        // A plain radius query, sorted and cut here, beats the tree's bounded-heap search for the
+        // neighbourhood sizes used (tens to a hundred points).
         let mut v: Vec<Neighbour> = self
             .tree
-            .nearest_n_within::<SquaredEuclidean>(q, radius * radius, k, false)
+            .within_unsorted::<SquaredEuclidean>(q, radius * radius)
             .into_iter()
             .map(|n| Neighbour { index: n.item, dist2: n.distance })
             .collect();
         v.sort_unstable_by(|a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)));
+        v.truncate(max_nn);
         v
     }
 

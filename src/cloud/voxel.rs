@@ -12,6 +12,8 @@ pub struct Downsampled {
     /// For each downsampled point, the input point nearest to its centroid, so results can
     /// name correspondences by indices into the clouds the user gave.
     pub representative: Vec<u32>,
+    /// How many input points each downsampled point stands for.
+    pub counts: Vec<u32>,
 }
 
 /// Bits per axis in the packed voxel key: 21 bits x 3 = 63, enough for 2M voxels an axis.
@@ -19,7 +21,8 @@ const KEY_BITS: u32 = 21;
 const KEY_MAX: i64 = (1 << KEY_BITS) - 1;
 
 /// Packed voxel coordinates for every point, or None when the grid would exceed 2^21 cells
-/// on some axis (then the caller must use a larger voxel).
+/// on some axis (then the caller must use a larger voxel). Every point must be at or above
+/// `origin`, so truncation is the floor (and needs no libm call).
 fn voxel_keys(points: &[[f32; 3]], origin: [f32; 3], voxel: f32) -> Option<Vec<u64>> {
     let inv = 1.0 / voxel as f64;
     let keys: Vec<Option<u64>> = points
@@ -27,8 +30,8 @@ fn voxel_keys(points: &[[f32; 3]], origin: [f32; 3], voxel: f32) -> Option<Vec<u
         .map(|p| {
             let mut key = 0u64;
             for a in 0..3 {
-                let c = ((p[a] - origin[a]) as f64 * inv).floor() as i64;
-                if !(0..=KEY_MAX).contains(&c) {
+                let c = (p[a] - origin[a]) as f64 * inv;
+                if !(0.0..=KEY_MAX as f64).contains(&c) {
                     return None;
                 }
                 key = (key << KEY_BITS) | c as u64;
@@ -49,60 +52,83 @@ pub fn min_voxel_for(cloud: &PointCloud) -> f32 {
 /// Voxel-grid downsampling. `voxel` must be positive and finite; it is raised to
 /// [`min_voxel_for`] when the cloud is too large for the grid.
 pub fn downsample(cloud: &PointCloud, voxel: f32) -> Downsampled {
+    downsample_weighted(cloud, None, voxel)
+}
+
+/// Downsample an already downsampled cloud further, weighting each point by the input points
+/// it stands for, so the result equals (up to the grid's origin) downsampling the original.
+/// Representatives and counts refer to the original cloud.
+pub fn downsample_again(d: &Downsampled, voxel: f32) -> Downsampled {
+    let mut out = downsample_weighted(&d.cloud, Some(&d.counts), voxel);
+    for r in &mut out.representative {
+        *r = d.representative[*r as usize];
+    }
+    out
+}
+
+fn downsample_weighted(cloud: &PointCloud, weights: Option<&[u32]>, voxel: f32) -> Downsampled {
     let voxel = voxel.max(min_voxel_for(cloud));
     if cloud.is_empty() {
         return Downsampled {
             cloud: PointCloud { camera: cloud.camera, ..Default::default() },
             representative: vec![],
+            counts: vec![],
         };
     }
     let (lo, _) = cloud.bounds();
     // Half a voxel of margin, as Open3D does, so points on the minimum face are not on a boundary.
     let origin = [lo[0] - voxel * 0.5, lo[1] - voxel * 0.5, lo[2] - voxel * 0.5];
     let keys = voxel_keys(&cloud.points, origin, voxel).expect("voxel raised to fit the key range");
-    let mut order: Vec<u32> = (0..cloud.len() as u32).collect();
-    order.par_sort_unstable_by_key(|&i| (keys[i as usize], i));
+    // Sorting (key, index) pairs in place keeps the sort cache-friendly and deterministic.
+    let mut order: Vec<(u64, u32)> = keys.into_iter().zip(0u32..).collect();
+    order.par_sort_unstable();
 
-    // Group boundaries in the sorted order: one group per occupied voxel.
-    let mut starts: Vec<usize> = Vec::with_capacity(cloud.len() / 4 + 1);
-    for (k, w) in order.windows(2).enumerate() {
-        if k == 0 {
-            starts.push(0);
-        }
-        if keys[w[0] as usize] != keys[w[1] as usize] {
-            starts.push(k + 1);
-        }
-    }
-    if order.len() == 1 {
-        starts.push(0);
-    }
+    let mut starts: Vec<usize> = vec![0];
+    starts.extend((1..order.len()).filter(|&k| order[k].0 != order[k - 1].0));
     starts.push(order.len());
-
-    let groups: Vec<&[u32]> = starts.windows(2).map(|s| &order[s[0]..s[1]]).collect();
-    let reduced: Vec<([f32; 3], Option<[f32; 3]>, Option<[u8; 3]>, u32)> =
-        groups.par_iter().map(|g| reduce_group(cloud, g)).collect();
+    let groups: Vec<(usize, usize)> = starts.windows(2).map(|s| (s[0], s[1])).collect();
+    let reduced: Vec<Reduced> = groups
+        .par_iter()
+        .map(|&(a, b)| {
+            let members: Vec<u32> = order[a..b].iter().map(|o| o.1).collect();
+            reduce_group(cloud, weights, &members)
+        })
+        .collect();
 
     let mut out = PointCloud { camera: cloud.camera, ..Default::default() };
-    out.points = reduced.iter().map(|r| r.0).collect();
+    out.points = reduced.iter().map(|r| r.point).collect();
     if cloud.normals.is_some() {
-        out.normals = Some(reduced.iter().map(|r| r.1.unwrap_or([0.0, 0.0, 1.0])).collect());
+        out.normals = Some(reduced.iter().map(|r| r.normal.unwrap_or([0.0, 0.0, 1.0])).collect());
     }
     if cloud.colors.is_some() {
-        out.colors = Some(reduced.iter().map(|r| r.2.unwrap_or([0, 0, 0])).collect());
+        out.colors = Some(reduced.iter().map(|r| r.color.unwrap_or([0, 0, 0])).collect());
     }
-    Downsampled { cloud: out, representative: reduced.iter().map(|r| r.3).collect() }
+    Downsampled {
+        cloud: out,
+        representative: reduced.iter().map(|r| r.representative).collect(),
+        counts: reduced.iter().map(|r| r.count).collect(),
+    }
 }
 
-fn reduce_group(cloud: &PointCloud, g: &[u32]) -> ([f32; 3], Option<[f32; 3]>, Option<[u8; 3]>, u32) {
-    let n = g.len() as f64;
+struct Reduced {
+    point: [f32; 3],
+    normal: Option<[f32; 3]>,
+    color: Option<[u8; 3]>,
+    representative: u32,
+    count: u32,
+}
+
+fn reduce_group(cloud: &PointCloud, weights: Option<&[u32]>, g: &[u32]) -> Reduced {
+    let w = |i: u32| weights.map_or(1.0, |w| w[i as usize] as f64);
+    let total: f64 = g.iter().map(|&i| w(i)).sum();
     let mut c = [0.0f64; 3];
     for &i in g {
         let p = cloud.points[i as usize];
         for a in 0..3 {
-            c[a] += p[a] as f64;
+            c[a] += w(i) * p[a] as f64;
         }
     }
-    let c = [(c[0] / n) as f32, (c[1] / n) as f32, (c[2] / n) as f32];
+    let c = [(c[0] / total) as f32, (c[1] / total) as f32, (c[2] / total) as f32];
     let rep = *g
         .iter()
         .min_by(|&&a, &&b| dist2(cloud.points[a as usize], c).total_cmp(&dist2(cloud.points[b as usize], c)))
@@ -111,7 +137,7 @@ fn reduce_group(cloud: &PointCloud, g: &[u32]) -> ([f32; 3], Option<[f32; 3]>, O
         let mut s = [0.0f64; 3];
         for &i in g {
             for a in 0..3 {
-                s[a] += ns[i as usize][a] as f64;
+                s[a] += w(i) * ns[i as usize][a] as f64;
             }
         }
         let len = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt();
@@ -122,16 +148,15 @@ fn reduce_group(cloud: &PointCloud, g: &[u32]) -> ([f32; 3], Option<[f32; 3]>, O
         }
     });
     let color = cloud.colors.as_ref().map(|cs| {
-        let mut s = [0u64; 3];
+        let mut s = [0.0f64; 3];
         for &i in g {
             for a in 0..3 {
-                s[a] += cs[i as usize][a] as u64;
+                s[a] += w(i) * cs[i as usize][a] as f64;
             }
         }
-        let m = g.len() as u64;
-        [((s[0] + m / 2) / m) as u8, ((s[1] + m / 2) / m) as u8, ((s[2] + m / 2) / m) as u8]
+        [(s[0] / total).round() as u8, (s[1] / total).round() as u8, (s[2] / total).round() as u8]
     });
-    (c, normal, color, rep)
+    Reduced { point: c, normal, color, representative: rep, count: total as u32 }
 }
 
 #[inline]
@@ -231,6 +256,19 @@ mod tests {
         assert_eq!(d.cloud.colors.as_ref().unwrap()[0], [20, 30, 40]);
         assert_eq!(d.representative.len(), 2);
         assert!(d.representative.contains(&2));
+    }
+
+    #[test]
+    fn downsampling_twice_weights_by_counts() {
+        // Three points in one coarse cell, two of them sharing a fine cell.
+        let c = PointCloud::from_points(vec![[0.001, 0.0, 0.0], [0.002, 0.0, 0.0], [0.07, 0.0, 0.0]]);
+        let fine = downsample(&c, 0.01);
+        assert_eq!(fine.counts, vec![2, 1]);
+        let coarse = downsample_again(&fine, 0.2);
+        assert_eq!(coarse.counts, vec![3]);
+        let want = (0.001 + 0.002 + 0.07) / 3.0;
+        assert!((coarse.cloud.points[0][0] - want).abs() < 1e-6);
+        assert!(coarse.representative[0] < 3);
     }
 
     #[test]

@@ -24,7 +24,10 @@ fn pair_features(p1: Vector3<f64>, n1: Vector3<f64>, p2: Vector3<f64>, n2: Vecto
     let c1 = n1.dot(&d) / dist;
     let c2 = n2.dot(&d) / dist;
     // Take as "source" the point whose normal makes the smaller angle with the connecting line.
-    let f2 = if c1.abs().acos() > c2.abs().acos() {
+    // Open3D compares acos(|c1|) > acos(|c2|); acos falls monotonically on [0, 1], so this is
+    // |c1| < |c2| (and, like acos's NaN, never true when rounding pushed a cosine past 1).
+    let (a1, a2) = (c1.abs(), c2.abs());
+    let f2 = if a1 < a2 && a2 <= 1.0 {
         std::mem::swap(&mut a, &mut b);
         d = -d;
         -c2

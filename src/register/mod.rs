@@ -1,6 +1,7 @@
 //! Geometric registration: descriptors, matching, robust estimation, refinement, verdict.
 
 pub mod fpfh;
+pub mod hypotheses;
 pub mod matching;
 pub mod params;
 pub mod pipeline;
@@ -8,6 +9,7 @@ pub mod quality;
 pub mod refine;
 pub mod result;
 pub mod robust;
+pub mod visibility;
 
 use nalgebra::Matrix4;
 

@@ -48,6 +48,8 @@ pub struct RegistrationParams {
     pub inlier_factor: f64,
     pub ransac_max_iterations: usize,
     pub ransac_confidence: f64,
+    /// RANSAC keeps this many distinct best poses as candidates (1 = Open3D's behaviour).
+    pub ransac_hypotheses: usize,
     pub matching: MatchParams,
     pub refine: RefineMethod,
     /// Refinement runs on the clouds downsampled at factor x voxel (Open3D's recipe: 0.5).
@@ -63,6 +65,13 @@ pub struct RegistrationParams {
     /// Where the sensor was: normals are flipped to face it. Clouds in their sensor's frame
     /// (depth frames, scans) have it at the origin.
     pub viewpoint: [f32; 3],
+    /// Rank candidates by the free-space check when both clouds have a camera.
+    pub visibility: bool,
+    /// Depth tolerance of the free-space check, as a factor of the voxel size.
+    pub visibility_tolerance_factor: f64,
+    /// Verdict: with the free-space check, at least this fraction of agreeing points among
+    /// agreeing and violating ones.
+    pub min_visibility_ratio: f64,
     /// Verdict: at least this many estimator inliers.
     pub min_inliers: usize,
     /// Verdict: at least this fraction of source points within the final inlier distance.
@@ -85,14 +94,18 @@ impl Default for RegistrationParams {
             inlier_factor: 1.5,
             ransac_max_iterations: 100_000,
             ransac_confidence: 0.999,
+            ransac_hypotheses: 6,
             matching: MatchParams::default(),
-            refine: RefineMethod::PointToPlane,
+            refine: RefineMethod::Gicp,
             refine_voxel_factor: 0.5,
             refine_coarse_distance_factor: 1.0,
-            refine_distance_factor: 0.4,
+            refine_distance_factor: 2.0,
             refine_max_points: 6000,
             refine_max_iterations: 30,
             viewpoint: [0.0, 0.0, 0.0],
+            visibility: true,
+            visibility_tolerance_factor: 1.0,
+            min_visibility_ratio: 0.6,
             min_inliers: 12,
             min_fitness: 0.08,
             max_reported_correspondences: 200,

@@ -3,17 +3,18 @@
 //! are processed side by side with `rayon::join`.
 
 use super::fpfh::compute_fpfh;
+use super::hypotheses;
 use super::matching::{Features, Match, nearest_table, select_matches};
-use super::params::{Method, RegistrationParams};
+use super::params::RegistrationParams;
 use super::quality::{self, Verdict};
 use super::refine::{IcpParams, RefineMethod, RefineTarget, plane_covariances, refine};
-use super::result::{Candidate, CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
-use super::robust::{self, KcoreParams, RansacParams};
-use super::{Transform, transform_point};
+use super::result::{CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
+use super::transform_point;
+use super::visibility::VisibilityCheck;
 use crate::cloud::PointCloud;
 use crate::cloud::index::SpatialIndex;
 use crate::cloud::normals::estimate_normals;
-use crate::cloud::voxel::{Downsampled, VoxelChoice, auto_voxel, downsample};
+use crate::cloud::voxel::{Downsampled, VoxelChoice, auto_voxel, downsample, downsample_again};
 use crate::error::{Error, ErrorCode, Result};
 use nalgebra::Matrix3;
 use std::time::Instant;
@@ -142,11 +143,14 @@ pub fn register(
 
     obs.stage(Stage::Downsampling);
     let fine_voxel = v * p.refine_voxel_factor;
-    let ((ds, dt), (fs, ft)) = timed(&mut tm.downsample, || {
-        rayon::join(
-            || rayon::join(|| downsample(source, v), || downsample(target, v)),
-            || rayon::join(|| downsample(source, fine_voxel), || downsample(target, fine_voxel)),
-        )
+    // The descriptor resolution is derived from the refinement resolution (weighted by counts):
+    // one pass over the full clouds instead of two.
+    let ((ds, fs), (dt, ft)) = timed(&mut tm.downsample, || {
+        let both = |c: &PointCloud| {
+            let fine = downsample(c, fine_voxel.min(v));
+            (downsample_again(&fine, v), fine)
+        };
+        rayon::join(|| both(source), || both(target))
     });
     check_canceled(obs)?;
 
@@ -204,30 +208,7 @@ fn register_matches(
     let inlier_dist = p.inlier_factor * v;
 
     obs.stage(Stage::Estimating);
-    let estimates = timed(&mut tm.estimation, || {
-        let kcore = || {
-            let t0 = Instant::now();
-            let mut kp = KcoreParams::for_voxel(v, p.seed);
-            kp.noise_bound = inlier_dist;
-            ("kcore", robust::estimate_kcore(&sx, &tx, &kp), t0.elapsed().as_secs_f64())
-        };
-        let ransac = || {
-            let t0 = Instant::now();
-            let mut rp = RansacParams::for_voxel(v, p.seed);
-            rp.max_correspondence_distance = inlier_dist;
-            rp.max_iterations = p.ransac_max_iterations;
-            rp.confidence = p.ransac_confidence;
-            ("ransac", robust::estimate_ransac(&sx, &tx, &rp), t0.elapsed().as_secs_f64())
-        };
-        match p.method {
-            Method::Kcore => vec![kcore()],
-            Method::Ransac => vec![ransac()],
-            Method::Auto => {
-                let (a, b) = rayon::join(kcore, ransac);
-                vec![a, b]
-            }
-        }
-    });
+    let proposals = timed(&mut tm.estimation, || hypotheses::propose(&sx, &tx, v, p));
     check_canceled(obs)?;
 
     obs.stage(Stage::Refining);
@@ -235,58 +216,27 @@ fn register_matches(
         // Every candidate gets a cheap point-to-plane pass at the descriptor resolution, which
         // is enough to tell a right pose from a wrong one; only the chosen one is polished at the
         // refinement resolution.
+        let (fine_src, fine_tgt) = prepare_fine(fs, ft, v, p);
+        let visibility = if p.visibility {
+            VisibilityCheck::new(
+                &fine_src.points,
+                source.camera.as_ref(),
+                &fine_tgt.points,
+                target.camera.as_ref(),
+                (p.visibility_tolerance_factor * v) as f32,
+            )
+        } else {
+            None
+        };
         let coarse_target = RefineTarget {
             points: &tgt.down.cloud.points,
             normals: Some(&tgt.normals),
             covariances: None,
             index: &tgt.index,
         };
-        let coarse = IcpParams {
-            method: if p.refine == RefineMethod::None {
-                RefineMethod::None
-            } else {
-                RefineMethod::PointToPlane
-            },
-            max_correspondence_distance: p.refine_coarse_distance_factor * v,
-            max_iterations: p.refine_max_iterations,
-            epsilon: 1e-4,
-        };
-        let (candidates, finals): (Vec<Candidate>, Vec<Option<Transform>>) = estimates
-            .into_iter()
-            .map(|(name, est, secs)| match est {
-                Ok(e) => {
-                    let r = refine(&src.down.cloud.points, None, &coarse_target, &e.transform, &coarse);
-                    let c = Candidate {
-                        estimator: name,
-                        ok: true,
-                        error: None,
-                        inliers: e.inliers.len(),
-                        fitness: r.fitness,
-                        inlier_rmse: r.inlier_rmse,
-                        seconds: secs,
-                        stats: e.stats.clone(),
-                        transform: matrix_rows(&r.transform),
-                    };
-                    (c, Some(r.transform))
-                }
-                Err(f) => {
-                    let c = Candidate {
-                        estimator: name,
-                        ok: false,
-                        error: Some(f.to_string()),
-                        inliers: 0,
-                        fitness: 0.0,
-                        inlier_rmse: 0.0,
-                        seconds: secs,
-                        stats: serde_json::Value::Null,
-                        transform: matrix_rows(&Transform::identity()),
-                    };
-                    (c, None)
-                }
-            })
-            .unzip();
+        let (candidates, finals) =
+            hypotheses::polish(proposals, &src.down.cloud.points, &coarse_target, visibility.as_ref(), v, p);
         let mut verdict = quality::judge(&candidates, &finals, &sx, &tx, inlier_dist, v, p);
-        let (fine_src, fine_tgt) = prepare_fine(fs, ft, v, p);
         if verdict.estimator != "none" && p.refine != RefineMethod::None {
             let view = RefineTarget {
                 points: &fine_tgt.points,
@@ -342,6 +292,7 @@ fn register_matches(
         putative_correspondences: matches.len(),
         fitness: verdict.fitness,
         inlier_rmse: verdict.inlier_rmse,
+        visibility: verdict.visibility,
         correspondences: support,
         candidates,
         voxel,

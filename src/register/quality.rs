@@ -1,8 +1,9 @@
 //! The verdict: pick the best candidate and decide, with a reason, whether to trust it.
 //! A failed registration still returns the best transform found, but never as a success.
 
-use super::params::{Method, RegistrationParams};
+use super::params::RegistrationParams;
 use super::result::Candidate;
+use super::visibility::Visibility;
 use super::{Transform, transform_point};
 use crate::cloud::normals::covariance;
 use nalgebra::{Rotation3, SymmetricEigen};
@@ -16,6 +17,16 @@ pub struct Verdict {
     pub inlier_indices: Vec<usize>,
     pub fitness: f64,
     pub inlier_rmse: f64,
+    pub visibility: Option<Visibility>,
+}
+
+/// How candidates are ranked: by the free-space score when the check ran, else by fitness
+/// (then estimator inliers).
+fn rank_key(c: &Candidate) -> (f64, f64, usize) {
+    match &c.visibility {
+        Some(v) => (v.score, c.fitness, c.inliers),
+        None => (c.fitness, 0.0, c.inliers),
+    }
 }
 
 /// Rotation angle (degrees) and translation distance between two transforms.
@@ -46,10 +57,9 @@ pub fn judge(
     voxel: f64,
     p: &RegistrationParams,
 ) -> Verdict {
-    // Best = highest refined fitness; equal fitness prefers more estimator inliers.
     let best = (0..candidates.len()).filter(|&i| finals[i].is_some()).max_by(|&a, &b| {
-        let (ca, cb) = (&candidates[a], &candidates[b]);
-        ca.fitness.total_cmp(&cb.fitness).then(ca.inliers.cmp(&cb.inliers)).then(b.cmp(&a))
+        let (ka, kb) = (rank_key(&candidates[a]), rank_key(&candidates[b]));
+        ka.0.total_cmp(&kb.0).then(ka.1.total_cmp(&kb.1)).then(ka.2.cmp(&kb.2)).then(b.cmp(&a))
     });
     let Some(best) = best else {
         let why: Vec<String> = candidates
@@ -64,6 +74,7 @@ pub fn judge(
             inlier_indices: vec![],
             fitness: 0.0,
             inlier_rmse: 0.0,
+            visibility: None,
         };
     };
     let t = finals[best].expect("filtered above");
@@ -80,10 +91,13 @@ pub fn judge(
         fail(format!("too little overlap after refinement: fitness {:.3} < {:.3}", c.fitness, p.min_fitness))
     } else if let Some(why) = degenerate(&inliers, sx, voxel) {
         fail(why)
-    } else if p.method == Method::Auto {
-        disagreement(candidates, finals, best, voxel)
+    } else if let Some(vis) = c.visibility.filter(|v| v.ratio < p.min_visibility_ratio) {
+        fail(format!(
+            "the pose puts {} points in space the other camera saw as empty ({} agree): ratio {:.2} < {:.2}",
+            vis.violate, vis.agree, vis.ratio, p.min_visibility_ratio
+        ))
     } else {
-        None
+        disagreement(candidates, finals, best, voxel)
     };
     Verdict {
         success: reason.is_none(),
@@ -93,6 +107,7 @@ pub fn judge(
         inlier_indices: inliers,
         fitness: c.fitness,
         inlier_rmse: c.inlier_rmse,
+        visibility: c.visibility,
     }
 }
 

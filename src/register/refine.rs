@@ -160,7 +160,7 @@ fn linearise(
         .enumerate()
         .fold(Accum::zero, |mut acc, (i, p)| {
             let q = transform_point(t, *p);
-            let Some(nn) = target.index.nearest(&q) else { return acc };
+            let Some(nn) = target.index.nearest_within(&q, d_max as f32) else { return acc };
             if nn.dist2 > d2_max {
                 return acc;
             }
@@ -210,7 +210,7 @@ pub fn evaluate(source: &[[f32; 3]], target: &RefineTarget, t: &Transform, d_max
     let d2_max = (d_max * d_max) as f32;
     let (count, sq) = source
         .par_iter()
-        .map(|p| match target.index.nearest(&transform_point(t, *p)) {
+        .map(|p| match target.index.nearest_within(&transform_point(t, *p), d_max as f32) {
             Some(nn) if nn.dist2 <= d2_max => (1usize, nn.dist2 as f64),
             _ => (0, 0.0),
         })

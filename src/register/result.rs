@@ -38,6 +38,9 @@ pub struct Candidate {
     pub inliers: usize,
     pub fitness: f64,
     pub inlier_rmse: f64,
+    /// Free-space check of the polished pose (clouds with cameras only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub visibility: Option<super::visibility::Visibility>,
     pub seconds: f64,
     pub stats: serde_json::Value,
     pub transform: [[f64; 4]; 4],
@@ -69,6 +72,9 @@ pub struct RegistrationResult {
     /// refinement distance, and the RMS distance over them.
     pub fitness: f64,
     pub inlier_rmse: f64,
+    /// Free-space check of the chosen pose, when both clouds have a camera.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub visibility: Option<super::visibility::Visibility>,
     pub correspondences: Vec<SupportingPair>,
     pub candidates: Vec<Candidate>,
     pub voxel: VoxelChoice,

@@ -317,38 +317,66 @@ pub fn estimate_kcore(src: &[[f32; 3]], tgt: &[[f32; 3]], p: &KcoreParams) -> Re
 /// # Panics
 /// When `src` and `tgt` differ in length.
 pub fn estimate_ransac(src: &[[f32; 3]], tgt: &[[f32; 3]], p: &RansacParams) -> Result<Estimate, Failure> {
+    estimate_ransac_top(src, tgt, p, 1).map(|mut v| v.swap_remove(0))
+}
+
+/// Like [`estimate_ransac`], but returns up to `keep` hypotheses with distinct poses (rotation
+/// 5 degrees or translation 3 inlier distances apart), best first, each refit on its inliers.
+/// Never an empty vector.
+///
+/// # Panics
+/// When `src` and `tgt` differ in length.
+pub fn estimate_ransac_top(
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    p: &RansacParams,
+    keep: usize,
+) -> Result<Vec<Estimate>, Failure> {
     check_input(src, tgt)?;
     p.validate()?;
     let (s, g) = (to_f64(src), to_f64(tgt));
     let thr = p.max_correspondence_distance;
-    let out = ransac::search(&s, &g, p);
-    let Some(best) = &out.best else {
+    let out = ransac::search(&s, &g, p, keep.max(1));
+    if out.top.list.is_empty() {
         return Err(ransac::no_hypothesis(&out));
-    };
-    let fin = refine(&s, &g, best.r, best.t, thr);
-    check_spread(&s, &fin.inliers, thr)?;
+    }
     let n = s.len() as f64;
-    let stats = json!({
-        "estimator": "ransac",
-        "correspondences": s.len(),
-        "trials": out.trials,
-        "waves": out.waves,
-        "edge_check_passed": out.counters.edge_ok,
-        "degenerate_samples": out.counters.degenerate,
-        "distance_check_passed": out.counters.scored,
-        "best_trial_fitness": best.count as f64 / n,
-        "best_trial_rmse": best.rmse,
-        "trials_needed": ransac::trials_needed(p.confidence, best.count as f64 / n),
-        "inliers_before_refit": fin.inliers_before_refit,
-        "inliers": fin.inliers.len(),
-        "fitness": fin.inliers.len() as f64 / n,
-        "params": p,
-    });
-    Ok(Estimate {
-        transform: to_transform(&fin.r, &fin.t),
-        inliers: fin.inliers,
-        rmse: fin.rmse,
-        iterations: out.trials,
-        stats,
-    })
+    let mut estimates = Vec::new();
+    let mut first_failure = None;
+    for (rank, best) in out.top.list.iter().enumerate() {
+        let fin = refine(&s, &g, best.r, best.t, thr);
+        if let Err(f) = check_spread(&s, &fin.inliers, thr) {
+            first_failure.get_or_insert(f);
+            continue;
+        }
+        let stats = json!({
+            "estimator": "ransac",
+            "rank": rank,
+            "correspondences": s.len(),
+            "trials": out.trials,
+            "waves": out.waves,
+            "edge_check_passed": out.counters.edge_ok,
+            "degenerate_samples": out.counters.degenerate,
+            "distance_check_passed": out.counters.scored,
+            "best_trial_fitness": best.count as f64 / n,
+            "best_trial_rmse": best.rmse,
+            "trials_needed": ransac::trials_needed(p.confidence, best.count as f64 / n),
+            "inliers_before_refit": fin.inliers_before_refit,
+            "inliers": fin.inliers.len(),
+            "fitness": fin.inliers.len() as f64 / n,
+            "params": p,
+        });
+        estimates.push(Estimate {
+            transform: to_transform(&fin.r, &fin.t),
+            inliers: fin.inliers,
+            rmse: fin.rmse,
+            iterations: out.trials,
+            stats,
+        });
+    }
+    match (estimates.is_empty(), first_failure) {
+        (true, Some(f)) => Err(f),
+        (true, None) => Err(ransac::no_hypothesis(&out)),
+        _ => Ok(estimates),
+    }
 }

@@ -37,6 +37,53 @@ impl Hypothesis {
     }
 }
 
+/// The best few hypotheses that differ in pose, best first. Keeping runners-up matters at low
+/// overlap: the pose with the most inlier matches is often a wrong one that a later
+/// verification (free-space check, refinement) can tell apart from the right one.
+#[derive(Clone, Default)]
+pub(crate) struct Top {
+    pub list: Vec<Hypothesis>,
+    pub capacity: usize,
+    /// Poses closer than this (rotation rad, translation m) count as the same hypothesis.
+    pub same_rot: f64,
+    pub same_trans: f64,
+}
+
+impl Top {
+    pub fn new(capacity: usize, same_trans: f64) -> Self {
+        Top { list: Vec::new(), capacity: capacity.max(1), same_rot: 5f64.to_radians(), same_trans }
+    }
+
+    pub fn best(&self) -> Option<&Hypothesis> {
+        self.list.first()
+    }
+
+    /// The count a new hypothesis must exceed to enter (0 while there is room).
+    pub fn bar(&self) -> usize {
+        if self.list.len() < self.capacity { 0 } else { self.list.last().map_or(0, |h| h.count) }
+    }
+
+    fn same_pose(&self, a: &Hypothesis, b: &Hypothesis) -> bool {
+        let d = a.r.transpose() * b.r;
+        let angle = ((d.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
+        angle < self.same_rot && (a.t - b.t).norm() < self.same_trans
+    }
+
+    pub fn offer(&mut self, h: Hypothesis) {
+        if let Some(k) = self.list.iter().position(|o| self.same_pose(o, &h)) {
+            if !h.beats(&Some(self.list[k].clone())) {
+                return;
+            }
+            self.list.remove(k);
+        } else if self.list.len() >= self.capacity && !h.beats(&self.list.last().cloned()) {
+            return;
+        }
+        let at = self.list.iter().position(|o| h.beats(&Some(o.clone()))).unwrap_or(self.list.len());
+        self.list.insert(at, h);
+        self.list.truncate(self.capacity);
+    }
+}
+
 #[derive(Default)]
 pub(crate) struct Counters {
     /// Samples passing the edge-length check.
@@ -48,7 +95,7 @@ pub(crate) struct Counters {
 }
 
 pub(crate) struct Outcome {
-    pub best: Option<Hypothesis>,
+    pub top: Top,
     pub trials: usize,
     pub waves: usize,
     pub counters: Counters,
@@ -92,14 +139,14 @@ fn run_block(
     src: &[V3],
     tgt: &[V3],
     p: &RansacParams,
-    outer: &Option<Hypothesis>,
-) -> (Option<Hypothesis>, Counters) {
+    outer: &Top,
+) -> (Top, Counters) {
     let mut rng = ChaCha8Rng::seed_from_u64(p.seed);
     rng.set_stream(b as u64);
     let n = src.len();
     let thr = p.max_correspondence_distance;
     let thr2 = thr * thr;
-    let mut best: Option<Hypothesis> = None;
+    let mut best = Top { list: Vec::new(), ..outer.clone() };
     let mut cnt = Counters::default();
     for _ in lo..hi {
         let i0 = rng.random_range(0..n);
@@ -131,12 +178,10 @@ fn run_block(
             continue;
         }
         cnt.scored += 1;
-        let bar = [&best, outer].iter().filter_map(|h| h.as_ref().map(|h| h.count)).max().unwrap_or(0);
+        // Only the final top list matters: a hypothesis that cannot enter it need not be scored fully.
+        let bar = best.bar().max(outer.bar());
         if let Some((count, rmse)) = score(&r, &t, src, tgt, thr2, bar) {
-            let h = Hypothesis { r, t, count, rmse };
-            if h.beats(&best) {
-                best = Some(h);
-            }
+            best.offer(Hypothesis { r, t, count, rmse });
         }
     }
     (best, cnt)
@@ -148,25 +193,23 @@ pub(crate) fn trials_needed(confidence: f64, fitness: f64) -> f64 {
     if k.is_nan() { f64::INFINITY } else { k }
 }
 
-pub(crate) fn search(src: &[V3], tgt: &[V3], p: &RansacParams) -> Outcome {
+pub(crate) fn search(src: &[V3], tgt: &[V3], p: &RansacParams, keep: usize) -> Outcome {
     let n = src.len();
     let total = p.max_iterations;
     let blocks = total.div_ceil(BLOCK);
-    let mut best: Option<Hypothesis> = None;
+    let mut best = Top::new(keep, 3.0 * p.max_correspondence_distance);
     let mut counters = Counters::default();
     let (mut b0, mut waves, mut trials) = (0, 0, 0);
     while b0 < blocks {
         let b1 = (b0 + WAVE).min(blocks);
         let outer = best.clone();
-        let results: Vec<(Option<Hypothesis>, Counters)> = (b0..b1)
+        let results: Vec<(Top, Counters)> = (b0..b1)
             .into_par_iter()
             .map(|b| run_block(b, b * BLOCK, ((b + 1) * BLOCK).min(total), src, tgt, p, &outer))
             .collect();
-        for (h, c) in results {
-            if let Some(h) = h
-                && h.beats(&best)
-            {
-                best = Some(h);
+        for (top, c) in results {
+            for h in top.list {
+                best.offer(h);
             }
             counters.edge_ok += c.edge_ok;
             counters.degenerate += c.degenerate;
@@ -175,13 +218,13 @@ pub(crate) fn search(src: &[V3], tgt: &[V3], p: &RansacParams) -> Outcome {
         waves += 1;
         trials = (b1 * BLOCK).min(total);
         b0 = b1;
-        if let Some(h) = &best
+        if let Some(h) = best.best()
             && trials as f64 >= trials_needed(p.confidence, h.count as f64 / n as f64)
         {
             break;
         }
     }
-    Outcome { best, trials, waves, counters }
+    Outcome { top: best, trials, waves, counters }
 }
 
 /// Error for a search that produced no usable hypothesis.

@@ -1,0 +1,114 @@
+//! Pose hypotheses: what the robust estimators propose, each polished by a short
+//! point-to-plane pass and scored, so the verdict can choose among them.
+
+use super::Transform;
+use super::params::{Method, RegistrationParams};
+use super::refine::{IcpParams, RefineMethod, RefineTarget, refine};
+use super::result::{Candidate, matrix_rows};
+use super::robust::{self, Estimate, Failure, KcoreParams, RansacParams};
+use super::visibility::VisibilityCheck;
+use rayon::prelude::*;
+use std::time::Instant;
+
+/// One estimator output before refinement.
+pub struct Proposal {
+    pub estimator: &'static str,
+    pub outcome: Result<Estimate, Failure>,
+    pub seconds: f64,
+}
+
+/// Run the estimators the method asks for on correspondences `sx[i] <-> tx[i]`.
+pub fn propose(sx: &[[f32; 3]], tx: &[[f32; 3]], voxel: f64, p: &RegistrationParams) -> Vec<Proposal> {
+    let inlier_dist = p.inlier_factor * voxel;
+    let kcore = || {
+        let t0 = Instant::now();
+        let kp = KcoreParams { noise_bound: inlier_dist, ..KcoreParams::for_voxel(voxel, p.seed) };
+        vec![Proposal {
+            estimator: "kcore",
+            outcome: robust::estimate_kcore(sx, tx, &kp),
+            seconds: t0.elapsed().as_secs_f64(),
+        }]
+    };
+    let ransac = || {
+        let t0 = Instant::now();
+        let rp = RansacParams {
+            max_correspondence_distance: inlier_dist,
+            max_iterations: p.ransac_max_iterations,
+            confidence: p.ransac_confidence,
+            ..RansacParams::for_voxel(voxel, p.seed)
+        };
+        let out = robust::estimate_ransac_top(sx, tx, &rp, p.ransac_hypotheses);
+        let seconds = t0.elapsed().as_secs_f64();
+        match out {
+            Ok(list) => {
+                list.into_iter().map(|e| Proposal { estimator: "ransac", outcome: Ok(e), seconds }).collect()
+            }
+            Err(f) => vec![Proposal { estimator: "ransac", outcome: Err(f), seconds }],
+        }
+    };
+    match p.method {
+        Method::Kcore => kcore(),
+        Method::Ransac => ransac(),
+        Method::Auto => {
+            let (mut a, b) = rayon::join(kcore, ransac);
+            a.extend(b);
+            a
+        }
+    }
+}
+
+/// Polish every proposal at the descriptor resolution and score it (fitness, and the
+/// free-space check when both clouds have a camera). Returns candidates in proposal order and
+/// the polished transforms (`None` for failed proposals).
+pub fn polish(
+    proposals: Vec<Proposal>,
+    source_points: &[[f32; 3]],
+    target: &RefineTarget,
+    visibility: Option<&VisibilityCheck>,
+    voxel: f64,
+    p: &RegistrationParams,
+) -> (Vec<Candidate>, Vec<Option<Transform>>) {
+    let icp = IcpParams {
+        method: if p.refine == RefineMethod::None { RefineMethod::None } else { RefineMethod::PointToPlane },
+        max_correspondence_distance: p.refine_coarse_distance_factor * voxel,
+        max_iterations: p.refine_max_iterations,
+        epsilon: 1e-4,
+    };
+    proposals
+        .into_par_iter()
+        .map(|prop| match prop.outcome {
+            Ok(e) => {
+                let r = refine(source_points, None, target, &e.transform, &icp);
+                let vis = visibility.map(|v| v.check(&r.transform));
+                let c = Candidate {
+                    estimator: prop.estimator,
+                    ok: true,
+                    error: None,
+                    inliers: e.inliers.len(),
+                    fitness: r.fitness,
+                    inlier_rmse: r.inlier_rmse,
+                    visibility: vis,
+                    seconds: prop.seconds,
+                    stats: e.stats,
+                    transform: matrix_rows(&r.transform),
+                };
+                (c, Some(r.transform))
+            }
+            Err(f) => {
+                let c = Candidate {
+                    estimator: prop.estimator,
+                    ok: false,
+                    error: Some(f.to_string()),
+                    inliers: 0,
+                    fitness: 0.0,
+                    inlier_rmse: 0.0,
+                    visibility: None,
+                    seconds: prop.seconds,
+                    stats: serde_json::Value::Null,
+                    transform: matrix_rows(&Transform::identity()),
+                };
+                (c, None)
+            }
+        })
+        .unzip()
+}

@@ -72,6 +72,10 @@ pub struct RegistrationParams {
     /// Verdict: with the free-space check, at least this fraction of agreeing points among
     /// agreeing and violating ones.
     pub min_visibility_ratio: f64,
+    /// Verdict: a free-space ratio at or above this counts as strong evidence, and then
+    /// `min_inliers_with_visibility` supporting matches suffice.
+    pub strong_visibility_ratio: f64,
+    pub min_inliers_with_visibility: usize,
     /// Verdict: at least this many estimator inliers.
     pub min_inliers: usize,
     /// Verdict: at least this fraction of source points within the final inlier distance.
@@ -105,7 +109,9 @@ impl Default for RegistrationParams {
             viewpoint: [0.0, 0.0, 0.0],
             visibility: true,
             visibility_tolerance_factor: 1.0,
-            min_visibility_ratio: 0.6,
+            min_visibility_ratio: 0.7,
+            strong_visibility_ratio: 0.85,
+            min_inliers_with_visibility: 6,
             min_inliers: 12,
             min_fitness: 0.08,
             max_reported_correspondences: 200,

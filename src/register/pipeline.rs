@@ -6,11 +6,11 @@ use super::fpfh::compute_fpfh;
 use super::hypotheses;
 use super::matching::{Features, Match, nearest_table, select_matches};
 use super::params::RegistrationParams;
-use super::quality::{self, Verdict};
+use super::quality::{self, Polished, Verdict};
 use super::refine::{IcpParams, RefineMethod, RefineTarget, plane_covariances, refine};
 use super::result::{CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
-use super::transform_point;
 use super::visibility::VisibilityCheck;
+use super::{Transform, transform_point};
 use crate::cloud::PointCloud;
 use crate::cloud::index::SpatialIndex;
 use crate::cloud::normals::estimate_normals;
@@ -236,8 +236,7 @@ fn register_matches(
         };
         let (candidates, finals) =
             hypotheses::polish(proposals, &src.down.cloud.points, &coarse_target, visibility.as_ref(), v, p);
-        let mut verdict = quality::judge(&candidates, &finals, &sx, &tx, inlier_dist, v, p);
-        if verdict.estimator != "none" && p.refine != RefineMethod::None {
+        let polish = |t: &Transform| {
             let view = RefineTarget {
                 points: &fine_tgt.points,
                 normals: fine_tgt.normals.as_deref(),
@@ -250,12 +249,11 @@ fn register_matches(
                 max_iterations: p.refine_max_iterations,
                 epsilon: 1e-5,
             };
-            let r = refine(&fine_src.points, fine_src.covariances.as_deref(), &view, &verdict.transform, &ip);
-            verdict.transform = r.transform;
-            verdict.fitness = r.fitness;
-            verdict.inlier_rmse = r.inlier_rmse;
-            verdict.inlier_indices = quality::inliers_under(&r.transform, &sx, &tx, inlier_dist);
-        }
+            let r = refine(&fine_src.points, fine_src.covariances.as_deref(), &view, t, &ip);
+            let visibility = visibility.as_ref().map(|vc| vc.check(&r.transform));
+            Polished { transform: r.transform, fitness: r.fitness, inlier_rmse: r.inlier_rmse, visibility }
+        };
+        let verdict = quality::judge(&candidates, &finals, polish, &sx, &tx, inlier_dist, v, p);
         (candidates, finals, verdict, (fine_src.points.len(), fine_tgt.points.len()))
     });
     let _ = finals;

@@ -48,9 +48,12 @@ pub fn inliers_under(t: &Transform, sx: &[[f32; 3]], tx: &[[f32; 3]], dist: f64)
         .collect()
 }
 
+/// Choose the best candidate, refine it with `polish`, and decide whether to trust it.
+#[allow(clippy::too_many_arguments)]
 pub fn judge(
     candidates: &[Candidate],
     finals: &[Option<Transform>],
+    polish: impl FnOnce(&Transform) -> Polished,
     sx: &[[f32; 3]],
     tx: &[[f32; 3]],
     inlier_dist: f64,
@@ -77,21 +80,29 @@ pub fn judge(
             visibility: None,
         };
     };
-    let t = finals[best].expect("filtered above");
     let c = &candidates[best];
+    let fin = polish(&finals[best].expect("filtered above"));
+    let t = fin.transform;
     let inliers = inliers_under(&t, sx, tx, inlier_dist);
     let fail = |reason: String| Some(reason);
-    let reason = if inliers.len() < p.min_inliers {
+    // Strong free-space agreement is independent evidence: it lets a pose through with fewer
+    // supporting matches (low-overlap pairs rarely keep a dozen correct FPFH matches).
+    let vis_strong = fin.visibility.is_some_and(|v| v.ratio >= p.strong_visibility_ratio);
+    let needed = if vis_strong { p.min_inliers_with_visibility } else { p.min_inliers };
+    let reason = if inliers.len() < needed {
         fail(format!(
             "too few inliers: {} correspondences support the transform, {} needed",
             inliers.len(),
-            p.min_inliers
+            needed
         ))
-    } else if c.fitness < p.min_fitness {
-        fail(format!("too little overlap after refinement: fitness {:.3} < {:.3}", c.fitness, p.min_fitness))
+    } else if fin.fitness < p.min_fitness {
+        fail(format!(
+            "too little overlap after refinement: fitness {:.3} < {:.3}",
+            fin.fitness, p.min_fitness
+        ))
     } else if let Some(why) = degenerate(&inliers, sx, voxel) {
         fail(why)
-    } else if let Some(vis) = c.visibility.filter(|v| v.ratio < p.min_visibility_ratio) {
+    } else if let Some(vis) = fin.visibility.filter(|v| v.ratio < p.min_visibility_ratio) {
         fail(format!(
             "the pose puts {} points in space the other camera saw as empty ({} agree): ratio {:.2} < {:.2}",
             vis.violate, vis.agree, vis.ratio, p.min_visibility_ratio
@@ -105,10 +116,18 @@ pub fn judge(
         transform: t,
         estimator: c.estimator,
         inlier_indices: inliers,
-        fitness: c.fitness,
-        inlier_rmse: c.inlier_rmse,
-        visibility: c.visibility,
+        fitness: fin.fitness,
+        inlier_rmse: fin.inlier_rmse,
+        visibility: fin.visibility,
     }
+}
+
+/// The chosen candidate after the final refinement.
+pub struct Polished {
+    pub transform: Transform,
+    pub fitness: f64,
+    pub inlier_rmse: f64,
+    pub visibility: Option<Visibility>,
 }
 
 /// Inliers that all lie near one line leave a rotation about it unconstrained.
@@ -125,8 +144,8 @@ fn degenerate(inliers: &[usize], sx: &[[f32; 3]], voxel: f64) -> Option<String> 
     })
 }
 
-/// When both estimators produced different poses that explain the data about equally well,
-/// nothing says which one is right.
+/// When another candidate with a clearly different pose explains the data about as well as the
+/// chosen one, nothing says which one is right.
 fn disagreement(
     candidates: &[Candidate],
     finals: &[Option<Transform>],
@@ -134,16 +153,17 @@ fn disagreement(
     voxel: f64,
 ) -> Option<String> {
     let tb = finals[best]?;
+    let kb = rank_key(&candidates[best]).0;
     for (i, f) in finals.iter().enumerate() {
         let Some(ti) = f else { continue };
         if i == best {
             continue;
         }
         let (deg, dist) = pose_difference(&tb, ti);
-        let (fb, fi) = (candidates[best].fitness, candidates[i].fitness);
-        if (deg > 10.0 || dist > 4.0 * voxel) && fi > 0.85 * fb {
+        let ki = rank_key(&candidates[i]).0;
+        if (deg > 10.0 || dist > 4.0 * voxel) && kb > 0.0 && ki > 0.9 * kb {
             return Some(format!(
-                "estimators disagree: {} and {} differ by {deg:.1} deg and {dist:.3} with fitness {fb:.3} vs {fi:.3}",
+                "candidates disagree: {} and {} differ by {deg:.1} deg and {dist:.3} yet score {kb:.3} and {ki:.3}",
                 candidates[best].estimator, candidates[i].estimator
             ));
         }

@@ -3,6 +3,7 @@
 
 use super::Transform;
 use super::params::{Method, RegistrationParams};
+use super::quality::pose_difference;
 use super::refine::{IcpParams, RefineMethod, RefineTarget, refine};
 use super::result::{Candidate, matrix_rows};
 use super::robust::{self, Estimate, Failure, KcoreParams, RansacParams};
@@ -46,7 +47,7 @@ pub fn propose(sx: &[[f32; 3]], tx: &[[f32; 3]], voxel: f64, p: &RegistrationPar
             Err(f) => vec![Proposal { estimator: "ransac", outcome: Err(f), seconds }],
         }
     };
-    match p.method {
+    let all = match p.method {
         Method::Kcore => kcore(),
         Method::Ransac => ransac(),
         Method::Auto => {
@@ -54,7 +55,29 @@ pub fn propose(sx: &[[f32; 3]], tx: &[[f32; 3]], voxel: f64, p: &RegistrationPar
             a.extend(b);
             a
         }
+    };
+    dedupe(all, inlier_dist)
+}
+
+/// Drop proposals whose pose repeats an earlier one (5 degrees, 3 inlier distances): the
+/// estimators often agree, and refining the same pose twice only costs time.
+fn dedupe(all: Vec<Proposal>, inlier_dist: f64) -> Vec<Proposal> {
+    let mut kept: Vec<Proposal> = Vec::with_capacity(all.len());
+    for prop in all {
+        let repeat = match &prop.outcome {
+            Ok(e) => kept.iter().any(|k| {
+                k.outcome.as_ref().is_ok_and(|ke| {
+                    let (deg, dist) = pose_difference(&ke.transform, &e.transform);
+                    deg < 5.0 && dist < 3.0 * inlier_dist
+                })
+            }),
+            Err(_) => false,
+        };
+        if !repeat {
+            kept.push(prop);
+        }
     }
+    kept
 }
 
 /// Polish every proposal at the descriptor resolution and score it (fitness, and the
@@ -72,7 +95,8 @@ pub fn polish(
         method: if p.refine == RefineMethod::None { RefineMethod::None } else { RefineMethod::PointToPlane },
         max_correspondence_distance: p.refine_coarse_distance_factor * voxel,
         max_iterations: p.refine_max_iterations,
-        epsilon: 1e-4,
+        rotation_epsilon: 1e-3,
+        translation_epsilon: 1e-2 * voxel,
     };
     proposals
         .into_par_iter()

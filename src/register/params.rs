@@ -57,8 +57,9 @@ pub struct RegistrationParams {
     /// Correspondence distance of the per-candidate point-to-plane pass at the descriptor
     /// resolution, as a factor of the voxel size.
     pub refine_coarse_distance_factor: f64,
-    /// Correspondence distance of the final refinement at the refinement resolution.
-    pub refine_distance_factor: f64,
+    /// Correspondence distances of the final refinement stages at the refinement resolution,
+    /// as factors of the voxel size (coarse to fine).
+    pub refine_distance_factors: Vec<f64>,
     /// At most this many source points take part in the final refinement (regular subsample).
     pub refine_max_points: usize,
     pub refine_max_iterations: usize,
@@ -103,7 +104,7 @@ impl Default for RegistrationParams {
             refine: RefineMethod::Gicp,
             refine_voxel_factor: 0.5,
             refine_coarse_distance_factor: 1.0,
-            refine_distance_factor: 2.0,
+            refine_distance_factors: vec![2.0, 0.5],
             refine_max_points: 6000,
             refine_max_iterations: 30,
             viewpoint: [0.0, 0.0, 0.0],

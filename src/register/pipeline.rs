@@ -94,12 +94,20 @@ pub fn validate(p: &RegistrationParams) -> Result<()> {
         ("inlier_factor", p.inlier_factor),
         ("refine_voxel_factor", p.refine_voxel_factor as f64),
         ("refine_coarse_distance_factor", p.refine_coarse_distance_factor),
-        ("refine_distance_factor", p.refine_distance_factor),
     ];
     for (name, f) in factors {
         if !(f.is_finite() && f > 0.0) {
             return Err(Error::invalid_argument(name, f, "must be a positive number"));
         }
+    }
+    if p.refine_distance_factors.is_empty()
+        || p.refine_distance_factors.iter().any(|f| !(f.is_finite() && *f > 0.0))
+    {
+        return Err(Error::invalid_argument(
+            "refine_distance_factors",
+            format!("{:?}", p.refine_distance_factors),
+            "give at least one factor, all positive",
+        ));
     }
     if !(0.0..1.0).contains(&p.ransac_confidence) {
         return Err(Error::invalid_argument("ransac_confidence", p.ransac_confidence, "must be in [0, 1)"));
@@ -243,13 +251,21 @@ fn register_matches(
                 covariances: fine_tgt.covariances.as_deref(),
                 index: &fine_tgt.index,
             };
-            let ip = IcpParams {
-                method: p.refine,
-                max_correspondence_distance: p.refine_distance_factor * v,
-                max_iterations: p.refine_max_iterations,
-                epsilon: 1e-5,
-            };
-            let r = refine(&fine_src.points, fine_src.covariances.as_deref(), &view, t, &ip);
+            let mut r = None;
+            let mut pose = *t;
+            for &f in &p.refine_distance_factors {
+                let ip = IcpParams {
+                    method: p.refine,
+                    max_correspondence_distance: f * v,
+                    max_iterations: p.refine_max_iterations,
+                    rotation_epsilon: 1e-4,
+                    translation_epsilon: 1e-3 * v,
+                };
+                let stage = refine(&fine_src.points, fine_src.covariances.as_deref(), &view, &pose, &ip);
+                pose = stage.transform;
+                r = Some(stage);
+            }
+            let r = r.expect("validated: at least one refinement stage");
             let visibility = visibility.as_ref().map(|vc| vc.check(&r.transform));
             Polished { transform: r.transform, fitness: r.fitness, inlier_rmse: r.inlier_rmse, visibility }
         };

@@ -24,8 +24,10 @@ pub struct IcpParams {
     pub method: RefineMethod,
     pub max_correspondence_distance: f64,
     pub max_iterations: usize,
-    /// Stop when the update's rotation (rad) and translation (m, scaled by the distance) are below this.
-    pub epsilon: f64,
+    /// Stop when an update rotates less than this (rad)...
+    pub rotation_epsilon: f64,
+    /// ...and moves less than this (cloud units).
+    pub translation_epsilon: f64,
 }
 
 /// Target-side data refinement needs: points, normals (point-to-plane) or covariances (GICP).
@@ -135,7 +137,7 @@ pub fn refine(
             t = apply_update(&delta, &t);
             let rot = Vector3::new(delta[0], delta[1], delta[2]).norm();
             let trans = Vector3::new(delta[3], delta[4], delta[5]).norm();
-            if rot < p.epsilon && trans < p.epsilon * d_max {
+            if rot < p.rotation_epsilon && trans < p.translation_epsilon {
                 converged = true;
                 break;
             }
@@ -262,8 +264,13 @@ mod tests {
         let tgt =
             RefineTarget { points: &target, normals: Some(&normals), covariances: Some(&tc), index: &index };
         for method in [RefineMethod::PointToPlane, RefineMethod::Gicp] {
-            let p =
-                IcpParams { method, max_correspondence_distance: 0.15, max_iterations: 50, epsilon: 1e-6 };
+            let p = IcpParams {
+                method,
+                max_correspondence_distance: 0.15,
+                max_iterations: 50,
+                rotation_epsilon: 1e-7,
+                translation_epsilon: 1e-7,
+            };
             let r = refine(&source, Some(&sc), &tgt, &Transform::identity(), &p);
             let err = (r.transform - truth).abs().max();
             assert!(err < 1e-3, "{method:?}: error {err}, {r:?}");

@@ -1,0 +1,154 @@
+//! The `gpcr` binary as a user runs it: real files in, JSON and exit codes out.
+
+mod common;
+
+use common::*;
+use gpcr::cloud::io::encode_ply;
+use gpcr::eval::pose_errors;
+use std::path::Path;
+use std::process::Command;
+
+fn gpcr() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_gpcr"))
+}
+
+#[test]
+fn register_depth_pngs_prints_json_and_writes_aligned_ply() {
+    let dir = tempfile::tempdir().unwrap();
+    let aligned = dir.path().join("aligned.ply");
+    let out = gpcr()
+        .args([
+            "register",
+            "--format",
+            "json",
+            "--intrinsics",
+            "585,585,320,240",
+            "--depth-scale",
+            "1000",
+            "--seed",
+            "3",
+        ])
+        .arg(frame_path(100, "depth.png"))
+        .arg(frame_path(150, "depth.png"))
+        .arg("--write-aligned")
+        .arg(&aligned)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r = &doc["result"];
+    assert_eq!(r["success"], true);
+    assert_eq!(r["seed"], 3);
+    assert_eq!(doc["source"]["load"]["format"], "depth_png");
+    let rows: [[f64; 4]; 4] = serde_json::from_value(r["transform"].clone()).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&rows), &frame_gt(100, 150));
+    assert!(re < 3.0 && te < 0.08, "{re} deg {te} m");
+    for key in
+        ["inliers", "inlier_ratio", "fitness", "inlier_rmse", "correspondences", "timings", "params", "voxel"]
+    {
+        assert!(!r[key].is_null(), "result lacks {key}");
+    }
+    // The aligned file holds both clouds, readable by the project's own reader.
+    let (merged, _) = gpcr::cloud::io::read_cloud(&aligned, &Default::default()).unwrap();
+    let n = doc["source"]["load"]["sanitize"]["points_out"].as_u64().unwrap()
+        + doc["target"]["load"]["sanitize"]["points_out"].as_u64().unwrap();
+    assert_eq!(merged.len() as u64, n);
+    assert!(merged.colors.is_some());
+}
+
+#[test]
+fn readable_summary_by_default() {
+    let out = gpcr()
+        .args(["register", "--intrinsics", "585,585,320,240"])
+        .arg(frame_path(0, "depth.png"))
+        .arg(frame_path(20, "depth.png"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.starts_with("SUCCESS"), "{text}");
+    assert!(text.contains("voxel   0.05 (auto)") && text.contains("transform (source -> target)"), "{text}");
+}
+
+#[test]
+fn broken_inputs_give_coded_errors_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("broken.ply");
+    std::fs::write(&bad, b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\nproperty float y\nproperty float z\nend_header\n\x00\x00").unwrap();
+    let out = gpcr().arg("register").arg(&bad).arg(&bad).output().unwrap();
+    assert_eq!(out.status.code(), Some(3), "invalid_point_cloud exits with 3");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("broken.ply") && err.contains("invalid_point_cloud"), "{err}");
+
+    let out = gpcr().arg("register").arg(dir.path().join("missing.ply")).arg(&bad).output().unwrap();
+    assert_eq!(out.status.code(), Some(4), "not_found exits with 4");
+
+    // A depth PNG without intrinsics says what is missing.
+    let out = gpcr()
+        .arg("register")
+        .arg(frame_path(0, "depth.png"))
+        .arg(frame_path(1, "depth.png"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("--intrinsics"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let out = gpcr().args(["register", "a.ply", "b.ply", "--set", "no_such_knob=1"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no_such_knob"));
+}
+
+/// A pairs folder in the layout of shared/bench/rgbd_pairs.py, built from real frames.
+fn write_pairs(root: &Path, pairs: &[(usize, usize)]) {
+    let mut tsv = String::from("id\tsource_frame\ttarget_frame\trot_deg\ttrans_m\n");
+    for (k, &(s, t)) in pairs.iter().enumerate() {
+        let id = format!("{k:03}");
+        let dir = root.join(&id);
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("source.ply"), encode_ply(&frame_cloud(s))).unwrap();
+        std::fs::write(dir.join("target.ply"), encode_ply(&frame_cloud(t))).unwrap();
+        std::fs::write(dir.join("camera.json"), r#"{"fx": 585.0, "fy": 585.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480, "depth_scale": 1000.0}"#).unwrap();
+        let gt = frame_gt(s, t);
+        let rows: Vec<String> = (0..4)
+            .map(|i| (0..4).map(|j| format!("{:.9}", gt[(i, j)])).collect::<Vec<_>>().join(" "))
+            .collect();
+        std::fs::write(dir.join("gt.txt"), rows.join("\n")).unwrap();
+        tsv.push_str(&format!("{id}\t{s}\t{t}\t0\t0\n"));
+    }
+    std::fs::write(root.join("pairs.tsv"), tsv).unwrap();
+}
+
+#[test]
+fn eval_writes_one_scored_line_per_pair() {
+    let dir = tempfile::tempdir().unwrap();
+    let pairs = dir.path().join("pairs");
+    write_pairs(&pairs, &[(0, 50), (100, 150), (300, 350)]);
+    // A fourth listed pair whose files are missing must become an error line, not a crash.
+    let mut tsv = std::fs::read_to_string(pairs.join("pairs.tsv")).unwrap();
+    tsv.push_str("003\t0\t0\t0\t0\n");
+    std::fs::write(pairs.join("pairs.tsv"), tsv).unwrap();
+    let results = dir.path().join("results.jsonl");
+    let out = gpcr().arg("eval").arg(&pairs).arg("--out").arg(&results).arg("--summary").output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&results)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 4);
+    for (k, l) in lines.iter().take(3).enumerate() {
+        assert_eq!(l["id"], format!("{k:03}"));
+        assert!(l["seconds"].as_f64().unwrap() > 0.0);
+        let rows: [[f64; 4]; 4] = serde_json::from_value(l["transform"].clone()).unwrap();
+        let gt = gpcr::eval::read_matrix(&pairs.join(format!("{k:03}/gt.txt"))).unwrap();
+        let (re, te) = pose_errors(&as_matrix(&rows), &gt);
+        assert!(re < 5.0 && te < 0.1, "pair {k}: {re} deg {te} m");
+    }
+    assert!(lines[3]["error"].as_str().unwrap().contains("not_found"), "{}", lines[3]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("pairs 4  failed 1") && text.contains("RR(15deg,30cm)  75.0"), "{text}");
+}

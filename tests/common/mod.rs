@@ -1,0 +1,51 @@
+//! Helpers shared by the integration tests: the real data in `../shared/data`.
+#![allow(dead_code)]
+
+use gpcr::camera::Intrinsics;
+use gpcr::cloud::PointCloud;
+use gpcr::cloud::io::{ReadOptions, read_cloud};
+use gpcr::register::Transform;
+use nalgebra::Matrix3;
+use std::path::PathBuf;
+
+pub fn shared_data() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data")
+}
+
+pub fn kinect() -> Intrinsics {
+    Intrinsics { fx: 585.0, fy: 585.0, cx: 320.0, cy: 240.0, width: 640, height: 480 }
+}
+
+pub fn frame_path(i: usize, suffix: &str) -> PathBuf {
+    shared_data().join(format!("7scenes-redkitchen/frames/frame-{i:06}.{suffix}"))
+}
+
+/// A real 7-Scenes frame as a cloud in its camera's frame (depth PNG in millimetres).
+pub fn frame_cloud(i: usize) -> PointCloud {
+    let opts = ReadOptions { intrinsics: Some(kinect()), depth_scale: 1000.0, ..Default::default() };
+    read_cloud(&frame_path(i, "depth.png"), &opts).expect("real depth frame reads").0
+}
+
+/// Camera-to-world pose of a frame, rotation projected onto SO(3) (the dataset's are slightly
+/// non-orthonormal).
+pub fn frame_pose(i: usize) -> Transform {
+    let text = std::fs::read_to_string(frame_path(i, "pose.txt")).unwrap();
+    let v: Vec<f64> = text.split_whitespace().map(|t| t.parse().unwrap()).collect();
+    let mut p = Transform::from_row_slice(&v);
+    let r: Matrix3<f64> = p.fixed_view::<3, 3>(0, 0).into_owned();
+    let svd = r.svd(true, true);
+    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
+    let mut d = Matrix3::identity();
+    d[(2, 2)] = (u * vt).determinant().signum();
+    p.fixed_view_mut::<3, 3>(0, 0).copy_from(&(u * d * vt));
+    p
+}
+
+/// Ground truth T_target_source between two frames: p_tgt = inv(P_tgt) P_src p_src.
+pub fn frame_gt(src: usize, tgt: usize) -> Transform {
+    frame_pose(tgt).try_inverse().unwrap() * frame_pose(src)
+}
+
+pub fn as_matrix(rows: &[[f64; 4]; 4]) -> Transform {
+    Transform::from_fn(|i, j| rows[i][j])
+}

@@ -1,0 +1,108 @@
+//! Registration of real data against ground truth, through the library API.
+
+mod common;
+
+use common::*;
+use gpcr::cloud::io::{ReadOptions, read_cloud};
+use gpcr::eval::pose_errors;
+use gpcr::register::params::{Method, RegistrationParams};
+use gpcr::register::pipeline::{Quiet, register};
+
+#[test]
+fn kinect_frames_fifty_apart_match_ground_truth() {
+    // Frames 100 -> 150 of 7-Scenes redkitchen: 9.3 degrees, 0.40 m, overlap about 0.58.
+    let (source, target) = (frame_cloud(100), frame_cloud(150));
+    let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&r.transform), &frame_gt(100, 150));
+    assert!(r.success, "verdict: {:?}", r.reason);
+    assert!(re < 3.0 && te < 0.08, "rotation error {re:.2} deg, translation error {te:.3} m");
+    assert_eq!(r.voxel.source, "auto");
+    assert!((r.voxel.voxel - 0.05).abs() < 1e-6, "auto voxel {}", r.voxel.voxel);
+    assert!(r.visibility.is_some(), "depth frames carry a camera: the free-space check ran");
+    assert!(r.inliers >= 6 && !r.correspondences.is_empty());
+    // Supporting correspondences index the clouds as given and agree with the pose.
+    for c in &r.correspondences {
+        assert_eq!(source.points[c.source_index as usize], c.source);
+        assert_eq!(target.points[c.target_index as usize], c.target);
+        assert!(c.residual < 0.1, "{c:?}");
+    }
+    assert!(r.timings.total > 0.0 && r.timings.total >= r.timings.refinement);
+}
+
+#[test]
+fn both_estimators_alone_register_an_easy_pair() {
+    let (source, target) = (frame_cloud(0), frame_cloud(30));
+    let gt = frame_gt(0, 30);
+    for method in [Method::Kcore, Method::Ransac] {
+        let p = RegistrationParams { method, ..Default::default() };
+        let r = register(&source, &target, &p, &Quiet).unwrap();
+        let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
+        assert!(re < 3.0 && te < 0.06, "{method:?}: {re:.2} deg, {te:.3} m");
+        assert!(
+            r.candidates
+                .iter()
+                .all(|c| c.estimator == if method == Method::Kcore { "kcore" } else { "ransac" })
+        );
+    }
+}
+
+#[test]
+fn same_seed_same_result_and_seed_reported() {
+    let (source, target) = (frame_cloud(200), frame_cloud(250));
+    let p = RegistrationParams { seed: 7, ..Default::default() };
+    let a = register(&source, &target, &p, &Quiet).unwrap();
+    let b = register(&source, &target, &p, &Quiet).unwrap();
+    assert_eq!(a.transform, b.transform);
+    assert_eq!(a.seed, 7);
+}
+
+#[test]
+fn non_overlapping_frames_are_not_reported_as_success() {
+    // Frames 0 and 700 look at different parts of the kitchen.
+    let (source, target) = (frame_cloud(0), frame_cloud(700));
+    let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
+    assert!(!r.success, "a pose was trusted between views that do not overlap");
+    assert!(r.reason.is_some());
+}
+
+#[test]
+fn fused_3dmatch_fragments_from_npy() {
+    // GeoTransformer's demo pair (3DMatch redkitchen cloud_bin_6 -> cloud_bin_0), float64 NPY,
+    // no camera: ranking falls back to fitness.
+    let dir = shared_data().join("3dmatch-fragment-pairs/geotransformer-demo");
+    let opts = ReadOptions::default();
+    let (source, _) = read_cloud(&dir.join("src.npy"), &opts).unwrap();
+    let (target, _) = read_cloud(&dir.join("ref.npy"), &opts).unwrap();
+    let gt = read_npy_matrix(&dir.join("gt.npy"));
+    let p = RegistrationParams { voxel: Some(0.05), ..Default::default() };
+    let r = register(&source, &target, &p, &Quiet).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
+    assert!(re < 5.0 && te < 0.15, "rotation error {re:.2} deg, translation error {te:.3} m");
+    assert!(r.visibility.is_none());
+}
+
+/// A 4x4 float64 NPY (C order), as GeoTransformer stores its ground truth.
+fn read_npy_matrix(path: &std::path::Path) -> gpcr::register::Transform {
+    let bytes = std::fs::read(path).unwrap();
+    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    let body = &bytes[10 + header_len..];
+    let v: Vec<f64> = body.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
+    assert_eq!(v.len(), 16);
+    gpcr::register::Transform::from_row_slice(&v)
+}
+
+#[test]
+fn lidar_scan_pair_agrees_with_reference() {
+    // small_gicp's LiDAR pair; its transform is a registration result, not sensor ground truth.
+    let dir = shared_data().join("lidar-small_gicp");
+    let (source, _) = read_cloud(&dir.join("source.ply"), &ReadOptions::default()).unwrap();
+    let (target, _) = read_cloud(&dir.join("target.ply"), &ReadOptions::default()).unwrap();
+    let reference = gpcr::eval::read_matrix(&dir.join("T_target_source.txt")).unwrap();
+    let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&r.transform), &reference);
+    assert!(
+        re < 1.5 && te < 0.1,
+        "rotation {re:.2} deg, translation {te:.3} m from the reference; voxel {}",
+        r.voxel.voxel
+    );
+}

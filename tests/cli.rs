@@ -131,6 +131,8 @@ fn eval_writes_one_scored_line_per_pair() {
     let mut tsv = std::fs::read_to_string(pairs.join("pairs.tsv")).unwrap();
     tsv.push_str("003\t0\t0\t0\t0\n");
     std::fs::write(pairs.join("pairs.tsv"), tsv).unwrap();
+    std::fs::create_dir_all(pairs.join("003")).unwrap();
+    std::fs::copy(pairs.join("000/gt.txt"), pairs.join("003/gt.txt")).unwrap();
     let results = dir.path().join("results.jsonl");
     let out = gpcr().arg("eval").arg(&pairs).arg("--out").arg(&results).arg("--summary").output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

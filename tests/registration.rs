@@ -58,8 +58,8 @@ fn same_seed_same_result_and_seed_reported() {
 
 #[test]
 fn non_overlapping_frames_are_not_reported_as_success() {
-    // Frames 0 and 700 look at different parts of the kitchen.
-    let (source, target) = (frame_cloud(0), frame_cloud(700));
+    // Frames 0 and 400 look at different parts of the kitchen (4% overlap under ground truth).
+    let (source, target) = (frame_cloud(0), frame_cloud(400));
     let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
     assert!(!r.success, "a pose was trusted between views that do not overlap");
     assert!(r.reason.is_some());

@@ -100,7 +100,10 @@ pub fn run(a: EvalArgs) -> Result<i32> {
     }
     bar.finish_and_clear();
     if a.summary {
-        if errors.len() == pairs.len() {
+        if !errors.is_empty() {
+            if errors.len() < pairs.len() {
+                println!("scoring {} of {} pairs: the others have no gt.txt", errors.len(), pairs.len());
+            }
             let s = score(&errors, &seconds);
             println!("pairs {}  failed {}", s.pairs, s.failed);
             println!(
@@ -113,7 +116,7 @@ pub fn run(a: EvalArgs) -> Result<i32> {
             );
             println!("RR(15deg,30cm) {:5.1}   seconds/pair median {:.3}", s.rr, s.seconds_median);
         } else {
-            println!("no summary: {} of {} pairs have gt.txt", errors.len(), pairs.len());
+            println!("no summary: none of the {} pairs has a gt.txt", pairs.len());
         }
     }
     Ok(0)

@@ -157,51 +157,77 @@ fn linearise(
 ) -> Accum {
     let rot = t.fixed_view::<3, 3>(0, 0).into_owned();
     let d2_max = (d_max * d_max) as f32;
-    source
-        .par_iter()
+    // Fixed chunks summed in order: the floating-point sums (and so the pose) do not depend on
+    // how rayon happens to split the work.
+    let parts: Vec<Accum> = source
+        .par_chunks(CHUNK)
         .enumerate()
-        .fold(Accum::zero, |mut acc, (i, p)| {
-            let q = transform_point(t, *p);
-            let Some(nn) = target.index.nearest_within(&q, d_max as f32) else { return acc };
-            if nn.dist2 > d2_max {
-                return acc;
+        .map(|(c, chunk)| {
+            let mut acc = Accum::zero();
+            for (k, p) in chunk.iter().enumerate() {
+                let i = c * CHUNK + k;
+                accumulate(&mut acc, i, p, source_cov, target, t, &rot, method, d_max, d2_max);
             }
-            let j = nn.index as usize;
-            let (qv, tv) = (v3(q), v3(target.points[j]));
-            // Tukey biweight on the point distance: smooth, and zero at the correspondence distance.
-            let u = (nn.dist2 as f64) / (d_max * d_max);
-            let w = (1.0 - u) * (1.0 - u);
-            match method {
-                RefineMethod::PointToPlane => {
-                    let Some(ns) = target.normals else { return acc };
-                    let n = v3(ns[j]);
-                    let r = (qv - tv).dot(&n);
-                    let mut jac = Vector6::zeros();
-                    jac.fixed_rows_mut::<3>(0).copy_from(&qv.cross(&n));
-                    jac.fixed_rows_mut::<3>(3).copy_from(&n);
-                    acc.h += w * jac * jac.transpose();
-                    acc.b += w * r * jac;
-                }
-                RefineMethod::Gicp => {
-                    let (Some(tc), Some(sc)) = (target.covariances, source_cov) else { return acc };
-                    let c = tc[j] + rot * sc[i] * rot.transpose();
-                    let Some(m) = c.try_inverse() else { return acc };
-                    let e = qv - tv;
-                    // e(delta) = q + omega x q + t - target: de/domega = -[q]x, de/dt = I.
-                    let mut jac = nalgebra::Matrix3x6::zeros();
-                    jac.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&qv)));
-                    jac.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
-                    let jm = jac.transpose() * m;
-                    acc.h += w * jm * jac;
-                    acc.b += w * jm * e;
-                }
-                RefineMethod::None => {}
-            }
-            acc.count += 1;
-            acc.sq += nn.dist2 as f64;
             acc
         })
-        .reduce(Accum::zero, Accum::merge)
+        .collect();
+    parts.into_iter().fold(Accum::zero(), Accum::merge)
+}
+
+const CHUNK: usize = 512;
+
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn accumulate(
+    acc: &mut Accum,
+    i: usize,
+    p: &[f32; 3],
+    source_cov: Option<&[Matrix3<f64>]>,
+    target: &RefineTarget,
+    t: &Transform,
+    rot: &Matrix3<f64>,
+    method: RefineMethod,
+    d_max: f64,
+    d2_max: f32,
+) {
+    let q = transform_point(t, *p);
+    let Some(nn) = target.index.nearest_within(&q, d_max as f32) else { return };
+    if nn.dist2 > d2_max {
+        return;
+    }
+    let j = nn.index as usize;
+    let (qv, tv) = (v3(q), v3(target.points[j]));
+    // Tukey biweight on the point distance: smooth, and zero at the correspondence distance.
+    let u = (nn.dist2 as f64) / (d_max * d_max);
+    let w = (1.0 - u) * (1.0 - u);
+    match method {
+        RefineMethod::PointToPlane => {
+            let Some(ns) = target.normals else { return };
+            let n = v3(ns[j]);
+            let r = (qv - tv).dot(&n);
+            let mut jac = Vector6::zeros();
+            jac.fixed_rows_mut::<3>(0).copy_from(&qv.cross(&n));
+            jac.fixed_rows_mut::<3>(3).copy_from(&n);
+            acc.h += w * jac * jac.transpose();
+            acc.b += w * r * jac;
+        }
+        RefineMethod::Gicp => {
+            let (Some(tc), Some(sc)) = (target.covariances, source_cov) else { return };
+            let c = tc[j] + rot * sc[i] * rot.transpose();
+            let Some(m) = c.try_inverse() else { return };
+            let e = qv - tv;
+            // e(delta) = q + omega x q + t - target: de/domega = -[q]x, de/dt = I.
+            let mut jac = nalgebra::Matrix3x6::zeros();
+            jac.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&qv)));
+            jac.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
+            let jm = jac.transpose() * m;
+            acc.h += w * jm * jac;
+            acc.b += w * jm * e;
+        }
+        RefineMethod::None => {}
+    }
+    acc.count += 1;
+    acc.sq += nn.dist2 as f64;
 }
 
 /// Fitness (fraction of source points with a target neighbour within `d_max`) and inlier RMSE.
@@ -210,13 +236,22 @@ pub fn evaluate(source: &[[f32; 3]], target: &RefineTarget, t: &Transform, d_max
         return (0.0, 0.0);
     }
     let d2_max = (d_max * d_max) as f32;
-    let (count, sq) = source
-        .par_iter()
-        .map(|p| match target.index.nearest_within(&transform_point(t, *p), d_max as f32) {
-            Some(nn) if nn.dist2 <= d2_max => (1usize, nn.dist2 as f64),
-            _ => (0, 0.0),
+    let parts: Vec<(usize, f64)> = source
+        .par_chunks(CHUNK)
+        .map(|chunk| {
+            let mut out = (0usize, 0.0f64);
+            for p in chunk {
+                if let Some(nn) = target.index.nearest_within(&transform_point(t, *p), d_max as f32)
+                    && nn.dist2 <= d2_max
+                {
+                    out.0 += 1;
+                    out.1 += nn.dist2 as f64;
+                }
+            }
+            out
         })
-        .reduce(|| (0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+        .collect();
+    let (count, sq) = parts.into_iter().fold((0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
     let rmse = if count > 0 { (sq / count as f64).sqrt() } else { 0.0 };
     (count as f64 / source.len() as f64, rmse)
 }

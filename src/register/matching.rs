@@ -21,7 +21,7 @@ impl Features {
     }
 
     pub fn len(&self) -> usize {
-        if self.dim == 0 { 0 } else { self.data.len() / self.dim }
+        self.data.len().checked_div(self.dim).unwrap_or(0)
     }
 
     pub fn is_empty(&self) -> bool {
@@ -44,6 +44,9 @@ pub struct NearestTable {
 
 const BLOCK_ROWS: usize = 256;
 
+/// One block of source rows: (best, second-best distance) per row, best source per target column.
+type BlockResult = (Vec<(u32, f32)>, Vec<f32>, Vec<(u32, f32)>);
+
 fn as_matrix(f: &Features, lo: usize, hi: usize) -> DMatrix<f32> {
     // DMatrix is column-major: build the (dim x rows) matrix whose columns are descriptors.
     DMatrix::from_column_slice(f.dim, hi - lo, &f.data[lo * f.dim..hi * f.dim])
@@ -60,7 +63,7 @@ pub fn nearest_table(src: &Features, tgt: &Features) -> NearestTable {
     let t_mat = as_matrix(tgt, 0, nt).transpose(); // nt x dim
     let (s_norm, t_norm) = (sq_norms(src), sq_norms(tgt));
     let blocks: Vec<usize> = (0..ns.div_ceil(BLOCK_ROWS)).collect();
-    let per_block: Vec<(Vec<(u32, f32)>, Vec<f32>, Vec<(u32, f32)>)> = blocks
+    let per_block: Vec<BlockResult> = blocks
         .par_iter()
         .map(|&b| {
             let (lo, hi) = (b * BLOCK_ROWS, ((b + 1) * BLOCK_ROWS).min(ns));

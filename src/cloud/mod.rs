@@ -1,5 +1,6 @@
 //! Point clouds: the in-memory type, sanitising, and the geometry that works on one cloud.
 
+pub mod eigen3;
 pub mod index;
 pub mod io;
 pub mod normals;

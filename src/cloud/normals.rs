@@ -1,7 +1,8 @@
 //! Surface normals by PCA over a neighbourhood, oriented toward a viewpoint.
 
+use super::eigen3::smallest_eigenpair;
 use super::index::SpatialIndex;
-use nalgebra::{Matrix3, SymmetricEigen, Vector3};
+use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
 /// Normal of the plane fitted to `pts` (smallest-eigenvalue eigenvector of the covariance),
@@ -12,26 +13,14 @@ pub fn plane_normal(pts: impl Iterator<Item = [f32; 3]> + Clone) -> Option<([f32
     if n < 3 {
         return None;
     }
-    let eig = SymmetricEigen::new(cov);
-    let (mut imin, mut imid) = (0, 1);
-    let ev = eig.eigenvalues;
-    for i in 0..3 {
-        if ev[i] < ev[imin] {
-            imin = i;
-        }
-    }
-    for i in 0..3 {
-        if i != imin && (imid == imin || ev[i] < ev[imid]) {
-            imid = i;
-        }
-    }
-    // Two vanishing eigenvalues: the neighbourhood is a line, no plane is defined.
-    if ev[imid] <= 1e-12 * ev.iter().fold(0.0f64, |a, b| a.max(b.abs())) {
+    let (ev, v) = smallest_eigenpair(&cov);
+    // Two vanishing eigenvalues: the neighbourhood is a line, no plane is defined. (The closed
+    // form is accurate to about 1e-8 of the largest eigenvalue near repeated roots.)
+    if ev[1] <= 1e-6 * ev[2].abs() {
         return None;
     }
-    let v = eig.eigenvectors.column(imin);
-    let sum = ev.iter().sum::<f64>().max(1e-300);
-    Some(([v[0] as f32, v[1] as f32, v[2] as f32], (ev[imin].max(0.0) / sum) as f32))
+    let sum = (ev[0].max(0.0) + ev[1] + ev[2]).max(1e-300);
+    Some(([v[0] as f32, v[1] as f32, v[2] as f32], (ev[0].max(0.0) / sum) as f32))
 }
 
 /// Mean-centred covariance (divided by n) of a point set, and the point count.

@@ -2,6 +2,7 @@
 
 use super::PointCloud;
 use rayon::prelude::*;
+use rustc_hash::FxHashMap;
 
 /// A downsampled cloud that remembers where its points came from.
 #[derive(Debug, Clone)]
@@ -79,84 +80,94 @@ fn downsample_weighted(cloud: &PointCloud, weights: Option<&[u32]>, voxel: f32) 
     // Half a voxel of margin, as Open3D does, so points on the minimum face are not on a boundary.
     let origin = [lo[0] - voxel * 0.5, lo[1] - voxel * 0.5, lo[2] - voxel * 0.5];
     let keys = voxel_keys(&cloud.points, origin, voxel).expect("voxel raised to fit the key range");
-    // Sorting (key, index) pairs in place keeps the sort cache-friendly and deterministic.
-    let mut order: Vec<(u64, u32)> = keys.into_iter().zip(0u32..).collect();
-    order.par_sort_unstable();
 
-    let mut starts: Vec<usize> = vec![0];
-    starts.extend((1..order.len()).filter(|&k| order[k].0 != order[k - 1].0));
-    starts.push(order.len());
-    let groups: Vec<(usize, usize)> = starts.windows(2).map(|s| (s[0], s[1])).collect();
-    let reduced: Vec<Reduced> = groups
-        .par_iter()
-        .map(|&(a, b)| {
-            let members: Vec<u32> = order[a..b].iter().map(|o| o.1).collect();
-            reduce_group(cloud, weights, &members)
+    // One pass with a hash map from voxel key to output slot, slots numbered in order of first
+    // occurrence (deterministic), accumulating weighted sums as it goes: no sort of the input.
+    let mut slot_of: FxHashMap<u64, u32> = FxHashMap::default();
+    let mut slots: Vec<u32> = Vec::with_capacity(keys.len());
+    let mut acc: Vec<Sums> = Vec::new();
+    let w = |i: usize| weights.map_or(1.0, |w| w[i] as f64);
+    for (i, &k) in keys.iter().enumerate() {
+        let next = acc.len() as u32;
+        let s = *slot_of.entry(k).or_insert(next);
+        if s == next {
+            acc.push(Sums::default());
+        }
+        slots.push(s);
+        let a = &mut acc[s as usize];
+        let wi = w(i);
+        a.weight += wi;
+        let p = cloud.points[i];
+        for d in 0..3 {
+            a.point[d] += wi * p[d] as f64;
+        }
+        if let Some(ns) = &cloud.normals {
+            for d in 0..3 {
+                a.normal[d] += wi * ns[i][d] as f64;
+            }
+        }
+        if let Some(cs) = &cloud.colors {
+            for d in 0..3 {
+                a.color[d] += wi * cs[i][d] as f64;
+            }
+        }
+    }
+    let centroids: Vec<[f32; 3]> = acc
+        .iter()
+        .map(|a| {
+            [(a.point[0] / a.weight) as f32, (a.point[1] / a.weight) as f32, (a.point[2] / a.weight) as f32]
         })
         .collect();
+    // Second pass: the input point nearest each centroid (first one on ties).
+    let mut rep = vec![(f32::INFINITY, 0u32); acc.len()];
+    for (i, &s) in slots.iter().enumerate() {
+        let d = dist2(cloud.points[i], centroids[s as usize]);
+        let r = &mut rep[s as usize];
+        if d < r.0 {
+            *r = (d, i as u32);
+        }
+    }
 
     let mut out = PointCloud { camera: cloud.camera, ..Default::default() };
-    out.points = reduced.iter().map(|r| r.point).collect();
-    if cloud.normals.is_some() {
-        out.normals = Some(reduced.iter().map(|r| r.normal.unwrap_or([0.0, 0.0, 1.0])).collect());
+    if let Some(ns) = &cloud.normals {
+        out.normals = Some(
+            acc.iter()
+                .zip(&rep)
+                .map(|(a, r)| {
+                    let len = (a.normal[0].powi(2) + a.normal[1].powi(2) + a.normal[2].powi(2)).sqrt();
+                    if len > 1e-12 {
+                        [(a.normal[0] / len) as f32, (a.normal[1] / len) as f32, (a.normal[2] / len) as f32]
+                    } else {
+                        ns[r.1 as usize]
+                    }
+                })
+                .collect(),
+        );
     }
     if cloud.colors.is_some() {
-        out.colors = Some(reduced.iter().map(|r| r.color.unwrap_or([0, 0, 0])).collect());
+        out.colors = Some(
+            acc.iter()
+                .map(|a| {
+                    let c = |d: usize| (a.color[d] / a.weight).round().clamp(0.0, 255.0) as u8;
+                    [c(0), c(1), c(2)]
+                })
+                .collect(),
+        );
     }
+    out.points = centroids;
     Downsampled {
         cloud: out,
-        representative: reduced.iter().map(|r| r.representative).collect(),
-        counts: reduced.iter().map(|r| r.count).collect(),
+        representative: rep.iter().map(|r| r.1).collect(),
+        counts: acc.iter().map(|a| a.weight.round() as u32).collect(),
     }
 }
 
-struct Reduced {
-    point: [f32; 3],
-    normal: Option<[f32; 3]>,
-    color: Option<[u8; 3]>,
-    representative: u32,
-    count: u32,
-}
-
-fn reduce_group(cloud: &PointCloud, weights: Option<&[u32]>, g: &[u32]) -> Reduced {
-    let w = |i: u32| weights.map_or(1.0, |w| w[i as usize] as f64);
-    let total: f64 = g.iter().map(|&i| w(i)).sum();
-    let mut c = [0.0f64; 3];
-    for &i in g {
-        let p = cloud.points[i as usize];
-        for a in 0..3 {
-            c[a] += w(i) * p[a] as f64;
-        }
-    }
-    let c = [(c[0] / total) as f32, (c[1] / total) as f32, (c[2] / total) as f32];
-    let rep = *g
-        .iter()
-        .min_by(|&&a, &&b| dist2(cloud.points[a as usize], c).total_cmp(&dist2(cloud.points[b as usize], c)))
-        .expect("groups are never empty");
-    let normal = cloud.normals.as_ref().map(|ns| {
-        let mut s = [0.0f64; 3];
-        for &i in g {
-            for a in 0..3 {
-                s[a] += w(i) * ns[i as usize][a] as f64;
-            }
-        }
-        let len = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt();
-        if len > 1e-12 {
-            [(s[0] / len) as f32, (s[1] / len) as f32, (s[2] / len) as f32]
-        } else {
-            ns[rep as usize]
-        }
-    });
-    let color = cloud.colors.as_ref().map(|cs| {
-        let mut s = [0.0f64; 3];
-        for &i in g {
-            for a in 0..3 {
-                s[a] += w(i) * cs[i as usize][a] as f64;
-            }
-        }
-        [(s[0] / total).round() as u8, (s[1] / total).round() as u8, (s[2] / total).round() as u8]
-    });
-    Reduced { point: c, normal, color, representative: rep, count: total as u32 }
+#[derive(Default, Clone, Copy)]
+struct Sums {
+    weight: f64,
+    point: [f64; 3],
+    normal: [f64; 3],
+    color: [f64; 3],
 }
 
 #[inline]
@@ -307,5 +318,34 @@ mod tests {
         assert!((millimetres.voxel / metres.voxel - 1000.0).abs() < 1.0, "{metres:?} {millimetres:?}");
         // 2 m x 2 m plane, 2000 cells -> about 4.5 cm, rounded to 5 cm.
         assert!((metres.voxel - 0.05).abs() < 1e-6, "{metres:?}");
+    }
+}
+#[cfg(test)]
+mod timing {
+    #[test]
+    #[ignore]
+    /// `cargo test --release --lib time_downsample -- --ignored --nocapture`
+    fn time_downsample() {
+        let opts = crate::cloud::io::ReadOptions {
+            intrinsics: Some(crate::camera::Intrinsics {
+                fx: 585.0,
+                fy: 585.0,
+                cx: 320.0,
+                cy: 240.0,
+                width: 0,
+                height: 0,
+            }),
+            ..Default::default()
+        };
+        let (c, _) = crate::cloud::io::read_cloud(
+            std::path::Path::new("../shared/data/7scenes-redkitchen/frames/frame-000000.depth.png"),
+            &opts,
+        )
+        .unwrap();
+        for _ in 0..3 {
+            let t = std::time::Instant::now();
+            let d = super::downsample(&c, 0.025);
+            eprintln!("downsample of {} points: {:?}, {} voxels", c.len(), t.elapsed(), d.cloud.len());
+        }
     }
 }

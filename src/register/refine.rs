@@ -6,8 +6,9 @@
 //! distance, smooth inside) keeps the late iterations from being pulled by wrong pairs.
 
 use super::{Transform, transform_point};
+use crate::cloud::eigen3::smallest_eigenpair;
 use crate::cloud::index::SpatialIndex;
-use nalgebra::{Matrix3, Matrix6, Rotation3, SymmetricEigen, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6, Rotation3, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -51,7 +52,8 @@ pub struct IcpResult {
 }
 
 /// Regularised plane covariances for GICP (Segal et al.; small_gicp's "plane" rule):
-/// eigenvalues replaced by (1e-3, 1, 1) so every point is a thin disc along its surface.
+/// eigenvalues replaced by (1e-3, 1, 1), so every point is a thin disc along its surface. With
+/// orthonormal eigenvectors that is I - (1 - 1e-3) n n^T: only the normal is needed.
 pub fn plane_covariances(points: &[[f32; 3]], index: &SpatialIndex, k: usize) -> Vec<Matrix3<f64>> {
     points
         .par_iter()
@@ -61,16 +63,8 @@ pub fn plane_covariances(points: &[[f32; 3]], index: &SpatialIndex, k: usize) ->
             if n < 3 {
                 return Matrix3::identity();
             }
-            let eig = SymmetricEigen::new(cov);
-            let mut order = [0usize, 1, 2];
-            order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
-            let mut c = Matrix3::zeros();
-            for (rank, &i) in order.iter().enumerate() {
-                let v = eig.eigenvectors.column(i);
-                let w = if rank == 0 { 1e-3 } else { 1.0 };
-                c += w * v * v.transpose();
-            }
-            c
+            let (_, normal) = smallest_eigenpair(&cov);
+            Matrix3::identity() - (1.0 - 1e-3) * normal * normal.transpose()
         })
         .collect()
 }

@@ -97,19 +97,12 @@ fn downsample_weighted(cloud: &PointCloud, weights: Option<&[u32]>, voxel: f32) 
         let a = &mut acc[s as usize];
         let wi = w(i);
         a.weight += wi;
-        let p = cloud.points[i];
-        for d in 0..3 {
-            a.point[d] += wi * p[d] as f64;
-        }
+        add_weighted(&mut a.point, cloud.points[i].map(f64::from), wi);
         if let Some(ns) = &cloud.normals {
-            for d in 0..3 {
-                a.normal[d] += wi * ns[i][d] as f64;
-            }
+            add_weighted(&mut a.normal, ns[i].map(f64::from), wi);
         }
         if let Some(cs) = &cloud.colors {
-            for d in 0..3 {
-                a.color[d] += wi * cs[i][d] as f64;
-            }
+            add_weighted(&mut a.color, cs[i].map(f64::from), wi);
         }
     }
     let centroids: Vec<[f32; 3]> = acc
@@ -159,6 +152,13 @@ fn downsample_weighted(cloud: &PointCloud, weights: Option<&[u32]>, voxel: f32) 
         cloud: out,
         representative: rep.iter().map(|r| r.1).collect(),
         counts: acc.iter().map(|a| a.weight.round() as u32).collect(),
+    }
+}
+
+#[inline]
+fn add_weighted(sum: &mut [f64; 3], v: [f64; 3], w: f64) {
+    for (s, x) in sum.iter_mut().zip(v) {
+        *s += w * x;
     }
 }
 

@@ -74,6 +74,28 @@ impl SpatialIndex {
         v
     }
 
+    /// Like [`Self::hybrid`] around point `center` of the index itself, without that point and
+    /// in no particular (but deterministic) order: at most `max_nn - 1` others, the nearest
+    /// ones (ties by index). Cheaper where order does not matter (descriptor sums).
+    pub fn hybrid_others(&self, q: &[f32; 3], center: u32, radius: f32, max_nn: usize) -> Vec<Neighbour> {
+        if max_nn <= 1 || self.len == 0 {
+            return Vec::new();
+        }
+        let mut v: Vec<Neighbour> = self
+            .tree
+            .within_unsorted::<SquaredEuclidean>(q, radius * radius)
+            .into_iter()
+            .filter(|n| n.item != center)
+            .map(|n| Neighbour { index: n.item, dist2: n.distance })
+            .collect();
+        let keep = max_nn - 1;
+        if v.len() > keep {
+            v.select_nth_unstable_by(keep - 1, |a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)));
+            v.truncate(keep);
+        }
+        v
+    }
+
     /// The `k` nearest points, nearest first.
     pub fn knn(&self, q: &[f32; 3], k: usize) -> Vec<Neighbour> {
         let Some(k) = NonZero::new(k.min(self.len)) else { return Vec::new() };

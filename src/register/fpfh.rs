@@ -53,15 +53,15 @@ fn v3(p: [f32; 3]) -> Vector3<f64> {
     Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
 }
 
-/// Simplified point feature histogram of point `i` over its neighbour list (first = itself).
+/// Simplified point feature histogram of point `i` over its neighbours (itself excluded).
 fn spfh(points: &[[f32; 3]], normals: &[[f32; 3]], i: usize, nb: &[Neighbour]) -> [f64; FPFH_DIM] {
     let mut h = [0.0f64; FPFH_DIM];
-    if nb.len() <= 1 {
+    if nb.is_empty() {
         return h;
     }
-    let incr = 100.0 / (nb.len() - 1) as f64;
+    let incr = 100.0 / nb.len() as f64;
     let (p, n) = (v3(points[i]), v3(normals[i]));
-    for k in &nb[1..] {
+    for k in nb {
         let j = k.index as usize;
         let f = pair_features(p, n, v3(points[j]), v3(normals[j]));
         h[bin(11.0 * (f[0] + std::f64::consts::PI) / (2.0 * std::f64::consts::PI))] += incr;
@@ -82,8 +82,12 @@ pub fn compute_fpfh(
 ) -> Vec<Fpfh> {
     assert_eq!(points.len(), normals.len(), "one normal per point");
     // One search per point serves both passes (the SPFH of i and the FPFH sum around i).
-    let neighbours: Vec<Vec<Neighbour>> =
-        points.par_iter().map(|p| index.hybrid(p, radius, max_nn)).collect();
+    // The neighbour lists exclude the point itself, in an order that does not matter for sums.
+    let neighbours: Vec<Vec<Neighbour>> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| index.hybrid_others(p, i as u32, radius, max_nn))
+        .collect();
     let spfhs: Vec<[f64; FPFH_DIM]> =
         (0..points.len()).into_par_iter().map(|i| spfh(points, normals, i, &neighbours[i])).collect();
     (0..points.len())
@@ -91,9 +95,9 @@ pub fn compute_fpfh(
         .map(|i| {
             let nb = &neighbours[i];
             let mut f = [0.0f64; FPFH_DIM];
-            if nb.len() > 1 {
+            if !nb.is_empty() {
                 let mut sum = [0.0f64; 3];
-                for k in &nb[1..] {
+                for k in nb {
                     let d2 = k.dist2 as f64;
                     if d2 == 0.0 {
                         continue;

@@ -90,7 +90,9 @@ impl SpatialIndex {
             .collect();
         let keep = max_nn - 1;
         if v.len() > keep {
-            v.select_nth_unstable_by(keep - 1, |a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)));
+            v.select_nth_unstable_by(keep - 1, |a, b| {
+                a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index))
+            });
             v.truncate(keep);
         }
         v

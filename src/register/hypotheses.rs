@@ -106,6 +106,7 @@ pub fn polish(
                 let vis = visibility.map(|v| v.check(&r.transform));
                 let c = Candidate {
                     estimator: prop.estimator,
+                    match_set: "geometry",
                     ok: true,
                     error: None,
                     inliers: e.inliers.len(),
@@ -121,6 +122,7 @@ pub fn polish(
             Err(f) => {
                 let c = Candidate {
                     estimator: prop.estimator,
+                    match_set: "geometry",
                     ok: false,
                     error: Some(f.to_string()),
                     inliers: 0,

@@ -133,6 +133,37 @@ pub fn choose_voxel(source: &PointCloud, target: &PointCloud, p: &RegistrationPa
     }
 }
 
+/// Both clouds ready for matching: descriptor-resolution clouds with normals, FPFH and a
+/// spatial index, plus the refinement-resolution clouds. Image-feature fusion (`features/`)
+/// starts from here, adds its own match sets and calls [`finish`].
+pub struct PreparedPair {
+    pub voxel: VoxelChoice,
+    pub source: Prepared,
+    pub target: Prepared,
+    fine: (Downsampled, Downsampled),
+    pub timings: Timings,
+    started: Instant,
+}
+
+/// A labelled set of putative correspondences between the descriptor-resolution clouds.
+/// Every set gets its own robust estimates; all candidates compete in one verdict, and the
+/// result says which set won.
+pub struct MatchSet {
+    pub label: &'static str,
+    pub matches: Vec<Match>,
+}
+
+impl MatchSet {
+    fn positions(&self, pair: &PreparedPair) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        let s = &pair.source.down.cloud.points;
+        let t = &pair.target.down.cloud.points;
+        (
+            self.matches.iter().map(|m| s[m.source as usize]).collect(),
+            self.matches.iter().map(|m| t[m.target as usize]).collect(),
+        )
+    }
+}
+
 /// Register `source` onto `target`: the transform maps source points into the target frame.
 pub fn register(
     source: &PointCloud,
@@ -140,11 +171,24 @@ pub fn register(
     p: &RegistrationParams,
     obs: &dyn Observer,
 ) -> Result<RegistrationResult> {
+    let mut pair = prepare(source, target, p, obs)?;
+    let set = geometric_matches(&mut pair, p);
+    check_canceled(obs)?;
+    finish(source, target, pair, vec![set], p, obs)
+}
+
+/// Downsample, estimate normals and compute FPFH for both clouds.
+pub fn prepare(
+    source: &PointCloud,
+    target: &PointCloud,
+    p: &RegistrationParams,
+    obs: &dyn Observer,
+) -> Result<PreparedPair> {
     validate(p)?;
     if source.is_empty() || target.is_empty() {
         return Err(Error::new(ErrorCode::InvalidPointCloud, "both clouds need at least one point"));
     }
-    let t_start = Instant::now();
+    let started = Instant::now();
     let mut tm = Timings::default();
     let voxel = timed(&mut tm.downsample, || choose_voxel(source, target, p));
     let v = voxel.voxel;
@@ -185,42 +229,46 @@ pub fn register(
         rayon::join(|| feat(ds, sp), || feat(dt, tp))
     });
     check_canceled(obs)?;
+    Ok(PreparedPair { voxel, source: src, target: tgt, fine: (fs, ft), timings: tm, started })
+}
 
-    obs.stage(Stage::Matching);
-    let matches = timed(&mut tm.matching, || {
+/// FPFH nearest-neighbour matches (mutual, topped up by the ratio test): the "geometry" set.
+pub fn geometric_matches(pair: &mut PreparedPair, p: &RegistrationParams) -> MatchSet {
+    let (src, tgt) = (&pair.source, &pair.target);
+    let matches = timed(&mut pair.timings.matching, || {
         let table = nearest_table(&src.features, &tgt.features);
         select_matches(&table, &p.matching)
     });
-    check_canceled(obs)?;
-    let result = register_matches(source, target, &src, &tgt, &matches, (fs, ft), voxel, p, obs, &mut tm)?;
-    tm.total = t_start.elapsed().as_secs_f64();
-    Ok(RegistrationResult { timings: tm, ..result })
+    MatchSet { label: "geometry", matches }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn register_matches(
+/// Robust estimation on every match set, refinement, verdict.
+pub fn finish(
     source: &PointCloud,
     target: &PointCloud,
-    src: &Prepared,
-    tgt: &Prepared,
-    matches: &[Match],
-    (fs, ft): (Downsampled, Downsampled),
-    voxel: VoxelChoice,
+    mut pair: PreparedPair,
+    sets: Vec<MatchSet>,
     p: &RegistrationParams,
     obs: &dyn Observer,
-    tm: &mut Timings,
 ) -> Result<RegistrationResult> {
-    let v = voxel.voxel as f64;
-    let sx: Vec<[f32; 3]> = matches.iter().map(|m| src.down.cloud.points[m.source as usize]).collect();
-    let tx: Vec<[f32; 3]> = matches.iter().map(|m| tgt.down.cloud.points[m.target as usize]).collect();
+    let v = pair.voxel.voxel as f64;
     let inlier_dist = p.inlier_factor * v;
+    let positions: Vec<(Vec<[f32; 3]>, Vec<[f32; 3]>)> = sets.iter().map(|s| s.positions(&pair)).collect();
 
     obs.stage(Stage::Estimating);
-    let proposals = timed(&mut tm.estimation, || hypotheses::propose(&sx, &tx, v, p));
+    let proposals = timed(&mut pair.timings.estimation, || {
+        let mut all = Vec::new();
+        for (k, (sx, tx)) in positions.iter().enumerate() {
+            all.extend(hypotheses::propose(sx, tx, v, p).into_iter().map(|prop| (k, prop)));
+        }
+        all
+    });
     check_canceled(obs)?;
 
     obs.stage(Stage::Refining);
-    let (candidates, finals, verdict, fine_counts) = timed(&mut tm.refinement, || {
+    let (fs, ft) = std::mem::replace(&mut pair.fine, (empty_downsampled(), empty_downsampled()));
+    let (src, tgt) = (&pair.source, &pair.target);
+    let (candidates, verdict, fine_counts) = timed(&mut pair.timings.refinement, || {
         // Every candidate gets a cheap point-to-plane pass at the descriptor resolution, which
         // is enough to tell a right pose from a wrong one; only the chosen one is polished at the
         // refinement resolution.
@@ -242,8 +290,12 @@ fn register_matches(
             covariances: None,
             index: &tgt.index,
         };
-        let (candidates, finals) =
-            hypotheses::polish(proposals, &src.down.cloud.points, &coarse_target, visibility.as_ref(), v, p);
+        let (set_of, props): (Vec<usize>, Vec<_>) = proposals.into_iter().unzip();
+        let (mut candidates, finals) =
+            hypotheses::polish(props, &src.down.cloud.points, &coarse_target, visibility.as_ref(), v, p);
+        for (c, &k) in candidates.iter_mut().zip(&set_of) {
+            c.match_set = sets[k].label;
+        }
         let polish = |t: &Transform| {
             let view = RefineTarget {
                 points: &fine_tgt.points,
@@ -269,12 +321,16 @@ fn register_matches(
             let visibility = visibility.as_ref().map(|vc| vc.check(&r.transform));
             Polished { transform: r.transform, fitness: r.fitness, inlier_rmse: r.inlier_rmse, visibility }
         };
-        let verdict = quality::judge(&candidates, &finals, polish, &sx, &tx, inlier_dist, v, p);
-        (candidates, finals, verdict, (fine_src.points.len(), fine_tgt.points.len()))
+        let sets_xyz: Vec<(&[[f32; 3]], &[[f32; 3]])> =
+            set_of.iter().map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice())).collect();
+        let verdict = quality::judge(&candidates, &finals, polish, &sets_xyz, inlier_dist, v, p);
+        (candidates, verdict, (fine_src.points.len(), fine_tgt.points.len()))
     });
-    let _ = finals;
-    let (src_fine, tgt_fine) = fine_counts;
     let verdict: Verdict = verdict;
+    let chosen_set = verdict
+        .candidate
+        .map_or(0, |c| sets.iter().position(|s| s.label == candidates[c].match_set).unwrap_or(0));
+    let matches: &[Match] = sets.get(chosen_set).map_or(&[], |s| &s.matches);
     let t = verdict.transform;
     let mut support: Vec<SupportingPair> = verdict
         .inlier_indices
@@ -291,12 +347,16 @@ fn register_matches(
         .collect();
     support.sort_by(|a, b| a.residual.total_cmp(&b.residual).then(a.source_index.cmp(&b.source_index)));
     support.truncate(p.max_reported_correspondences);
+    let (src_fine, tgt_fine) = fine_counts;
+    let mut timings = pair.timings.clone();
+    timings.total = pair.started.elapsed().as_secs_f64();
 
     Ok(RegistrationResult {
         success: verdict.success,
         reason: verdict.reason,
         transform: matrix_rows(&t),
         estimator: verdict.estimator,
+        match_set: sets.get(chosen_set).map_or("none", |s| s.label),
         inliers: verdict.inlier_indices.len(),
         inlier_ratio: if matches.is_empty() {
             0.0
@@ -309,7 +369,7 @@ fn register_matches(
         visibility: verdict.visibility,
         correspondences: support,
         candidates,
-        voxel,
+        voxel: pair.voxel,
         seed: p.seed,
         threads: rayon::current_num_threads(),
         source: CloudSummary {
@@ -322,9 +382,13 @@ fn register_matches(
             downsampled: tgt.down.cloud.len(),
             refine_points: tgt_fine,
         },
-        timings: tm.clone(),
+        timings,
         params: p.clone(),
     })
+}
+
+fn empty_downsampled() -> Downsampled {
+    Downsampled { cloud: PointCloud::default(), representative: vec![], counts: vec![] }
 }
 
 /// Refinement-resolution clouds with what the refinement method needs.

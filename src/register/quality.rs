@@ -9,6 +9,8 @@ use crate::cloud::normals::covariance;
 use nalgebra::{Rotation3, SymmetricEigen};
 
 pub struct Verdict {
+    /// Index of the chosen candidate (None when no estimator produced one).
+    pub candidate: Option<usize>,
     pub success: bool,
     pub reason: Option<String>,
     pub transform: Transform,
@@ -54,8 +56,7 @@ pub fn judge(
     candidates: &[Candidate],
     finals: &[Option<Transform>],
     polish: impl FnOnce(&Transform) -> Polished,
-    sx: &[[f32; 3]],
-    tx: &[[f32; 3]],
+    positions: &[(&[[f32; 3]], &[[f32; 3]])],
     inlier_dist: f64,
     voxel: f64,
     p: &RegistrationParams,
@@ -70,6 +71,7 @@ pub fn judge(
             .map(|c| format!("{}: {}", c.estimator, c.error.as_deref().unwrap_or("failed")))
             .collect();
         return Verdict {
+            candidate: None,
             success: false,
             reason: Some(format!("no estimate: {}", why.join("; "))),
             transform: Transform::identity(),
@@ -81,6 +83,7 @@ pub fn judge(
         };
     };
     let c = &candidates[best];
+    let (sx, tx) = positions[best];
     let fin = polish(&finals[best].expect("filtered above"));
     let t = fin.transform;
     let inliers = inliers_under(&t, sx, tx, inlier_dist);
@@ -111,6 +114,7 @@ pub fn judge(
         disagreement(candidates, finals, best, voxel)
     };
     Verdict {
+        candidate: Some(best),
         success: reason.is_none(),
         reason,
         transform: t,

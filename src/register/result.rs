@@ -31,6 +31,8 @@ pub struct Timings {
 #[derive(Debug, Clone, Serialize)]
 pub struct Candidate {
     pub estimator: &'static str,
+    /// The match set the estimator worked on ("geometry", or an image-feature set).
+    pub match_set: &'static str,
     pub ok: bool,
     /// Failure message when the estimator found nothing.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -63,6 +65,8 @@ pub struct RegistrationResult {
     pub transform: [[f64; 4]; 4],
     /// The estimator that produced the transform.
     pub estimator: &'static str,
+    /// The match set it worked on ("geometry", or an image-feature set when fusion ran).
+    pub match_set: &'static str,
     /// Correspondences within the inlier distance under the final transform.
     pub inliers: usize,
     /// inliers / putative correspondences.

@@ -5,8 +5,11 @@
 
 pub mod camera;
 pub mod cloud;
+pub mod config;
+pub mod engine;
 pub mod error;
 pub mod eval;
 pub mod register;
+pub mod server;
 
 pub use error::{Error, ErrorCode, Result};

@@ -1,0 +1,321 @@
+//! Server settings: defaults (the embedded `config/default.toml`) < config file < `GPCR_*`
+//! environment < command-line flags, validated once at start with messages that say what to
+//! change.
+
+use crate::error::{Error, ErrorCode, Result};
+use figment::Figment;
+use figment::providers::{Format, Serialized, Toml};
+use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
+use std::path::Path;
+
+/// The defaults, embedded so `gpcr serve` works from any directory with no file.
+pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
+
+// No `#[serde(default)]` anywhere: the embedded file must name every field (a test checks it
+// parses), and `deny_unknown_fields` turns typos in user files into start-up errors.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Settings {
+    pub server: ServerSettings,
+    pub limits: LimitSettings,
+    pub queue: QueueSettings,
+    pub results: ResultSettings,
+    pub registration: RegistrationDefaults,
+    pub models: ModelSettings,
+    pub generation: GenerationDefaults,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ServerSettings {
+    pub bind: String,
+    pub body_limit_mib: u64,
+    pub upload_timeout_s: u64,
+    pub max_concurrent_parses: usize,
+    pub max_wait_s: u64,
+    pub cors_origins: Vec<String>,
+    pub auth_token: String,
+    pub log_format: String,
+    pub shutdown_grace_s: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LimitSettings {
+    pub max_points: usize,
+    pub max_batch_pairs: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct QueueSettings {
+    pub capacity: usize,
+    pub batch_max_pairs: usize,
+    pub batch_window_ms: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ResultSettings {
+    pub ttl_s: u64,
+    pub memory_budget_mib: u64,
+    pub default_correspondences: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RegistrationDefaults {
+    pub voxel: f32,
+    pub method: String,
+    pub refine: String,
+    pub seed: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSettings {
+    pub sd: String,
+    pub controlnet: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GenerationDefaults {
+    pub steps: usize,
+    pub guidance: f64,
+    pub controlnet_scale: f64,
+    pub scheduler: String,
+    pub width: u32,
+    pub height: u32,
+    pub prompt: String,
+    pub negative_prompt: String,
+}
+
+/// Command-line flags that override everything else (None = not given).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct FlagOverrides {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bind: Option<String>,
+}
+
+fn config_error(message: String) -> Error {
+    Error::new(ErrorCode::InvalidArgument, message)
+}
+
+impl Settings {
+    /// Load with full precedence. `file` is `--config`; `env` is the process environment
+    /// (passed in so tests can use their own).
+    pub fn load(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+        flags: &FlagOverrides,
+    ) -> Result<Settings> {
+        let mut fig = Figment::from(Toml::string(DEFAULT_TOML));
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, &e))?;
+            fig = fig.merge(Toml::string(&text));
+        }
+        // The environment comes in as pairs (not figment's Env provider, which reads the process
+        // environment) so tests and embedders can pass their own.
+        let pairs: Vec<(String, String)> =
+            env.into_iter().filter(|(k, _)| k.starts_with("GPCR_") && k.contains("__")).collect();
+        let mut env_doc = serde_json::Map::new();
+        for (k, v) in &pairs {
+            let path: Vec<String> = k["GPCR_".len()..].split("__").map(|s| s.to_ascii_lowercase()).collect();
+            insert_path(&mut env_doc, &path, env_value(v));
+        }
+        fig = fig.merge(Serialized::defaults(serde_json::Value::Object(env_doc)));
+        if let Some(b) = &flags.bind {
+            fig = fig.merge(Serialized::default("server.bind", b));
+        }
+        let s: Settings = fig.extract().map_err(|e| {
+            let where_ = file.map(|p| format!(" (config file {})", p.display())).unwrap_or_default();
+            config_error(format!("invalid configuration{where_}: {e}"))
+        })?;
+        s.validate()?;
+        Ok(s)
+    }
+
+    /// The embedded defaults.
+    pub fn defaults() -> Settings {
+        Settings::load(None, Vec::new(), &FlagOverrides::default()).expect("embedded defaults are valid")
+    }
+
+    pub fn bind_addr(&self) -> Result<SocketAddr> {
+        self.server.bind.parse().map_err(|_| {
+            config_error(format!(
+                "server.bind = {:?} is not an address:port such as 127.0.0.1:8080 (set --bind, GPCR_SERVER__BIND or server.bind)",
+                self.server.bind
+            ))
+        })
+    }
+
+    /// Check every setting whose value could only fail later; say which knob to turn.
+    pub fn validate(&self) -> Result<()> {
+        self.bind_addr()?;
+        let positive = [
+            ("server.body_limit_mib", self.server.body_limit_mib as f64),
+            ("server.upload_timeout_s", self.server.upload_timeout_s as f64),
+            ("server.max_concurrent_parses", self.server.max_concurrent_parses as f64),
+            ("limits.max_points", self.limits.max_points as f64),
+            ("limits.max_batch_pairs", self.limits.max_batch_pairs as f64),
+            ("queue.capacity", self.queue.capacity as f64),
+            ("queue.batch_max_pairs", self.queue.batch_max_pairs as f64),
+            ("results.ttl_s", self.results.ttl_s as f64),
+            ("results.memory_budget_mib", self.results.memory_budget_mib as f64),
+            ("generation.steps", self.generation.steps as f64),
+            ("generation.width", self.generation.width as f64),
+            ("generation.height", self.generation.height as f64),
+        ];
+        for (name, v) in positive {
+            if v <= 0.0 {
+                return Err(config_error(format!(
+                    "{name} = {v}: must be at least 1 (set it in the config file or as {})",
+                    env_name(name)
+                )));
+            }
+        }
+        if !matches!(self.server.log_format.as_str(), "text" | "json") {
+            return Err(config_error(format!(
+                "server.log_format = {:?}: use \"text\" or \"json\"",
+                self.server.log_format
+            )));
+        }
+        if !(self.registration.voxel.is_finite() && self.registration.voxel >= 0.0) {
+            return Err(config_error(format!(
+                "registration.voxel = {}: use 0 (automatic) or a positive size",
+                self.registration.voxel
+            )));
+        }
+        self.registration
+            .method
+            .parse::<crate::register::params::Method>()
+            .map_err(|e| config_error(format!("registration.method: {e}")))?;
+        if !matches!(self.registration.refine.as_str(), "gicp" | "point_to_plane" | "none") {
+            return Err(config_error(format!(
+                "registration.refine = {:?}: use \"gicp\", \"point_to_plane\" or \"none\"",
+                self.registration.refine
+            )));
+        }
+        if self.generation.width % 8 != 0 || self.generation.height % 8 != 0 {
+            return Err(config_error(format!(
+                "generation.width/height = {}x{}: must be multiples of 8 (the VAE downsamples by 8)",
+                self.generation.width, self.generation.height
+            )));
+        }
+        for (name, dir) in [("models.sd", &self.models.sd), ("models.controlnet", &self.models.controlnet)] {
+            if !dir.is_empty() && !Path::new(dir).is_dir() {
+                return Err(config_error(format!(
+                    "{name} = {dir:?}: no such folder (point it at a diffusers-layout model folder, or leave it empty to serve without generation)"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+fn env_name(dotted: &str) -> String {
+    format!("GPCR_{}", dotted.replace('.', "__").to_ascii_uppercase())
+}
+
+/// Environment values are strings; read numbers, booleans and TOML arrays as such.
+fn env_value(v: &str) -> serde_json::Value {
+    if let Ok(x) = v.parse::<i64>() {
+        return x.into();
+    }
+    if let Ok(x) = v.parse::<f64>() {
+        return x.into();
+    }
+    if v == "true" || v == "false" {
+        return (v == "true").into();
+    }
+    if v.starts_with('[')
+        && let Ok(t) = toml::from_str::<toml::Value>(&format!("x = {v}"))
+        && let Ok(j) = serde_json::to_value(&t["x"])
+    {
+        return j;
+    }
+    v.into()
+}
+
+fn insert_path(
+    doc: &mut serde_json::Map<String, serde_json::Value>,
+    path: &[String],
+    value: serde_json::Value,
+) {
+    match path {
+        [] => {}
+        [last] => {
+            doc.insert(last.clone(), value);
+        }
+        [head, rest @ ..] => {
+            let entry =
+                doc.entry(head.clone()).or_insert_with(|| serde_json::Value::Object(Default::default()));
+            if let serde_json::Value::Object(m) = entry {
+                insert_path(m, rest, value);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn env(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
+        pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
+    }
+
+    #[test]
+    fn embedded_defaults_parse_and_validate() {
+        let s = Settings::defaults();
+        assert_eq!(s.server.bind, "127.0.0.1:8080");
+        assert_eq!(s.queue.capacity, 64);
+        assert!(s.models.sd.is_empty());
+    }
+
+    #[test]
+    fn precedence_file_env_flags() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("c.toml");
+        std::fs::write(
+            &f,
+            "[queue]\ncapacity = 5\nbatch_window_ms = 7\n[server]\nbind = \"127.0.0.1:9000\"\n",
+        )
+        .unwrap();
+        let flags = FlagOverrides { bind: Some("127.0.0.1:9100".into()) };
+        let s = Settings::load(
+            Some(&f),
+            env(&[("GPCR_QUEUE__CAPACITY", "9"), ("GPCR_SERVER__CORS_ORIGINS", "[\"*\"]")]),
+            &flags,
+        )
+        .unwrap();
+        assert_eq!(s.queue.capacity, 9, "env beats file");
+        assert_eq!(s.queue.batch_window_ms, 7, "file beats defaults");
+        assert_eq!(s.server.bind, "127.0.0.1:9100", "flags beat everything");
+        assert_eq!(s.server.cors_origins, vec!["*".to_string()]);
+    }
+
+    #[test]
+    fn bad_settings_say_what_to_change() {
+        let e = Settings::load(None, env(&[("GPCR_QUEUE__CAPACITY", "0")]), &FlagOverrides::default())
+            .unwrap_err();
+        assert!(
+            e.message.contains("queue.capacity") && e.message.contains("GPCR_QUEUE__CAPACITY"),
+            "{}",
+            e.message
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("c.toml");
+        std::fs::write(&f, "[queue]\ncapacty = 5\n").unwrap();
+        let e = Settings::load(Some(&f), Vec::new(), &FlagOverrides::default()).unwrap_err();
+        assert!(e.message.contains("capacty"), "{}", e.message);
+        let e =
+            Settings::load(None, Vec::new(), &FlagOverrides { bind: Some("nowhere".into()) }).unwrap_err();
+        assert!(e.message.contains("server.bind"), "{}", e.message);
+        let e = Settings::load(None, env(&[("GPCR_MODELS__SD", "/no/such/dir")]), &FlagOverrides::default())
+            .unwrap_err();
+        assert!(e.message.contains("models.sd"), "{}", e.message);
+    }
+}

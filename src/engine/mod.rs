@@ -1,0 +1,342 @@
+//! The engine: one worker thread that owns the models and runs jobs, fed by a batcher thread
+//! that forms batches from the bounded queue one ahead of it. Geometry runs on the rayon pool,
+//! never on the async runtime's threads. The server only submits, reads and cancels.
+
+pub mod job;
+pub mod preview;
+pub mod queue;
+pub mod store;
+mod worker;
+
+use crate::error::{Error, ErrorCode, Result};
+use job::{JobId, JobInput, JobRecord, JobStatus, Progress};
+use queue::{JobQueue, PushError};
+use serde::Serialize;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant, SystemTime};
+use store::JobStore;
+use utoipa::ToSchema;
+
+/// What the engine reports to whoever keeps metrics (the server's Prometheus registry).
+pub trait Telemetry: Send + Sync {
+    fn job_finished(&self, _status: JobStatus) {}
+    fn stage_seconds(&self, _stage: &str, _seconds: f64) {}
+    fn batch_formed(&self, _pairs: usize) {}
+    fn diffusion_step(&self, _seconds: f64) {}
+}
+
+/// No metrics (CLI, tests).
+pub struct NoTelemetry;
+impl Telemetry for NoTelemetry {}
+
+#[derive(Debug, Clone)]
+pub struct EngineConfig {
+    pub queue_capacity: usize,
+    pub batch_max_pairs: usize,
+    pub batch_window: Duration,
+    pub result_ttl: Duration,
+    pub memory_budget_bytes: usize,
+    pub models: ModelConfig,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct ModelConfig {
+    /// Diffusers-layout Stable Diffusion folder; empty = generation off.
+    pub sd: String,
+    pub controlnet: String,
+}
+
+/// One model as `/v1/models` shows it.
+#[derive(Debug, Clone, Serialize, ToSchema, PartialEq)]
+pub struct ModelInfo {
+    pub name: String,
+    pub kind: String,
+    pub loaded: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub path: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+}
+
+/// What the loaded models allow.
+#[derive(Debug, Clone, Serialize, ToSchema, PartialEq)]
+pub struct Capabilities {
+    pub geometric_registration: bool,
+    pub colour_registration: bool,
+    pub generation: bool,
+    /// Why generation is off, when it is.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub generation_reason: Option<String>,
+    pub models: Vec<ModelInfo>,
+}
+
+impl Capabilities {
+    /// Load (or decline to load) the configured models. No weights configured is a normal
+    /// state: the server then registers geometrically and says so everywhere.
+    fn load(cfg: &ModelConfig) -> Self {
+        let builtin = ModelInfo {
+            name: "fpfh-kcore-ransac-gicp".into(),
+            kind: "geometric registration".into(),
+            loaded: true,
+            path: None,
+            reason: None,
+        };
+        let (generation, reason, diffusion) = if cfg.sd.is_empty() || cfg.controlnet.is_empty() {
+            let why = "no diffusion weights configured: set models.sd and models.controlnet \
+                       (GPCR_MODELS__SD, GPCR_MODELS__CONTROLNET) to diffusers-layout folders of Stable \
+                       Diffusion 1.5 and a depth ControlNet"
+                .to_string();
+            (
+                false,
+                Some(why.clone()),
+                vec![ModelInfo {
+                    name: "match-controlnet".into(),
+                    kind: "coupled image generation (SD 1.5 + depth ControlNet)".into(),
+                    loaded: false,
+                    path: None,
+                    reason: Some(why),
+                }],
+            )
+        } else {
+            let why = "this build does not include the Stable Diffusion generator yet; the configured \
+                       weights were not loaded"
+                .to_string();
+            (
+                false,
+                Some(why.clone()),
+                vec![ModelInfo {
+                    name: "match-controlnet".into(),
+                    kind: "coupled image generation (SD 1.5 + depth ControlNet)".into(),
+                    loaded: false,
+                    path: Some(format!("{} + {}", cfg.sd, cfg.controlnet)),
+                    reason: Some(why),
+                }],
+            )
+        };
+        let mut models = vec![builtin];
+        models.extend(diffusion);
+        Capabilities {
+            geometric_registration: true,
+            colour_registration: false,
+            generation,
+            generation_reason: reason,
+            models,
+        }
+    }
+}
+
+pub struct Engine {
+    pub store: Arc<JobStore>,
+    queue: Arc<JobQueue>,
+    capabilities: Capabilities,
+    accepting: AtomicBool,
+    /// Exponential moving average of seconds per job, in microseconds (for Retry-After).
+    avg_job_us: Arc<AtomicU64>,
+    threads: Mutex<Vec<JoinHandle<()>>>,
+    running: Arc<AtomicU64>,
+}
+
+impl Engine {
+    pub fn start(cfg: EngineConfig, telemetry: Arc<dyn Telemetry>) -> Arc<Engine> {
+        let store = Arc::new(JobStore::new(cfg.result_ttl, cfg.memory_budget_bytes));
+        let queue = Arc::new(JobQueue::new(cfg.queue_capacity));
+        let capabilities = Capabilities::load(&cfg.models);
+        let avg_job_us = Arc::new(AtomicU64::new(500_000));
+        let running = Arc::new(AtomicU64::new(0));
+        let idle = Arc::new(AtomicBool::new(true));
+        // Rendezvous channel: the batcher holds exactly one formed batch while the worker runs.
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<JobId>>(0);
+        let batcher = {
+            let (queue, idle, telemetry) = (queue.clone(), idle.clone(), telemetry.clone());
+            let (max, window) = (cfg.batch_max_pairs, cfg.batch_window);
+            std::thread::Builder::new()
+                .name("gpcr-batcher".into())
+                .spawn(move || {
+                    loop {
+                        let w = if idle.load(Ordering::Acquire) { window } else { Duration::ZERO };
+                        let Some(batch) = queue.next_batch(max, w) else { break };
+                        telemetry.batch_formed(batch.len());
+                        if tx.send(batch).is_err() {
+                            break;
+                        }
+                    }
+                })
+                .expect("spawn batcher thread")
+        };
+        let worker = worker::spawn(worker::WorkerContext {
+            store: store.clone(),
+            batches: rx,
+            idle,
+            telemetry,
+            avg_job_us: avg_job_us.clone(),
+            running: running.clone(),
+            capabilities: capabilities.clone(),
+        });
+        let engine = Arc::new(Engine {
+            store,
+            queue,
+            capabilities,
+            accepting: AtomicBool::new(true),
+            avg_job_us,
+            threads: Mutex::new(vec![batcher, worker]),
+            running,
+        });
+        // Eviction of expired and over-budget results, off the request path.
+        let weak = Arc::downgrade(&engine);
+        std::thread::Builder::new()
+            .name("gpcr-evictor".into())
+            .spawn(move || {
+                while let Some(e) = weak.upgrade() {
+                    e.store.evict(SystemTime::now());
+                    drop(e);
+                    std::thread::sleep(Duration::from_secs(1));
+                }
+            })
+            .expect("spawn evictor thread");
+        engine
+    }
+
+    pub fn capabilities(&self) -> &Capabilities {
+        &self.capabilities
+    }
+
+    pub fn accepting(&self) -> bool {
+        self.accepting.load(Ordering::Acquire)
+    }
+
+    pub fn queue_depth(&self) -> usize {
+        self.queue.len()
+    }
+
+    pub fn queue_capacity(&self) -> usize {
+        self.queue.capacity
+    }
+
+    pub fn running_jobs(&self) -> u64 {
+        self.running.load(Ordering::Acquire)
+    }
+
+    /// Seconds a refused client should wait: the queue ahead at the recent pace.
+    pub fn retry_after_secs(&self) -> u64 {
+        let per_job = self.avg_job_us.load(Ordering::Relaxed) as f64 / 1e6;
+        ((self.queue.len() as f64 + 1.0) * per_job).ceil().clamp(1.0, 3600.0) as u64
+    }
+
+    /// Queue jobs, all or nothing. `batch` groups them for `GET /v1/batches/{id}`.
+    pub fn submit(&self, inputs: Vec<JobInput>, batch: Option<String>) -> Result<Vec<JobId>> {
+        if !self.accepting() {
+            return Err(Error::new(
+                ErrorCode::ShuttingDown,
+                "the server is shutting down and takes no new jobs",
+            ));
+        }
+        let now = SystemTime::now();
+        let mut queued = Vec::with_capacity(inputs.len());
+        let mut ids = Vec::with_capacity(inputs.len());
+        for input in inputs {
+            let id = uuid::Uuid::new_v4().to_string();
+            let key = input.generation.batch_key();
+            self.store.insert(JobRecord {
+                id: id.clone(),
+                batch: batch.clone(),
+                status: JobStatus::Queued,
+                progress: Progress {
+                    stage: "queued".into(),
+                    step: 0,
+                    total: worker::TOTAL_STEPS,
+                    percent: 0.0,
+                    queue_position: None,
+                },
+                created: now,
+                started: None,
+                finished: None,
+                input: Some(Arc::new(input)),
+                output: None,
+                error: None,
+                cancel: Arc::new(AtomicBool::new(false)),
+                version: 0,
+            });
+            queued.push((id.clone(), key));
+            ids.push(id);
+        }
+        match self.queue.push_all(queued) {
+            Ok(()) => Ok(ids),
+            Err(e) => {
+                for id in &ids {
+                    let _ = self.store.update(id, |r| {
+                        r.status = JobStatus::Canceled;
+                        r.input = None;
+                        r.finished = Some(SystemTime::now());
+                    });
+                }
+                self.store.evict(SystemTime::now() + Duration::from_secs(1 << 40));
+                Err(match e {
+                    PushError::Full { len } => Error::new(
+                        ErrorCode::QueueFull,
+                        format!(
+                            "the job queue is full ({len} of {} waiting); retry later",
+                            self.queue.capacity
+                        ),
+                    )
+                    .with("retry_after_s", self.retry_after_secs())
+                    .with("queue_depth", len),
+                    PushError::Closed => Error::new(ErrorCode::ShuttingDown, "the server is shutting down"),
+                })
+            }
+        }
+    }
+
+    /// Jobs ahead of `id` while it waits.
+    pub fn queue_position(&self, id: &str) -> Option<usize> {
+        self.queue.position(id)
+    }
+
+    /// Cancel: a queued job leaves the queue at once, a running one stops at its next step.
+    /// Finished jobs are left as they are. Returns the status after the call.
+    pub fn cancel(&self, id: &str, reason: &str) -> Result<JobStatus> {
+        let (status, flag) = self.store.read(id, |r| (r.status, r.cancel.clone()))?;
+        if status.is_terminal() {
+            return Ok(status);
+        }
+        flag.store(true, Ordering::Release);
+        if self.queue.remove(id) || status == JobStatus::Queued {
+            self.store.update(id, |r| mark_canceled(r, reason))?;
+            return Ok(JobStatus::Canceled);
+        }
+        Ok(status)
+    }
+
+    /// Stop taking jobs, cancel the queued ones, give running ones `grace` to finish, then
+    /// ask them to stop.
+    pub fn shutdown(&self, grace: Duration) {
+        self.accepting.store(false, Ordering::Release);
+        self.queue.close();
+        // Queued jobs, including a batch already formed but not started, are canceled now.
+        self.store.cancel_where(|r| r.status == JobStatus::Queued, "server shutting down");
+        let deadline = Instant::now() + grace;
+        while self.running.load(Ordering::Acquire) > 0 && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        // Anything still running (or formed into a batch but not started) is asked to stop.
+        self.store.cancel_where(|r| !r.status.is_terminal(), "server shutting down before the job finished");
+        let threads: Vec<JoinHandle<()>> =
+            std::mem::take(&mut *self.threads.lock().unwrap_or_else(|p| p.into_inner()));
+        for t in threads {
+            let _ = t.join();
+        }
+    }
+}
+
+pub(crate) fn mark_canceled(r: &mut JobRecord, reason: &str) {
+    if r.status.is_terminal() {
+        return;
+    }
+    r.cancel.store(true, Ordering::Release);
+    r.status = JobStatus::Canceled;
+    r.finished = Some(SystemTime::now());
+    r.error = Some(Error::new(ErrorCode::Canceled, format!("canceled: {reason}")));
+    r.progress.stage = "canceled".into();
+    r.progress.queue_position = None;
+}

@@ -1,0 +1,226 @@
+//! The job store: records by id, change notifications, and eviction by age and memory.
+//! Shared by the server (reads, creates, cancels) and the worker thread (progress, results).
+
+use super::job::{JobId, JobRecord, JobStatus, Progress};
+use crate::error::{Error, ErrorCode, Result};
+use std::collections::{HashMap, VecDeque};
+use std::sync::Mutex;
+use std::time::{Duration, SystemTime};
+use tokio::sync::watch;
+
+struct Entry {
+    record: JobRecord,
+    changed: watch::Sender<u64>,
+}
+
+struct State {
+    jobs: HashMap<JobId, Entry>,
+    /// Ids evicted, oldest first, so their lookups answer 410 instead of 404.
+    evicted: VecDeque<JobId>,
+    evicted_set: std::collections::HashSet<JobId>,
+}
+
+pub struct JobStore {
+    state: Mutex<State>,
+    ttl: Duration,
+    budget_bytes: usize,
+}
+
+/// How many evicted ids are remembered as "expired" before they become unknown.
+const TOMBSTONES: usize = 100_000;
+
+impl JobStore {
+    pub fn new(ttl: Duration, budget_bytes: usize) -> Self {
+        JobStore {
+            state: Mutex::new(State {
+                jobs: HashMap::new(),
+                evicted: VecDeque::new(),
+                evicted_set: Default::default(),
+            }),
+            ttl,
+            budget_bytes,
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
+        // A panic while holding the lock must not take the store down with it.
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    pub fn insert(&self, record: JobRecord) {
+        let (tx, _) = watch::channel(record.version);
+        self.lock().jobs.insert(record.id.clone(), Entry { record, changed: tx });
+    }
+
+    /// 404 for ids never seen, 410 for evicted ones.
+    fn missing(st: &State, id: &str) -> Error {
+        if st.evicted_set.contains(id) {
+            Error::new(ErrorCode::Expired, format!("job {id} finished and its result was evicted"))
+                .with("id", id)
+        } else {
+            Error::new(ErrorCode::NotFound, format!("no job with id {id}")).with("id", id)
+        }
+    }
+
+    /// Read a record through `f`.
+    pub fn read<T>(&self, id: &str, f: impl FnOnce(&JobRecord) -> T) -> Result<T> {
+        let st = self.lock();
+        match st.jobs.get(id) {
+            Some(e) => Ok(f(&e.record)),
+            None => Err(Self::missing(&st, id)),
+        }
+    }
+
+    /// Change a record through `f` and notify watchers.
+    pub fn update<T>(&self, id: &str, f: impl FnOnce(&mut JobRecord) -> T) -> Result<T> {
+        let mut st = self.lock();
+        let Some(e) = st.jobs.get_mut(id) else { return Err(Self::missing(&st, id)) };
+        let out = f(&mut e.record);
+        e.record.version += 1;
+        let _ = e.changed.send(e.record.version);
+        Ok(out)
+    }
+
+    pub fn set_progress(&self, id: &str, progress: Progress) {
+        let _ = self.update(id, |r| r.progress = progress);
+    }
+
+    /// A receiver that wakes on every change of the job.
+    pub fn subscribe(&self, id: &str) -> Result<watch::Receiver<u64>> {
+        let st = self.lock();
+        match st.jobs.get(id) {
+            Some(e) => Ok(e.changed.subscribe()),
+            None => Err(Self::missing(&st, id)),
+        }
+    }
+
+    /// Cancel every job matching `pred` (shutdown).
+    pub fn cancel_where(&self, pred: impl Fn(&JobRecord) -> bool, reason: &str) {
+        let mut st = self.lock();
+        for e in st.jobs.values_mut() {
+            if pred(&e.record) {
+                super::mark_canceled(&mut e.record, reason);
+                e.record.version += 1;
+                let _ = e.changed.send(e.record.version);
+            }
+        }
+    }
+
+    pub fn count_by_status(&self) -> HashMap<JobStatus, usize> {
+        let mut m = HashMap::new();
+        for e in self.lock().jobs.values() {
+            *m.entry(e.record.status).or_insert(0) += 1;
+        }
+        m
+    }
+
+    /// Bytes held by kept jobs (clouds, results, images), approximately.
+    pub fn bytes(&self) -> usize {
+        self.lock().jobs.values().map(|e| record_bytes(&e.record)).sum()
+    }
+
+    /// Drop finished jobs past their TTL, then the oldest finished ones while over budget.
+    /// Jobs still queued or running are never evicted. Returns how many went.
+    pub fn evict(&self, now: SystemTime) -> usize {
+        let mut st = self.lock();
+        let mut finished: Vec<(SystemTime, JobId, usize)> = st
+            .jobs
+            .values()
+            .filter(|e| e.record.status.is_terminal())
+            .map(|e| {
+                (e.record.finished.unwrap_or(e.record.created), e.record.id.clone(), record_bytes(&e.record))
+            })
+            .collect();
+        finished.sort();
+        let mut total: usize = st.jobs.values().map(|e| record_bytes(&e.record)).sum();
+        let mut gone = Vec::new();
+        for (when, id, bytes) in finished {
+            let expired = now.duration_since(when).unwrap_or_default() >= self.ttl;
+            if expired || total > self.budget_bytes {
+                total = total.saturating_sub(bytes);
+                gone.push(id);
+            }
+        }
+        for id in &gone {
+            st.jobs.remove(id);
+            if st.evicted_set.insert(id.clone()) {
+                st.evicted.push_back(id.clone());
+            }
+        }
+        while st.evicted.len() > TOMBSTONES {
+            if let Some(old) = st.evicted.pop_front() {
+                st.evicted_set.remove(&old);
+            }
+        }
+        gone.len()
+    }
+}
+
+fn record_bytes(r: &JobRecord) -> usize {
+    r.input.as_ref().map_or(0, |i| i.approx_bytes()) + r.output.as_ref().map_or(0, |o| o.approx_bytes()) + 512
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Arc;
+    use std::sync::atomic::AtomicBool;
+
+    fn record(id: &str, status: JobStatus, finished: Option<SystemTime>) -> JobRecord {
+        JobRecord {
+            id: id.into(),
+            batch: None,
+            status,
+            progress: Progress {
+                stage: "queued".into(),
+                step: 0,
+                total: 1,
+                percent: 0.0,
+                queue_position: None,
+            },
+            created: SystemTime::UNIX_EPOCH,
+            started: None,
+            finished,
+            input: None,
+            output: None,
+            error: None,
+            cancel: Arc::new(AtomicBool::new(false)),
+            version: 0,
+        }
+    }
+
+    #[test]
+    fn unknown_is_404_and_evicted_is_410() {
+        let s = JobStore::new(Duration::from_secs(10), 1 << 30);
+        let t0 = SystemTime::UNIX_EPOCH + Duration::from_secs(1000);
+        s.insert(record("a", JobStatus::Succeeded, Some(t0)));
+        s.insert(record("b", JobStatus::Running, None));
+        assert_eq!(s.evict(t0 + Duration::from_secs(5)), 0);
+        assert_eq!(s.evict(t0 + Duration::from_secs(11)), 1, "only the finished job expires");
+        assert_eq!(s.read("a", |_| ()).unwrap_err().code, ErrorCode::Expired);
+        assert_eq!(s.read("zzz", |_| ()).unwrap_err().code, ErrorCode::NotFound);
+        assert!(s.read("b", |_| ()).is_ok());
+    }
+
+    #[test]
+    fn over_budget_drops_oldest_finished_first() {
+        let s = JobStore::new(Duration::from_secs(1 << 30), 1200);
+        let t = |k: u64| Some(SystemTime::UNIX_EPOCH + Duration::from_secs(k));
+        s.insert(record("old", JobStatus::Succeeded, t(1)));
+        s.insert(record("new", JobStatus::Failed, t(2)));
+        s.insert(record("live", JobStatus::Queued, None));
+        s.evict(SystemTime::UNIX_EPOCH + Duration::from_secs(3));
+        assert_eq!(s.read("old", |_| ()).unwrap_err().code, ErrorCode::Expired);
+        assert!(s.read("new", |_| ()).is_ok() && s.read("live", |_| ()).is_ok());
+    }
+
+    #[test]
+    fn updates_notify_subscribers() {
+        let s = JobStore::new(Duration::from_secs(10), 1 << 20);
+        s.insert(record("a", JobStatus::Queued, None));
+        let mut rx = s.subscribe("a").unwrap();
+        s.update("a", |r| r.status = JobStatus::Running).unwrap();
+        assert!(rx.has_changed().unwrap());
+        assert_eq!(*rx.borrow_and_update(), 1);
+    }
+}

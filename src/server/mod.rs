@@ -1,0 +1,1 @@
+//! The HTTP server (axum). Validates and enqueues; the engine does the work.

@@ -33,6 +33,8 @@ error_table! {
     InvalidArgument   => ("invalid_argument", 400, 2, "A command-line argument or request field has an unusable value."),
     Unauthorized      => ("unauthorized", 401, 2, "A bearer token is required and was missing or wrong."),
     NotFound          => ("not_found", 404, 4, "The file, job or route does not exist."),
+    MethodNotAllowed  => ("method_not_allowed", 405, 2, "The route exists but not for this HTTP method."),
+    RequestTimeout    => ("request_timeout", 408, 5, "The upload did not arrive within the configured time."),
     Expired           => ("expired", 410, 4, "The job existed but its result was evicted."),
     PayloadTooLarge   => ("payload_too_large", 413, 3, "The upload or the cloud exceeds a configured size or point limit."),
     UnsupportedFormat => ("unsupported_format", 415, 3, "The file format or content type is not one gpcr reads."),
@@ -41,6 +43,7 @@ error_table! {
     ModelUnavailable  => ("model_unavailable", 503, 5, "A model needed for this request is not configured or failed to load."),
     ShuttingDown      => ("shutting_down", 503, 5, "The server is shutting down and takes no new work."),
     Canceled          => ("canceled", 409, 6, "The job was canceled."),
+    NotReady          => ("not_ready", 409, 6, "The job has not succeeded (yet), so it has no such product."),
     Io                => ("io_error", 500, 7, "Reading or writing a file failed."),
     Internal          => ("internal", 500, 1, "An unexpected internal failure (a bug): please report it."),
 }

@@ -20,6 +20,14 @@ enum Command {
     Register(cli::register::RegisterArgs),
     /// Register every pair of a benchmark folder and write results.jsonl.
     Eval(cli::eval::EvalArgs),
+    /// Run the HTTP inference server (embedded default configuration; see config/default.toml).
+    Serve(cli::serve::ServeArgs),
+    /// Exit 0 when a local server answers /healthz (for container health checks).
+    Healthcheck {
+        /// URL of the health endpoint.
+        #[arg(long, default_value = "http://127.0.0.1:8080/healthz")]
+        url: String,
+    },
 }
 
 fn main() {
@@ -33,6 +41,8 @@ fn main() {
     let outcome = match args.command {
         Command::Register(a) => cli::register::run(a),
         Command::Eval(a) => cli::eval::run(a),
+        Command::Serve(a) => cli::serve::run(a),
+        Command::Healthcheck { url } => cli::healthcheck::run(&url),
     };
     match outcome {
         Ok(code) => std::process::exit(code),

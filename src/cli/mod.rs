@@ -2,4 +2,6 @@
 
 pub mod args;
 pub mod eval;
+pub mod healthcheck;
 pub mod register;
+pub mod serve;

@@ -2,12 +2,11 @@
 
 use super::args::{CloudFlags, RegistrationFlags};
 use clap::{Args, ValueEnum};
-use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::{LoadReport, read_cloud, write_ply};
 use gpcr::error::Result;
 use gpcr::register::pipeline::{Quiet, register};
 use gpcr::register::result::RegistrationResult;
-use gpcr::register::{Transform, transform_point};
+use gpcr::register::{Transform, aligned_cloud};
 use std::path::PathBuf;
 
 /// Exit code when the registration ran but its verdict is "not trusted" (success: false).
@@ -43,7 +42,8 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
     let (target, tgt_report) = read_cloud(&a.target, &a.clouds.read_options(false, a.reg.max_points)?)?;
     let result = register(&source, &target, &params, &Quiet)?;
     if let Some(path) = &a.write_aligned {
-        write_ply(path, &aligned_cloud(&source, &target, &result))?;
+        let t = Transform::from_fn(|i, j| result.transform[i][j]);
+        write_ply(path, &aligned_cloud(&source, &target, &t))?;
     }
     match a.format {
         OutputFormat::Json => {
@@ -57,16 +57,6 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
         OutputFormat::Text => print_summary(&a, &src_report, &tgt_report, &result),
     }
     Ok(if result.success { 0 } else { EXIT_UNTRUSTED })
-}
-
-/// Both clouds in the target frame, tinted so a viewer tells them apart at a glance.
-pub fn aligned_cloud(source: &PointCloud, target: &PointCloud, r: &RegistrationResult) -> PointCloud {
-    let t = Transform::from_fn(|i, j| r.transform[i][j]);
-    let mut points: Vec<[f32; 3]> = source.points.iter().map(|p| transform_point(&t, *p)).collect();
-    points.extend_from_slice(&target.points);
-    let mut colors = vec![[255u8, 140, 0]; source.len()];
-    colors.extend(std::iter::repeat_n([0u8, 110, 255], target.len()));
-    PointCloud { points, normals: None, colors: Some(colors), camera: target.camera }
 }
 
 fn print_summary(a: &RegisterArgs, s: &LoadReport, t: &LoadReport, r: &RegistrationResult) {

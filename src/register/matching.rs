@@ -113,7 +113,7 @@ pub fn nearest_table(src: &Features, tgt: &Features) -> NearestTable {
 }
 
 /// How putative correspondences are chosen from the nearest-neighbour table.
-#[derive(Debug, Clone, Copy, Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, Serialize, serde::Deserialize, utoipa::ToSchema)]
 #[serde(default)]
 pub struct MatchParams {
     /// Lowe's ratio test on distances (not squared): keep one-way matches with

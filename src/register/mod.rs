@@ -26,3 +26,17 @@ pub fn transform_point(t: &Transform, p: [f32; 3]) -> [f32; 3] {
         (t[(2, 0)] * x + t[(2, 1)] * y + t[(2, 2)] * z + t[(2, 3)]) as f32,
     ]
 }
+
+/// Both clouds in the target frame as one cloud, tinted so a viewer tells them apart at a
+/// glance (source orange, target blue): what `--write-aligned` and `aligned.ply` return.
+pub fn aligned_cloud(
+    source: &crate::cloud::PointCloud,
+    target: &crate::cloud::PointCloud,
+    t: &Transform,
+) -> crate::cloud::PointCloud {
+    let mut points: Vec<[f32; 3]> = source.points.iter().map(|p| transform_point(t, *p)).collect();
+    points.extend_from_slice(&target.points);
+    let mut colors = vec![[255u8, 140, 0]; source.len()];
+    colors.extend(std::iter::repeat_n([0u8, 110, 255], target.len()));
+    crate::cloud::PointCloud { points, normals: None, colors: Some(colors), camera: target.camera }
+}

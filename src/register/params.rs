@@ -6,7 +6,7 @@ use super::refine::RefineMethod;
 use serde::{Deserialize, Serialize};
 
 /// Which robust estimator turns putative matches into a transform.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
     /// Consistency graph, maximum k-core, GNC-TLS rotation, robust translation.
@@ -29,7 +29,7 @@ impl std::str::FromStr for Method {
     }
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct RegistrationParams {
     /// Voxel size in the clouds' units; `None` chooses one from extent and density.

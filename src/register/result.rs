@@ -3,9 +3,10 @@
 use super::params::RegistrationParams;
 use crate::cloud::voxel::VoxelChoice;
 use serde::Serialize;
+use utoipa::ToSchema;
 
 /// One supporting correspondence, by indices into the clouds as given and by coordinates.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct SupportingPair {
     pub source_index: u32,
     pub target_index: u32,
@@ -16,7 +17,7 @@ pub struct SupportingPair {
 }
 
 /// Seconds spent per stage (file loading excluded).
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, ToSchema)]
 pub struct Timings {
     pub downsample: f64,
     pub normals: f64,
@@ -28,7 +29,7 @@ pub struct Timings {
 }
 
 /// What one estimator proposed, before and after refinement.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct Candidate {
     pub estimator: &'static str,
     /// The match set the estimator worked on ("geometry", or an image-feature set).
@@ -44,18 +45,19 @@ pub struct Candidate {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub visibility: Option<super::visibility::Visibility>,
     pub seconds: f64,
+    #[schema(value_type = Object)]
     pub stats: serde_json::Value,
     pub transform: [[f64; 4]; 4],
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct CloudSummary {
     pub points: usize,
     pub downsampled: usize,
     pub refine_points: usize,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct RegistrationResult {
     /// True only when the verdict checks passed; false always comes with a `reason`.
     pub success: bool,

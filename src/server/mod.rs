@@ -1,1 +1,103 @@
-//! The HTTP server (axum). Validates and enqueues; the engine does the work.
+//! The HTTP server (axum). It validates uploads and enqueues jobs; the engine does the work.
+//! Nothing here touches tensors or geometry internals.
+
+pub mod app;
+pub mod error;
+pub mod metrics;
+pub mod openapi;
+pub mod options;
+pub mod routes;
+pub mod state;
+pub mod upload;
+pub mod views;
+
+use crate::config::Settings;
+use crate::engine::{Engine, EngineConfig, ModelConfig};
+use crate::error::{Error, Result};
+use state::AppState;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+/// Build the engine and the application state from settings (also used by tests).
+pub fn build_state(settings: Settings) -> AppState {
+    let metrics = Arc::new(metrics::Metrics::new());
+    let engine = Engine::start(
+        EngineConfig {
+            queue_capacity: settings.queue.capacity,
+            batch_max_pairs: settings.queue.batch_max_pairs,
+            batch_window: Duration::from_millis(settings.queue.batch_window_ms),
+            result_ttl: Duration::from_secs(settings.results.ttl_s),
+            memory_budget_bytes: (settings.results.memory_budget_mib * 1024 * 1024) as usize,
+            models: ModelConfig {
+                sd: settings.models.sd.clone(),
+                controlnet: settings.models.controlnet.clone(),
+            },
+        },
+        metrics.clone(),
+    );
+    AppState {
+        parse_slots: Arc::new(tokio::sync::Semaphore::new(settings.server.max_concurrent_parses)),
+        settings: Arc::new(settings),
+        engine,
+        metrics,
+        ready: Arc::new(AtomicBool::new(false)),
+        batches: Default::default(),
+    }
+}
+
+/// Run until SIGTERM or Ctrl-C: readiness goes false, new jobs get 503, running jobs get the
+/// grace period, queued ones are canceled with a reason.
+pub async fn serve(settings: Settings) -> Result<()> {
+    let addr = settings.bind_addr()?;
+    let grace = Duration::from_secs(settings.server.shutdown_grace_s);
+    let state = build_state(settings);
+    let listener = tokio::net::TcpListener::bind(addr).await.map_err(|e| {
+        Error::new(crate::error::ErrorCode::Io, format!("cannot listen on {addr}: {e}"))
+            .with("bind", addr.to_string())
+    })?;
+    let caps = state.engine.capabilities();
+    tracing::info!(%addr, generation = caps.generation, reason = caps.generation_reason.as_deref().unwrap_or(""), "gpcr serving");
+    serve_with(listener, state, wait_for_signal(), grace).await
+}
+
+/// Serve on `listener` until `stop` completes, then shut down gracefully (tests use this with
+/// their own stop signal and an ephemeral port).
+pub async fn serve_with(
+    listener: tokio::net::TcpListener,
+    state: AppState,
+    stop: impl std::future::Future<Output = ()> + Send + 'static,
+    grace: Duration,
+) -> Result<()> {
+    state.ready.store(true, Ordering::Release);
+    let app = app::router(state.clone());
+    let shutdown_state = state.clone();
+    axum::serve(listener, app)
+        .with_graceful_shutdown(async move {
+            stop.await;
+            tracing::info!("shutdown requested: no new jobs; running ones get {grace:?}");
+            shutdown_state.ready.store(false, Ordering::Release);
+            let engine = shutdown_state.engine.clone();
+            let _ = tokio::task::spawn_blocking(move || engine.shutdown(grace)).await;
+        })
+        .await
+        .map_err(|e| Error::new(crate::error::ErrorCode::Io, format!("server error: {e}")))
+}
+
+async fn wait_for_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}

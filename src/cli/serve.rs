@@ -1,0 +1,43 @@
+//! `gpcr serve`: the HTTP inference server on the embedded default configuration.
+
+use clap::Args;
+use gpcr::config::{FlagOverrides, Settings};
+use gpcr::error::{Error, ErrorCode, Result};
+use std::path::PathBuf;
+
+#[derive(Args, Debug)]
+pub struct ServeArgs {
+    /// TOML configuration file (see config/default.toml for every setting).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Address and port to listen on (overrides the configuration).
+    #[arg(long)]
+    pub bind: Option<String>,
+    /// Print the effective configuration as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+}
+
+pub fn run(a: ServeArgs) -> Result<i32> {
+    let settings =
+        Settings::load(a.config.as_deref(), std::env::vars(), &FlagOverrides { bind: a.bind.clone() })?;
+    if a.print_config {
+        println!("{}", toml::to_string_pretty(&settings).unwrap_or_default());
+        return Ok(0);
+    }
+    init_logging(&settings.server.log_format);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("gpcr-http")
+        .build()
+        .map_err(|e| Error::new(ErrorCode::Internal, format!("cannot start the async runtime: {e}")))?;
+    rt.block_on(gpcr::server::serve(settings))?;
+    Ok(0)
+}
+
+fn init_logging(format: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("GPCR_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = if format == "json" { builder.json().try_init() } else { builder.try_init() };
+}

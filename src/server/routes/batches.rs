@@ -1,0 +1,143 @@
+//! `/v1/batches`: many pairs in one upload, admitted all or nothing.
+
+use super::require_multipart;
+use crate::error::{Error, ErrorCode};
+use crate::server::error::{ApiError, ApiResult, ErrorBody};
+use crate::server::state::AppState;
+use crate::server::upload::{collect_parts, job_from_parts, options_part};
+use crate::server::views::{BatchLinks, BatchView};
+use axum::Json;
+use axum::extract::{FromRequest, Multipart, Path, Request, State};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use std::collections::BTreeMap;
+
+fn batch_view(state: &AppState, id: &str, jobs: Vec<String>) -> Result<BatchView, Error> {
+    let mut counts = BTreeMap::new();
+    let mut expired = 0;
+    for j in &jobs {
+        match state.engine.store.read(j, |r| r.status) {
+            Ok(s) => *counts.entry(s.as_str().to_string()).or_insert(0) += 1,
+            Err(_) => expired += 1,
+        }
+    }
+    if expired == jobs.len() && !jobs.is_empty() {
+        return Err(Error::new(ErrorCode::Expired, format!("batch {id}: every job's result was evicted"))
+            .with("id", id));
+    }
+    if expired > 0 {
+        counts.insert("expired".into(), expired);
+    }
+    let done =
+        counts.iter().all(|(k, _)| matches!(k.as_str(), "succeeded" | "failed" | "canceled" | "expired"));
+    Ok(BatchView {
+        id: id.to_string(),
+        links: BatchLinks {
+            self_: format!("/v1/batches/{id}"),
+            jobs: jobs.iter().map(|j| format!("/v1/registrations/{j}")).collect(),
+        },
+        jobs,
+        counts,
+        done,
+    })
+}
+
+/// Submit many pairs: parts `source_0`, `target_0`, `source_1`, ... (optional `options` for all,
+/// `options_K` per pair, `source_color_K`/`target_color_K`). All are queued or none is.
+#[utoipa::path(
+    post, path = "/v1/batches", tag = "batches",
+    request_body(content_type = "multipart/form-data", description = "Parts source_K and target_K for K = 0, 1, ...; optional options (shared) and options_K."),
+    responses(
+        (status = 202, description = "All pairs queued", body = BatchView, headers(("Location" = String, description = "The batch's URL"))),
+        (status = 400, body = ErrorBody),
+        (status = 413, body = ErrorBody),
+        (status = 415, body = ErrorBody),
+        (status = 422, body = ErrorBody),
+        (status = 503, body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
+    )
+)]
+pub async fn submit(State(state): State<AppState>, req: Request) -> ApiResult<Response> {
+    require_multipart(req.headers())?;
+    if !state.engine.accepting() {
+        return Err(ApiError::new(
+            ErrorCode::ShuttingDown,
+            "the server is shutting down and takes no new jobs",
+        ));
+    }
+    let mp = Multipart::from_request(req, &state).await.map_err(|e| {
+        ApiError(Error::new(
+            ErrorCode::InvalidArgument,
+            format!("malformed multipart body: {}", e.body_text()),
+        ))
+    })?;
+    let mut parts = collect_parts(mp).await?;
+    let shared = options_part(&mut parts, "options")?;
+    let mut inputs = Vec::new();
+    let max = state.settings.limits.max_batch_pairs;
+    for k in 0.. {
+        if !parts.contains_key(&format!("source_{k}")) && !parts.contains_key(&format!("target_{k}")) {
+            break;
+        }
+        if k >= max {
+            return Err(ApiError(
+                Error::new(
+                    ErrorCode::PayloadTooLarge,
+                    format!("more than {max} pairs in one batch (limits.max_batch_pairs)"),
+                )
+                .with("limit", max),
+            ));
+        }
+        let own = options_part(&mut parts, &format!("options_{k}"))?;
+        let opts = match (own, &shared) {
+            (Some(o), _) => o,
+            (None, Some(s)) => s.clone(),
+            (None, None) => Default::default(),
+        };
+        let input = job_from_parts(&state, &mut parts, &format!("_{k}"), &opts).await.map_err(|e| {
+            let mut e = e;
+            e.message = format!("pair {k}: {}", e.message);
+            ApiError(e.with("pair", k))
+        })?;
+        inputs.push(input);
+    }
+    if inputs.is_empty() {
+        return Err(ApiError(
+            Error::new(
+                ErrorCode::ValidationFailed,
+                "no pairs: send parts source_0, target_0, source_1, target_1, ...",
+            )
+            .with("part", "source_0"),
+        ));
+    }
+    if let Some(extra) = parts.keys().next() {
+        return Err(ApiError(
+            Error::new(ErrorCode::ValidationFailed, format!("unexpected part {extra:?}"))
+                .with("part", extra.clone()),
+        ));
+    }
+    let batch_id = uuid::Uuid::new_v4().to_string();
+    let jobs = state.engine.submit(inputs, Some(batch_id.clone()))?;
+    state.batches.lock().unwrap_or_else(|p| p.into_inner()).insert(batch_id.clone(), jobs.clone());
+    let view = batch_view(&state, &batch_id, jobs)?;
+    let mut resp = (StatusCode::ACCEPTED, Json(view)).into_response();
+    if let Ok(v) = HeaderValue::from_str(&format!("/v1/batches/{batch_id}")) {
+        resp.headers_mut().insert(header::LOCATION, v);
+    }
+    Ok(resp)
+}
+
+/// How the batch's jobs stand.
+#[utoipa::path(
+    get, path = "/v1/batches/{id}", tag = "batches",
+    params(("id" = String, Path, description = "Batch id")),
+    responses((status = 200, body = BatchView), (status = 404, body = ErrorBody), (status = 410, body = ErrorBody))
+)]
+pub async fn get(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<BatchView>> {
+    let jobs = state.batches.lock().unwrap_or_else(|p| p.into_inner()).get(&id);
+    let Some(jobs) = jobs else {
+        return Err(ApiError(
+            Error::new(ErrorCode::NotFound, format!("no batch with id {id}")).with("id", id),
+        ));
+    };
+    Ok(Json(batch_view(&state, &id, jobs)?))
+}

@@ -1,0 +1,81 @@
+//! Health, readiness, models, metrics and the OpenAPI document.
+
+use crate::engine::Capabilities;
+use crate::server::error::ErrorBody;
+use crate::server::state::AppState;
+use axum::Json;
+use axum::extract::State;
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use std::sync::atomic::Ordering;
+use utoipa::ToSchema;
+
+#[derive(Serialize, ToSchema)]
+pub struct Health {
+    pub status: String,
+    pub version: String,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct Readiness {
+    pub ready: bool,
+    /// Why not, when not ready.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    pub queue_depth: usize,
+    pub queue_capacity: usize,
+    pub running_jobs: u64,
+    pub capabilities: Capabilities,
+}
+
+/// Liveness: answers while the process runs (no authentication).
+#[utoipa::path(get, path = "/healthz", tag = "system", responses((status = 200, body = Health)))]
+pub async fn healthz() -> Json<Health> {
+    Json(Health { status: "ok".into(), version: env!("CARGO_PKG_VERSION").into() })
+}
+
+/// Readiness: 200 when jobs are accepted; says what the loaded models allow (generation on or
+/// off, and why).
+#[utoipa::path(
+    get, path = "/readyz", tag = "system",
+    responses((status = 200, body = Readiness), (status = 503, description = "Starting or shutting down", body = Readiness))
+)]
+pub async fn readyz(State(state): State<AppState>) -> Response {
+    let ready = state.ready.load(Ordering::Acquire) && state.engine.accepting();
+    let body = Readiness {
+        ready,
+        reason: (!ready).then(|| "shutting down or not started".to_string()),
+        queue_depth: state.engine.queue_depth(),
+        queue_capacity: state.engine.queue_capacity(),
+        running_jobs: state.engine.running_jobs(),
+        capabilities: state.engine.capabilities().clone(),
+    };
+    let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    (status, Json(body)).into_response()
+}
+
+/// The models this server holds and what they allow.
+#[utoipa::path(get, path = "/v1/models", tag = "system", responses((status = 200, body = Capabilities), (status = 401, body = ErrorBody)))]
+pub async fn models(State(state): State<AppState>) -> Json<Capabilities> {
+    Json(state.engine.capabilities().clone())
+}
+
+/// Prometheus metrics (text exposition format).
+#[utoipa::path(get, path = "/metrics", tag = "system", responses((status = 200, content_type = "text/plain", body = String)))]
+pub async fn metrics(State(state): State<AppState>) -> Response {
+    let m = &state.metrics;
+    m.queue_depth.set(state.engine.queue_depth() as i64);
+    m.jobs_running.set(state.engine.running_jobs() as i64);
+    m.results_memory.set(state.engine.store.bytes() as i64);
+    for model in &state.engine.capabilities().models {
+        m.models_loaded.with_label_values(&[&model.name]).set(i64::from(model.loaded));
+    }
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], m.render()).into_response()
+}
+
+/// This document.
+#[utoipa::path(get, path = "/openapi.json", tag = "system", responses((status = 200, content_type = "application/json", body = Object)))]
+pub async fn openapi() -> Response {
+    ([(header::CONTENT_TYPE, "application/json")], crate::server::openapi::document()).into_response()
+}

@@ -1,0 +1,126 @@
+//! Reading multipart uploads into job inputs: parts collected, clouds parsed off the async
+//! runtime (a bounded number at a time), options validated. Errors name the part.
+
+use super::options::RequestOptions;
+use super::state::AppState;
+use crate::camera::Intrinsics;
+use crate::cloud::io::{ReadOptions, parse_cloud};
+use crate::engine::job::{CloudInput, JobInput};
+use crate::error::{Error, ErrorCode, Result};
+use axum::extract::Multipart;
+use std::collections::BTreeMap;
+
+/// One multipart part: its bytes and the file name the client gave, if any.
+pub struct Part {
+    pub file_name: Option<String>,
+    pub bytes: Vec<u8>,
+}
+
+/// Read every part into memory (the body limit layer bounds the total).
+pub async fn collect_parts(mut mp: Multipart) -> Result<BTreeMap<String, Part>> {
+    let mut parts = BTreeMap::new();
+    loop {
+        let field = match mp.next_field().await {
+            Ok(Some(f)) => f,
+            Ok(None) => break,
+            Err(e) => return Err(multipart_error(e)),
+        };
+        let name = field.name().unwrap_or("").to_string();
+        let file_name = field.file_name().map(str::to_string);
+        let bytes = field.bytes().await.map_err(multipart_error)?;
+        if name.is_empty() {
+            return Err(
+                Error::new(ErrorCode::InvalidArgument, "a multipart part has no name").with("part", "")
+            );
+        }
+        if parts.insert(name.clone(), Part { file_name, bytes: bytes.to_vec() }).is_some() {
+            return Err(Error::new(ErrorCode::ValidationFailed, format!("part {name:?} appears twice"))
+                .with("part", name));
+        }
+    }
+    Ok(parts)
+}
+
+fn multipart_error(e: axum::extract::multipart::MultipartError) -> Error {
+    let status = e.status();
+    if status == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
+        return Error::new(ErrorCode::PayloadTooLarge, format!("request body too large: {}", e.body_text()));
+    }
+    Error::new(ErrorCode::InvalidArgument, format!("malformed multipart body: {}", e.body_text()))
+}
+
+/// Parse one cloud part on a blocking thread, holding one of the parse permits.
+async fn parse_part(state: &AppState, part_name: &str, part: Part, opts: ReadOptions) -> Result<CloudInput> {
+    let _permit = state.parse_slots.acquire().await.map_err(|_| Error::internal("parse slots closed"))?;
+    let shown = part.file_name.clone().unwrap_or_else(|| part_name.to_string());
+    let pname = part_name.to_string();
+    let parsed =
+        tokio::task::spawn_blocking(move || parse_cloud(&shown, &part.bytes, &opts).map(|c| (c, shown)))
+            .await
+            .map_err(|e| Error::internal(format!("parsing task failed: {e}")))?;
+    match parsed {
+        Ok(((cloud, load), shown)) => Ok(CloudInput { name: format!("{pname} ({shown})"), cloud, load }),
+        Err(mut e) => {
+            e.message = format!("part {pname}: {}", e.message);
+            Err(e.with("part", pname))
+        }
+    }
+}
+
+/// Intrinsics for one side: its own, else the shared ones.
+fn side_intrinsics(o: &RequestOptions, source: bool) -> Option<Intrinsics> {
+    let own = if source { o.source_intrinsics } else { o.target_intrinsics };
+    own.or(o.intrinsics).map(|k| k.to_intrinsics())
+}
+
+/// Build one job from the parts named `source{suffix}`, `target{suffix}` (and their optional
+/// `*_color{suffix}` colour images) with `options`.
+pub async fn job_from_parts(
+    state: &AppState,
+    parts: &mut BTreeMap<String, Part>,
+    suffix: &str,
+    options: &RequestOptions,
+) -> Result<JobInput> {
+    let s = &state.settings;
+    let params = options.registration(s)?;
+    let generation = options.generation(s)?;
+    let images = options.images()?;
+    let depth_scale = options.depth_scale()?;
+    for k in [options.intrinsics, options.source_intrinsics, options.target_intrinsics].into_iter().flatten()
+    {
+        k.to_intrinsics()
+            .validate("options.intrinsics")
+            .map_err(|e| Error { code: ErrorCode::ValidationFailed, ..e })?;
+    }
+    let mut take = |name: String| {
+        parts.remove(&name).ok_or_else(|| {
+            Error::new(
+                ErrorCode::ValidationFailed,
+                format!("missing part {name:?}: send the clouds as multipart parts {name:?}"),
+            )
+            .with("part", name)
+        })
+    };
+    let source = take(format!("source{suffix}"))?;
+    let target = take(format!("target{suffix}"))?;
+    let source_color = parts.remove(&format!("source_color{suffix}")).map(|p| p.bytes);
+    let target_color = parts.remove(&format!("target_color{suffix}")).map(|p| p.bytes);
+    let read = |is_source: bool, color: Option<Vec<u8>>| ReadOptions {
+        intrinsics: side_intrinsics(options, is_source),
+        depth_scale,
+        depth_trunc: None,
+        color_image: color,
+        max_points: s.limits.max_points,
+    };
+    let (sname, tname) = (format!("source{suffix}"), format!("target{suffix}"));
+    let (src, tgt) = tokio::join!(
+        parse_part(state, &sname, source, read(true, source_color)),
+        parse_part(state, &tname, target, read(false, target_color)),
+    );
+    Ok(JobInput { source: src?, target: tgt?, params, generation, images })
+}
+
+/// The shared `options` part, if any.
+pub fn options_part(parts: &mut BTreeMap<String, Part>, name: &str) -> Result<Option<RequestOptions>> {
+    parts.remove(name).map(|p| RequestOptions::parse(&p.bytes)).transpose()
+}

@@ -1,0 +1,198 @@
+//! What clients see of jobs and batches (JSON, described in the OpenAPI document).
+
+use super::error::ErrorDetail;
+use crate::cloud::io::LoadReport;
+use crate::engine::job::{JobRecord, JobStatus, Progress};
+use crate::register::result::RegistrationResult;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::time::{SystemTime, UNIX_EPOCH};
+use utoipa::ToSchema;
+
+#[derive(Serialize, ToSchema)]
+pub struct CloudView {
+    /// Upload part name and file name.
+    pub name: String,
+    pub load: LoadReport,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct GenerationView {
+    pub requested: bool,
+    /// Whether this server can generate at all.
+    pub available: bool,
+    pub ran: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct Links {
+    #[serde(rename = "self")]
+    pub self_: String,
+    pub events: String,
+    /// Image URLs by name (present once the job succeeded).
+    pub images: BTreeMap<String, String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub aligned_ply: Option<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct JobView {
+    pub id: String,
+    pub status: JobStatus,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub batch_id: Option<String>,
+    /// RFC 3339 UTC times.
+    pub created_at: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub started_at: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub finished_at: Option<String>,
+    pub progress: Progress,
+    /// Seconds spent waiting and running so far.
+    pub queued_seconds: f64,
+    pub running_seconds: f64,
+    pub generation: GenerationView,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub source: Option<CloudView>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target: Option<CloudView>,
+    /// The registration, once succeeded (correspondences capped by `?correspondences=N`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub result: Option<RegistrationResult>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<ErrorDetail>,
+    pub links: Links,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct BatchView {
+    pub id: String,
+    pub jobs: Vec<String>,
+    /// Jobs per status.
+    pub counts: BTreeMap<String, usize>,
+    /// True once every job is finished (succeeded, failed or canceled).
+    pub done: bool,
+    pub links: BatchLinks,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct BatchLinks {
+    #[serde(rename = "self")]
+    pub self_: String,
+    pub jobs: Vec<String>,
+}
+
+/// RFC 3339 (UTC, millisecond) rendering of a time, without a date-time dependency.
+pub fn rfc3339(t: SystemTime) -> String {
+    let d = t.duration_since(UNIX_EPOCH).unwrap_or_default();
+    let secs = d.as_secs() as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil-from-days (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}.{:03}Z",
+        rem / 3600,
+        (rem % 3600) / 60,
+        rem % 60,
+        d.subsec_millis()
+    )
+}
+
+fn seconds_between(a: SystemTime, b: Option<SystemTime>) -> f64 {
+    b.unwrap_or_else(SystemTime::now).duration_since(a).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+}
+
+/// Build the view of a job record. `queue_position` comes from the engine; `available` says
+/// whether generation can run on this server.
+pub fn job_view(
+    r: &JobRecord,
+    queue_position: Option<usize>,
+    correspondences: usize,
+    generation_available: bool,
+    generation_reason: Option<&str>,
+) -> JobView {
+    let base = format!("/v1/registrations/{}", r.id);
+    let mut progress = r.progress.clone();
+    if r.status == JobStatus::Queued {
+        progress.queue_position = Some(queue_position.unwrap_or(0));
+    }
+    let output = r.output.as_ref();
+    let mut images = BTreeMap::new();
+    if let Some(o) = output {
+        for name in o.images.keys() {
+            images.insert(name.clone(), format!("{base}/images/{name}.png"));
+        }
+    }
+    let requested = r.input.as_ref().map(|i| i.generation.enabled).or(output.map(|o| o.generation.requested));
+    let result = output.map(|o| {
+        let mut res = o.result.clone();
+        res.correspondences.truncate(correspondences);
+        res
+    });
+    let queued_until = r.started.or(r.finished);
+    JobView {
+        id: r.id.clone(),
+        status: r.status,
+        batch_id: r.batch.clone(),
+        created_at: rfc3339(r.created),
+        started_at: r.started.map(rfc3339),
+        finished_at: r.finished.map(rfc3339),
+        progress,
+        queued_seconds: seconds_between(r.created, queued_until),
+        running_seconds: r.started.map_or(0.0, |s| seconds_between(s, r.finished)),
+        generation: GenerationView {
+            requested: requested.unwrap_or(false),
+            available: generation_available,
+            ran: output.is_some_and(|o| o.generation.ran),
+            reason: output
+                .and_then(|o| o.generation.reason.clone())
+                .or_else(|| (!generation_available).then(|| generation_reason.unwrap_or("").to_string())),
+        },
+        source: r
+            .input
+            .as_ref()
+            .map(|i| CloudView { name: i.source.name.clone(), load: i.source.load.clone() }),
+        target: r
+            .input
+            .as_ref()
+            .map(|i| CloudView { name: i.target.name.clone(), load: i.target.load.clone() }),
+        result,
+        error: r.error.as_ref().map(|e| ErrorDetail {
+            code: e.code.as_str().to_string(),
+            message: e.message.clone(),
+            details: e.details.clone(),
+        }),
+        links: Links {
+            self_: base.clone(),
+            events: format!("{base}/events"),
+            aligned_ply: (output.is_some() && r.input.is_some()).then(|| format!("{base}/aligned.ply")),
+            images,
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    #[test]
+    fn rfc3339_of_known_instants() {
+        assert_eq!(rfc3339(UNIX_EPOCH), "1970-01-01T00:00:00.000Z");
+        assert_eq!(
+            rfc3339(UNIX_EPOCH + Duration::from_millis(1_797_216_300_250)),
+            "2026-12-14T03:25:00.250Z"
+        );
+        assert_eq!(rfc3339(UNIX_EPOCH + Duration::from_secs(951_782_400)), "2000-02-29T00:00:00.000Z");
+    }
+}

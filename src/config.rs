@@ -198,7 +198,7 @@ impl Settings {
                 self.registration.refine
             )));
         }
-        if self.generation.width % 8 != 0 || self.generation.height % 8 != 0 {
+        if !self.generation.width.is_multiple_of(8) || !self.generation.height.is_multiple_of(8) {
             return Err(config_error(format!(
                 "generation.width/height = {}x{}: must be multiples of 8 (the VAE downsamples by 8)",
                 self.generation.width, self.generation.height

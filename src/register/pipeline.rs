@@ -153,8 +153,10 @@ pub struct MatchSet {
     pub matches: Vec<Match>,
 }
 
+type OwnedPositions = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+
 impl MatchSet {
-    fn positions(&self, pair: &PreparedPair) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    fn positions(&self, pair: &PreparedPair) -> OwnedPositions {
         let s = &pair.source.down.cloud.points;
         let t = &pair.target.down.cloud.points;
         (
@@ -253,7 +255,7 @@ pub fn finish(
 ) -> Result<RegistrationResult> {
     let v = pair.voxel.voxel as f64;
     let inlier_dist = p.inlier_factor * v;
-    let positions: Vec<(Vec<[f32; 3]>, Vec<[f32; 3]>)> = sets.iter().map(|s| s.positions(&pair)).collect();
+    let positions: Vec<OwnedPositions> = sets.iter().map(|s| s.positions(&pair)).collect();
 
     obs.stage(Stage::Estimating);
     let proposals = timed(&mut pair.timings.estimation, || {
@@ -321,7 +323,7 @@ pub fn finish(
             let visibility = visibility.as_ref().map(|vc| vc.check(&r.transform));
             Polished { transform: r.transform, fitness: r.fitness, inlier_rmse: r.inlier_rmse, visibility }
         };
-        let sets_xyz: Vec<(&[[f32; 3]], &[[f32; 3]])> =
+        let sets_xyz: Vec<quality::MatchedPositions> =
             set_of.iter().map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice())).collect();
         let verdict = quality::judge(&candidates, &finals, polish, &sets_xyz, inlier_dist, v, p);
         (candidates, verdict, (fine_src.points.len(), fine_tgt.points.len()))

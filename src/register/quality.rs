@@ -8,6 +8,9 @@ use super::{Transform, transform_point};
 use crate::cloud::normals::covariance;
 use nalgebra::{Rotation3, SymmetricEigen};
 
+/// The source and target coordinates of one match set (`src[i]` matched to `tgt[i]`).
+pub type MatchedPositions<'a> = (&'a [[f32; 3]], &'a [[f32; 3]]);
+
 pub struct Verdict {
     /// Index of the chosen candidate (None when no estimator produced one).
     pub candidate: Option<usize>,
@@ -56,7 +59,7 @@ pub fn judge(
     candidates: &[Candidate],
     finals: &[Option<Transform>],
     polish: impl FnOnce(&Transform) -> Polished,
-    positions: &[(&[[f32; 3]], &[[f32; 3]])],
+    positions: &[MatchedPositions],
     inlier_dist: f64,
     voxel: f64,
     p: &RegistrationParams,

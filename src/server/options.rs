@@ -74,7 +74,7 @@ impl RequestOptions {
             other => return Err(invalid("refine", format!("{other:?}: use gicp, point_to_plane or none"))),
         };
         let voxel = match self.voxel.unwrap_or(d.voxel) {
-            v if v == 0.0 => None,
+            0.0 => None,
             v if v.is_finite() && v > 0.0 => Some(v),
             v => return Err(invalid("voxel", format!("{v}: use 0 (automatic) or a positive size"))),
         };

@@ -1,0 +1,337 @@
+//! The HTTP server over a real socket: real uploads, real error codes, SSE, metrics, OpenAPI.
+
+mod common;
+
+use common::*;
+use gpcr::config::{FlagOverrides, Settings};
+use gpcr::eval::pose_errors;
+use reqwest::multipart::{Form, Part};
+use serde_json::Value;
+use std::time::Duration;
+
+struct TestServer {
+    base: String,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    handle: tokio::task::JoinHandle<()>,
+}
+
+impl TestServer {
+    async fn start(env: &[(&str, &str)]) -> TestServer {
+        let env: Vec<(String, String)> = env.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+        let settings = Settings::load(None, env, &FlagOverrides::default()).unwrap();
+        let state = gpcr::server::build_state(settings);
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let base = format!("http://{}", listener.local_addr().unwrap());
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let handle = tokio::spawn(async move {
+            gpcr::server::serve_with(
+                listener,
+                state,
+                async {
+                    let _ = rx.await;
+                },
+                Duration::from_secs(5),
+            )
+            .await
+            .unwrap();
+        });
+        TestServer { base, stop: Some(tx), handle }
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    async fn stop(mut self) {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        let _ = tokio::time::timeout(Duration::from_secs(20), self.handle).await;
+    }
+}
+
+fn png(i: usize) -> Vec<u8> {
+    std::fs::read(frame_path(i, "depth.png")).unwrap()
+}
+
+fn pair_form(src: usize, tgt: usize, options: &str) -> Form {
+    Form::new()
+        .part("source", Part::bytes(png(src)).file_name(format!("frame-{src}.depth.png")))
+        .part("target", Part::bytes(png(tgt)).file_name(format!("frame-{tgt}.depth.png")))
+        .text("options", options.to_string())
+}
+
+const KINECT: &str = r#"{"intrinsics": [585, 585, 320, 240], "depth_scale": 1000}"#;
+
+async fn error_code(resp: reqwest::Response) -> (u16, String, Value) {
+    let status = resp.status().as_u16();
+    let body: Value = resp.json().await.unwrap();
+    (status, body["error"]["code"].as_str().unwrap_or("").to_string(), body)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn registers_a_real_pair_and_serves_its_products() {
+    let srv = TestServer::start(&[]).await;
+    let http = reqwest::Client::new();
+    let resp = http
+        .post(srv.url("/v1/registrations?wait=60&correspondences=5"))
+        .multipart(pair_form(100, 150, KINECT))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status().as_u16(), 200, "finished within the wait");
+    let loc = resp.headers()["location"].to_str().unwrap().to_string();
+    assert!(resp.headers().contains_key("x-request-id"));
+    let view: Value = resp.json().await.unwrap();
+    assert_eq!(view["status"], "succeeded");
+    assert_eq!(loc, format!("/v1/registrations/{}", view["id"].as_str().unwrap()));
+    let r = &view["result"];
+    assert_eq!(r["success"], true);
+    assert_eq!(r["correspondences"].as_array().unwrap().len(), 5);
+    let rows: [[f64; 4]; 4] = serde_json::from_value(r["transform"].clone()).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&rows), &frame_gt(100, 150));
+    assert!(re < 3.0 && te < 0.08, "{re} deg {te} m");
+    assert_eq!(view["generation"]["available"], false);
+    assert!(view["generation"]["reason"].as_str().unwrap().contains("models.sd"));
+
+    // Poll view, preview image, aligned clouds.
+    let polled: Value = http.get(srv.url(&loc)).send().await.unwrap().json().await.unwrap();
+    assert_eq!(polled["id"], view["id"]);
+    let png = http.get(srv.url(view["links"]["images"]["preview"].as_str().unwrap())).send().await.unwrap();
+    assert_eq!(png.headers()["content-type"], "image/png");
+    let img = image::load_from_memory(&png.bytes().await.unwrap()).unwrap();
+    assert!(img.width() > 400);
+    let ply = http.get(srv.url(&format!("{loc}/aligned.ply"))).send().await.unwrap().bytes().await.unwrap();
+    let (merged, _) = gpcr::cloud::io::parse_cloud("aligned.ply", &ply, &Default::default()).unwrap();
+    assert_eq!(
+        merged.len() as u64,
+        view["source"]["load"]["sanitize"]["points_out"].as_u64().unwrap()
+            + view["target"]["load"]["sanitize"]["points_out"].as_u64().unwrap()
+    );
+    // Generation images were not made, and the 404 says why.
+    let (status, code, body) =
+        error_code(http.get(srv.url(&format!("{loc}/images/canvas.png"))).send().await.unwrap()).await;
+    assert_eq!((status, code.as_str()), (404, "not_found"));
+    assert!(body["error"]["message"].as_str().unwrap().contains("generation did not run"));
+
+    // Metrics count what was asked, by route template.
+    let text = http.get(srv.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    let line = text
+        .lines()
+        .find(|l| {
+            l.starts_with("gpcr_http_requests_total")
+                && l.contains("route=\"/v1/registrations\"")
+                && l.contains("status=\"200\"")
+        })
+        .unwrap_or_else(|| panic!("no request counter in\n{text}"));
+    assert!(line.ends_with(" 1"), "{line}");
+    assert!(text.contains("route=\"/v1/registrations/{id}\""), "{text}");
+    assert!(!text.contains(view["id"].as_str().unwrap()), "ids never become labels");
+    assert!(text.contains("gpcr_jobs_total{outcome=\"succeeded\"} 1"), "{text}");
+    for l in text.lines().filter(|l| !l.starts_with('#') && !l.is_empty()) {
+        let value = l.rsplit(' ').next().unwrap();
+        assert!(value.parse::<f64>().is_ok(), "unparsable sample: {l}");
+    }
+    srv.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_error_code_is_reachable() {
+    let srv = TestServer::start(&[("GPCR_SERVER__BODY_LIMIT_MIB", "1"), ("GPCR_RESULTS__TTL_S", "1")]).await;
+    let http = reqwest::Client::new();
+    let post = |form: Form| http.post(srv.url("/v1/registrations")).multipart(form).send();
+
+    // Garbage bytes named .ply: invalid_point_cloud naming the part.
+    let form = Form::new()
+        .part("source", Part::bytes(b"\x00\x01garbage".to_vec()).file_name("a.ply"))
+        .part("target", Part::bytes(png(0)).file_name("b.png"));
+    let (s, c, body) = error_code(post(form).await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (400, "invalid_point_cloud"), "{body}");
+    assert_eq!(body["error"]["details"]["part"], "source");
+
+    // A PLY whose header promises more vertices than it holds: names part and offset.
+    let ply = b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\nproperty float y\nproperty float z\nend_header\n\x00\x00\x80\x3f".to_vec();
+    let form = Form::new()
+        .part("source", Part::bytes(ply).file_name("short.ply"))
+        .part("target", Part::bytes(png(0)).file_name("b.png"));
+    let (s, c, body) = error_code(post(form).await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (400, "invalid_point_cloud"), "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("short.ply"), "{body}");
+
+    // A depth PNG without intrinsics, an unknown format, a JPEG.
+    let form = Form::new()
+        .part("source", Part::bytes(png(0)).file_name("a.png"))
+        .part("target", Part::bytes(png(1)).file_name("b.png"));
+    let (s, _, body) = error_code(post(form).await.unwrap()).await;
+    assert!(s == 400 || s == 422, "{body}");
+    let form = Form::new()
+        .part("source", Part::bytes(b"hello".to_vec()).file_name("a.weird"))
+        .part("target", Part::bytes(png(1)).file_name("b.png"));
+    let (s, c, _) = error_code(post(form).await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (415, "unsupported_format"));
+
+    // Ten times the body limit.
+    let big = vec![7u8; 10 * 1024 * 1024];
+    let form = Form::new()
+        .part("source", Part::bytes(big).file_name("a.ply"))
+        .part("target", Part::bytes(png(1)).file_name("b.png"));
+    let (s, c, _) = error_code(post(form).await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (413, "payload_too_large"));
+
+    // Missing part, bad options JSON, unknown option, wrong content type, unknown route/method.
+    let form = Form::new().part("source", Part::bytes(png(0)).file_name("a.png")).text("options", KINECT);
+    let (s, c, body) = error_code(post(form).await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (422, "validation_failed"));
+    assert_eq!(body["error"]["details"]["part"], "target");
+    let (s, c, _) = error_code(post(pair_form(0, 1, "{not json")).await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (422, "validation_failed"));
+    let (s, c, body) = error_code(post(pair_form(0, 1, r#"{"voxle": 1}"#)).await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (422, "validation_failed"));
+    assert!(body["error"]["message"].as_str().unwrap().contains("voxle"));
+    let (s, c, _) = error_code(http.post(srv.url("/v1/registrations")).body("x").send().await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (415, "unsupported_format"));
+    let (s, c, _) = error_code(http.get(srv.url("/v2/nothing")).send().await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (404, "not_found"));
+    let (s, c, _) = error_code(http.put(srv.url("/v1/registrations")).send().await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (405, "method_not_allowed"));
+    let (s, c, _) = error_code(http.get(srv.url("/v1/registrations/no-such-id")).send().await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (404, "not_found"));
+
+    // A finished job is evicted after its TTL: 410 expired.
+    let view: Value = post(pair_form(0, 10, KINECT)).await.unwrap().json().await.unwrap();
+    let id = view["id"].as_str().unwrap().to_string();
+    let mut code = String::new();
+    for _ in 0..100 {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let resp = http.get(srv.url(&format!("/v1/registrations/{id}"))).send().await.unwrap();
+        if resp.status().as_u16() == 410 {
+            code = error_code(resp).await.1;
+            break;
+        }
+    }
+    assert_eq!(code, "expired");
+    srv.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn full_queue_cancel_and_auth() {
+    let srv =
+        TestServer::start(&[("GPCR_QUEUE__CAPACITY", "2"), ("GPCR_SERVER__AUTH_TOKEN", "s3cret")]).await;
+    let http = reqwest::Client::new();
+    let auth = |r: reqwest::RequestBuilder| r.bearer_auth("s3cret");
+    // No token, wrong token: 401; /healthz stays open.
+    let (s, c, _) = error_code(http.get(srv.url("/v1/models")).send().await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (401, "unauthorized"));
+    let (s, _, _) =
+        error_code(http.get(srv.url("/v1/models")).bearer_auth("nope").send().await.unwrap()).await;
+    assert_eq!(s, 401);
+    assert_eq!(http.get(srv.url("/healthz")).send().await.unwrap().status().as_u16(), 200);
+
+    // Fill the queue: one job runs, two wait, the next is refused with Retry-After.
+    let mut ids = Vec::new();
+    let mut refused = None;
+    for k in 0..8 {
+        let resp = auth(http.post(srv.url("/v1/registrations")))
+            .multipart(pair_form(k * 5, k * 5 + 20, KINECT))
+            .send()
+            .await
+            .unwrap();
+        if resp.status().as_u16() == 503 {
+            let retry = resp.headers()["retry-after"].to_str().unwrap().parse::<u64>().unwrap();
+            refused = Some((retry, error_code(resp).await.1));
+            break;
+        }
+        assert_eq!(resp.status().as_u16(), 202);
+        ids.push(resp.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string());
+    }
+    let (retry, code) = refused.expect("the queue never filled");
+    assert!(retry >= 1);
+    assert_eq!(code, "queue_full");
+
+    // Cancel the last accepted job (still queued): it is removed and marked canceled.
+    let last = ids.last().unwrap().clone();
+    let view: Value = auth(http.delete(srv.url(&format!("/v1/registrations/{last}"))))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(view["status"], "canceled", "{view}");
+    // The others finish; none is lost.
+    for id in &ids[..ids.len() - 1] {
+        let mut status = String::new();
+        for _ in 0..300 {
+            let v: Value = auth(http.get(srv.url(&format!("/v1/registrations/{id}"))))
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
+            status = v["status"].as_str().unwrap().to_string();
+            if status == "succeeded" || status == "failed" {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        assert_eq!(status, "succeeded", "job {id}");
+    }
+    srv.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn events_stream_progress_until_done_and_batches_summarise() {
+    let srv = TestServer::start(&[]).await;
+    let http = reqwest::Client::new();
+    let view: Value = http
+        .post(srv.url("/v1/registrations"))
+        .multipart(pair_form(200, 250, KINECT))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let events = http.get(srv.url(view["links"]["events"].as_str().unwrap())).send().await.unwrap();
+    assert!(events.headers()["content-type"].to_str().unwrap().starts_with("text/event-stream"));
+    let text = tokio::time::timeout(Duration::from_secs(60), events.text())
+        .await
+        .expect("stream ends when the job ends")
+        .unwrap();
+    let names: Vec<&str> = text.lines().filter_map(|l| l.strip_prefix("event: ")).collect();
+    assert_eq!(names.last(), Some(&"done"), "{text}");
+    let last_data = text.lines().rev().find_map(|l| l.strip_prefix("data: ")).unwrap();
+    let done: Value = serde_json::from_str(last_data).unwrap();
+    assert_eq!(done["status"], "succeeded");
+
+    // A batch of two pairs, one shared options part.
+    let form = Form::new()
+        .part("source_0", Part::bytes(png(0)).file_name("a.png"))
+        .part("target_0", Part::bytes(png(20)).file_name("b.png"))
+        .part("source_1", Part::bytes(png(300)).file_name("c.png"))
+        .part("target_1", Part::bytes(png(330)).file_name("d.png"))
+        .text("options", KINECT);
+    let resp = http.post(srv.url("/v1/batches")).multipart(form).send().await.unwrap();
+    assert_eq!(resp.status().as_u16(), 202);
+    let batch: Value = resp.json().await.unwrap();
+    assert_eq!(batch["jobs"].as_array().unwrap().len(), 2);
+    let url = srv.url(batch["links"]["self"].as_str().unwrap());
+    let mut done = false;
+    for _ in 0..300 {
+        let b: Value = http.get(&url).send().await.unwrap().json().await.unwrap();
+        if b["done"] == true {
+            assert_eq!(b["counts"]["succeeded"], 2, "{b}");
+            done = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(done);
+    // The served document is the committed one.
+    let served = http.get(srv.url("/openapi.json")).send().await.unwrap().text().await.unwrap();
+    let committed =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi.json")).unwrap();
+    assert_eq!(served.trim_end(), committed.trim_end());
+    srv.stop().await;
+}

@@ -191,7 +191,7 @@ mod tests {
         assert_eq!(rfc3339(UNIX_EPOCH), "1970-01-01T00:00:00.000Z");
         assert_eq!(
             rfc3339(UNIX_EPOCH + Duration::from_millis(1_797_216_300_250)),
-            "2026-12-14T03:25:00.250Z"
+            "2026-12-14T02:45:00.250Z"
         );
         assert_eq!(rfc3339(UNIX_EPOCH + Duration::from_secs(951_782_400)), "2000-02-29T00:00:00.000Z");
     }

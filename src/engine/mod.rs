@@ -140,6 +140,14 @@ pub struct Engine {
 
 impl Engine {
     pub fn start(cfg: EngineConfig, telemetry: Arc<dyn Telemetry>) -> Arc<Engine> {
+        Self::start_with_runner(cfg, telemetry, worker::run_job)
+    }
+
+    fn start_with_runner(
+        cfg: EngineConfig,
+        telemetry: Arc<dyn Telemetry>,
+        runner: worker::Runner,
+    ) -> Arc<Engine> {
         let store = Arc::new(JobStore::new(cfg.result_ttl, cfg.memory_budget_bytes));
         let queue = Arc::new(JobQueue::new(cfg.queue_capacity));
         let capabilities = Capabilities::load(&cfg.models);
@@ -166,6 +174,7 @@ impl Engine {
                 .expect("spawn batcher thread")
         };
         let worker = worker::spawn(worker::WorkerContext {
+            runner,
             store: store.clone(),
             batches: rx,
             idle,
@@ -339,4 +348,138 @@ pub(crate) fn mark_canceled(r: &mut JobRecord, reason: &str) {
     r.error = Some(Error::new(ErrorCode::Canceled, format!("canceled: {reason}")));
     r.progress.stage = "canceled".into();
     r.progress.queue_position = None;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cloud::PointCloud;
+    use crate::cloud::io::{Format, LoadReport};
+    use crate::engine::job::{CloudInput, GenerationRequest};
+    use crate::register::params::RegistrationParams;
+
+    fn input(n: usize) -> JobInput {
+        // A small corner of three planes: enough to register quickly.
+        let mut pts = Vec::new();
+        for i in 0..n {
+            for j in 0..n {
+                let (a, b) = (i as f32 * 0.05, j as f32 * 0.05);
+                pts.extend([[a, b, 0.0], [a, 0.0, b], [0.0, a, b]]);
+            }
+        }
+        let load = LoadReport {
+            format: Format::Xyz,
+            has_normals: false,
+            has_colors: false,
+            sanitize: Default::default(),
+        };
+        let cloud = |pts: Vec<[f32; 3]>| CloudInput {
+            name: "x".into(),
+            cloud: PointCloud::from_points(pts),
+            load: load.clone(),
+        };
+        JobInput {
+            source: cloud(pts.clone()),
+            target: cloud(pts),
+            params: RegistrationParams { voxel: Some(0.1), ..Default::default() },
+            generation: GenerationRequest {
+                enabled: false,
+                prompt: String::new(),
+                negative_prompt: String::new(),
+                steps: 1,
+                guidance: 1.0,
+                controlnet_scale: 1.0,
+                scheduler: "ddim".into(),
+                width: 8,
+                height: 8,
+            },
+            images: vec!["preview".into()],
+        }
+    }
+
+    fn engine(capacity: usize) -> Arc<Engine> {
+        engine_with(capacity, worker::run_job)
+    }
+
+    fn engine_with(capacity: usize, runner: worker::Runner) -> Arc<Engine> {
+        Engine::start_with_runner(
+            EngineConfig {
+                queue_capacity: capacity,
+                batch_max_pairs: 4,
+                batch_window: Duration::ZERO,
+                result_ttl: Duration::from_secs(60),
+                memory_budget_bytes: 1 << 30,
+                models: ModelConfig::default(),
+            },
+            Arc::new(NoTelemetry),
+            runner,
+        )
+    }
+
+    fn wait_terminal(e: &Engine, id: &str) -> JobStatus {
+        for _ in 0..2000 {
+            let s = e.store.read(id, |r| r.status).unwrap();
+            if s.is_terminal() {
+                return s;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        panic!("job {id} never finished");
+    }
+
+    #[test]
+    fn jobs_run_and_report_generation_off() {
+        let e = engine(8);
+        let id = e.submit(vec![input(30)], None).unwrap().remove(0);
+        assert_eq!(wait_terminal(&e, &id), JobStatus::Succeeded);
+        let out = e.store.read(&id, |r| r.output.clone()).unwrap().unwrap();
+        assert!(out.images.contains_key("preview"));
+        assert!(!out.generation.ran && out.generation.reason.as_deref().unwrap_or("").contains("models.sd"));
+        assert!(!e.capabilities().generation);
+    }
+
+    #[test]
+    fn all_or_nothing_and_shutdown_cancels_queued_with_a_reason() {
+        let e = engine(3);
+        let refused = e.submit((0..4).map(|_| input(30)).collect(), None).unwrap_err();
+        assert_eq!(refused.code, ErrorCode::QueueFull);
+        assert!(refused.details.contains_key("retry_after_s"));
+        assert_eq!(e.queue_depth(), 0, "a refused batch leaves nothing behind");
+        let ids = e.submit((0..3).map(|_| input(60)).collect(), Some("b".into())).unwrap();
+        e.shutdown(Duration::from_secs(30));
+        let statuses: Vec<JobStatus> = ids.iter().map(|id| e.store.read(id, |r| r.status).unwrap()).collect();
+        assert!(statuses.iter().all(|s| s.is_terminal()), "{statuses:?}");
+        let canceled: Vec<String> = ids
+            .iter()
+            .filter_map(|id| e.store.read(id, |r| r.error.as_ref().map(|x| x.message.clone())).unwrap())
+            .collect();
+        assert!(canceled.iter().all(|m| m.contains("shutting down")), "{canceled:?}");
+        assert!(statuses.contains(&JobStatus::Canceled), "queued jobs were canceled: {statuses:?}");
+        assert_eq!(e.submit(vec![input(10)], None).unwrap_err().code, ErrorCode::ShuttingDown);
+    }
+
+    /// Panics on clouds with exactly 5x5x3 points, runs normally otherwise.
+    fn panicky(
+        i: &JobInput,
+        obs: &dyn crate::register::pipeline::Observer,
+        caps: &Capabilities,
+    ) -> Result<job::JobOutput> {
+        if i.source.cloud.len() == 75 {
+            panic!("injected failure");
+        }
+        worker::run_job(i, obs, caps)
+    }
+
+    #[test]
+    fn a_panicking_job_fails_alone() {
+        let e = engine_with(8, panicky);
+        let mut empty = input(5);
+        empty.source.cloud.points.clear();
+        let ids = e.submit(vec![input(5), empty, input(30)], None).unwrap();
+        assert_eq!(wait_terminal(&e, &ids[0]), JobStatus::Failed);
+        let msg = e.store.read(&ids[0], |r| r.error.as_ref().unwrap().message.clone()).unwrap();
+        assert!(msg.contains("panicked") && msg.contains("injected failure"), "{msg}");
+        assert_eq!(wait_terminal(&e, &ids[1]), JobStatus::Failed, "an empty cloud is an error, not a panic");
+        assert_eq!(wait_terminal(&e, &ids[2]), JobStatus::Succeeded, "the worker lives on");
+    }
 }

@@ -15,10 +15,14 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Instant, SystemTime};
 
-/// Progress steps of a geometric registration: the pipeline's stages plus rendering.
-pub const TOTAL_STEPS: usize = Stage::ALL.len() + 1;
+/// Progress steps of a geometric registration: the pipeline's stages, then rendering.
+pub const TOTAL_STEPS: usize = Stage::ALL.len();
+
+/// What running one job means: [`run_job`] in production; tests substitute their own.
+pub type Runner = fn(&JobInput, &dyn Observer, &Capabilities) -> Result<JobOutput>;
 
 pub struct WorkerContext {
+    pub runner: Runner,
     pub store: Arc<JobStore>,
     pub batches: Receiver<Vec<JobId>>,
     pub idle: Arc<AtomicBool>,
@@ -105,8 +109,8 @@ fn run_one(ctx: &WorkerContext, id: &str) {
         last: Mutex::new(("queued".into(), Instant::now())),
     };
     // A panic in one job fails that job; the worker and the server live on.
-    let outcome =
-        catch_unwind(AssertUnwindSafe(|| run_job(&input, &obs, &ctx.capabilities))).unwrap_or_else(|panic| {
+    let outcome = catch_unwind(AssertUnwindSafe(|| (ctx.runner)(&input, &obs, &ctx.capabilities)))
+        .unwrap_or_else(|panic| {
             let msg = panic
                 .downcast_ref::<&str>()
                 .map(|s| s.to_string())
@@ -144,7 +148,7 @@ fn run_one(ctx: &WorkerContext, id: &str) {
     ctx.telemetry.job_finished(status);
 }
 
-fn run_job(input: &JobInput, obs: &JobObserver, caps: &Capabilities) -> Result<JobOutput> {
+pub fn run_job(input: &JobInput, obs: &dyn Observer, caps: &Capabilities) -> Result<JobOutput> {
     let generation = GenerationReport {
         requested: input.generation.enabled,
         ran: false,
@@ -155,7 +159,7 @@ fn run_job(input: &JobInput, obs: &JobObserver, caps: &Capabilities) -> Result<J
         },
     };
     let result = register(&input.source.cloud, &input.target.cloud, &input.params, obs)?;
-    obs.enter("rendering", Stage::ALL.len());
+    obs.stage(Stage::Rendering);
     let t = Transform::from_fn(|i, j| result.transform[i][j]);
     let mut images = BTreeMap::new();
     images.insert(

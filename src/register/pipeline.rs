@@ -29,16 +29,19 @@ pub enum Stage {
     Matching,
     Estimating,
     Refining,
+    /// After the registration: pictures and outputs (reported by callers such as the server).
+    Rendering,
 }
 
 impl Stage {
-    pub const ALL: [Stage; 6] = [
+    pub const ALL: [Stage; 7] = [
         Stage::Downsampling,
         Stage::Normals,
         Stage::Features,
         Stage::Matching,
         Stage::Estimating,
         Stage::Refining,
+        Stage::Rendering,
     ];
 }
 

@@ -16,7 +16,9 @@ fn env_usize(name: &str, default: usize) -> usize {
 
 fn frames() -> Vec<(Vec<u8>, Vec<u8>)> {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/7scenes-redkitchen/frames");
-    let read = |i: usize| std::fs::read(dir.join(format!("frame-{i:06}.depth.png"))).expect("7-Scenes frames in ../shared/data");
+    let read = |i: usize| {
+        std::fs::read(dir.join(format!("frame-{i:06}.depth.png"))).expect("7-Scenes frames in ../shared/data")
+    };
     (0..20).map(|k| (read(50 + k * 25), read(50 + k * 25 + 20))).collect()
 }
 
@@ -81,12 +83,23 @@ async fn main() {
                         .part("source", Part::bytes(src.clone()).file_name("s.png"))
                         .part("target", Part::bytes(tgt.clone()).file_name("t.png"))
                         .text("options", r#"{"intrinsics": [585, 585, 320, 240]}"#);
-                    let resp = http.post(format!("{base}/v1/registrations?wait=300&correspondences=0")).multipart(form).send().await;
-                    let Ok(resp) = resp else { other_5xx.fetch_add(1, Ordering::Relaxed); break };
+                    let resp = http
+                        .post(format!("{base}/v1/registrations?wait=300&correspondences=0"))
+                        .multipart(form)
+                        .send()
+                        .await;
+                    let Ok(resp) = resp else {
+                        other_5xx.fetch_add(1, Ordering::Relaxed);
+                        break;
+                    };
                     let status = resp.status().as_u16();
                     if status == 503 {
                         busy.fetch_add(1, Ordering::Relaxed);
-                        let wait = resp.headers().get("retry-after").and_then(|v| v.to_str().ok()?.parse().ok()).unwrap_or(1u64);
+                        let wait = resp
+                            .headers()
+                            .get("retry-after")
+                            .and_then(|v| v.to_str().ok()?.parse().ok())
+                            .unwrap_or(1u64);
                         tokio::time::sleep(Duration::from_secs(wait)).await;
                         continue;
                     }
@@ -94,7 +107,11 @@ async fn main() {
                         other_5xx.fetch_add(1, Ordering::Relaxed);
                     }
                     let body: serde_json::Value = resp.json().await.unwrap_or_default();
-                    done.push((body["id"].as_str().unwrap_or("").to_string(), started.elapsed().as_secs_f64(), status));
+                    done.push((
+                        body["id"].as_str().unwrap_or("").to_string(),
+                        started.elapsed().as_secs_f64(),
+                        status,
+                    ));
                     break;
                 }
             }
@@ -111,8 +128,14 @@ async fn main() {
     let mut succeeded = 0;
     let mut lost = 0;
     for (id, _, _) in &results {
-        let v: serde_json::Value =
-            http.get(format!("{base}/v1/registrations/{id}")).send().await.unwrap().json().await.unwrap_or_default();
+        let v: serde_json::Value = http
+            .get(format!("{base}/v1/registrations/{id}"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap_or_default();
         match v["status"].as_str() {
             Some("succeeded") => succeeded += 1,
             Some("failed") => {}
@@ -121,8 +144,11 @@ async fn main() {
     }
     let mut lat: Vec<f64> = results.iter().map(|r| r.1).collect();
     lat.sort_by(f64::total_cmp);
-    let pct = |q: f64| lat.get(((lat.len().max(1) - 1) as f64 * q).round() as usize).copied().unwrap_or(f64::NAN);
-    println!("| jobs | concurrency | wall s | jobs/s | p50 s | p99 s | max s | server peak RSS MiB | 503 retries | other 5xx | succeeded | lost |");
+    let pct =
+        |q: f64| lat.get(((lat.len().max(1) - 1) as f64 * q).round() as usize).copied().unwrap_or(f64::NAN);
+    println!(
+        "| jobs | concurrency | wall s | jobs/s | p50 s | p99 s | max s | server peak RSS MiB | 503 retries | other 5xx | succeeded | lost |"
+    );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     println!(
         "| {} | {concurrency} | {wall:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {rss:.0} | {} | {} | {succeeded} | {lost} |",

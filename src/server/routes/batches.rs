@@ -48,6 +48,7 @@ fn batch_view(state: &AppState, id: &str, jobs: Vec<String>) -> Result<BatchView
     post, path = "/v1/batches", tag = "batches",
     request_body(content_type = "multipart/form-data", description = "Parts source_K and target_K for K = 0, 1, ...; optional options (shared) and options_K."),
     responses(
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
         (status = 202, description = "All pairs queued", body = BatchView, headers(("Location" = String, description = "The batch's URL"))),
         (status = 400, body = ErrorBody),
         (status = 413, body = ErrorBody),
@@ -130,7 +131,8 @@ pub async fn submit(State(state): State<AppState>, req: Request) -> ApiResult<Re
 #[utoipa::path(
     get, path = "/v1/batches/{id}", tag = "batches",
     params(("id" = String, Path, description = "Batch id")),
-    responses((status = 200, body = BatchView), (status = 404, body = ErrorBody), (status = 410, body = ErrorBody))
+    responses(
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),(status = 200, body = BatchView), (status = 404, body = ErrorBody), (status = 410, body = ErrorBody))
 )]
 pub async fn get(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<BatchView>> {
     let jobs = state.batches.lock().unwrap_or_else(|p| p.into_inner()).get(&id);

@@ -141,6 +141,8 @@ pub async fn submit(
     get, path = "/v1/registrations/{id}", tag = "registrations",
     params(("id" = String, Path, description = "Job id"), ViewQuery),
     responses(
+        (status = 400, description = "Invalid query parameters", body = ErrorBody),
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
         (status = 200, body = JobView),
         (status = 404, description = "Unknown id", body = ErrorBody),
         (status = 410, description = "Result evicted", body = ErrorBody),
@@ -159,6 +161,7 @@ pub async fn get(
     delete, path = "/v1/registrations/{id}", tag = "registrations",
     params(("id" = String, Path, description = "Job id")),
     responses(
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
         (status = 200, description = "The job after the request (finished jobs are unchanged)", body = JobView),
         (status = 404, body = ErrorBody),
         (status = 410, body = ErrorBody),
@@ -174,6 +177,7 @@ pub async fn cancel(State(state): State<AppState>, Path(id): Path<String>) -> Ap
     get, path = "/v1/registrations/{id}/events", tag = "registrations",
     params(("id" = String, Path, description = "Job id")),
     responses(
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
         (status = 200, description = "text/event-stream of `progress` events (JobView without correspondences) ending with one `done` event", content_type = "text/event-stream", body = String),
         (status = 404, body = ErrorBody),
         (status = 410, body = ErrorBody),
@@ -211,6 +215,7 @@ pub async fn events(
     get, path = "/v1/registrations/{id}/images/{file}", tag = "registrations",
     params(("id" = String, Path, description = "Job id"), ("file" = String, Path, description = "`preview.png`, `condition.png`, `source.png`, `target.png` or `canvas.png`")),
     responses(
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
         (status = 200, description = "PNG image", content_type = "image/png", body = Vec<u8>),
         (status = 404, description = "Unknown job or image", body = ErrorBody),
         (status = 409, description = "The job has not succeeded", body = ErrorBody),
@@ -263,6 +268,7 @@ fn not_finished(id: &str, status: JobStatus) -> ApiError {
     get, path = "/v1/registrations/{id}/aligned.ply", tag = "registrations",
     params(("id" = String, Path, description = "Job id")),
     responses(
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
         (status = 200, description = "Binary little-endian PLY", content_type = "application/octet-stream", body = Vec<u8>),
         (status = 404, body = ErrorBody),
         (status = 409, body = ErrorBody),

@@ -62,7 +62,8 @@ pub async fn models(State(state): State<AppState>) -> Json<Capabilities> {
 }
 
 /// Prometheus metrics (text exposition format).
-#[utoipa::path(get, path = "/metrics", tag = "system", responses((status = 200, content_type = "text/plain", body = String)))]
+#[utoipa::path(get, path = "/metrics", tag = "system", responses(
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),(status = 200, content_type = "text/plain", body = String)))]
 pub async fn metrics(State(state): State<AppState>) -> Response {
     let m = &state.metrics;
     m.queue_depth.set(state.engine.queue_depth() as i64);
@@ -75,7 +76,8 @@ pub async fn metrics(State(state): State<AppState>) -> Response {
 }
 
 /// This document.
-#[utoipa::path(get, path = "/openapi.json", tag = "system", responses((status = 200, content_type = "application/json", body = Object)))]
+#[utoipa::path(get, path = "/openapi.json", tag = "system", responses(
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),(status = 200, content_type = "application/json", body = Object)))]
 pub async fn openapi() -> Response {
     ([(header::CONTENT_TYPE, "application/json")], crate::server::openapi::document()).into_response()
 }

@@ -1,0 +1,46 @@
+# syntax=docker/dockerfile:1
+# gpcr inference server image.
+#   CPU (default):  docker build -t gpcr .
+#   CUDA:           docker build -t gpcr:cuda --build-arg VARIANT=cuda .
+#   Run:            docker run -p 8080:8080 -v /path/to/models:/models:ro \
+#                     -e GPCR_MODELS__SD=/models/stable-diffusion-v1-5 \
+#                     -e GPCR_MODELS__CONTROLNET=/models/sd-controlnet-depth gpcr
+# Without models mounted it serves geometric (and colour) registration and says generation is off.
+ARG VARIANT=cpu
+ARG RUST_VERSION=1.95.0
+
+FROM rust:${RUST_VERSION}-bookworm AS build-cpu
+WORKDIR /src
+COPY . .
+RUN cargo build --release --locked && strip target/release/gpcr
+
+FROM nvidia/cuda:12.4.1-devel-ubuntu22.04 AS build-cuda
+ARG RUST_VERSION
+RUN apt-get update && apt-get install -y --no-install-recommends curl ca-certificates build-essential pkg-config \
+    && rm -rf /var/lib/apt/lists/* \
+    && curl -sSf https://sh.rustup.rs | sh -s -- -y --profile minimal --default-toolchain ${RUST_VERSION}
+ENV PATH=/root/.cargo/bin:$PATH
+WORKDIR /src
+COPY . .
+RUN cargo build --release --locked --features cuda && strip target/release/gpcr
+
+FROM build-${VARIANT} AS build
+
+FROM debian:bookworm-slim AS runtime-cpu
+FROM nvidia/cuda:12.4.1-runtime-ubuntu22.04 AS runtime-cuda
+
+FROM runtime-${VARIANT}
+RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin gpcr \
+    && mkdir -p /models && chown gpcr /models
+COPY --from=build /src/target/release/gpcr /usr/local/bin/gpcr
+USER gpcr
+VOLUME ["/models"]
+ENV GPCR_SERVER__BIND=0.0.0.0:8080 \
+    GPCR_SERVER__LOG_FORMAT=json
+EXPOSE 8080
+# The binary checks itself: no curl in the image.
+HEALTHCHECK --interval=15s --timeout=5s --start-period=30s --retries=3 \
+    CMD ["gpcr", "healthcheck", "--url", "http://127.0.0.1:8080/healthz"]
+STOPSIGNAL SIGTERM
+ENTRYPOINT ["gpcr"]
+CMD ["serve"]

@@ -1,13 +1,13 @@
 //! `/v1/batches`: many pairs in one upload, admitted all or nothing.
 
-use super::require_multipart;
+use super::read_upload;
 use crate::error::{Error, ErrorCode};
 use crate::server::error::{ApiError, ApiResult, ErrorBody};
 use crate::server::state::AppState;
-use crate::server::upload::{collect_parts, job_from_parts, options_part};
+use crate::server::upload::{job_from_parts, options_part};
 use crate::server::views::{BatchLinks, BatchView};
 use axum::Json;
-use axum::extract::{FromRequest, Multipart, Path, Request, State};
+use axum::extract::{Path, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use std::collections::BTreeMap;
@@ -58,20 +58,7 @@ fn batch_view(state: &AppState, id: &str, jobs: Vec<String>) -> Result<BatchView
     )
 )]
 pub async fn submit(State(state): State<AppState>, req: Request) -> ApiResult<Response> {
-    require_multipart(req.headers())?;
-    if !state.engine.accepting() {
-        return Err(ApiError::new(
-            ErrorCode::ShuttingDown,
-            "the server is shutting down and takes no new jobs",
-        ));
-    }
-    let mp = Multipart::from_request(req, &state).await.map_err(|e| {
-        ApiError(Error::new(
-            ErrorCode::InvalidArgument,
-            format!("malformed multipart body: {}", e.body_text()),
-        ))
-    })?;
-    let mut parts = collect_parts(mp).await?;
+    let mut parts = read_upload(&state, req).await?;
     let shared = options_part(&mut parts, "options")?;
     let mut inputs = Vec::new();
     let max = state.settings.limits.max_batch_pairs;

@@ -1,15 +1,15 @@
 //! `/v1/registrations`: submit one pair, poll, wait, stream progress, cancel, fetch images.
 
-use super::require_multipart;
+use super::read_upload;
 use crate::engine::job::JobStatus;
 use crate::error::{Error, ErrorCode};
 use crate::register::{Transform, aligned_cloud};
 use crate::server::error::{ApiError, ApiResult, ErrorBody};
 use crate::server::state::AppState;
-use crate::server::upload::{collect_parts, job_from_parts, options_part};
+use crate::server::upload::{job_from_parts, options_part};
 use crate::server::views::{JobView, job_view};
 use axum::Json;
-use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
+use axum::extract::{Path, Query, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
@@ -99,21 +99,8 @@ pub async fn submit(
     Query(q): Query<SubmitQuery>,
     req: Request,
 ) -> ApiResult<Response> {
-    require_multipart(req.headers())?;
     let wait = wait_seconds(&state, q.wait)?;
-    if !state.engine.accepting() {
-        return Err(ApiError::new(
-            ErrorCode::ShuttingDown,
-            "the server is shutting down and takes no new jobs",
-        ));
-    }
-    let mp = Multipart::from_request(req, &state).await.map_err(|e| {
-        ApiError(Error::new(
-            ErrorCode::InvalidArgument,
-            format!("malformed multipart body: {}", e.body_text()),
-        ))
-    })?;
-    let mut parts = collect_parts(mp).await?;
+    let mut parts = read_upload(&state, req).await?;
     let options = options_part(&mut parts, "options")?.unwrap_or_default();
     let input = job_from_parts(&state, &mut parts, "", &options).await?;
     if let Some(extra) = parts.keys().next() {

@@ -98,10 +98,16 @@ fn draw(src: &[[f32; 3]], tgt: &[[f32; 3]], view: &View) -> RgbImage {
     let scale =
         ((PANEL_W as f64 * 0.9) / (x1 - x0).max(1e-9)).min((PANEL_H as f64 * 0.9) / (y1 - y0).max(1e-9));
     let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
-    // Far points first, near ones over them (painter's algorithm).
+    // Far points first, near ones over them (painter's algorithm), and far points darker so
+    // surfaces read as shapes rather than flat colour.
     let flip = matches!(view, View::Ortho(..));
     pts.sort_by(|a, b| if flip { a.2.total_cmp(&b.2) } else { b.2.total_cmp(&a.2) });
-    for (x, y, _, colour) in pts {
+    // Drawn last = nearest to the viewer, in both orderings.
+    let (z_near, z_far) = (pts.last().map_or(0.0, |p| p.2), pts.first().map_or(1.0, |p| p.2));
+    let span = (z_far - z_near).abs().max(1e-9);
+    for (x, y, z, base) in pts {
+        let shade = 1.0 - 0.45 * ((z - z_near).abs() / span).clamp(0.0, 1.0);
+        let colour = base.map(|c| (c as f64 * shade) as u8);
         let px = ((x - cx) * scale + PANEL_W as f64 / 2.0).round();
         let py = ((y - cy) * scale + PANEL_H as f64 / 2.0).round();
         for (dx, dy) in [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)] {

@@ -2,12 +2,15 @@
 //! each in the format `shared/bench/score.py` reads.
 
 use super::args::RegistrationFlags;
+use super::fusion_args::{FusionFlags, pair_image};
 use clap::Args;
 use gpcr::cloud::io::{ReadOptions, read_cloud};
 use gpcr::error::{Error, Result};
 use gpcr::eval::{PairEntry, list_pairs, pose_errors, read_camera, read_matrix, score};
+use gpcr::features::register::register_fused;
+use gpcr::features::{FusionInputs, ImageSource};
 use gpcr::register::Transform;
-use gpcr::register::pipeline::{Quiet, register};
+use gpcr::register::pipeline::Quiet;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::Write;
 use std::path::PathBuf;
@@ -27,6 +30,8 @@ pub struct EvalArgs {
     pub limit: Option<usize>,
     #[command(flatten)]
     pub reg: RegistrationFlags,
+    #[command(flatten)]
+    pub fusion: FusionFlags,
 }
 
 struct Outcome {
@@ -46,7 +51,17 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs) -> Result<Outcome> {
     };
     let (source, _) = read_cloud(&pair.dir.join("source.ply"), &opts)?;
     let (target, _) = read_cloud(&pair.dir.join("target.ply"), &opts)?;
-    let r = register(&source, &target, &params, &Quiet)?;
+    let fusion = a.fusion.options()?;
+    // The pair's colour images are the uploaded colour when the fusion may use colour.
+    let inputs = if matches!(fusion.image_source, ImageSource::Auto | ImageSource::Color) {
+        FusionInputs {
+            source_image: pair_image(&pair.dir, "source")?,
+            target_image: pair_image(&pair.dir, "target")?,
+        }
+    } else {
+        FusionInputs::default()
+    };
+    let r = register_fused(&source, &target, &inputs, &params, &fusion, &Quiet)?;
     let line = serde_json::json!({
         "id": pair.id,
         "transform": r.transform,
@@ -54,6 +69,8 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs) -> Result<Outcome> {
         "success": r.success,
         "reason": r.reason,
         "estimator": r.estimator,
+        "match_set": r.match_set,
+        "fusion": r.fusion,
         "inliers": r.inliers,
         "fitness": r.fitness,
         "voxel": r.voxel.voxel,

@@ -2,4 +2,5 @@
 
 pub mod args;
 pub mod eval;
+pub mod fusion_args;
 pub mod register;

@@ -1,11 +1,14 @@
 //! `gpcr register SOURCE TARGET`: one pair, printed as JSON or a readable summary.
 
 use super::args::{CloudFlags, RegistrationFlags};
+use super::fusion_args::{FusionFlags, read_image};
 use clap::{Args, ValueEnum};
 use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::{LoadReport, read_cloud, write_ply};
 use gpcr::error::Result;
-use gpcr::register::pipeline::{Quiet, register};
+use gpcr::features::register::register_fused;
+use gpcr::features::{FusionInputs, ImageSource};
+use gpcr::register::pipeline::Quiet;
 use gpcr::register::result::RegistrationResult;
 use gpcr::register::{Transform, transform_point};
 use std::path::PathBuf;
@@ -35,13 +38,26 @@ pub struct RegisterArgs {
     pub reg: RegistrationFlags,
     #[command(flatten)]
     pub clouds: CloudFlags,
+    #[command(flatten)]
+    pub fusion: FusionFlags,
 }
 
 pub fn run(a: RegisterArgs) -> Result<i32> {
     let params = a.reg.params()?;
     let (source, src_report) = read_cloud(&a.source, &a.clouds.read_options(true, a.reg.max_points)?)?;
     let (target, tgt_report) = read_cloud(&a.target, &a.clouds.read_options(false, a.reg.max_points)?)?;
-    let result = register(&source, &target, &params, &Quiet)?;
+    let fusion = a.fusion.options()?;
+    // --source-color/--target-color images are the views' uploaded colour for image features too.
+    let image = |p: &Option<PathBuf>| p.as_deref().map(read_image).transpose();
+    let inputs = if matches!(fusion.image_source, ImageSource::Auto | ImageSource::Color) {
+        FusionInputs {
+            source_image: image(&a.clouds.source_color)?,
+            target_image: image(&a.clouds.target_color)?,
+        }
+    } else {
+        FusionInputs::default()
+    };
+    let result = register_fused(&source, &target, &inputs, &params, &fusion, &Quiet)?;
     if let Some(path) = &a.write_aligned {
         write_ply(path, &aligned_cloud(&source, &target, &result))?;
     }
@@ -91,6 +107,13 @@ fn print_summary(a: &RegisterArgs, s: &LoadReport, t: &LoadReport, r: &Registrat
         t.sanitize.dropped_non_finite
     );
     println!("voxel   {} ({}), seed {}, estimator {}", r.voxel.voxel, r.voxel.source, r.seed, r.estimator);
+    if let Some(f) = &r.fusion {
+        println!(
+            "images  {} (source {}, target {}), features {:?}, fusion {}",
+            f.image_source, f.source_view, f.target_view, f.backends, f.strategy
+        );
+        println!("winner  {} set: {}", f.winner, f.why);
+    }
     println!("transform (source -> target):");
     for row in &r.transform {
         println!("  [{:>10.6} {:>10.6} {:>10.6} {:>10.6}]", row[0], row[1], row[2], row[3]);

@@ -8,7 +8,7 @@ use super::matching::{Features, Match, nearest_table, select_matches};
 use super::params::RegistrationParams;
 use super::quality::{self, Polished, Verdict};
 use super::refine::{IcpParams, RefineMethod, RefineTarget, plane_covariances, refine};
-use super::result::{CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
+use super::result::{Candidate, CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
 use super::visibility::VisibilityCheck;
 use super::{Transform, transform_point};
 use crate::cloud::PointCloud;
@@ -246,10 +246,29 @@ pub fn geometric_matches(pair: &mut PreparedPair, p: &RegistrationParams) -> Mat
 pub fn finish(
     source: &PointCloud,
     target: &PointCloud,
+    pair: PreparedPair,
+    sets: Vec<MatchSet>,
+    p: &RegistrationParams,
+    obs: &dyn Observer,
+) -> Result<RegistrationResult> {
+    finish_with(source, target, pair, sets, p, obs, &|c: &[Candidate]| vec![true; c.len()])
+}
+
+/// Which polished candidates may win the verdict: one flag per candidate.
+pub type Eligible<'a> = &'a (dyn Fn(&[Candidate]) -> Vec<bool> + Sync);
+
+/// [`finish`] with a say in which candidates may win: `eligible` sees every candidate after the
+/// per-candidate polish (pose, inliers, free-space score, match set) and before the verdict.
+/// Image-feature fusion needs this for its fallback rule (keep geometry when a fused estimate
+/// disagrees with it on weaker support), which can only be decided once both are polished.
+pub fn finish_with(
+    source: &PointCloud,
+    target: &PointCloud,
     mut pair: PreparedPair,
     sets: Vec<MatchSet>,
     p: &RegistrationParams,
     obs: &dyn Observer,
+    eligible: Eligible,
 ) -> Result<RegistrationResult> {
     let v = pair.voxel.voxel as f64;
     let inlier_dist = p.inlier_factor * v;
@@ -296,6 +315,9 @@ pub fn finish(
         for (c, &k) in candidates.iter_mut().zip(&set_of) {
             c.match_set = sets[k].label;
         }
+        let allowed = eligible(&candidates);
+        let finals: Vec<Option<Transform>> =
+            finals.into_iter().zip(allowed).map(|(f, ok)| f.filter(|_| ok)).collect();
         let polish = |t: &Transform| {
             let view = RefineTarget {
                 points: &fine_tgt.points,
@@ -384,6 +406,7 @@ pub fn finish(
         },
         timings,
         params: p.clone(),
+        fusion: None,
     })
 }
 

@@ -24,7 +24,7 @@ pub struct Verdict {
 
 /// How candidates are ranked: by the free-space score when the check ran, else by fitness
 /// (then estimator inliers).
-fn rank_key(c: &Candidate) -> (f64, f64, usize) {
+pub fn rank_key(c: &Candidate) -> (f64, f64, usize) {
     match &c.visibility {
         Some(v) => (v.score, c.fitness, c.inliers),
         None => (c.fitness, 0.0, c.inliers),

@@ -88,6 +88,40 @@ pub struct RegistrationResult {
     pub target: CloudSummary,
     pub timings: Timings,
     pub params: RegistrationParams,
+    /// What image-feature fusion chose and why (absent when only geometry ran).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fusion: Option<FusionChoice>,
+}
+
+/// The choices of an image-feature fusion run, reported with its result (`features/`).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct FusionChoice {
+    /// The image source used per view: "uploaded_image", "point_colors", or "none" with why.
+    pub image_source: String,
+    pub source_view: String,
+    pub target_view: String,
+    /// The image feature backends that ran.
+    pub backends: Vec<String>,
+    /// The dense fusion strategy ("concat", "noisy-and" or "none").
+    pub strategy: String,
+    /// Every match set that competed, with its size.
+    pub sets: Vec<FusionSet>,
+    /// The match set whose estimate became the result.
+    pub winner: String,
+    /// True when the fallback rule kept geometry over a fused estimate.
+    pub fallback_applied: bool,
+    /// Why the winner won, in words.
+    pub why: String,
+    /// Seconds spent on image features and fused matching (inside the total).
+    pub seconds: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct FusionSet {
+    pub label: String,
+    pub matches: usize,
+    /// Set-specific numbers (keypoints detected, points with a valid image feature, ...).
+    pub stats: serde_json::Value,
 }
 
 pub fn matrix_rows(t: &super::Transform) -> [[f64; 4]; 4] {

@@ -1,0 +1,87 @@
+//! Flags of image-feature fusion, shared by `register` and `eval`.
+
+use clap::Args;
+use gpcr::error::{Error, Result};
+use gpcr::features::{FusionOptions, FusionStrategy, ImageBackend, ImageSource};
+use std::path::Path;
+
+#[derive(Args, Debug, Clone)]
+pub struct FusionFlags {
+    /// Image source: auto (uploaded colour when both views have it, else none: no generator is
+    /// configured), color, generated, none.
+    #[arg(long, default_value = "auto")]
+    pub image_source: ImageSource,
+    /// Image features, comma-separated: color, keypoints, dinov2, sd (the last two need weights).
+    #[arg(long, value_delimiter = ',', default_value = "keypoints")]
+    pub image_features: Vec<ImageBackend>,
+    /// How a dense image feature joins FPFH: concat, noisy-and, none.
+    #[arg(long, default_value = "concat")]
+    pub fusion: FusionStrategy,
+    /// Weight of the FPFH block in concat (the image block gets 1 - W).
+    #[arg(long, default_value_t = 0.5)]
+    pub fusion_weight: f32,
+    /// Let a fused estimate win even when it disagrees with geometry on fewer inliers.
+    #[arg(long)]
+    pub no_fallback: bool,
+    /// Override any fusion option by name, e.g. `--fusion-set keypoints.ratio=0.8`
+    /// (repeatable; names as in the result's `fusion` options).
+    #[arg(long = "fusion-set", value_name = "NAME=VALUE")]
+    pub overrides: Vec<String>,
+}
+
+impl FusionFlags {
+    pub fn options(&self) -> Result<FusionOptions> {
+        let o = FusionOptions {
+            image_source: self.image_source,
+            image_features: self.image_features.clone(),
+            fusion: self.fusion,
+            fusion_weight: self.fusion_weight,
+            fallback: !self.no_fallback,
+            ..Default::default()
+        };
+        let o = apply_overrides(o, &self.overrides)?;
+        o.validate()?;
+        Ok(o)
+    }
+}
+
+/// `NAME=VALUE` with dotted names for nested options, through the options' serde form.
+fn apply_overrides(o: FusionOptions, overrides: &[String]) -> Result<FusionOptions> {
+    if overrides.is_empty() {
+        return Ok(o);
+    }
+    let mut doc = serde_json::to_value(&o).map_err(|e| Error::internal(e.to_string()))?;
+    for text in overrides {
+        let Some((name, value)) = text.split_once('=') else {
+            return Err(Error::invalid_argument("fusion-set", text, "expected NAME=VALUE"));
+        };
+        let mut slot = &mut doc;
+        for part in name.split('.') {
+            slot = match slot.get_mut(part) {
+                Some(s) => s,
+                None => return Err(Error::invalid_argument("fusion-set", text, "unknown option name")),
+            };
+        }
+        *slot = serde_json::from_str(value).unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
+    }
+    serde_json::from_value(doc).map_err(|e| Error::invalid_argument("fusion-set", overrides.join(" "), e))
+}
+
+/// A colour image file decoded to RGB, for a view's uploaded colour.
+pub fn read_image(path: &Path) -> Result<image::RgbImage> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, &e))?;
+    image::load_from_memory(&bytes)
+        .map(|i| i.to_rgb8())
+        .map_err(|e| Error::invalid_argument("image", path.display(), format!("cannot decode: {e}")))
+}
+
+/// The colour image next to a benchmark pair's cloud (`source.color.jpg` or `.png`), if any.
+pub fn pair_image(dir: &Path, role: &str) -> Result<Option<image::RgbImage>> {
+    for ext in ["jpg", "png"] {
+        let p = dir.join(format!("{role}.color.{ext}"));
+        if p.exists() {
+            return read_image(&p).map(Some);
+        }
+    }
+    Ok(None)
+}

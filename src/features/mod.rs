@@ -1,0 +1,205 @@
+//! Image features lifted onto the points and fused with the geometric descriptors.
+//!
+//! One registration: choose an image source per view (uploaded colour, generated images, or
+//! none), compute an image feature per view (a dense map from a backend, or 2-D keypoints),
+//! lift it onto the descriptor-resolution points through each point's pixel (with a visibility
+//! test against the cloud's own z-buffer), fuse it with FPFH (`concat`, `noisy-and`) or add
+//! lifted keypoint matches as their own correspondence set, and let every set compete in the
+//! engine's verdict, with an explicit fallback to geometry (`register.rs`).
+//!
+//! Everything here is weight-free except the `dinov2`/`sd` backends, which need model weights
+//! and say so instead of producing features (`backend.rs`).
+
+pub mod backend;
+pub mod color;
+pub mod fuse;
+pub mod keypoints;
+pub mod lift;
+pub mod pca;
+pub mod register;
+
+use serde::{Deserialize, Serialize};
+
+/// Where a view's image comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageSource {
+    /// Uploaded colour if present (a colour image, else per-point colours), else generated
+    /// images when a generator is configured, else none.
+    Auto,
+    /// Uploaded colour only.
+    Color,
+    /// The Match-ControlNet image pair (needs the generator and its weights).
+    Generated,
+    /// Geometry only.
+    None,
+}
+
+/// Which image feature is computed per view.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageBackend {
+    /// Weight-free local colour statistics over a 3-D neighbourhood seen through the image.
+    Color,
+    /// Weight-free 2-D keypoints (oriented FAST + steered BRIEF, `imageproc`), matched between the
+    /// views and lifted to 3-D: an extra correspondence set.
+    Keypoints,
+    /// DINOv2 ViT-S/14 patch features (needs weights).
+    Dinov2,
+    /// Stable Diffusion UNet decoder features (needs weights).
+    Sd,
+}
+
+/// How a dense image feature is combined with FPFH.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FusionStrategy {
+    /// [w * normalised FPFH ; (1 - w) * PCA_k(image feature)], then the usual matching.
+    Concat,
+    /// Per-modality dual-softmax match probabilities combined by a noisy-AND.
+    #[serde(alias = "noisy-and")]
+    NoisyAnd,
+    /// No dense fusion (keypoint sets still run when asked for).
+    None,
+}
+
+macro_rules! from_str_enum {
+    ($ty:ty, $what:literal, $($text:literal => $val:expr),+ $(,)?) => {
+        impl std::str::FromStr for $ty {
+            type Err = String;
+            fn from_str(s: &str) -> Result<Self, String> {
+                match s {
+                    $($text => Ok($val),)+
+                    _ => Err(format!(concat!("unknown ", $what, " {:?}: expected {}"), s,
+                        [$($text),+].join(", "))),
+                }
+            }
+        }
+        impl $ty {
+            /// The name used on the command line and in reports.
+            pub fn as_str(&self) -> &'static str {
+                let all = [$(($val, $text)),+];
+                all.iter().find(|(v, _)| v == self).map_or("?", |(_, t)| t)
+            }
+        }
+    };
+}
+
+from_str_enum!(ImageSource, "image source",
+    "auto" => ImageSource::Auto, "color" => ImageSource::Color,
+    "generated" => ImageSource::Generated, "none" => ImageSource::None);
+from_str_enum!(ImageBackend, "image feature backend",
+    "color" => ImageBackend::Color, "keypoints" => ImageBackend::Keypoints,
+    "dinov2" => ImageBackend::Dinov2, "sd" => ImageBackend::Sd);
+from_str_enum!(FusionStrategy, "fusion strategy",
+    "concat" => FusionStrategy::Concat, "noisy-and" => FusionStrategy::NoisyAnd,
+    "none" => FusionStrategy::None);
+
+/// Every knob of the fusion, with serde so the server's `options` can carry the same fields.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FusionOptions {
+    pub image_source: ImageSource,
+    /// Backends to run (each adds its own match set(s)).
+    pub image_features: Vec<ImageBackend>,
+    pub fusion: FusionStrategy,
+    /// w in `concat`: the weight of the normalised FPFH block (the paper: 0.5).
+    pub fusion_weight: f32,
+    /// k in `concat`: PCA dimensions of the image feature (the paper: 64).
+    pub pca_dims: usize,
+    /// noisy-AND: prior probability that a pair is a match; `None` = 1 / (target points).
+    pub noisy_and_prior: Option<f64>,
+    /// noisy-AND: dual-softmax temperatures on cosine similarities (geometry, image).
+    pub softmax_temperature_geometry: f32,
+    pub softmax_temperature_image: f32,
+    /// Keep geometry when a fused estimate disagrees with it and has fewer inliers.
+    pub fallback: bool,
+    pub color: color::ColorParams,
+    pub keypoints: keypoints::KeypointParams,
+    /// Depth tolerance of the lifting visibility test, as a factor of the voxel size.
+    pub visibility_tolerance_factor: f32,
+}
+
+impl Default for FusionOptions {
+    fn default() -> Self {
+        FusionOptions {
+            image_source: ImageSource::Auto,
+            image_features: vec![ImageBackend::Keypoints],
+            fusion: FusionStrategy::None,
+            fusion_weight: 0.5,
+            pca_dims: 64,
+            noisy_and_prior: None,
+            softmax_temperature_geometry: 0.05,
+            softmax_temperature_image: 0.05,
+            fallback: true,
+            color: color::ColorParams::default(),
+            keypoints: keypoints::KeypointParams::default(),
+            visibility_tolerance_factor: 1.0,
+        }
+    }
+}
+
+impl FusionOptions {
+    /// Geometry only: what `--image-source none` or `--fusion none` without keypoints means.
+    pub fn geometry_only() -> Self {
+        FusionOptions { image_source: ImageSource::None, image_features: vec![], ..Default::default() }
+    }
+
+    pub fn validate(&self) -> crate::Result<()> {
+        use crate::Error;
+        if !(0.0..=1.0).contains(&self.fusion_weight) {
+            return Err(Error::invalid_argument("fusion-weight", self.fusion_weight, "must be in [0, 1]"));
+        }
+        if self.pca_dims == 0 {
+            return Err(Error::invalid_argument("pca_dims", self.pca_dims, "must be at least 1"));
+        }
+        if let Some(pi) = self.noisy_and_prior
+            && !(pi > 0.0 && pi < 1.0)
+        {
+            return Err(Error::invalid_argument("noisy_and_prior", pi, "must be in (0, 1)"));
+        }
+        let temps = [self.softmax_temperature_geometry, self.softmax_temperature_image];
+        if temps.iter().any(|t| !(t.is_finite() && *t > 0.0)) {
+            return Err(Error::invalid_argument("softmax_temperature", format!("{temps:?}"), "must be > 0"));
+        }
+        Ok(())
+    }
+}
+
+/// Colour images the caller has for each view (decoded, on or resizable to the camera's grid).
+#[derive(Debug, Clone, Default)]
+pub struct FusionInputs {
+    pub source_image: Option<image::RgbImage>,
+    pub target_image: Option<image::RgbImage>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip_and_errors_list_choices() {
+        for s in ["auto", "color", "generated", "none"] {
+            assert_eq!(s.parse::<ImageSource>().unwrap().as_str(), s);
+        }
+        for s in ["color", "keypoints", "dinov2", "sd"] {
+            assert_eq!(s.parse::<ImageBackend>().unwrap().as_str(), s);
+        }
+        for s in ["concat", "noisy-and", "none"] {
+            assert_eq!(s.parse::<FusionStrategy>().unwrap().as_str(), s);
+        }
+        let e = "bogus".parse::<FusionStrategy>().unwrap_err();
+        assert!(e.contains("concat, noisy-and, none"), "{e}");
+    }
+
+    #[test]
+    fn options_deserialize_with_defaults_and_validate() {
+        let o: FusionOptions = serde_json::from_str(r#"{"fusion":"noisy_and","fusion_weight":0.3}"#).unwrap();
+        assert_eq!(o.fusion, FusionStrategy::NoisyAnd);
+        assert_eq!(o.pca_dims, 64);
+        assert!(o.validate().is_ok());
+        let bad = FusionOptions { fusion_weight: 1.5, ..Default::default() };
+        assert!(bad.validate().is_err());
+        assert!(serde_json::from_str::<FusionOptions>(r#"{"nope":1}"#).is_err());
+    }
+}

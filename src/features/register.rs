@@ -1,0 +1,324 @@
+//! Registration with image features: prepare the pair once, build the geometry match set and
+//! the image-feature sets, let all of them compete in the engine's verdict, and report the choice.
+//!
+//! The fallback rule (issue 5): when the best fused estimate disagrees with the best
+//! geometry-only estimate and has fewer inliers, geometry is kept. Inliers are counted for both
+//! poses over one common pool, the correspondences of every set, so that a small set (keypoints)
+//! and a large one (FPFH) are compared on the same evidence.
+
+use super::backend::{dense_backend, weights_missing};
+use super::fuse::{NoisyAndParams, concat, noisy_and_matches};
+use super::keypoints::{detect, match_keypoints};
+use super::lift::{Lifted, View, lift};
+use super::pca::Pca;
+use super::{FusionInputs, FusionOptions, FusionStrategy, ImageBackend, ImageSource};
+use crate::cloud::PointCloud;
+use crate::error::{Error, ErrorCode, Result};
+use crate::register::matching::{Features, Match, nearest_table, select_matches};
+use crate::register::params::RegistrationParams;
+use crate::register::pipeline::{MatchSet, Observer, PreparedPair, finish_with, geometric_matches, prepare};
+use crate::register::quality::{inliers_under, pose_difference, rank_key};
+use crate::register::result::{Candidate, FusionChoice, FusionSet, RegistrationResult};
+use crate::register::{Transform, pipeline};
+use std::sync::Mutex;
+use std::time::Instant;
+
+/// The label of the geometry-only set (as `pipeline::geometric_matches` names it).
+pub const GEOMETRY: &str = "geometry";
+
+/// Register `source` onto `target` with image features as `o` asks; geometry-only options give
+/// exactly the engine's `register` plus a `fusion` report saying so.
+pub fn register_fused(
+    source: &PointCloud,
+    target: &PointCloud,
+    inputs: &FusionInputs,
+    p: &RegistrationParams,
+    o: &FusionOptions,
+    obs: &dyn Observer,
+) -> Result<RegistrationResult> {
+    o.validate()?;
+    // Requests that cannot be served fail before any work.
+    if o.image_source == ImageSource::Generated {
+        return Err(Error::new(
+            ErrorCode::InvalidArgument,
+            "image source \"generated\": the generator is not configured (no Stable Diffusion weights)",
+        )
+        .with("image_source", "generated"));
+    }
+    if let Some(b) = o.image_features.iter().find(|b| matches!(b, ImageBackend::Dinov2 | ImageBackend::Sd)) {
+        return Err(weights_missing(*b));
+    }
+    let mut pair = prepare(source, target, p, obs)?;
+    let geometry = geometric_matches(&mut pair, p);
+    let t0 = Instant::now();
+    let mut report = FusionChoice {
+        strategy: o.fusion.as_str().to_string(),
+        sets: vec![FusionSet {
+            label: GEOMETRY.into(),
+            matches: geometry.matches.len(),
+            stats: serde_json::Value::Null,
+        }],
+        ..Default::default()
+    };
+    let views = resolve_views(source, target, inputs, o, &mut report)?;
+    let mut sets = vec![geometry];
+    if let Some((vs, vt)) = &views {
+        for &b in &o.image_features {
+            report.backends.push(b.as_str().to_string());
+            let made = match b {
+                ImageBackend::Keypoints => vec![keypoint_set(&pair, vs, vt, o, p.seed)],
+                _ => dense_sets(&pair, vs, vt, b, o, p)?,
+            };
+            for (set, stats) in made {
+                report.sets.push(FusionSet { label: set.label.into(), matches: set.matches.len(), stats });
+                sets.push(set);
+            }
+        }
+    }
+    report.seconds = t0.elapsed().as_secs_f64();
+
+    let pool = common_pool(&pair, &sets);
+    let inlier_dist = p.inlier_factor * pair.voxel.voxel as f64;
+    let voxel = pair.voxel.voxel as f64;
+    let decision: Mutex<(bool, String)> = Mutex::new((false, String::new()));
+    let rule = |c: &[Candidate]| {
+        let (allowed, applied, why) = fallback_rule(c, &pool, inlier_dist, voxel, o.fallback);
+        *decision.lock().unwrap_or_else(|e| e.into_inner()) = (applied, why);
+        allowed
+    };
+    let mut r = if sets.len() == 1 {
+        pipeline::finish(source, target, pair, sets, p, obs)?
+    } else {
+        finish_with(source, target, pair, sets, p, obs, &rule)?
+    };
+    let (applied, why) = decision.into_inner().unwrap_or_else(|e| e.into_inner());
+    report.winner = r.match_set.to_string();
+    report.fallback_applied = applied;
+    report.why = if why.is_empty() { "geometry only: no image-feature set ran".into() } else { why };
+    r.fusion = Some(report);
+    Ok(r)
+}
+
+/// The views' images per the source choice; `None` (with the reason reported) when there are none.
+pub fn resolve_views(
+    source: &PointCloud,
+    target: &PointCloud,
+    inputs: &FusionInputs,
+    o: &FusionOptions,
+    report: &mut FusionChoice,
+) -> Result<Option<(View, View)>> {
+    if o.image_source == ImageSource::None || o.image_features.is_empty() {
+        report.image_source = "none (asked for no image features)".into();
+        return Ok(None);
+    }
+    let (vs, vt) = rayon::join(
+        || View::new(source, inputs.source_image.as_ref()),
+        || View::new(target, inputs.target_image.as_ref()),
+    );
+    let describe = |v: &Option<View>, c: &PointCloud| match v {
+        Some(v) => {
+            serde_json::to_value(v.origin).ok().and_then(|s| s.as_str().map(String::from)).unwrap_or_default()
+        }
+        None if c.camera.is_none() => "none: the cloud has no camera".into(),
+        None => "none: neither a colour image nor per-point colours".into(),
+    };
+    report.source_view = describe(&vs, source);
+    report.target_view = describe(&vt, target);
+    match (vs, vt) {
+        (Some(vs), Some(vt)) => {
+            report.image_source = "color".into();
+            Ok(Some((vs, vt)))
+        }
+        _ if o.image_source == ImageSource::Color => Err(Error::new(
+            ErrorCode::InvalidArgument,
+            format!(
+                "image source \"color\" needs colour and a camera for both clouds: source {}, target {}",
+                report.source_view, report.target_view
+            ),
+        )),
+        _ => {
+            // Auto: no uploaded colour and no generator configured, so geometry only.
+            report.image_source = "none (auto: no colour for both views, no generator configured)".into();
+            Ok(None)
+        }
+    }
+}
+
+/// Lifted 2-D keypoint matches, snapped to the descriptor-resolution points.
+pub fn keypoint_set(
+    pair: &PreparedPair,
+    vs: &View,
+    vt: &View,
+    o: &FusionOptions,
+    seed: u64,
+) -> (MatchSet, serde_json::Value) {
+    let kp = &o.keypoints;
+    let (ks, kt) = rayon::join(|| detect(vs, kp, seed), || detect(vt, kp, seed));
+    let raw = match_keypoints(&ks, &kt, kp);
+    let v = pair.voxel.voxel;
+    let mut seen = rustc_hash::FxHashSet::default();
+    let mut matches = Vec::new();
+    for &(i, j, d) in &raw {
+        let (Some(a), Some(b)) =
+            (vs.lift_pixel(ks[i].u, ks[i].v, kp.depth_edge), vt.lift_pixel(kt[j].u, kt[j].v, kp.depth_edge))
+        else {
+            continue;
+        };
+        let (Some(si), Some(ti)) =
+            (pair.source.index.nearest_within(&a, v), pair.target.index.nearest_within(&b, v))
+        else {
+            continue;
+        };
+        if seen.insert((si.index, ti.index)) {
+            matches.push(Match {
+                source: si.index,
+                target: ti.index,
+                distance: d as f32 / 256.0,
+                mutual: true,
+            });
+        }
+    }
+    let stats = serde_json::json!({
+        "keypoints": [ks.len(), kt.len()],
+        "matched": raw.len(),
+        "lifted": matches.len(),
+    });
+    (MatchSet { label: "keypoints", matches }, stats)
+}
+
+/// A dense backend's map lifted onto both clouds, PCA-reduced, and fused as asked.
+pub fn dense_sets(
+    pair: &PreparedPair,
+    vs: &View,
+    vt: &View,
+    b: ImageBackend,
+    o: &FusionOptions,
+    p: &RegistrationParams,
+) -> Result<Vec<(MatchSet, serde_json::Value)>> {
+    let Some(backend) = dense_backend(b, &o.color) else { return Ok(vec![]) };
+    if o.fusion == FusionStrategy::None {
+        return Ok(vec![]);
+    }
+    let v = pair.voxel.voxel;
+    let (ms, mt) = rayon::join(|| backend.feature_map(vs, v), || backend.feature_map(vt, v));
+    let (ms, mt) = (ms?, mt?);
+    let tol = v * o.visibility_tolerance_factor;
+    let (ls, lt): (Lifted, Lifted) = rayon::join(
+        || lift(&pair.source.down.cloud.points, vs, &ms, tol),
+        || lift(&pair.target.down.cloud.points, vt, &mt, tol),
+    );
+    let stats = serde_json::json!({
+        "backend": b.as_str(),
+        "valid_points": [ls.valid_count(), lt.valid_count()],
+        "points": [ls.valid.len(), lt.valid.len()],
+    });
+    let Some(pca) = Pca::fit(&[(&ls.features, &ls.valid), (&lt.features, &lt.valid)], o.pca_dims) else {
+        return Ok(vec![]);
+    };
+    let (is, it) = (pca.project(&ls.features, &ls.valid), pca.project(&lt.features, &lt.valid));
+    let (gs, gt) = (&pair.source.features, &pair.target.features);
+    let set = match o.fusion {
+        FusionStrategy::Concat => {
+            let (cs, ct) = (concat(gs, &is, o.fusion_weight), concat(gt, &it, o.fusion_weight));
+            MatchSet { label: "concat", matches: select_matches(&nearest_table(&cs, &ct), &p.matching) }
+        }
+        FusionStrategy::NoisyAnd => {
+            // FPFH is non-negative: centred on the pair's mean, its cosine similarities spread
+            // over [-1, 1] instead of bunching near 1, which the softmax needs.
+            let (cs, ct) = centred(gs, gt);
+            let np = NoisyAndParams {
+                prior: o.noisy_and_prior.unwrap_or(1.0 / gt.len().max(1) as f64) as f32,
+                temperature_geometry: o.softmax_temperature_geometry,
+                temperature_image: o.softmax_temperature_image,
+            };
+            let m = noisy_and_matches(&cs, &ct, &is, &it, &ls.valid, &lt.valid, &np, &p.matching);
+            MatchSet { label: "noisy_and", matches: m }
+        }
+        FusionStrategy::None => unreachable!("returned above"),
+    };
+    Ok(vec![(set, stats)])
+}
+
+fn centred(a: &Features, b: &Features) -> (Features, Features) {
+    let n = (a.len() + b.len()).max(1) as f32;
+    let mut mean = vec![0f32; a.dim];
+    for f in [a, b] {
+        for i in 0..f.len() {
+            mean.iter_mut().zip(f.row(i)).for_each(|(m, x)| *m += x / n);
+        }
+    }
+    let sub = |f: &Features| Features {
+        dim: f.dim,
+        data: f.data.chunks(f.dim.max(1)).flat_map(|r| r.iter().zip(&mean).map(|(x, m)| x - m)).collect(),
+    };
+    (sub(a), sub(b))
+}
+
+/// Every set's correspondences as positions (duplicates across sets kept once).
+fn common_pool(pair: &PreparedPair, sets: &[MatchSet]) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let (s, t) = (&pair.source.down.cloud.points, &pair.target.down.cloud.points);
+    let mut seen = rustc_hash::FxHashSet::default();
+    let mut out = (Vec::new(), Vec::new());
+    for m in sets.iter().flat_map(|set| &set.matches) {
+        if seen.insert((m.source, m.target)) {
+            out.0.push(s[m.source as usize]);
+            out.1.push(t[m.target as usize]);
+        }
+    }
+    out
+}
+
+fn as_transform(rows: &[[f64; 4]; 4]) -> Transform {
+    Transform::from_fn(|i, j| rows[i][j])
+}
+
+/// The best candidate of those `keep` admits, by the verdict's own ranking.
+fn best_of(c: &[Candidate], keep: impl Fn(&Candidate) -> bool) -> Option<usize> {
+    (0..c.len()).filter(|&i| c[i].ok && keep(&c[i])).max_by(|&a, &b| {
+        let (ka, kb) = (rank_key(&c[a]), rank_key(&c[b]));
+        ka.0.total_cmp(&kb.0).then(ka.1.total_cmp(&kb.1)).then(ka.2.cmp(&kb.2)).then(b.cmp(&a))
+    })
+}
+
+/// The fallback rule: which candidates may win, whether it overruled a fused estimate, and why.
+pub fn fallback_rule(
+    c: &[Candidate],
+    pool: &(Vec<[f32; 3]>, Vec<[f32; 3]>),
+    inlier_dist: f64,
+    voxel: f64,
+    enabled: bool,
+) -> (Vec<bool>, bool, String) {
+    let all = vec![true; c.len()];
+    let Some(top) = best_of(c, |_| true) else { return (all, false, "no estimator produced a pose".into()) };
+    if c[top].match_set == GEOMETRY {
+        return (all, false, "the geometry-only estimate ranked first".into());
+    }
+    let Some(geo) = best_of(c, |x| x.match_set == GEOMETRY) else {
+        return (all, false, format!("only the {} set produced a pose", c[top].match_set));
+    };
+    let (tf, tg) = (as_transform(&c[top].transform), as_transform(&c[geo].transform));
+    let (deg, dist) = pose_difference(&tf, &tg);
+    let count = |t: &Transform| inliers_under(t, &pool.0, &pool.1, inlier_dist).len();
+    let (nf, ng) = (count(&tf), count(&tg));
+    let disagree = deg > 10.0 || dist > 4.0 * voxel;
+    let label = c[top].match_set;
+    if disagree && nf < ng && enabled {
+        let allowed = c.iter().map(|x| x.match_set == GEOMETRY).collect();
+        let why = format!(
+            "fallback: the {label} estimate ranked first but differs from geometry's by {deg:.1} deg, \
+             {dist:.2} m with fewer inliers ({nf} vs {ng} of {} pooled correspondences): geometry kept",
+            pool.0.len()
+        );
+        return (allowed, true, why);
+    }
+    let why = if !disagree {
+        format!("the {label} estimate ranked first and agrees with geometry's ({deg:.1} deg, {dist:.2} m)")
+    } else if nf >= ng {
+        format!("the {label} estimate ranked first with at least geometry's inliers ({nf} vs {ng})")
+    } else {
+        format!(
+            "the {label} estimate ranked first with fewer inliers than geometry's ({nf} vs {ng}); fallback disabled"
+        )
+    };
+    (all, false, why)
+}

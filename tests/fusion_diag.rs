@@ -1,0 +1,69 @@
+//! Diagnostics, not a test: how many correspondences of each match set are right under the
+//! ground truth, per pair of a benchmark suite. Run by hand:
+//! `GPCR_DIAG_PAIRS=/tmp/pairs/7s-gap200 cargo test --release --test fusion_diag -- --ignored --nocapture`
+//! (`GPCR_DIAG_OPTIONS` takes a JSON object of fusion options).
+
+use gpcr::cloud::io::{ReadOptions, read_cloud};
+use gpcr::eval::{list_pairs, read_camera, read_matrix};
+use gpcr::features::register::{dense_sets, keypoint_set, resolve_views};
+use gpcr::features::{FusionInputs, FusionOptions, ImageBackend};
+use gpcr::register::params::RegistrationParams;
+use gpcr::register::pipeline::{Quiet, geometric_matches, prepare};
+use gpcr::register::transform_point;
+
+#[test]
+#[ignore]
+fn match_set_precision() {
+    let Ok(dir) = std::env::var("GPCR_DIAG_PAIRS") else { return };
+    let o: FusionOptions = std::env::var("GPCR_DIAG_OPTIONS")
+        .map(|s| serde_json::from_str(&s).expect("options JSON"))
+        .unwrap_or_default();
+    let p = RegistrationParams::default();
+    let mut totals = std::collections::BTreeMap::<String, (usize, usize)>::new();
+    for pair in list_pairs(std::path::Path::new(&dir)).unwrap() {
+        let cam = read_camera(&pair.dir).unwrap().unwrap();
+        let ro = ReadOptions { intrinsics: Some(cam.0), depth_scale: cam.1, ..Default::default() };
+        let (s, _) = read_cloud(&pair.dir.join("source.ply"), &ro).unwrap();
+        let (t, _) = read_cloud(&pair.dir.join("target.ply"), &ro).unwrap();
+        let img = |r: &str| image::open(pair.dir.join(format!("{r}.color.jpg"))).ok().map(|i| i.to_rgb8());
+        let inputs = FusionInputs { source_image: img("source"), target_image: img("target") };
+        let gt = read_matrix(&pair.dir.join("gt.txt")).unwrap();
+        let mut pp = prepare(&s, &t, &p, &Quiet).unwrap();
+        let geo = geometric_matches(&mut pp, &p);
+        let mut report = Default::default();
+        let (vs, vt) = resolve_views(&s, &t, &inputs, &o, &mut report).unwrap().unwrap();
+        let mut sets = vec![(geo, serde_json::Value::Null)];
+        for &b in &o.image_features {
+            if b == ImageBackend::Keypoints {
+                sets.push(keypoint_set(&pp, &vs, &vt, &o, 0));
+            } else {
+                sets.extend(dense_sets(&pp, &vs, &vt, b, &o, &p).unwrap());
+            }
+        }
+        let v = pp.voxel.voxel;
+        let mut line = format!("{} ", pair.id);
+        for (set, stats) in &sets {
+            let right = set
+                .matches
+                .iter()
+                .filter(|m| {
+                    let a = transform_point(&gt, pp.source.down.cloud.points[m.source as usize]);
+                    let b = pp.target.down.cloud.points[m.target as usize];
+                    let d2: f32 = (0..3).map(|k| (a[k] - b[k]).powi(2)).sum();
+                    d2 <= (1.5 * v).powi(2)
+                })
+                .count();
+            let e = totals.entry(set.label.to_string()).or_default();
+            e.0 += right;
+            e.1 += set.matches.len();
+            line += &format!(
+                " {}: {right}/{} {}",
+                set.label,
+                set.matches.len(),
+                if stats.is_null() { String::new() } else { stats.to_string() }
+            );
+        }
+        println!("{line}");
+    }
+    println!("totals {totals:?}");
+}

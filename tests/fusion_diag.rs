@@ -67,3 +67,68 @@ fn match_set_precision() {
     }
     println!("totals {totals:?}");
 }
+
+/// For source points in the ground-truth overlap: how often the true target point is the
+/// nearest (or among the 10 nearest) in each descriptor space.
+#[test]
+#[ignore]
+fn descriptor_ranks() {
+    use gpcr::features::fuse::concat;
+    use gpcr::features::register::lifted_image_features;
+    use gpcr::register::matching::Features;
+    let Ok(dir) = std::env::var("GPCR_DIAG_PAIRS") else { return };
+    let o: FusionOptions = std::env::var("GPCR_DIAG_OPTIONS")
+        .map(|s| serde_json::from_str(&s).expect("options JSON"))
+        .unwrap_or_default();
+    let w: f32 = std::env::var("GPCR_DIAG_W").ok().and_then(|s| s.parse().ok()).unwrap_or(0.5);
+    let p = RegistrationParams::default();
+    let ranks = |fs: &Features, ft: &Features, pairs: &[(usize, usize)]| -> (usize, usize) {
+        let (mut h1, mut h10) = (0, 0);
+        for &(i, j) in pairs {
+            let d = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f32>();
+            let dj = d(fs.row(i), ft.row(j));
+            let better = (0..ft.len()).filter(|&k| d(fs.row(i), ft.row(k)) < dj).count();
+            h1 += (better == 0) as usize;
+            h10 += (better < 10) as usize;
+        }
+        (h1, h10)
+    };
+    for pair in list_pairs(std::path::Path::new(&dir)).unwrap() {
+        let cam = read_camera(&pair.dir).unwrap().unwrap();
+        let ro = ReadOptions { intrinsics: Some(cam.0), depth_scale: cam.1, ..Default::default() };
+        let (s, _) = read_cloud(&pair.dir.join("source.ply"), &ro).unwrap();
+        let (t, _) = read_cloud(&pair.dir.join("target.ply"), &ro).unwrap();
+        let img = |r: &str| image::open(pair.dir.join(format!("{r}.color.jpg"))).ok().map(|i| i.to_rgb8());
+        let inputs = FusionInputs { source_image: img("source"), target_image: img("target") };
+        let gt = read_matrix(&pair.dir.join("gt.txt")).unwrap();
+        let pp = prepare(&s, &t, &p, &Quiet).unwrap();
+        let mut report = Default::default();
+        let (vs, vt) = resolve_views(&s, &t, &inputs, &o, &mut report).unwrap().unwrap();
+        let v = pp.voxel.voxel;
+        let truth: Vec<(usize, usize)> = pp
+            .source
+            .down
+            .cloud
+            .points
+            .iter()
+            .enumerate()
+            .filter_map(|(i, q)| {
+                let n = pp.target.index.nearest_within(&transform_point(&gt, *q), v)?;
+                Some((i, n.index as usize))
+            })
+            .collect();
+        let (is, it, _, _, _) =
+            lifted_image_features(&pp, &vs, &vt, ImageBackend::Color, &o).unwrap().unwrap();
+        let geo = ranks(&pp.source.features, &pp.target.features, &truth);
+        let image = ranks(&is, &it, &truth);
+        let cat = ranks(&concat(&pp.source.features, &is, w), &concat(&pp.target.features, &it, w), &truth);
+        println!(
+            "{} overlap {:4}  hit@1/hit@10  fpfh {:?}  image {:?}  concat {:?}",
+            pair.id,
+            truth.len(),
+            geo,
+            image,
+            cat
+        );
+    }
+}

@@ -12,10 +12,11 @@ pub struct FusionFlags {
     #[arg(long, default_value = "auto")]
     pub image_source: ImageSource,
     /// Image features, comma-separated: color, keypoints, dinov2, sd (the last two need weights).
-    #[arg(long, value_delimiter = ',', default_value = "keypoints")]
+    #[arg(long, value_delimiter = ',', default_value = "color")]
     pub image_features: Vec<ImageBackend>,
-    /// How a dense image feature joins FPFH: concat, noisy-and, none.
-    #[arg(long, default_value = "concat")]
+    /// How a dense image feature joins FPFH: concat, noisy-and, none (keypoints need none:
+    /// they are their own correspondence set).
+    #[arg(long, default_value = "noisy-and")]
     pub fusion: FusionStrategy,
     /// Weight of the FPFH block in concat (the image block gets 1 - W).
     #[arg(long, default_value_t = 0.5)]
@@ -26,7 +27,7 @@ pub struct FusionFlags {
     /// Override any fusion option by name, e.g. `--fusion-set keypoints.ratio=0.8`
     /// (repeatable; names as in the result's `fusion` options).
     #[arg(long = "fusion-set", value_name = "NAME=VALUE")]
-    pub overrides: Vec<String>,
+    pub fusion_overrides: Vec<String>,
 }
 
 impl FusionFlags {
@@ -39,7 +40,7 @@ impl FusionFlags {
             fallback: !self.no_fallback,
             ..Default::default()
         };
-        let o = apply_overrides(o, &self.overrides)?;
+        let o = apply_overrides(o, &self.fusion_overrides)?;
         o.validate()?;
         Ok(o)
     }

@@ -6,6 +6,7 @@ use clap::{Args, ValueEnum};
 use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::{LoadReport, read_cloud, write_ply};
 use gpcr::error::Result;
+use gpcr::features::lift::{View, colorize};
 use gpcr::features::register::register_fused;
 use gpcr::features::{FusionInputs, ImageSource};
 use gpcr::register::pipeline::Quiet;
@@ -15,6 +16,12 @@ use std::path::PathBuf;
 
 /// Exit code when the registration ran but its verdict is "not trusted" (success: false).
 pub const EXIT_UNTRUSTED: i32 = 8;
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
+pub enum AlignedColors {
+    Tint,
+    Image,
+}
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum OutputFormat {
@@ -34,6 +41,10 @@ pub struct RegisterArgs {
     /// (source orange, target blue).
     #[arg(long)]
     pub write_aligned: Option<PathBuf>,
+    /// Colours of --write-aligned: tint (source orange, target blue) or image (each point's
+    /// colour from its view's image: the XYZ-RGB output for colour-point-cloud methods).
+    #[arg(long, value_enum, default_value = "tint")]
+    pub aligned_colors: AlignedColors,
     #[command(flatten)]
     pub reg: RegistrationFlags,
     #[command(flatten)]
@@ -59,7 +70,11 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
     };
     let result = register_fused(&source, &target, &inputs, &params, &fusion, &Quiet)?;
     if let Some(path) = &a.write_aligned {
-        write_ply(path, &aligned_cloud(&source, &target, &result))?;
+        let mut merged = aligned_cloud(&source, &target, &result);
+        if a.aligned_colors == AlignedColors::Image {
+            merged.colors = Some(image_colors(&source, &target, &inputs, result.voxel.voxel));
+        }
+        write_ply(path, &merged)?;
     }
     match a.format {
         OutputFormat::Json => {
@@ -73,6 +88,18 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
         OutputFormat::Text => print_summary(&a, &src_report, &tgt_report, &result),
     }
     Ok(if result.success { 0 } else { EXIT_UNTRUSTED })
+}
+
+/// Each cloud's colours from its view's image (uploaded, or its own per-point colours), grey
+/// where a cloud has no image.
+fn image_colors(source: &PointCloud, target: &PointCloud, inputs: &FusionInputs, voxel: f32) -> Vec<[u8; 3]> {
+    let one = |c: &PointCloud, img: Option<&image::RgbImage>| match View::new(c, img) {
+        Some(v) => colorize(&c.points, &v, voxel, [128; 3]),
+        None => c.colors.clone().unwrap_or_else(|| vec![[128; 3]; c.len()]),
+    };
+    let mut out = one(source, inputs.source_image.as_ref());
+    out.extend(one(target, inputs.target_image.as_ref()));
+    out
 }
 
 /// Both clouds in the target frame, tinted so a viewer tells them apart at a glance.

@@ -36,28 +36,57 @@ pub fn concat(geometry: &Features, image: &Features, w: f32) -> Features {
     Features { dim, data }
 }
 
-/// Dual-softmax probabilities of one modality: P_ij = softmax_j(S_ij / t) softmax_i(S_ij / t),
-/// S = cosine similarity. Rows/columns flagged false are left out of the softmaxes and get `none`.
-fn dual_softmax(a: &Features, b: &Features, va: &[bool], vb: &[bool], t: f32, none: f32) -> DMatrix<f32> {
+const BLOCK_ROWS: usize = 128;
+
+/// One modality's dual-softmax ingredients: E_ij = exp((S_ij - 1) / t) for S the cosine
+/// similarity (row-major, `na` x `nb`; cosine <= 1, so nothing overflows), and the row and column
+/// sums over valid entries (kept as reciprocals). P_ij = (E_ij / row_i) (E_ij / col_j) is formed
+/// on the fly.
+struct Softmax {
+    e: Vec<f32>,
+    row: Vec<f32>,
+    col: Vec<f32>,
+}
+
+fn softmax_parts(a: &Features, b: &Features, va: &[bool], vb: &[bool], t: f32) -> Softmax {
     let (na, nb) = (a.len(), b.len());
     let (a, b) = (normalised(a), normalised(b));
-    let ma = DMatrix::from_row_slice(na, a.dim, &a.data);
-    let mb = DMatrix::from_row_slice(nb, b.dim, &b.data);
-    // Similarities scaled by 1/t; cosine <= 1, so exp(s - 1/t) never overflows.
-    let mut s = (ma * mb.transpose()) / t;
-    let top = 1.0 / t;
-    s.iter_mut().for_each(|x| *x = (*x - top).exp());
-    let row_sum: Vec<f32> =
-        (0..na).map(|i| (0..nb).filter(|&j| vb[j]).map(|j| s[(i, j)]).sum::<f32>().max(1e-30)).collect();
-    let col_sum: Vec<f32> =
-        (0..nb).map(|j| (0..na).filter(|&i| va[i]).map(|i| s[(i, j)]).sum::<f32>().max(1e-30)).collect();
-    for j in 0..nb {
-        for i in 0..na {
-            let e = s[(i, j)];
-            s[(i, j)] = if va[i] && vb[j] { (e / row_sum[i]) * (e / col_sum[j]) } else { none };
-        }
+    let mb = DMatrix::from_column_slice(b.dim, nb, &b.data).transpose(); // nb x dim
+    let blocks: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = (0..na.div_ceil(BLOCK_ROWS))
+        .into_par_iter()
+        .map(|k| {
+            let (lo, hi) = (k * BLOCK_ROWS, ((k + 1) * BLOCK_ROWS).min(na));
+            let ma = DMatrix::from_column_slice(a.dim, hi - lo, &a.data[lo * a.dim..hi * a.dim]);
+            let dots = &mb * ma; // nb x rows: column r holds row lo + r of S, contiguous over j
+            let mut e = Vec::with_capacity((hi - lo) * nb);
+            let mut row = vec![0f32; hi - lo];
+            let mut col = vec![0f32; nb];
+            for r in 0..hi - lo {
+                for (j, &d) in dots.column(r).iter().enumerate() {
+                    let x = ((d - 1.0) / t).exp();
+                    e.push(x);
+                    if vb[j] {
+                        row[r] += x;
+                    }
+                    if va[lo + r] {
+                        col[j] += x;
+                    }
+                }
+            }
+            (e, row, col)
+        })
+        .collect();
+    let mut out =
+        Softmax { e: Vec::with_capacity(na * nb), row: Vec::with_capacity(na), col: vec![0f32; nb] };
+    // Blocks merge in order: the sums are deterministic for a given block size.
+    for (e, row, col) in blocks {
+        out.e.extend(e);
+        out.row.extend(row);
+        out.col.iter_mut().zip(col).for_each(|(c, x)| *c += x);
     }
-    s
+    // Stored as reciprocals: the fused pass multiplies instead of dividing.
+    out.row.iter_mut().chain(out.col.iter_mut()).for_each(|x| *x = 1.0 / x.max(1e-30));
+    out
 }
 
 /// Noisy-AND of two probabilities under prior `pi`.
@@ -95,19 +124,52 @@ pub fn noisy_and_matches(
     }
     let all_s = vec![true; ns];
     let all_t = vec![true; nt];
-    let (pg, pimg) = rayon::join(
-        || dual_softmax(geo_s, geo_t, &all_s, &all_t, np.temperature_geometry, 0.0),
-        || dual_softmax(img_s, img_t, valid_s, valid_t, np.temperature_image, np.prior),
+    let (g, im) = rayon::join(
+        || softmax_parts(geo_s, geo_t, &all_s, &all_t, np.temperature_geometry),
+        || softmax_parts(img_s, img_t, valid_s, valid_t, np.temperature_image),
     );
-    let fused = |i: usize, j: usize| noisy_and(pimg[(i, j)], pg[(i, j)], np.prior);
-    let row_best: Vec<(usize, f32)> = (0..ns)
+    let pi = np.prior;
+    // One pass over the fused matrix: each row's best, and per block of rows each column's best.
+    type Best = (Vec<(usize, f32)>, Vec<(usize, f32)>);
+    let per_block: Vec<Best> = (0..ns.div_ceil(BLOCK_ROWS))
         .into_par_iter()
-        .map(|i| (0..nt).map(|j| (j, fused(i, j))).fold((0, -1.0), |b, x| if x.1 > b.1 { x } else { b }))
+        .map(|k| {
+            let (lo, hi) = (k * BLOCK_ROWS, ((k + 1) * BLOCK_ROWS).min(ns));
+            let mut rows = Vec::with_capacity(hi - lo);
+            let mut cols = vec![(usize::MAX, -1f32); nt];
+            for i in lo..hi {
+                let mut best = (0usize, -1f32);
+                let (ge, ie) = (&g.e[i * nt..(i + 1) * nt], &im.e[i * nt..(i + 1) * nt]);
+                let (gr, ir) = (g.row[i], im.row[i]);
+                for j in 0..nt {
+                    let x = ge[j];
+                    let p_geo = x * x * gr * g.col[j];
+                    // No image feature on either side: exactly the prior, i.e. no evidence.
+                    let p_img = if valid_s[i] && valid_t[j] { ie[j] * ie[j] * ir * im.col[j] } else { pi };
+                    let p = noisy_and(p_img, p_geo, pi);
+                    if p > best.1 {
+                        best = (j, p);
+                    }
+                    if p > cols[j].1 {
+                        cols[j] = (i, p);
+                    }
+                }
+                rows.push(best);
+            }
+            (rows, cols)
+        })
         .collect();
-    let col_best: Vec<usize> = (0..nt)
-        .into_par_iter()
-        .map(|j| (0..ns).map(|i| (i, fused(i, j))).fold((0, -1.0), |b, x| if x.1 > b.1 { x } else { b }).0)
-        .collect();
+    let mut row_best = Vec::with_capacity(ns);
+    let mut col_best = vec![(usize::MAX, -1f32); nt];
+    for (rows, cols) in per_block {
+        row_best.extend(rows);
+        for (slot, c) in col_best.iter_mut().zip(cols) {
+            if c.1 > slot.1 {
+                *slot = c;
+            }
+        }
+    }
+    let col_best: Vec<usize> = col_best.into_iter().map(|c| c.0).collect();
     let mut mutual = Vec::new();
     let mut one_way = Vec::new();
     for (i, &(j, p)) in row_best.iter().enumerate() {

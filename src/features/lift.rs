@@ -160,6 +160,18 @@ fn render_colors(cloud: &PointCloud, camera: &Intrinsics) -> Option<RgbImage> {
     RgbImage::from_raw(w, h, raw)
 }
 
+/// Per-point colours from a view's image (the XYZ-RGB output for colour-point-cloud methods):
+/// each point takes the colour at its pixel when the camera saw it, else `fallback`.
+pub fn colorize(points: &[[f32; 3]], view: &View, tolerance: f32, fallback: [u8; 3]) -> Vec<[u8; 3]> {
+    points
+        .par_iter()
+        .map(|p| match view.visible_pixel(*p, tolerance) {
+            Some((u, v)) => view.image.get_pixel(u.round() as u32, v.round() as u32).0,
+            None => fallback,
+        })
+        .collect()
+}
+
 /// A dense feature map over a view: cell (x, y) describes image pixel (x * stride, y * stride).
 #[derive(Debug, Clone)]
 pub struct FeatureMap {
@@ -286,6 +298,15 @@ mod tests {
         let p = view.lift_pixel(5.0, 7.0, 0.05).unwrap();
         assert!((p[2] - 2.0).abs() < 1e-6);
         assert!(view.lift_pixel(20.0, 25.0, 0.05).is_none(), "box edge");
+    }
+
+    #[test]
+    fn colorize_samples_visible_points_only() {
+        let view = View::new(&scene(), None).unwrap();
+        let k = camera();
+        let c =
+            colorize(&[k.unproject(10.0, 5.0, 2.0), k.unproject(25.0, 25.0, 2.0)], &view, 0.05, [1, 2, 3]);
+        assert_eq!(c, vec![[40, 100, 200], [1, 2, 3]]);
     }
 
     #[test]

@@ -112,6 +112,9 @@ pub struct FusionOptions {
     /// noisy-AND: dual-softmax temperatures on cosine similarities (geometry, image).
     pub softmax_temperature_geometry: f32,
     pub softmax_temperature_image: f32,
+    /// noisy-AND: top the mutual matches up to this many with one-way best entries
+    /// (`None` = the registration's `matching.min_correspondences`).
+    pub noisy_and_min_correspondences: Option<usize>,
     /// Keep geometry when a fused estimate disagrees with it and has fewer inliers.
     pub fallback: bool,
     pub color: color::ColorParams,
@@ -124,13 +127,16 @@ impl Default for FusionOptions {
     fn default() -> Self {
         FusionOptions {
             image_source: ImageSource::Auto,
-            image_features: vec![ImageBackend::Keypoints],
-            fusion: FusionStrategy::None,
+            // The best measured combination (bench/fusion/RESULTS.md): colour statistics fused
+            // with FPFH by noisy-AND. Without colour for both views, `auto` means geometry only.
+            image_features: vec![ImageBackend::Color],
+            fusion: FusionStrategy::NoisyAnd,
             fusion_weight: 0.5,
             pca_dims: 64,
             noisy_and_prior: None,
-            softmax_temperature_geometry: 0.05,
-            softmax_temperature_image: 0.05,
+            softmax_temperature_geometry: 0.02,
+            softmax_temperature_image: 0.02,
+            noisy_and_min_correspondences: None,
             fallback: true,
             color: color::ColorParams::default(),
             keypoints: keypoints::KeypointParams::default(),

@@ -82,7 +82,13 @@ pub fn register_fused(
     let voxel = pair.voxel.voxel as f64;
     let decision: Mutex<(bool, String)> = Mutex::new((false, String::new()));
     let rule = |c: &[Candidate]| {
-        let (allowed, applied, why) = fallback_rule(c, &pool, inlier_dist, voxel, o.fallback);
+        let rule = FallbackRule {
+            inlier_dist,
+            voxel,
+            min_visibility_ratio: p.min_visibility_ratio,
+            enabled: o.fallback,
+        };
+        let (allowed, applied, why) = rule.apply(c, &pool);
         *decision.lock().unwrap_or_else(|e| e.into_inner()) = (applied, why);
         allowed
     };
@@ -186,19 +192,19 @@ pub fn keypoint_set(
     (MatchSet { label: "keypoints", matches }, stats)
 }
 
-/// A dense backend's map lifted onto both clouds, PCA-reduced, and fused as asked.
-pub fn dense_sets(
+/// A dense backend's image features on both clouds' descriptor-resolution points, reduced by
+/// one PCA fitted on both: (source rows, target rows, source valid, target valid, stats).
+pub type LiftedPair = (Features, Features, Vec<bool>, Vec<bool>, serde_json::Value);
+
+pub fn lifted_image_features(
     pair: &PreparedPair,
     vs: &View,
     vt: &View,
     b: ImageBackend,
     o: &FusionOptions,
-    p: &RegistrationParams,
-) -> Result<Vec<(MatchSet, serde_json::Value)>> {
-    let Some(backend) = dense_backend(b, &o.color) else { return Ok(vec![]) };
-    if o.fusion == FusionStrategy::None {
-        return Ok(vec![]);
-    }
+) -> Result<Option<LiftedPair>> {
+    let Some(backend) = dense_backend(b, &o.color) else { return Ok(None) };
+    let t0 = Instant::now();
     let v = pair.voxel.voxel;
     let (ms, mt) = rayon::join(|| backend.feature_map(vs, v), || backend.feature_map(vt, v));
     let (ms, mt) = (ms?, mt?);
@@ -207,15 +213,37 @@ pub fn dense_sets(
         || lift(&pair.source.down.cloud.points, vs, &ms, tol),
         || lift(&pair.target.down.cloud.points, vt, &mt, tol),
     );
+    let Some(pca) = Pca::fit(&[(&ls.features, &ls.valid), (&lt.features, &lt.valid)], o.pca_dims) else {
+        return Ok(None);
+    };
     let stats = serde_json::json!({
         "backend": b.as_str(),
         "valid_points": [ls.valid_count(), lt.valid_count()],
         "points": [ls.valid.len(), lt.valid.len()],
+        "pca_dims": pca.dims(),
+        "feature_seconds": t0.elapsed().as_secs_f64(),
     });
-    let Some(pca) = Pca::fit(&[(&ls.features, &ls.valid), (&lt.features, &lt.valid)], o.pca_dims) else {
+    let (is, it) = (pca.project(&ls.features, &ls.valid), pca.project(&lt.features, &lt.valid));
+    Ok(Some((is, it, ls.valid, lt.valid, stats)))
+}
+
+/// The fused match set of a dense backend, as `o.fusion` asks.
+pub fn dense_sets(
+    pair: &PreparedPair,
+    vs: &View,
+    vt: &View,
+    b: ImageBackend,
+    o: &FusionOptions,
+    p: &RegistrationParams,
+) -> Result<Vec<(MatchSet, serde_json::Value)>> {
+    if o.fusion == FusionStrategy::None {
+        return Ok(vec![]);
+    }
+    let Some((is, it, vs_ok, vt_ok, stats)) = lifted_image_features(pair, vs, vt, b, o)? else {
         return Ok(vec![]);
     };
-    let (is, it) = (pca.project(&ls.features, &ls.valid), pca.project(&lt.features, &lt.valid));
+    let (ls, lt) = (vs_ok, vt_ok);
+    let t0 = Instant::now();
     let (gs, gt) = (&pair.source.features, &pair.target.features);
     let set = match o.fusion {
         FusionStrategy::Concat => {
@@ -231,15 +259,19 @@ pub fn dense_sets(
                 temperature_geometry: o.softmax_temperature_geometry,
                 temperature_image: o.softmax_temperature_image,
             };
-            let m = noisy_and_matches(&cs, &ct, &is, &it, &ls.valid, &lt.valid, &np, &p.matching);
+            let mut mp = p.matching;
+            mp.min_correspondences = o.noisy_and_min_correspondences.unwrap_or(mp.min_correspondences);
+            let m = noisy_and_matches(&cs, &ct, &is, &it, &ls, &lt, &np, &mp);
             MatchSet { label: "noisy_and", matches: m }
         }
         FusionStrategy::None => unreachable!("returned above"),
     };
+    let mut stats = stats;
+    stats["match_seconds"] = t0.elapsed().as_secs_f64().into();
     Ok(vec![(set, stats)])
 }
 
-fn centred(a: &Features, b: &Features) -> (Features, Features) {
+pub fn centred(a: &Features, b: &Features) -> (Features, Features) {
     let n = (a.len() + b.len()).max(1) as f32;
     let mut mean = vec![0f32; a.dim];
     for f in [a, b] {
@@ -280,45 +312,147 @@ fn best_of(c: &[Candidate], keep: impl Fn(&Candidate) -> bool) -> Option<usize> 
     })
 }
 
-/// The fallback rule: which candidates may win, whether it overruled a fused estimate, and why.
-pub fn fallback_rule(
-    c: &[Candidate],
-    pool: &(Vec<[f32; 3]>, Vec<[f32; 3]>),
-    inlier_dist: f64,
-    voxel: f64,
-    enabled: bool,
-) -> (Vec<bool>, bool, String) {
-    let all = vec![true; c.len()];
-    let Some(top) = best_of(c, |_| true) else { return (all, false, "no estimator produced a pose".into()) };
-    if c[top].match_set == GEOMETRY {
-        return (all, false, "the geometry-only estimate ranked first".into());
-    }
-    let Some(geo) = best_of(c, |x| x.match_set == GEOMETRY) else {
-        return (all, false, format!("only the {} set produced a pose", c[top].match_set));
-    };
-    let (tf, tg) = (as_transform(&c[top].transform), as_transform(&c[geo].transform));
-    let (deg, dist) = pose_difference(&tf, &tg);
-    let count = |t: &Transform| inliers_under(t, &pool.0, &pool.1, inlier_dist).len();
-    let (nf, ng) = (count(&tf), count(&tg));
-    let disagree = deg > 10.0 || dist > 4.0 * voxel;
-    let label = c[top].match_set;
-    if disagree && nf < ng && enabled {
+/// The fallback rule (issue 5): when the best fused estimate and the best geometry-only
+/// estimate disagree (over 10 degrees or 4 voxels apart, the verdict's own disagreement test)
+/// and the fused one has fewer inliers (over the common pool), geometry is kept.
+///
+/// One refinement, measured on the 7-Scenes gap-100 suite: a geometry estimate that the
+/// free-space check itself rejects (ratio below the verdict's `min_visibility_ratio`) is no
+/// reference to fall back to, since the verdict would refuse it anyway; the fused estimate stands.
+pub struct FallbackRule {
+    pub inlier_dist: f64,
+    pub voxel: f64,
+    pub min_visibility_ratio: f64,
+    pub enabled: bool,
+}
+
+impl FallbackRule {
+    /// Which candidates may win, whether the rule overruled a fused estimate, and why.
+    pub fn apply(&self, c: &[Candidate], pool: &(Vec<[f32; 3]>, Vec<[f32; 3]>)) -> (Vec<bool>, bool, String) {
+        let all = vec![true; c.len()];
+        let Some(top) = best_of(c, |_| true) else {
+            return (all, false, "no estimator produced a pose".into());
+        };
+        if c[top].match_set == GEOMETRY {
+            return (all, false, "the geometry-only estimate ranked first".into());
+        }
+        let label = c[top].match_set;
+        let Some(geo) = best_of(c, |x| x.match_set == GEOMETRY) else {
+            return (all, false, format!("only the {label} set produced a pose"));
+        };
+        let (tf, tg) = (as_transform(&c[top].transform), as_transform(&c[geo].transform));
+        let (deg, dist) = pose_difference(&tf, &tg);
+        if deg <= 10.0 && dist <= 4.0 * self.voxel {
+            return (
+                all,
+                false,
+                format!(
+                    "the {label} estimate ranked first and agrees with geometry's ({deg:.1} deg, {dist:.2} m)"
+                ),
+            );
+        }
+        let count = |t: &Transform| inliers_under(t, &pool.0, &pool.1, self.inlier_dist).len();
+        let (nf, ng) = (count(&tf), count(&tg));
+        let n = pool.0.len();
+        if nf >= ng {
+            let why = format!(
+                "the {label} estimate ranked first with at least geometry's inliers ({nf} vs {ng} of {n})"
+            );
+            return (all, false, why);
+        }
+        if let Some(v) = c[geo].visibility.filter(|v| v.ratio < self.min_visibility_ratio) {
+            let why = format!(
+                "the {label} estimate ranked first; it has fewer inliers than geometry's ({nf} vs {ng} of {n}), \
+                 but the free-space check rejects the geometry estimate (ratio {:.2} < {:.2}): no fallback",
+                v.ratio, self.min_visibility_ratio
+            );
+            return (all, false, why);
+        }
+        if !self.enabled {
+            let why = format!(
+                "the {label} estimate ranked first with fewer inliers than geometry's ({nf} vs {ng} of {n}); fallback disabled"
+            );
+            return (all, false, why);
+        }
         let allowed = c.iter().map(|x| x.match_set == GEOMETRY).collect();
         let why = format!(
-            "fallback: the {label} estimate ranked first but differs from geometry's by {deg:.1} deg, \
-             {dist:.2} m with fewer inliers ({nf} vs {ng} of {} pooled correspondences): geometry kept",
-            pool.0.len()
+            "fallback: the {label} estimate ranked first but differs from geometry's by {deg:.1} deg, {dist:.2} m \
+             with fewer inliers ({nf} vs {ng} of {n} pooled correspondences): geometry kept"
         );
-        return (allowed, true, why);
+        (allowed, true, why)
     }
-    let why = if !disagree {
-        format!("the {label} estimate ranked first and agrees with geometry's ({deg:.1} deg, {dist:.2} m)")
-    } else if nf >= ng {
-        format!("the {label} estimate ranked first with at least geometry's inliers ({nf} vs {ng})")
-    } else {
-        format!(
-            "the {label} estimate ranked first with fewer inliers than geometry's ({nf} vs {ng}); fallback disabled"
-        )
-    };
-    (all, false, why)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::register::result::matrix_rows;
+    use crate::register::visibility::Visibility;
+
+    fn candidate(set: &'static str, shift: f64, score: f64, ratio: f64) -> Candidate {
+        let mut t = Transform::identity();
+        t[(0, 3)] = shift;
+        Candidate {
+            estimator: "kcore",
+            match_set: set,
+            ok: true,
+            error: None,
+            inliers: 10,
+            fitness: 0.3,
+            inlier_rmse: 0.01,
+            visibility: Some(Visibility { agree: 100, violate: 10, occluded: 0, ratio, score }),
+            seconds: 0.0,
+            stats: serde_json::Value::Null,
+            transform: matrix_rows(&t),
+        }
+    }
+
+    /// A pool of 30 correspondences: 20 explained by the identity, 10 by a 1 m shift in x.
+    fn pool() -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        let src: Vec<[f32; 3]> = (0..30).map(|i| [i as f32 * 0.1, 0.0, 2.0]).collect();
+        let tgt =
+            src.iter().enumerate().map(|(i, p)| if i < 20 { *p } else { [p[0] + 1.0, p[1], p[2]] }).collect();
+        (src, tgt)
+    }
+
+    const RULE: FallbackRule =
+        FallbackRule { inlier_dist: 0.075, voxel: 0.05, min_visibility_ratio: 0.7, enabled: true };
+
+    #[test]
+    fn a_fused_estimate_with_fewer_inliers_that_disagrees_falls_back_to_geometry() {
+        let c = [candidate(GEOMETRY, 0.0, 50.0, 0.9), candidate("noisy_and", 1.0, 80.0, 0.9)];
+        let (allowed, applied, why) = RULE.apply(&c, &pool());
+        assert_eq!(allowed, vec![true, false]);
+        assert!(applied && why.starts_with("fallback"), "{why}");
+        assert!(why.contains("10 vs 20"), "{why}");
+        // Disabled: the fused estimate may win, and the report says the rule was off.
+        let off = FallbackRule { enabled: false, ..RULE };
+        let (allowed, applied, why) = off.apply(&c, &pool());
+        assert_eq!((allowed, applied), (vec![true, true], false));
+        assert!(why.contains("fallback disabled"), "{why}");
+    }
+
+    #[test]
+    fn agreeing_or_better_supported_fused_estimates_stand() {
+        // Agreement: poses 2 cm apart.
+        let c = [candidate(GEOMETRY, 0.0, 50.0, 0.9), candidate("concat", 0.02, 80.0, 0.9)];
+        let (allowed, applied, why) = RULE.apply(&c, &pool());
+        assert_eq!((allowed, applied), (vec![true, true], false));
+        assert!(why.contains("agrees"), "{why}");
+        // More inliers: the fused pose explains the 20.
+        let c = [candidate(GEOMETRY, 1.0, 50.0, 0.9), candidate("concat", 0.0, 80.0, 0.9)];
+        let (_, applied, why) = RULE.apply(&c, &pool());
+        assert!(!applied && why.contains("20 vs 10"), "{why}");
+        // Geometry first: nothing to decide.
+        let c = [candidate(GEOMETRY, 0.0, 90.0, 0.9), candidate("concat", 1.0, 80.0, 0.9)];
+        assert!(RULE.apply(&c, &pool()).2.contains("geometry-only estimate ranked first"));
+    }
+
+    #[test]
+    fn a_geometry_estimate_the_free_space_check_rejects_is_no_fallback() {
+        let c = [candidate(GEOMETRY, 0.0, -50.0, 0.5), candidate("noisy_and", 1.0, 80.0, 0.9)];
+        let (allowed, applied, why) = RULE.apply(&c, &pool());
+        assert_eq!((allowed, applied), (vec![true, true], false));
+        assert!(why.contains("free-space check rejects"), "{why}");
+    }
 }

@@ -1,0 +1,197 @@
+//! Image-feature fusion on real 7-Scenes frames (colour and depth from ../shared/data) and the
+//! command line's fusion options.
+
+mod common;
+
+use common::*;
+use gpcr::cloud::io::{ReadOptions, read_cloud};
+use gpcr::eval::pose_errors;
+use gpcr::features::register::register_fused;
+use gpcr::features::{FusionInputs, FusionOptions, FusionStrategy, ImageBackend, ImageSource};
+use gpcr::register::params::RegistrationParams;
+use gpcr::register::pipeline::{Quiet, register};
+use std::process::Command;
+
+fn color(i: usize) -> image::RgbImage {
+    image::open(frame_path(i, "color.jpg")).unwrap().to_rgb8()
+}
+
+fn inputs(s: usize, t: usize) -> FusionInputs {
+    FusionInputs { source_image: Some(color(s)), target_image: Some(color(t)) }
+}
+
+fn options(b: &[ImageBackend], f: FusionStrategy) -> FusionOptions {
+    FusionOptions {
+        image_source: ImageSource::Color,
+        image_features: b.to_vec(),
+        fusion: f,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn every_combination_registers_an_overlapping_pair_and_reports_its_choice() {
+    let (s, t) = (frame_cloud(100), frame_cloud(150));
+    let p = RegistrationParams::default();
+    let gt = frame_gt(100, 150);
+    let combos = [
+        (vec![ImageBackend::Color], FusionStrategy::Concat, "concat"),
+        (vec![ImageBackend::Color], FusionStrategy::NoisyAnd, "noisy_and"),
+        (vec![ImageBackend::Keypoints], FusionStrategy::None, "keypoints"),
+    ];
+    for (b, f, label) in combos {
+        let r = register_fused(&s, &t, &inputs(100, 150), &p, &options(&b, f), &Quiet).unwrap();
+        let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
+        assert!(r.success && re < 3.0 && te < 0.08, "{label}: {re:.2} deg {te:.3} m");
+        let f = r.fusion.as_ref().expect("fusion report");
+        assert_eq!(f.image_source, "color");
+        assert_eq!((f.source_view.as_str(), f.target_view.as_str()), ("uploaded_image", "uploaded_image"));
+        assert_eq!(f.sets[0].label, "geometry");
+        assert!(f.sets.iter().any(|x| x.label == label && x.matches > 0), "{label}: {:?}", f.sets);
+        assert_eq!(f.winner, r.match_set);
+        assert!(!f.why.is_empty());
+        let doc = serde_json::to_value(&r).unwrap();
+        assert_eq!(doc["fusion"]["winner"], r.match_set);
+    }
+}
+
+#[test]
+fn per_point_colours_are_an_image_source_too() {
+    // Depth PNG + colour image read together: the colours live on the points, no image is kept.
+    let cloud = |i: usize| {
+        let o = ReadOptions {
+            intrinsics: Some(kinect()),
+            color_image: Some(std::fs::read(frame_path(i, "color.jpg")).unwrap()),
+            ..Default::default()
+        };
+        read_cloud(&frame_path(i, "depth.png"), &o).unwrap().0
+    };
+    let (s, t) = (cloud(300), cloud(340));
+    let o = FusionOptions { image_source: ImageSource::Auto, ..Default::default() };
+    let r =
+        register_fused(&s, &t, &FusionInputs::default(), &RegistrationParams::default(), &o, &Quiet).unwrap();
+    let f = r.fusion.as_ref().unwrap();
+    assert_eq!((f.source_view.as_str(), f.target_view.as_str()), ("point_colors", "point_colors"));
+    assert_eq!(f.backends, vec!["color"]);
+    let (re, te) = pose_errors(&as_matrix(&r.transform), &frame_gt(300, 340));
+    assert!(re < 3.0 && te < 0.1, "{re:.2} deg {te:.3} m");
+}
+
+#[test]
+fn without_colour_auto_is_exactly_geometry() {
+    let (s, t) = (frame_cloud(100), frame_cloud(150));
+    let p = RegistrationParams::default();
+    let fused =
+        register_fused(&s, &t, &FusionInputs::default(), &p, &FusionOptions::default(), &Quiet).unwrap();
+    let plain = register(&s, &t, &p, &Quiet).unwrap();
+    assert_eq!(fused.transform, plain.transform, "same seed, same sets, same result");
+    let f = fused.fusion.unwrap();
+    assert!(f.image_source.starts_with("none"), "{}", f.image_source);
+    assert_eq!(f.winner, "geometry");
+    // Asking for colour explicitly is an error that says what is missing.
+    let o = FusionOptions { image_source: ImageSource::Color, ..Default::default() };
+    let e = register_fused(&s, &t, &FusionInputs::default(), &p, &o, &Quiet).unwrap_err();
+    assert!(e.message.contains("neither a colour image nor per-point colours"), "{}", e.message);
+}
+
+#[test]
+fn learned_backends_and_generated_images_refuse_without_weights() {
+    let (s, t) = (frame_cloud(100), frame_cloud(150));
+    let p = RegistrationParams::default();
+    for b in [ImageBackend::Dinov2, ImageBackend::Sd] {
+        let o = options(&[b], FusionStrategy::Concat);
+        let e = register_fused(&s, &t, &inputs(100, 150), &p, &o, &Quiet).unwrap_err();
+        assert!(e.message.contains("weights not configured"), "{}", e.message);
+    }
+    let o = FusionOptions { image_source: ImageSource::Generated, ..Default::default() };
+    let e = register_fused(&s, &t, &inputs(100, 150), &p, &o, &Quiet).unwrap_err();
+    assert!(e.message.contains("generator is not configured"), "{}", e.message);
+}
+
+fn gpcr() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_gpcr"))
+}
+
+#[test]
+fn cli_register_takes_fusion_flags_and_reports_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let aligned = dir.path().join("aligned.ply");
+    let out = gpcr()
+        .args(["register", "--format", "json", "--intrinsics", "585,585,320,240"])
+        .arg(frame_path(100, "depth.png"))
+        .arg(frame_path(150, "depth.png"))
+        .arg("--source-color")
+        .arg(frame_path(100, "color.jpg"))
+        .arg("--target-color")
+        .arg(frame_path(150, "color.jpg"))
+        .args(["--image-source", "color", "--image-features", "color", "--fusion", "concat"])
+        .args(["--fusion-weight", "0.6", "--fusion-set", "color.shells=3"])
+        .arg("--write-aligned")
+        .arg(&aligned)
+        .args(["--aligned-colors", "image"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let f = &doc["result"]["fusion"];
+    assert_eq!(f["strategy"], "concat");
+    assert_eq!(f["backends"][0], "color");
+    assert!(f["sets"].as_array().unwrap().iter().any(|s| s["label"] == "concat"));
+    // XYZ-RGB output: the points carry their images' colours, not the two tints.
+    let (merged, _) = read_cloud(&aligned, &ReadOptions::default()).unwrap();
+    let colors = merged.colors.unwrap();
+    let distinct: std::collections::HashSet<[u8; 3]> = colors.iter().copied().collect();
+    assert!(distinct.len() > 1000, "{} distinct colours", distinct.len());
+
+    let bad = gpcr()
+        .args(["register", "--intrinsics", "585,585,320,240", "--image-features", "dinov2"])
+        .arg(frame_path(100, "depth.png"))
+        .arg(frame_path(150, "depth.png"))
+        .arg("--source-color")
+        .arg(frame_path(100, "color.jpg"))
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("weights not configured"));
+    let bad = gpcr().args(["register", "a.ply", "b.ply", "--fusion", "sum"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("concat, noisy-and, none"));
+}
+
+#[test]
+fn cli_eval_uses_the_pair_colour_images() {
+    // A two-pair suite in the shared benchmark layout, written from the real frames.
+    let dir = tempfile::tempdir().unwrap();
+    let k = kinect();
+    std::fs::write(
+        dir.path().join("pairs.tsv"),
+        "id\tsource_frame\ttarget_frame\n000\t100\t150\n001\t300\t340\n",
+    )
+    .unwrap();
+    for (id, s, t) in [("000", 100, 150), ("001", 300, 340)] {
+        let d = dir.path().join(id);
+        std::fs::create_dir(&d).unwrap();
+        for (role, i) in [("source", s), ("target", t)] {
+            let cloud = frame_cloud(i);
+            std::fs::write(d.join(format!("{role}.ply")), gpcr::cloud::io::encode_ply(&cloud)).unwrap();
+            std::fs::copy(frame_path(i, "color.jpg"), d.join(format!("{role}.color.jpg"))).unwrap();
+        }
+        let cam = serde_json::json!({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": 640, "height": 480, "depth_scale": 1000.0});
+        std::fs::write(d.join("camera.json"), cam.to_string()).unwrap();
+        let gt = frame_gt(s, t);
+        let text: String = (0..4)
+            .map(|r| format!("{} {} {} {}\n", gt[(r, 0)], gt[(r, 1)], gt[(r, 2)], gt[(r, 3)]))
+            .collect();
+        std::fs::write(d.join("gt.txt"), text).unwrap();
+    }
+    let results = dir.path().join("results.jsonl");
+    let out =
+        gpcr().arg("eval").arg(dir.path()).arg("--out").arg(&results).arg("--summary").output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("RR(15deg,30cm) 100.0"));
+    for line in std::fs::read_to_string(&results).unwrap().lines() {
+        let r: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert_eq!(r["fusion"]["source_view"], "uploaded_image", "{line}");
+        assert_eq!(r["fusion"]["strategy"], "noisy-and");
+        assert!(r["match_set"].is_string());
+    }
+}

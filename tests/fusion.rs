@@ -24,7 +24,7 @@ fn options(b: &[ImageBackend], f: FusionStrategy) -> FusionOptions {
     FusionOptions {
         image_source: ImageSource::Color,
         image_features: b.to_vec(),
-        fusion: f,
+        fusion: vec![f],
         ..Default::default()
     }
 }

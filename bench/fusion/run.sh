@@ -5,7 +5,7 @@
 #   bench/fusion/run.sh [OUT_DIR]          (default /tmp/gpcr-fusion-bench)
 # Environment: GPCR (binary, default $CARGO_TARGET_DIR/release/gpcr or target/release/gpcr),
 # PAIRS (folder holding 7s-gap50, 7s-gap100, 7s-gap200; default /tmp/pairs),
-# SUITES (default "50 100 200"), PY (python with numpy, default /tmp/o3d/bin/python),
+# SUITES (default "50 100 200"), COMBOS (comma-separated names, default all), PY (python with numpy, default /tmp/o3d/bin/python),
 # GPCR_SHARED (the shared kit, default ../shared next to the repository).
 # The suites are made by ../shared/bench/rgbd_pairs.py (see ../shared/bench/README.md).
 set -euo pipefail
@@ -30,7 +30,16 @@ combos=(
   "color+keypoints+noisy-and|--image-features color,keypoints --fusion noisy-and"
   "color+concat(w=0.85)|--image-features color --fusion concat --fusion-weight 0.85"
   "color+noisy-and,no-fallback|--image-features color --fusion noisy-and --no-fallback"
+  "color+noisy-and+concat(w=0.85)|--image-features color --fusion noisy-and,concat --fusion-weight 0.85"
 )
+# COMBOS="geometry,keypoints,..." keeps only the named ones.
+if [ -n "${COMBOS:-}" ]; then
+  keep=()
+  for c in "${combos[@]}"; do
+    case ",$COMBOS," in *",${c%%|*},"*) keep+=("$c") ;; esac
+  done
+  combos=("${keep[@]}")
+fi
 for g in $suites; do
   for c in "${combos[@]}"; do
     name="${c%%|*}"; flags="${c#*|}"

@@ -14,10 +14,10 @@ pub struct FusionFlags {
     /// Image features, comma-separated: color, keypoints, dinov2, sd (the last two need weights).
     #[arg(long, value_delimiter = ',', default_value = "color")]
     pub image_features: Vec<ImageBackend>,
-    /// How a dense image feature joins FPFH: concat, noisy-and, none (keypoints need none:
-    /// they are their own correspondence set).
-    #[arg(long, default_value = "noisy-and")]
-    pub fusion: FusionStrategy,
+    /// How a dense image feature joins FPFH: concat, noisy-and, none, or a comma-separated list
+    /// (each strategy its own match set). Keypoints need none: they are their own set.
+    #[arg(long, value_delimiter = ',', default_value = "noisy-and")]
+    pub fusion: Vec<FusionStrategy>,
     /// Weight of the FPFH block in concat (the image block gets 1 - W).
     #[arg(long, default_value_t = 0.5)]
     pub fusion_weight: f32,
@@ -35,7 +35,7 @@ impl FusionFlags {
         let o = FusionOptions {
             image_source: self.image_source,
             image_features: self.image_features.clone(),
-            fusion: self.fusion,
+            fusion: self.fusion.clone(),
             fusion_weight: self.fusion_weight,
             fallback: !self.no_fallback,
             ..Default::default()

@@ -137,7 +137,7 @@ pub fn noisy_and_matches(
             let (lo, hi) = (k * BLOCK_ROWS, ((k + 1) * BLOCK_ROWS).min(ns));
             let mut rows = Vec::with_capacity(hi - lo);
             let mut cols = vec![(usize::MAX, -1f32); nt];
-            for i in lo..hi {
+            for (i, &ok_s) in valid_s.iter().enumerate().take(hi).skip(lo) {
                 let mut best = (0usize, -1f32);
                 let (ge, ie) = (&g.e[i * nt..(i + 1) * nt], &im.e[i * nt..(i + 1) * nt]);
                 let (gr, ir) = (g.row[i], im.row[i]);
@@ -145,7 +145,7 @@ pub fn noisy_and_matches(
                     let x = ge[j];
                     let p_geo = x * x * gr * g.col[j];
                     // No image feature on either side: exactly the prior, i.e. no evidence.
-                    let p_img = if valid_s[i] && valid_t[j] { ie[j] * ie[j] * ir * im.col[j] } else { pi };
+                    let p_img = if ok_s && valid_t[j] { ie[j] * ie[j] * ir * im.col[j] } else { pi };
                     let p = noisy_and(p_img, p_geo, pi);
                     if p > best.1 {
                         best = (j, p);

@@ -135,15 +135,18 @@ fn render_colors(cloud: &PointCloud, camera: &Intrinsics) -> Option<RgbImage> {
                 let (mut s, mut n) = ([0u32; 3], 0u32);
                 for (dx, dy) in [(-1, 0), (1, 0), (0, -1), (0, 1)] {
                     let (a, b) = (x + dx, y + dy);
-                    if a >= 0 && b >= 0 && a < w as i64 && b < h as i64 {
-                        if let Some(c) = prev[(b * w as i64 + a) as usize] {
-                            (0..3).for_each(|k| s[k] += c[k] as u32);
-                            n += 1;
-                        }
+                    if a >= 0
+                        && b >= 0
+                        && a < w as i64
+                        && b < h as i64
+                        && let Some(c) = prev[(b * w as i64 + a) as usize]
+                    {
+                        (0..3).for_each(|k| s[k] += c[k] as u32);
+                        n += 1;
                     }
                 }
                 if n > 0 {
-                    rgb[i] = Some([(s[0] / n) as u8, (s[1] / n) as u8, (s[2] / n) as u8]);
+                    rgb[i] = Some(s.map(|x| (x / n) as u8));
                 }
             }
         }

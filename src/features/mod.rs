@@ -102,7 +102,9 @@ pub struct FusionOptions {
     pub image_source: ImageSource,
     /// Backends to run (each adds its own match set(s)).
     pub image_features: Vec<ImageBackend>,
-    pub fusion: FusionStrategy,
+    /// Dense fusion strategies, each its own match set (one name or a list; "none" adds none).
+    #[serde(deserialize_with = "one_or_many")]
+    pub fusion: Vec<FusionStrategy>,
     /// w in `concat`: the weight of the normalised FPFH block (the paper: 0.5).
     pub fusion_weight: f32,
     /// k in `concat`: PCA dimensions of the image feature (the paper: 64).
@@ -130,7 +132,7 @@ impl Default for FusionOptions {
             // The best measured combination (bench/fusion/RESULTS.md): colour statistics fused
             // with FPFH by noisy-AND. Without colour for both views, `auto` means geometry only.
             image_features: vec![ImageBackend::Color],
-            fusion: FusionStrategy::NoisyAnd,
+            fusion: vec![FusionStrategy::NoisyAnd],
             fusion_weight: 0.5,
             pca_dims: 64,
             noisy_and_prior: None,
@@ -145,7 +147,32 @@ impl Default for FusionOptions {
     }
 }
 
+/// A strategy or a list of them (the server's `options` may give either).
+fn one_or_many<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<FusionStrategy>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum OneOrMany {
+        One(FusionStrategy),
+        Many(Vec<FusionStrategy>),
+    }
+    Ok(match OneOrMany::deserialize(d)? {
+        OneOrMany::One(f) => vec![f],
+        OneOrMany::Many(v) => v,
+    })
+}
+
 impl FusionOptions {
+    /// The strategies that make a match set ("none" dropped, duplicates once, order kept).
+    pub fn strategies(&self) -> Vec<FusionStrategy> {
+        let mut out: Vec<FusionStrategy> = Vec::new();
+        for f in &self.fusion {
+            if *f != FusionStrategy::None && !out.contains(f) {
+                out.push(*f);
+            }
+        }
+        out
+    }
+
     /// Geometry only: what `--image-source none` or `--fusion none` without keypoints means.
     pub fn geometry_only() -> Self {
         FusionOptions { image_source: ImageSource::None, image_features: vec![], ..Default::default() }
@@ -201,7 +228,9 @@ mod tests {
     #[test]
     fn options_deserialize_with_defaults_and_validate() {
         let o: FusionOptions = serde_json::from_str(r#"{"fusion":"noisy_and","fusion_weight":0.3}"#).unwrap();
-        assert_eq!(o.fusion, FusionStrategy::NoisyAnd);
+        assert_eq!(o.fusion, vec![FusionStrategy::NoisyAnd]);
+        let o: FusionOptions = serde_json::from_str(r#"{"fusion":["concat","none","concat"]}"#).unwrap();
+        assert_eq!(o.strategies(), vec![FusionStrategy::Concat]);
         assert_eq!(o.pca_dims, 64);
         assert!(o.validate().is_ok());
         let bad = FusionOptions { fusion_weight: 1.5, ..Default::default() };

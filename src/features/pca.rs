@@ -89,7 +89,10 @@ mod tests {
         let pca = Pca::fit(&[(&a, &oka), (&b, &okb)], 2).unwrap();
         assert_eq!(pca.dims(), 2);
         let ax = pca.axes.row(0);
-        assert!((ax[0] - ax[1]).abs() < 1e-3 && (ax[0].abs() - 0.7071).abs() < 1e-3, "{ax:?}");
+        assert!(
+            (ax[0] - ax[1]).abs() < 1e-3 && (ax[0].abs() - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-3,
+            "{ax:?}"
+        );
         assert!(pca.variances[0] > 100.0 * pca.variances[1]);
         let p = pca.project(&a, &oka);
         assert_eq!(p.dim, 2);
@@ -98,6 +101,6 @@ mod tests {
         let mut some = vec![true; 120];
         some[3] = false;
         assert!(pca.project(&a, &some).row(3).iter().all(|x| *x == 0.0));
-        assert!(Pca::fit(&[(&a, &vec![false; 120])], 2).is_none());
+        assert!(Pca::fit(&[(&a, &[false; 120])], 2).is_none());
     }
 }

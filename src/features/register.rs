@@ -52,7 +52,11 @@ pub fn register_fused(
     let geometry = geometric_matches(&mut pair, p);
     let t0 = Instant::now();
     let mut report = FusionChoice {
-        strategy: o.fusion.as_str().to_string(),
+        strategy: if o.strategies().is_empty() {
+            "none".into()
+        } else {
+            o.strategies().iter().map(|f| f.as_str()).collect::<Vec<_>>().join(",")
+        },
         sets: vec![FusionSet {
             label: GEOMETRY.into(),
             matches: geometry.matches.len(),
@@ -227,7 +231,7 @@ pub fn lifted_image_features(
     Ok(Some((is, it, ls.valid, lt.valid, stats)))
 }
 
-/// The fused match set of a dense backend, as `o.fusion` asks.
+/// The fused match sets of a dense backend, one per strategy `o.fusion` asks for.
 pub fn dense_sets(
     pair: &PreparedPair,
     vs: &View,
@@ -236,39 +240,45 @@ pub fn dense_sets(
     o: &FusionOptions,
     p: &RegistrationParams,
 ) -> Result<Vec<(MatchSet, serde_json::Value)>> {
-    if o.fusion == FusionStrategy::None {
+    let strategies = o.strategies();
+    if strategies.is_empty() {
         return Ok(vec![]);
     }
-    let Some((is, it, vs_ok, vt_ok, stats)) = lifted_image_features(pair, vs, vt, b, o)? else {
+    let Some((is, it, ls, lt, stats)) = lifted_image_features(pair, vs, vt, b, o)? else {
         return Ok(vec![]);
     };
-    let (ls, lt) = (vs_ok, vt_ok);
-    let t0 = Instant::now();
     let (gs, gt) = (&pair.source.features, &pair.target.features);
-    let set = match o.fusion {
-        FusionStrategy::Concat => {
-            let (cs, ct) = (concat(gs, &is, o.fusion_weight), concat(gt, &it, o.fusion_weight));
-            MatchSet { label: "concat", matches: select_matches(&nearest_table(&cs, &ct), &p.matching) }
-        }
-        FusionStrategy::NoisyAnd => {
-            // FPFH is non-negative: centred on the pair's mean, its cosine similarities spread
-            // over [-1, 1] instead of bunching near 1, which the softmax needs.
-            let (cs, ct) = centred(gs, gt);
-            let np = NoisyAndParams {
-                prior: o.noisy_and_prior.unwrap_or(1.0 / gt.len().max(1) as f64) as f32,
-                temperature_geometry: o.softmax_temperature_geometry,
-                temperature_image: o.softmax_temperature_image,
-            };
-            let mut mp = p.matching;
-            mp.min_correspondences = o.noisy_and_min_correspondences.unwrap_or(mp.min_correspondences);
-            let m = noisy_and_matches(&cs, &ct, &is, &it, &ls, &lt, &np, &mp);
-            MatchSet { label: "noisy_and", matches: m }
-        }
-        FusionStrategy::None => unreachable!("returned above"),
-    };
-    let mut stats = stats;
-    stats["match_seconds"] = t0.elapsed().as_secs_f64().into();
-    Ok(vec![(set, stats)])
+    let mut out = Vec::new();
+    for f in strategies {
+        let t0 = Instant::now();
+        let set = match f {
+            FusionStrategy::Concat => {
+                let (cs, ct) = (concat(gs, &is, o.fusion_weight), concat(gt, &it, o.fusion_weight));
+                MatchSet { label: "concat", matches: select_matches(&nearest_table(&cs, &ct), &p.matching) }
+            }
+            FusionStrategy::NoisyAnd => {
+                // FPFH is non-negative: centred on the pair's mean, its cosine similarities
+                // spread over [-1, 1] instead of bunching near 1, which the softmax needs.
+                let (cs, ct) = centred(gs, gt);
+                let np = NoisyAndParams {
+                    prior: o.noisy_and_prior.unwrap_or(1.0 / gt.len().max(1) as f64) as f32,
+                    temperature_geometry: o.softmax_temperature_geometry,
+                    temperature_image: o.softmax_temperature_image,
+                };
+                let mut mp = p.matching;
+                mp.min_correspondences = o.noisy_and_min_correspondences.unwrap_or(mp.min_correspondences);
+                MatchSet {
+                    label: "noisy_and",
+                    matches: noisy_and_matches(&cs, &ct, &is, &it, &ls, &lt, &np, &mp),
+                }
+            }
+            FusionStrategy::None => continue,
+        };
+        let mut stats = stats.clone();
+        stats["match_seconds"] = t0.elapsed().as_secs_f64().into();
+        out.push((set, stats));
+    }
+    Ok(out)
 }
 
 pub fn centred(a: &Features, b: &Features) -> (Features, Features) {
@@ -286,8 +296,11 @@ pub fn centred(a: &Features, b: &Features) -> (Features, Features) {
     (sub(a), sub(b))
 }
 
+/// Correspondences as positions: source points, target points.
+pub type Pool = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+
 /// Every set's correspondences as positions (duplicates across sets kept once).
-fn common_pool(pair: &PreparedPair, sets: &[MatchSet]) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+fn common_pool(pair: &PreparedPair, sets: &[MatchSet]) -> Pool {
     let (s, t) = (&pair.source.down.cloud.points, &pair.target.down.cloud.points);
     let mut seen = rustc_hash::FxHashSet::default();
     let mut out = (Vec::new(), Vec::new());
@@ -328,7 +341,7 @@ pub struct FallbackRule {
 
 impl FallbackRule {
     /// Which candidates may win, whether the rule overruled a fused estimate, and why.
-    pub fn apply(&self, c: &[Candidate], pool: &(Vec<[f32; 3]>, Vec<[f32; 3]>)) -> (Vec<bool>, bool, String) {
+    pub fn apply(&self, c: &[Candidate], pool: &Pool) -> (Vec<bool>, bool, String) {
         let all = vec![true; c.len()];
         let Some(top) = best_of(c, |_| true) else {
             return (all, false, "no estimator produced a pose".into());
@@ -408,7 +421,7 @@ mod tests {
     }
 
     /// A pool of 30 correspondences: 20 explained by the identity, 10 by a 1 m shift in x.
-    fn pool() -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    fn pool() -> Pool {
         let src: Vec<[f32; 3]> = (0..30).map(|i| [i as f32 * 0.1, 0.0, 2.0]).collect();
         let tgt =
             src.iter().enumerate().map(|(i, p)| if i < 20 { *p } else { [p[0] + 1.0, p[1], p[2]] }).collect();

@@ -153,8 +153,11 @@ pub struct MatchSet {
     pub matches: Vec<Match>,
 }
 
+/// A match set's correspondences as positions: source points, target points.
+type OwnedPositions = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+
 impl MatchSet {
-    fn positions(&self, pair: &PreparedPair) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    fn positions(&self, pair: &PreparedPair) -> OwnedPositions {
         let s = &pair.source.down.cloud.points;
         let t = &pair.target.down.cloud.points;
         (
@@ -272,7 +275,7 @@ pub fn finish_with(
 ) -> Result<RegistrationResult> {
     let v = pair.voxel.voxel as f64;
     let inlier_dist = p.inlier_factor * v;
-    let positions: Vec<(Vec<[f32; 3]>, Vec<[f32; 3]>)> = sets.iter().map(|s| s.positions(&pair)).collect();
+    let positions: Vec<OwnedPositions> = sets.iter().map(|s| s.positions(&pair)).collect();
 
     obs.stage(Stage::Estimating);
     let proposals = timed(&mut pair.timings.estimation, || {
@@ -343,7 +346,7 @@ pub fn finish_with(
             let visibility = visibility.as_ref().map(|vc| vc.check(&r.transform));
             Polished { transform: r.transform, fitness: r.fitness, inlier_rmse: r.inlier_rmse, visibility }
         };
-        let sets_xyz: Vec<(&[[f32; 3]], &[[f32; 3]])> =
+        let sets_xyz: Vec<quality::SetPositions> =
             set_of.iter().map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice())).collect();
         let verdict = quality::judge(&candidates, &finals, polish, &sets_xyz, inlier_dist, v, p);
         (candidates, verdict, (fine_src.points.len(), fine_tgt.points.len()))

@@ -50,13 +50,16 @@ pub fn inliers_under(t: &Transform, sx: &[[f32; 3]], tx: &[[f32; 3]], dist: f64)
         .collect()
 }
 
+/// One match set's correspondences as positions: source points, target points.
+pub type SetPositions<'a> = (&'a [[f32; 3]], &'a [[f32; 3]]);
+
 /// Choose the best candidate, refine it with `polish`, and decide whether to trust it.
 #[allow(clippy::too_many_arguments)]
 pub fn judge(
     candidates: &[Candidate],
     finals: &[Option<Transform>],
     polish: impl FnOnce(&Transform) -> Polished,
-    positions: &[(&[[f32; 3]], &[[f32; 3]])],
+    positions: &[SetPositions],
     inlier_dist: f64,
     voxel: f64,
     p: &RegistrationParams,

@@ -87,7 +87,7 @@ fn without_colour_auto_is_exactly_geometry() {
     assert_eq!(fused.transform, plain.transform, "same seed, same sets, same result");
     let f = fused.fusion.unwrap();
     assert!(f.image_source.starts_with("none"), "{}", f.image_source);
-    assert_eq!(f.winner, "geometry");
+    assert_eq!((f.winner.as_str(), f.strategy.as_str()), ("geometry", "none"));
     // Asking for colour explicitly is an error that says what is missing.
     let o = FusionOptions { image_source: ImageSource::Color, ..Default::default() };
     let e = register_fused(&s, &t, &FusionInputs::default(), &p, &o, &Quiet).unwrap_err();

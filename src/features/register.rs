@@ -65,6 +65,9 @@ pub fn register_fused(
         ..Default::default()
     };
     let views = resolve_views(source, target, inputs, o, &mut report)?;
+    if views.is_none() {
+        report.strategy = "none".into();
+    }
     let mut sets = vec![geometry];
     if let Some((vs, vt)) = &views {
         for &b in &o.image_features {

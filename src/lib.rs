@@ -9,6 +9,7 @@ pub mod config;
 pub mod engine;
 pub mod error;
 pub mod eval;
+pub mod features;
 pub mod register;
 pub mod server;
 

@@ -170,12 +170,19 @@ async fn every_error_code_is_reachable() {
     let (s, c, _) = error_code(post(form).await.unwrap()).await;
     assert_eq!((s, c.as_str()), (415, "unsupported_format"));
 
-    // Ten times the body limit.
-    let big = vec![7u8; 10 * 1024 * 1024];
-    let form = Form::new()
-        .part("source", Part::bytes(big).file_name("a.ply"))
-        .part("target", Part::bytes(png(1)).file_name("b.png"));
-    let (s, c, _) = error_code(post(form).await.unwrap()).await;
+    // Ten times the body limit. The server answers before the upload ends and closes the
+    // connection, so a client still writing can see a reset instead of the answer: retry.
+    let mut answered = None;
+    for _ in 0..10 {
+        let form = Form::new()
+            .part("source", Part::bytes(vec![7u8; 10 * 1024 * 1024]).file_name("a.ply"))
+            .part("target", Part::bytes(png(1)).file_name("b.png"));
+        if let Ok(resp) = post(form).await {
+            answered = Some(error_code(resp).await);
+            break;
+        }
+    }
+    let (s, c, _) = answered.expect("the oversized upload got an answer");
     assert_eq!((s, c.as_str()), (413, "payload_too_large"));
 
     // Missing part, bad options JSON, unknown option, wrong content type, unknown route/method.

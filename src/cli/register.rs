@@ -1,16 +1,27 @@
 //! `gpcr register SOURCE TARGET`: one pair, printed as JSON or a readable summary.
 
 use super::args::{CloudFlags, RegistrationFlags};
+use super::fusion_args::{FusionFlags, read_image};
 use clap::{Args, ValueEnum};
+use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::{LoadReport, read_cloud, write_ply};
 use gpcr::error::Result;
-use gpcr::register::pipeline::{Quiet, register};
+use gpcr::features::lift::{View, colorize};
+use gpcr::features::register::register_fused;
+use gpcr::features::{FusionInputs, ImageSource};
+use gpcr::register::pipeline::Quiet;
 use gpcr::register::result::RegistrationResult;
 use gpcr::register::{Transform, aligned_cloud};
 use std::path::PathBuf;
 
 /// Exit code when the registration ran but its verdict is "not trusted" (success: false).
 pub const EXIT_UNTRUSTED: i32 = 8;
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
+pub enum AlignedColors {
+    Tint,
+    Image,
+}
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum OutputFormat {
@@ -30,20 +41,41 @@ pub struct RegisterArgs {
     /// (source orange, target blue).
     #[arg(long)]
     pub write_aligned: Option<PathBuf>,
+    /// Colours of --write-aligned: tint (source orange, target blue) or image (each point's
+    /// colour from its view's image: the XYZ-RGB output for colour-point-cloud methods).
+    #[arg(long, value_enum, default_value = "tint")]
+    pub aligned_colors: AlignedColors,
     #[command(flatten)]
     pub reg: RegistrationFlags,
     #[command(flatten)]
     pub clouds: CloudFlags,
+    #[command(flatten)]
+    pub fusion: FusionFlags,
 }
 
 pub fn run(a: RegisterArgs) -> Result<i32> {
     let params = a.reg.params()?;
     let (source, src_report) = read_cloud(&a.source, &a.clouds.read_options(true, a.reg.max_points)?)?;
     let (target, tgt_report) = read_cloud(&a.target, &a.clouds.read_options(false, a.reg.max_points)?)?;
-    let result = register(&source, &target, &params, &Quiet)?;
+    let fusion = a.fusion.options()?;
+    // --source-color/--target-color images are the views' uploaded colour for image features too.
+    let image = |p: &Option<PathBuf>| p.as_deref().map(read_image).transpose();
+    let inputs = if matches!(fusion.image_source, ImageSource::Auto | ImageSource::Color) {
+        FusionInputs {
+            source_image: image(&a.clouds.source_color)?,
+            target_image: image(&a.clouds.target_color)?,
+        }
+    } else {
+        FusionInputs::default()
+    };
+    let result = register_fused(&source, &target, &inputs, &params, &fusion, &Quiet)?;
     if let Some(path) = &a.write_aligned {
         let t = Transform::from_fn(|i, j| result.transform[i][j]);
-        write_ply(path, &aligned_cloud(&source, &target, &t))?;
+        let mut merged = aligned_cloud(&source, &target, &t);
+        if a.aligned_colors == AlignedColors::Image {
+            merged.colors = Some(image_colors(&source, &target, &inputs, result.voxel.voxel));
+        }
+        write_ply(path, &merged)?;
     }
     match a.format {
         OutputFormat::Json => {
@@ -57,6 +89,18 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
         OutputFormat::Text => print_summary(&a, &src_report, &tgt_report, &result),
     }
     Ok(if result.success { 0 } else { EXIT_UNTRUSTED })
+}
+
+/// Each cloud's colours from its view's image (uploaded, or its own per-point colours), grey
+/// where a cloud has no image.
+fn image_colors(source: &PointCloud, target: &PointCloud, inputs: &FusionInputs, voxel: f32) -> Vec<[u8; 3]> {
+    let one = |c: &PointCloud, img: Option<&image::RgbImage>| match View::new(c, img) {
+        Some(v) => colorize(&c.points, &v, voxel, [128; 3]),
+        None => c.colors.clone().unwrap_or_else(|| vec![[128; 3]; c.len()]),
+    };
+    let mut out = one(source, inputs.source_image.as_ref());
+    out.extend(one(target, inputs.target_image.as_ref()));
+    out
 }
 
 fn print_summary(a: &RegisterArgs, s: &LoadReport, t: &LoadReport, r: &RegistrationResult) {
@@ -81,6 +125,13 @@ fn print_summary(a: &RegisterArgs, s: &LoadReport, t: &LoadReport, r: &Registrat
         t.sanitize.dropped_non_finite
     );
     println!("voxel   {} ({}), seed {}, estimator {}", r.voxel.voxel, r.voxel.source, r.seed, r.estimator);
+    if let Some(f) = &r.fusion {
+        println!(
+            "images  {} (source {}, target {}), features {:?}, fusion {}",
+            f.image_source, f.source_view, f.target_view, f.backends, f.strategy
+        );
+        println!("winner  {} set: {}", f.winner, f.why);
+    }
     println!("transform (source -> target):");
     for row in &r.transform {
         println!("  [{:>10.6} {:>10.6} {:>10.6} {:>10.6}]", row[0], row[1], row[2], row[3]);

@@ -8,9 +8,6 @@ use super::{Transform, transform_point};
 use crate::cloud::normals::covariance;
 use nalgebra::{Rotation3, SymmetricEigen};
 
-/// The source and target coordinates of one match set (`src[i]` matched to `tgt[i]`).
-pub type MatchedPositions<'a> = (&'a [[f32; 3]], &'a [[f32; 3]]);
-
 pub struct Verdict {
     /// Index of the chosen candidate (None when no estimator produced one).
     pub candidate: Option<usize>,
@@ -27,7 +24,7 @@ pub struct Verdict {
 
 /// How candidates are ranked: by the free-space score when the check ran, else by fitness
 /// (then estimator inliers).
-fn rank_key(c: &Candidate) -> (f64, f64, usize) {
+pub fn rank_key(c: &Candidate) -> (f64, f64, usize) {
     match &c.visibility {
         Some(v) => (v.score, c.fitness, c.inliers),
         None => (c.fitness, 0.0, c.inliers),
@@ -53,13 +50,16 @@ pub fn inliers_under(t: &Transform, sx: &[[f32; 3]], tx: &[[f32; 3]], dist: f64)
         .collect()
 }
 
+/// One match set's correspondences as positions: source points, target points.
+pub type SetPositions<'a> = (&'a [[f32; 3]], &'a [[f32; 3]]);
+
 /// Choose the best candidate, refine it with `polish`, and decide whether to trust it.
 #[allow(clippy::too_many_arguments)]
 pub fn judge(
     candidates: &[Candidate],
     finals: &[Option<Transform>],
     polish: impl FnOnce(&Transform) -> Polished,
-    positions: &[MatchedPositions],
+    positions: &[SetPositions],
     inlier_dist: f64,
     voxel: f64,
     p: &RegistrationParams,

@@ -2,7 +2,10 @@
 # One command: run gpcr and both peers (Open3D, KISS-Matcher) on the shared 7-Scenes suites, score
 # everything with the shared score.py and print a side-by-side table per suite.
 #
-#   bench/registration.sh [--suites 50,100,200] [--methods gpcr,open3d,kiss] [--gpcr-args "..."] [--out DIR]
+#   bench/registration.sh [--suites 50,100,200] [--methods gpcr,gpcr-color,open3d,kiss] [--gpcr-args "..."] [--out DIR]
+#
+# Methods: gpcr = geometry only (--image-source none); gpcr-color = gpcr with the pairs' colour
+# images fused (its default, --image-source auto); open3d, kiss = the peers.
 #
 # Environment:
 #   GPCR_SHARED      shared folder (default: <repo>/../shared); its bench/ and data/ are read-only
@@ -26,7 +29,7 @@ CRATE="${GPCR_CRATE:-$REPO}"
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
 
 SUITES="50,100,200"
-METHODS="gpcr,open3d,kiss"
+METHODS="gpcr,gpcr-color,open3d,kiss"
 GPCR_ARGS=""
 OUT=""
 
@@ -55,7 +58,7 @@ IFS=, read -r -a METHOD_LIST <<< "$METHODS"
 [ ${#METHOD_LIST[@]} -gt 0 ] || die "no methods given"
 for g in "${SUITE_LIST[@]}"; do [[ "$g" =~ ^[0-9]+$ ]] || die "suite must be a frame gap number, got '$g'"; done
 for m in "${METHOD_LIST[@]}"; do
-  case "$m" in gpcr|open3d|kiss) ;; *) die "unknown method '$m' (gpcr, open3d, kiss)" ;; esac
+  case "$m" in gpcr|gpcr-color|open3d|kiss) ;; *) die "unknown method '$m' (gpcr, gpcr-color, open3d, kiss)" ;; esac
 done
 has_method() { local m; for m in "${METHOD_LIST[@]}"; do [ "$m" = "$1" ] && return 0; done; return 1; }
 
@@ -108,7 +111,7 @@ done
 
 # ---------------------------------------------------------------- (c) gpcr build
 GPCR_BIN=""
-if has_method gpcr; then
+if has_method gpcr || has_method gpcr-color; then
   [ -f "$CRATE/Cargo.toml" ] || die "gpcr: no Cargo.toml in $CRATE (set GPCR_CRATE), cannot build"
   command -v cargo >/dev/null || die "gpcr: cargo not found"
   echo "== cargo build --release in $CRATE" >&2
@@ -151,7 +154,10 @@ for g in "${SUITE_LIST[@]}"; do
     case "$m" in
       gpcr)
         # shellcheck disable=SC2086  # GPCR_ARGS is split on purpose
-        timed "$m-$g" "$GPCR_BIN" eval "$d" --out "$res" $GPCR_ARGS ;;
+        timed "$m-$g" "$GPCR_BIN" eval "$d" --out "$res" --image-source none $GPCR_ARGS ;;
+      gpcr-color)
+        # shellcheck disable=SC2086
+        timed "$m-$g" "$GPCR_BIN" eval "$d" --out "$res" --image-source auto $GPCR_ARGS ;;
       open3d)
         timed "$m-$g" "$PY" "$BENCH/peer_open3d.py" "$d" "$res" --voxel 0.05 --icp ;;
       kiss)

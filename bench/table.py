@@ -10,7 +10,7 @@ Usage: table.py OUT --suites 50,100,200 --methods gpcr,open3d,kiss
 import argparse, json, os, re
 
 PEERS = ("open3d", "kiss")
-LABEL = {"gpcr": "gpcr", "open3d": "Open3D FPFH+RANSAC+ICP (5 cm)", "kiss": "KISS-Matcher + GICP"}
+LABEL = {"gpcr": "gpcr (geometry)", "gpcr-color": "gpcr + colour fusion", "open3d": "Open3D FPFH+RANSAC+ICP (5 cm)", "kiss": "KISS-Matcher + GICP"}
 
 
 def peak_rss_mb(path):
@@ -32,7 +32,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("out")
     ap.add_argument("--suites", default="50,100,200")
-    ap.add_argument("--methods", default="gpcr,open3d,kiss")
+    ap.add_argument("--methods", default="gpcr,gpcr-color,open3d,kiss")
     a = ap.parse_args()
     suites = [s for s in a.suites.split(",") if s]
     methods = [m for m in a.methods.split(",") if m]

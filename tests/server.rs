@@ -342,3 +342,37 @@ async fn events_stream_progress_until_done_and_batches_summarise() {
     assert_eq!(served.trim_end(), committed.trim_end());
     srv.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn colour_uploads_are_fused_and_reported() {
+    let srv = TestServer::start(&[]).await;
+    let http = reqwest::Client::new();
+    let jpg = |i: usize| std::fs::read(frame_path(i, "color.jpg")).unwrap();
+    let form = pair_form(100, 150, KINECT)
+        .part("source_color", Part::bytes(jpg(100)).file_name("a.jpg"))
+        .part("target_color", Part::bytes(jpg(150)).file_name("b.jpg"));
+    let view: Value = http
+        .post(srv.url("/v1/registrations?wait=120"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(view["status"], "succeeded", "{view}");
+    let fusion = &view["result"]["fusion"];
+    assert!(fusion.is_object(), "the result reports the fusion choice: {view}");
+    assert_ne!(fusion["image_source"].as_str().unwrap_or("none"), "none", "{fusion}");
+    let rows: [[f64; 4]; 4] = serde_json::from_value(view["result"]["transform"].clone()).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&rows), &frame_gt(100, 150));
+    assert!(re < 3.0 && te < 0.08, "{re} deg {te} m");
+    // A broken colour image is refused up front, naming the part.
+    let form = pair_form(100, 150, KINECT)
+        .part("source_color", Part::bytes(b"not an image".to_vec()).file_name("a.jpg"));
+    let (s, c, body) =
+        error_code(http.post(srv.url("/v1/registrations")).multipart(form).send().await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (415, "unsupported_format"), "{body}");
+    assert_eq!(body["error"]["details"]["part"], "source_color");
+    srv.stop().await;
+}

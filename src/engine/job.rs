@@ -4,6 +4,7 @@ use crate::camera::Intrinsics;
 use crate::cloud::PointCloud;
 use crate::cloud::io::LoadReport;
 use crate::error::Error;
+use crate::features::{FusionInputs, FusionOptions};
 use crate::register::params::RegistrationParams;
 use crate::register::result::RegistrationResult;
 use serde::{Deserialize, Serialize};
@@ -94,6 +95,9 @@ pub struct JobInput {
     pub target: CloudInput,
     pub params: RegistrationParams,
     pub generation: GenerationRequest,
+    /// Image-feature fusion settings and the uploaded colour images.
+    pub fusion: FusionOptions,
+    pub colour: FusionInputs,
     /// Image names the client asked for (the preview is always made).
     pub images: Vec<String>,
 }
@@ -106,7 +110,12 @@ impl JobInput {
                 + c.normals.as_ref().map_or(0, |n| n.len() * 12)
                 + c.colors.as_ref().map_or(0, |c| c.len() * 3)
         };
-        cloud(&self.source.cloud) + cloud(&self.target.cloud) + 1024
+        let image = |i: &Option<image::RgbImage>| i.as_ref().map_or(0, |i| i.as_raw().len());
+        cloud(&self.source.cloud)
+            + cloud(&self.target.cloud)
+            + image(&self.colour.source_image)
+            + image(&self.colour.target_image)
+            + 1024
     }
 }
 

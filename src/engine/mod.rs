@@ -119,7 +119,7 @@ impl Capabilities {
         models.extend(diffusion);
         Capabilities {
             geometric_registration: true,
-            colour_registration: false,
+            colour_registration: true,
             generation,
             generation_reason: reason,
             models,
@@ -382,6 +382,8 @@ mod tests {
             source: cloud(pts.clone()),
             target: cloud(pts),
             params: RegistrationParams { voxel: Some(0.1), ..Default::default() },
+            fusion: Default::default(),
+            colour: Default::default(),
             generation: GenerationRequest {
                 enabled: false,
                 prompt: String::new(),

@@ -5,8 +5,9 @@ use super::preview::render_preview;
 use super::store::JobStore;
 use super::{Capabilities, Telemetry};
 use crate::error::{Error, ErrorCode, Result};
+use crate::features::register::register_fused;
 use crate::register::Transform;
-use crate::register::pipeline::{Observer, Stage, register};
+use crate::register::pipeline::{Observer, Stage};
 use std::collections::BTreeMap;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -158,7 +159,16 @@ pub fn run_job(input: &JobInput, obs: &dyn Observer, caps: &Capabilities) -> Res
             None
         },
     };
-    let result = register(&input.source.cloud, &input.target.cloud, &input.params, obs)?;
+    // Colour-aided when the uploads carry colour (per-point or images), else geometric; the
+    // result's `fusion` report says which and why.
+    let result = register_fused(
+        &input.source.cloud,
+        &input.target.cloud,
+        &input.colour,
+        &input.params,
+        &input.fusion,
+        obs,
+    )?;
     obs.stage(Stage::Rendering);
     let t = Transform::from_fn(|i, j| result.transform[i][j]);
     let mut images = BTreeMap::new();

@@ -4,6 +4,7 @@
 use crate::config::Settings;
 use crate::engine::job::{GenerationRequest, IntrinsicsSpec};
 use crate::error::{Error, ErrorCode, Result};
+use crate::features::FusionOptions;
 use crate::register::params::{Method, RegistrationParams};
 use crate::register::refine::RefineMethod;
 use serde::Deserialize;
@@ -41,6 +42,19 @@ pub struct RequestOptions {
     /// Any registration parameter by name, as in a result's `params` (advanced).
     #[schema(value_type = Object)]
     pub params: Option<serde_json::Map<String, serde_json::Value>>,
+    /// Image source for feature fusion: "auto" (uploaded colour when both views have it),
+    /// "color", "generated" or "none".
+    pub image_source: Option<String>,
+    /// Image feature backends: "color", "keypoints" ("dinov2", "sd" need weights).
+    pub image_features: Option<Vec<String>>,
+    /// Fusion strategies: "noisy-and", "concat", "none" (one name or a list).
+    #[schema(value_type = Object)]
+    pub fusion: Option<serde_json::Value>,
+    /// Weight of the FPFH block in concat fusion (0..1).
+    pub fusion_weight: Option<f32>,
+    /// Any fusion option by name, as in `features::FusionOptions` (advanced).
+    #[schema(value_type = Object)]
+    pub fusion_options: Option<serde_json::Map<String, serde_json::Value>>,
 }
 
 fn invalid(field: &str, msg: impl Into<String>) -> Error {
@@ -133,6 +147,45 @@ impl RequestOptions {
         Ok(r)
     }
 
+    /// Fusion options: the defaults (colour + noisy-AND when both views carry colour), then these.
+    pub fn fusion(&self) -> Result<FusionOptions> {
+        let mut doc =
+            serde_json::to_value(FusionOptions::default()).map_err(|e| Error::internal(e.to_string()))?;
+        let map = doc.as_object_mut().ok_or_else(|| Error::internal("fusion options are not an object"))?;
+        if let Some(extra) = &self.fusion_options {
+            for (k, v) in extra {
+                if !map.contains_key(k) {
+                    return Err(invalid(&format!("fusion_options.{k}"), "unknown fusion option"));
+                }
+                map.insert(k.clone(), v.clone());
+            }
+        }
+        if let Some(v) = &self.image_source {
+            map.insert("image_source".into(), v.clone().into());
+        }
+        if let Some(v) = &self.image_features {
+            map.insert("image_features".into(), v.clone().into());
+        }
+        if let Some(v) = &self.fusion {
+            // "noisy-and" as written on the command line, or the serde name "noisy_and".
+            let norm = |x: &serde_json::Value| match x.as_str() {
+                Some(s) => serde_json::Value::String(s.replace('-', "_")),
+                None => x.clone(),
+            };
+            let list = match v {
+                serde_json::Value::Array(a) => a.iter().map(norm).collect(),
+                other => vec![norm(other)],
+            };
+            map.insert("fusion".into(), serde_json::Value::Array(list));
+        }
+        if let Some(w) = self.fusion_weight {
+            map.insert("fusion_weight".into(), w.into());
+        }
+        let o: FusionOptions = serde_json::from_value(doc).map_err(|e| invalid("fusion", e.to_string()))?;
+        o.validate().map_err(|e| Error { code: ErrorCode::ValidationFailed, ..e })?;
+        Ok(o)
+    }
+
     pub fn images(&self) -> Result<Vec<String>> {
         let mut out = vec!["preview".to_string()];
         for name in self.images.iter().flatten() {
@@ -177,6 +230,15 @@ mod tests {
         assert!(e.message.contains("params.nope"), "{}", e.message);
         assert!(RequestOptions::parse(br#"{"images": ["selfie"]}"#).unwrap().images().is_err());
         assert!(RequestOptions::parse(b"  ").unwrap().voxel.is_none());
+        let f = RequestOptions::parse(
+            br#"{"image_features": ["color", "keypoints"], "fusion": "noisy-and", "fusion_weight": 0.7}"#,
+        )
+        .unwrap()
+        .fusion()
+        .unwrap();
+        assert_eq!((f.image_features.len(), f.fusion.len(), f.fusion_weight), (2, 1, 0.7));
+        let e = RequestOptions::parse(br#"{"fusion": "blend"}"#).unwrap().fusion().unwrap_err();
+        assert_eq!(e.code, ErrorCode::ValidationFailed);
         let k = RequestOptions::parse(br#"{"intrinsics": [585, 585, 320, 240]}"#).unwrap();
         assert_eq!(k.intrinsics.unwrap().to_intrinsics().fx, 585.0);
     }

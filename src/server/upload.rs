@@ -103,8 +103,27 @@ pub async fn job_from_parts(
     };
     let source = take(format!("source{suffix}"))?;
     let target = take(format!("target{suffix}"))?;
+    let fusion = options.fusion()?;
     let source_color = parts.remove(&format!("source_color{suffix}")).map(|p| p.bytes);
     let target_color = parts.remove(&format!("target_color{suffix}")).map(|p| p.bytes);
+    let decode = |name: String, bytes: &Option<Vec<u8>>| -> Result<Option<image::RgbImage>> {
+        bytes
+            .as_ref()
+            .map(|b| {
+                image::load_from_memory(b).map(|i| i.to_rgb8()).map_err(|e| {
+                    Error::new(
+                        ErrorCode::UnsupportedFormat,
+                        format!("part {name}: not a PNG/JPEG colour image: {e}"),
+                    )
+                    .with("part", name.clone())
+                })
+            })
+            .transpose()
+    };
+    let colour = crate::features::FusionInputs {
+        source_image: decode(format!("source_color{suffix}"), &source_color)?,
+        target_image: decode(format!("target_color{suffix}"), &target_color)?,
+    };
     let read = |is_source: bool, color: Option<Vec<u8>>| ReadOptions {
         intrinsics: side_intrinsics(options, is_source),
         depth_scale,
@@ -117,7 +136,7 @@ pub async fn job_from_parts(
         parse_part(state, &sname, source, read(true, source_color)),
         parse_part(state, &tname, target, read(false, target_color)),
     );
-    Ok(JobInput { source: src?, target: tgt?, params, generation, images })
+    Ok(JobInput { source: src?, target: tgt?, params, generation, fusion, colour, images })
 }
 
 /// The shared `options` part, if any.

@@ -122,6 +122,22 @@ impl Intrinsics {
         }
     }
 
+    /// The same camera on a `width` x `height` pixel grid covering the same field of view
+    /// (the stored size must be known): pixel centres map as u' = (u + 0.5) * sx - 0.5.
+    /// Aspect changes stretch the axes independently (fx and fy scale separately).
+    pub fn resized(&self, width: u32, height: u32) -> Intrinsics {
+        let sx = width as f64 / self.width.max(1) as f64;
+        let sy = height as f64 / self.height.max(1) as f64;
+        Intrinsics {
+            fx: self.fx * sx,
+            fy: self.fy * sy,
+            cx: (self.cx + 0.5) * sx - 0.5,
+            cy: (self.cy + 0.5) * sy - 0.5,
+            width,
+            height,
+        }
+    }
+
     /// The image size: the stored one, or, when unknown (0), the smallest that holds every
     /// point of `points` (capped at 8192 pixels a side).
     pub fn size_for(&self, points: &[[f32; 3]]) -> (u32, u32) {
@@ -189,6 +205,17 @@ mod tests {
         // Unknown size: derived from the points.
         let img = render_depth(&pts, &k.with_size(0, 0), 1);
         assert!(img.width >= 71 && img.height >= 61);
+    }
+
+    #[test]
+    fn resized_keeps_the_field_of_view() {
+        let k = Intrinsics { fx: 585.0, fy: 585.0, cx: 319.5, cy: 239.5, width: 640, height: 480 };
+        let r = k.resized(320, 240);
+        assert_eq!(r, k.downscaled(2));
+        // A point on the right edge of the full image stays on the right edge.
+        let p = k.unproject(639.0, 0.0, 2.0);
+        let (u, v, _) = k.resized(64, 96).project(p).unwrap();
+        assert!((u - 63.45).abs() < 1e-9 && (v + 0.4).abs() < 1e-9, "{u} {v}");
     }
 
     #[test]

@@ -20,6 +20,10 @@ enum Command {
     Register(cli::register::RegisterArgs),
     /// Register every pair of a benchmark folder and write results.jsonl.
     Eval(cli::eval::EvalArgs),
+    /// Generate a cross-view consistent image pair (SD 1.5 + depth ControlNet on one canvas).
+    Generate(Box<cli::generate::GenerateArgs>),
+    /// Tiny random models, model checks and downloads.
+    Models(cli::models::ModelsArgs),
 }
 
 fn main() {
@@ -33,6 +37,8 @@ fn main() {
     let outcome = match args.command {
         Command::Register(a) => cli::register::run(a),
         Command::Eval(a) => cli::eval::run(a),
+        Command::Generate(a) => cli::generate::run(*a),
+        Command::Models(a) => cli::models::run(a),
     };
     match outcome {
         Ok(code) => std::process::exit(code),

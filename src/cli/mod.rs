@@ -2,4 +2,6 @@
 
 pub mod args;
 pub mod eval;
+pub mod generate;
+pub mod models;
 pub mod register;

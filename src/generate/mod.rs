@@ -1,0 +1,59 @@
+//! Match-ControlNet: Stable Diffusion 1.5 + a depth ControlNet generating a cross-view
+//! consistent image pair on one coupled canvas (source on top of target), in candle.
+//!
+//! Entry points: [`Generator::load`] once, then [`Generator::generate`] per batch of pairs
+//! ([`GenerationParams`] for the shared settings, [`PairRequest`] per pair); depth conditions
+//! from [`condition`]; decoder features for fusion from [`Generator::decoder_features`].
+//! Model code never sees the server or the CLI: plain structs in, images and latents out.
+
+pub mod attention;
+pub mod blocks;
+pub mod condition;
+pub mod config;
+pub mod controlnet;
+pub mod coupled;
+pub mod features;
+pub mod nn;
+pub mod noise;
+pub mod npy;
+pub mod params;
+pub mod resnet;
+pub mod scheduler;
+pub mod text;
+pub mod tiny;
+pub mod unet;
+pub mod vae;
+pub mod weights;
+
+pub use condition::{
+    CameraKind, DepthNormalization, ViewCamera, condition_image, read_depth_png, render_view,
+};
+pub use coupled::{Generator, ModelInfo, split_canvas};
+pub use features::{FeatureMap, FeatureParams};
+pub use params::{
+    Callbacks, DEFAULT_PROMPT, GenerationParams, Latents, NoProgress, PairOutput, PairRequest, Progress,
+};
+pub use scheduler::SamplerKind;
+
+use crate::error::{Error, ErrorCode};
+
+/// The error every entry point gives when no weights are configured: generation is
+/// unavailable, and this says why and how to enable it.
+pub fn not_configured() -> Error {
+    Error::new(
+        ErrorCode::ModelUnavailable,
+        "generation is unavailable: no Stable Diffusion / ControlNet weights are configured \
+         (pass --sd SD_DIR --controlnet CN_DIR with diffusers-layout folders, e.g. from `gpcr models fetch`, \
+         or use `gpcr models init-tiny DIR` for a tiny random model that only exercises the code)",
+    )
+}
+
+/// The device models run on: the first CUDA GPU when built with the `cuda` feature and one is
+/// present, else the CPU.
+pub fn default_device() -> candle_core::Device {
+    #[cfg(feature = "cuda")]
+    if let Ok(d) = candle_core::Device::new_cuda(0) {
+        return d;
+    }
+    candle_core::Device::Cpu
+}

@@ -1,0 +1,240 @@
+//! The few layers the models are built from, owned here so the hot paths (group norm, 1x1
+//! convolutions, linear layers) can be made fast in one place without touching model code.
+
+use candle_core::{CpuStorage, CustomOp1, D, DType, Layout, Module, Result, Shape, Tensor};
+use candle_nn::VarBuilder;
+use rayon::prelude::*;
+
+/// A 2-D convolution with PyTorch's weight layout `(out, in, kh, kw)` and optional bias.
+#[derive(Debug, Clone)]
+pub struct Conv2d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    stride: usize,
+    padding: usize,
+}
+
+/// `nn.Conv2d(c_in, c_out, k, stride, padding)` under `vb` (keys `weight`, `bias`).
+pub fn conv2d(
+    vb: VarBuilder,
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    stride: usize,
+    padding: usize,
+) -> Result<Conv2d> {
+    let weight = vb.get((c_out, c_in, k, k), "weight")?;
+    let bias = Some(vb.get(c_out, "bias")?);
+    Ok(Conv2d { weight, bias, stride, padding })
+}
+
+impl Conv2d {
+    pub fn out_channels(&self) -> usize {
+        self.weight.dim(0).unwrap_or(0)
+    }
+}
+
+impl Module for Conv2d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (c_out, c_in, kh, kw) = self.weight.dims4()?;
+        let y = if kh == 1 && kw == 1 && self.stride == 1 && self.padding == 0 {
+            // A 1x1 convolution is one matrix product per image: (out, in) x (in, h*w).
+            let (b, _, h, w) = x.dims4()?;
+            let x = x.reshape((b, c_in, h * w))?;
+            let wt = self.weight.reshape((c_out, c_in))?;
+            wt.broadcast_left(b)?.matmul(&x)?.reshape((b, c_out, h, w))?
+        } else {
+            x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?
+        };
+        match &self.bias {
+            Some(bias) => y.broadcast_add(&bias.reshape((1, c_out, 1, 1))?),
+            None => Ok(y),
+        }
+    }
+}
+
+/// `nn.Linear` (weight `(out, in)`), applied over the last dimension of any-rank input.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight_t: Tensor,
+    bias: Option<Tensor>,
+}
+
+pub fn linear(vb: VarBuilder, d_in: usize, d_out: usize, bias: bool) -> Result<Linear> {
+    let weight = vb.get((d_out, d_in), "weight")?;
+    let bias = if bias { Some(vb.get(d_out, "bias")?) } else { None };
+    // Stored transposed and contiguous once, so every call is a plain (rows, in) x (in, out) product.
+    Ok(Linear { weight_t: weight.t()?.contiguous()?, bias })
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let d_in = *dims.last().unwrap_or(&0);
+        let rows = x.elem_count() / d_in.max(1);
+        let y = x.reshape((rows, d_in))?.matmul(&self.weight_t)?;
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out = dims;
+        if let Some(last) = out.last_mut() {
+            *last = self.weight_t.dim(1)?;
+        }
+        y.reshape(out)
+    }
+}
+
+/// `nn.LayerNorm` over the last dimension.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f32,
+}
+
+pub fn layer_norm(vb: VarBuilder, dim: usize, eps: f64) -> Result<LayerNorm> {
+    Ok(LayerNorm { weight: vb.get(dim, "weight")?, bias: vb.get(dim, "bias")?, eps: eps as f32 })
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps)
+    }
+}
+
+/// `nn.GroupNorm`, optionally followed by SiLU (every resnet does norm -> SiLU).
+#[derive(Debug, Clone)]
+pub struct GroupNorm {
+    weight: Tensor,
+    bias: Tensor,
+    groups: usize,
+    eps: f64,
+}
+
+pub fn group_norm(vb: VarBuilder, groups: usize, channels: usize, eps: f64) -> Result<GroupNorm> {
+    Ok(GroupNorm { weight: vb.get(channels, "weight")?, bias: vb.get(channels, "bias")?, groups, eps })
+}
+
+impl GroupNorm {
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.run(x, false)
+    }
+
+    /// `silu(group_norm(x))` in one pass.
+    pub fn forward_silu(&self, x: &Tensor) -> Result<Tensor> {
+        self.run(x, true)
+    }
+
+    fn run(&self, x: &Tensor, silu: bool) -> Result<Tensor> {
+        if x.device().is_cpu() && x.dtype() == DType::F32 {
+            let op = GroupNormOp {
+                groups: self.groups,
+                eps: self.eps,
+                silu,
+                weight: self.weight.to_dtype(DType::F32)?.to_vec1()?,
+                bias: self.bias.to_dtype(DType::F32)?.to_vec1()?,
+            };
+            return x.contiguous()?.apply_op1_no_bwd(&op);
+        }
+        // Other devices: the same maths with tensor ops, statistics in F32.
+        let dims = x.dims().to_vec();
+        let (b, c) = (dims[0], dims[1]);
+        let dtype = x.dtype();
+        let xg = x.to_dtype(DType::F32)?.reshape((b, self.groups, ()))?;
+        let mean = xg.mean_keepdim(D::Minus1)?;
+        let xc = xg.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        let xn = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?.reshape(dims.as_slice())?;
+        let mut wshape = vec![1usize; dims.len()];
+        wshape[1] = c;
+        let w = self.weight.to_dtype(DType::F32)?.reshape(wshape.as_slice())?;
+        let bb = self.bias.to_dtype(DType::F32)?.reshape(wshape.as_slice())?;
+        let y = xn.broadcast_mul(&w)?.broadcast_add(&bb)?;
+        let y = if silu { y.silu()? } else { y };
+        y.to_dtype(dtype)
+    }
+}
+
+/// Group norm on the CPU: one parallel task per (image, group) region, each contiguous in NCHW;
+/// statistics accumulated in f64 (two passes) so large groups do not lose precision.
+struct GroupNormOp {
+    groups: usize,
+    eps: f64,
+    silu: bool,
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl CustomOp1 for GroupNormOp {
+    fn name(&self) -> &'static str {
+        "group-norm"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(data) = storage else { candle_core::bail!("group-norm: f32 only") };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("group-norm: input must be contiguous")
+        };
+        let src = &data[start..end];
+        let dims = layout.shape().dims();
+        let (b, c) = (dims[0], dims[1]);
+        let spatial: usize = dims[2..].iter().product();
+        if c % self.groups != 0 || self.weight.len() != c {
+            candle_core::bail!(
+                "group-norm: {c} channels, {} groups, {} weights",
+                self.groups,
+                self.weight.len()
+            );
+        }
+        let cpg = c / self.groups;
+        let region = cpg * spatial;
+        let mut out = vec![0f32; src.len()];
+        out.par_chunks_mut(region).zip(src.par_chunks(region)).enumerate().for_each(|(i, (dst, x))| {
+            let g = i % self.groups;
+            let n = x.len() as f64;
+            let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+            let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+            let inv = 1.0 / (var + self.eps).sqrt();
+            for ch in 0..cpg {
+                let cc = g * cpg + ch;
+                let scale = (inv * self.weight[cc] as f64) as f32;
+                let shift = (self.bias[cc] as f64 - mean * inv * self.weight[cc] as f64) as f32;
+                let (d, s) =
+                    (&mut dst[ch * spatial..(ch + 1) * spatial], &x[ch * spatial..(ch + 1) * spatial]);
+                if self.silu {
+                    for (o, &v) in d.iter_mut().zip(s) {
+                        let y = v * scale + shift;
+                        *o = y / (1.0 + (-y).exp());
+                    }
+                } else {
+                    for (o, &v) in d.iter_mut().zip(s) {
+                        *o = v * scale + shift;
+                    }
+                }
+            }
+        });
+        let _ = b;
+        Ok((CpuStorage::F32(out), layout.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn fast_group_norm_matches_tensor_maths() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0.5f32, 2.0, (2, 64, 5, 3), &dev).unwrap();
+        let w = Tensor::randn(1f32, 0.1, 64, &dev).unwrap();
+        let bias = Tensor::randn(0f32, 0.1, 64, &dev).unwrap();
+        let gn = GroupNorm { weight: w.clone(), bias: bias.clone(), groups: 32, eps: 1e-5 };
+        let fast = gn.forward_silu(&x).unwrap();
+        let reference =
+            candle_nn::GroupNorm::new(w, bias, 64, 32, 1e-5).unwrap().forward(&x).unwrap().silu().unwrap();
+        let err = (fast - reference).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(err < 1e-5, "max abs error {err}");
+    }
+}

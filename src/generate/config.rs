@@ -126,6 +126,29 @@ pub struct DownPathConfig {
     pub encoder_hid_dim: Option<usize>,
     #[serde(default)]
     pub time_cond_proj_dim: Option<usize>,
+    #[serde(default)]
+    pub dual_cross_attention: bool,
+    #[serde(default)]
+    pub resnet_skip_time_act: bool,
+    #[serde(default = "d_one")]
+    pub resnet_out_scale_factor: f64,
+    #[serde(default)]
+    pub timestep_post_act: Option<String>,
+    #[serde(default)]
+    pub time_embedding_dim: Option<usize>,
+    #[serde(default)]
+    pub time_embedding_act_fn: Option<String>,
+    #[serde(default)]
+    pub class_embeddings_concat: bool,
+    #[serde(default = "d_default")]
+    pub attention_type: String,
+    #[serde(default)]
+    pub cross_attention_norm: Option<String>,
+    #[serde(default)]
+    pub reverse_transformer_layers_per_block: Option<serde_json::Value>,
+    /// diffusers' class name, checked so a UNet folder given as a ControlNet fails clearly.
+    #[serde(default, rename = "_class_name")]
+    pub class_name: Option<String>,
 }
 
 impl DownPathConfig {
@@ -142,7 +165,10 @@ impl DownPathConfig {
         self.down_block_types[i] == "CrossAttnDownBlock2D"
     }
 
-    fn validate(&self, path: &Path) -> Result<()> {
+    fn validate(&self, path: &Path, class: &str) -> Result<()> {
+        if let Some(c) = self.class_name.as_deref().filter(|c| *c != class) {
+            return Err(invalid(path, "_class_name", format!("this folder holds a {c}, expected a {class}")));
+        }
         let n = self.n_blocks();
         if n == 0 || self.down_block_types.len() != n {
             return Err(invalid(
@@ -170,14 +196,14 @@ impl DownPathConfig {
             }
         }
         for (i, &c) in self.block_out_channels.iter().enumerate() {
-            if c == 0 || c % self.norm_num_groups != 0 {
+            if c == 0 || !c.is_multiple_of(self.norm_num_groups) {
                 return Err(invalid(
                     path,
                     "block_out_channels",
                     format!("{c} is not a multiple of norm_num_groups {}", self.norm_num_groups),
                 ));
             }
-            if self.has_cross_attn(i) && (self.heads(i) == 0 || c % self.heads(i) != 0) {
+            if self.has_cross_attn(i) && (self.heads(i) == 0 || !c.is_multiple_of(self.heads(i))) {
                 return Err(invalid(
                     path,
                     "attention_head_dim",
@@ -232,7 +258,7 @@ pub struct UNetConfig {
 impl UNetConfig {
     pub fn read(path: &Path) -> Result<Self> {
         let c: Self = super::weights::read_config(path, "UNet")?;
-        c.base.validate(path)?;
+        c.base.validate(path, "UNet2DConditionModel")?;
         let n = c.base.n_blocks();
         if c.up_block_types.len() != n {
             return Err(invalid(path, "up_block_types", format!("needs {n} entries")));
@@ -273,7 +299,7 @@ pub struct ControlNetConfig {
 impl ControlNetConfig {
     pub fn read(path: &Path) -> Result<Self> {
         let c: Self = super::weights::read_config(path, "ControlNet")?;
-        c.base.validate(path)?;
+        c.base.validate(path, "ControlNetModel")?;
         if c.conditioning_embedding_out_channels.is_empty() {
             return Err(invalid(path, "conditioning_embedding_out_channels", "must not be empty"));
         }
@@ -339,7 +365,7 @@ impl VaeConfig {
                 return Err(invalid(path, field, format!("gpcr supports {n} x {want}")));
             }
         }
-        if c.block_out_channels.iter().any(|ch| ch % c.norm_num_groups != 0) {
+        if c.block_out_channels.iter().any(|ch| !ch.is_multiple_of(c.norm_num_groups)) {
             return Err(invalid(path, "block_out_channels", "must be multiples of norm_num_groups"));
         }
         if c.act_fn != "silu" {
@@ -400,7 +426,7 @@ fn d_quick() -> String {
 impl ClipTextConfig {
     pub fn read(path: &Path) -> Result<Self> {
         let c: Self = super::weights::read_config(path, "CLIP text encoder")?;
-        if c.num_attention_heads == 0 || c.hidden_size % c.num_attention_heads != 0 {
+        if c.num_attention_heads == 0 || !c.hidden_size.is_multiple_of(c.num_attention_heads) {
             return Err(invalid(path, "num_attention_heads", "must divide hidden_size"));
         }
         if !matches!(c.hidden_act.as_str(), "quick_gelu" | "gelu") {

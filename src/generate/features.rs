@@ -45,7 +45,7 @@ impl Generator {
     pub fn decoder_features(&self, image: &RgbImage, p: &FeatureParams) -> Result<Vec<FeatureMap>> {
         let cell = self.latent_cell();
         let (w, h) = image.dimensions();
-        if w == 0 || h == 0 || w % cell != 0 || h % cell != 0 {
+        if w == 0 || h == 0 || !w.is_multiple_of(cell) || !h.is_multiple_of(cell) {
             return Err(Error::invalid_argument(
                 "image",
                 format!("{w}x{h}"),

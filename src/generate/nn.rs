@@ -180,7 +180,7 @@ impl CustomOp1 for GroupNormOp {
         let dims = layout.shape().dims();
         let (b, c) = (dims[0], dims[1]);
         let spatial: usize = dims[2..].iter().product();
-        if c % self.groups != 0 || self.weight.len() != c {
+        if !c.is_multiple_of(self.groups) || self.weight.len() != c {
             candle_core::bail!(
                 "group-norm: {c} channels, {} groups, {} weights",
                 self.groups,

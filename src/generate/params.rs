@@ -46,7 +46,7 @@ impl GenerationParams {
     /// Check ranges; `cell` is the VAE's pixels per latent cell (8 for SD).
     pub fn validate(&self, cell: u32) -> Result<()> {
         for (field, v) in [("width", self.width), ("height", self.height)] {
-            if v == 0 || v % cell != 0 || v > 2048 {
+            if v == 0 || !v.is_multiple_of(cell) || v > 2048 {
                 return Err(Error::invalid_argument(
                     field,
                     v,

@@ -154,7 +154,9 @@ impl ClipText {
     pub fn new(vb: VarBuilder, config: ClipTextConfig) -> candle_core::Result<Self> {
         let c = &config;
         let (d, eps) = (c.hidden_size, c.layer_norm_eps);
-        let vb = vb.pp("text_model");
+        // SD 1.x checkpoints prefix every key with `text_model.`; transformers >= 5 writes none.
+        let vb =
+            if vb.contains_tensor("embeddings.token_embedding.weight") { vb } else { vb.pp("text_model") };
         let emb = vb.pp("embeddings");
         // Older transformers saved `position_ids` (always 0..n) as a buffer: accept and ignore it.
         if emb.contains_tensor("position_ids") {

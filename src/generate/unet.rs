@@ -93,7 +93,7 @@ impl UNet {
         let (_, _, h, w) = x.dims4()?;
         let n = self.up_blocks.len();
         let factor = 1usize << (n - 1);
-        let odd_size = h % factor != 0 || w % factor != 0;
+        let odd_size = !h.is_multiple_of(factor) || !w.is_multiple_of(factor);
         let x = if self.config.center_input_sample { ((x * 2.0)? - 1.0)? } else { x.clone() };
         let temb = self.down.time_embedding.forward_silu(timestep, x.device(), x.dtype())?;
         let h0 = self.down.conv_in.forward(&x)?;

@@ -38,8 +38,16 @@ impl Sampler for Ddim {
     }
 
     fn step(&mut self, out: &Tensor, x: &Tensor) -> candle_core::Result<Tensor> {
-        let t = self.timesteps[self.index.min(self.timesteps.len() - 1)];
+        let i = self.index;
         self.index += 1;
+        self.step_at(i, out, x)
+    }
+}
+
+impl Ddim {
+    /// The update at step `index` of the schedule (no state: DDIM is one-step).
+    pub fn step_at(&self, index: usize, out: &Tensor, x: &Tensor) -> candle_core::Result<Tensor> {
+        let t = self.timesteps[index.min(self.timesteps.len() - 1)];
         let a = self.ac[t];
         let a_prev = if t >= self.stride { self.ac[t - self.stride] } else { self.final_ac };
         let (sa, sb) = (a.sqrt(), (1.0 - a).sqrt());

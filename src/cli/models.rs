@@ -1,7 +1,7 @@
 //! `gpcr models ...`: make a tiny random model, check a model folder, fetch real weights.
 
 use clap::{Args, Subcommand};
-use gpcr::error::{Error, ErrorCode, Result};
+use gpcr::error::Result;
 use gpcr::generate::{Generator, default_device, tiny};
 use std::path::PathBuf;
 
@@ -68,8 +68,8 @@ pub fn run(a: ModelsArgs) -> Result<i32> {
 
 #[cfg(not(feature = "fetch"))]
 fn fetch(_: FetchArgs) -> Result<i32> {
-    Err(Error::new(
-        ErrorCode::ModelUnavailable,
+    Err(gpcr::error::Error::new(
+        gpcr::error::ErrorCode::ModelUnavailable,
         "this gpcr was built without the `fetch` feature: rebuild with `cargo build --release --features fetch`, \
          or download the diffusers folders yourself and pass --sd/--controlnet",
     ))

@@ -13,6 +13,8 @@ pub mod config;
 pub mod controlnet;
 pub mod coupled;
 pub mod features;
+#[cfg(feature = "fetch")]
+pub mod fetch;
 pub mod nn;
 pub mod noise;
 pub mod npy;

@@ -24,6 +24,8 @@ enum Command {
     Generate(Box<cli::generate::GenerateArgs>),
     /// Tiny random models, model checks and downloads.
     Models(cli::models::ModelsArgs),
+    /// Benchmarks (`bench generation`: one CFG step of SD 1.5 + ControlNet vs PyTorch).
+    Bench(cli::bench_generation::BenchArgs),
 }
 
 fn main() {
@@ -39,6 +41,7 @@ fn main() {
         Command::Eval(a) => cli::eval::run(a),
         Command::Generate(a) => cli::generate::run(*a),
         Command::Models(a) => cli::models::run(a),
+        Command::Bench(a) => cli::bench_generation::run(a),
     };
     match outcome {
         Ok(code) => std::process::exit(code),

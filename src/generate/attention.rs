@@ -7,6 +7,7 @@
 //! result (softmax is per query row) with memory independent of the canvas.
 
 use super::nn::{self, GroupNorm, LayerNorm, Linear};
+use super::profile::{self, Op};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
@@ -26,6 +27,10 @@ pub fn chunked_attention_within(
     scale: f64,
     budget: usize,
 ) -> Result<Tensor> {
+    profile::time(Op::Attention, || attention_inner(q, k, v, scale, budget))
+}
+
+fn attention_inner(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, budget: usize) -> Result<Tensor> {
     let (bh, n, _) = q.dims3()?;
     let m = k.dim(1)?;
     let per_row = bh * m * q.dtype().size_in_bytes();
@@ -51,13 +56,21 @@ pub fn chunked_attention_within(
 /// `(B, N, heads * d)` -> `(B * heads, N, d)`.
 fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
     let (b, n, c) = x.dims3()?;
-    x.reshape((b, n, heads, c / heads))?.transpose(1, 2)?.contiguous()?.reshape((b * heads, n, c / heads))
+    profile::time(Op::Layout, || {
+        x.reshape((b, n, heads, c / heads))?.transpose(1, 2)?.contiguous()?.reshape((b * heads, n, c / heads))
+    })
 }
 
 /// `(B * heads, N, d)` -> `(B, N, heads * d)`.
 fn merge_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
     let (bh, n, d) = x.dims3()?;
-    x.reshape((bh / heads, heads, n, d))?.transpose(1, 2)?.contiguous()?.reshape((bh / heads, n, heads * d))
+    profile::time(Op::Layout, || {
+        x.reshape((bh / heads, heads, n, d))?.transpose(1, 2)?.contiguous()?.reshape((
+            bh / heads,
+            n,
+            heads * d,
+        ))
+    })
 }
 
 /// diffusers `Attention` as used in the UNet: q/k/v without bias, output projection with bias.
@@ -124,10 +137,13 @@ impl GegluFeedForward {
 impl Module for GegluFeedForward {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let hg = self.proj.forward(x)?;
-        let last = hg.rank() - 1;
-        let h = hg.narrow(last, 0, self.inner)?;
-        let g = hg.narrow(last, self.inner, self.inner)?.gelu_erf()?;
-        self.out.forward(&(h * g)?)
+        let gated = profile::time(Op::Geglu, || {
+            let last = hg.rank() - 1;
+            let h = hg.narrow(last, 0, self.inner)?;
+            let g = hg.narrow(last, self.inner, self.inner)?.gelu_erf()?;
+            h * g
+        })?;
+        self.out.forward(&gated)
     }
 }
 
@@ -162,9 +178,10 @@ impl BasicTransformerBlock {
     }
 
     pub fn forward(&self, x: &Tensor, context: &Tensor) -> Result<Tensor> {
-        let x = (self.attn1.forward(&self.norm1.forward(x)?, None)? + x)?;
-        let x = (self.attn2.forward(&self.norm2.forward(&x)?, Some(context))? + &x)?;
-        self.ff.forward(&self.norm3.forward(&x)?)? + x
+        let add = |a: Tensor, b: &Tensor| profile::time(Op::Elementwise, || a + b);
+        let x = add(self.attn1.forward(&self.norm1.forward(x)?, None)?, x)?;
+        let x = add(self.attn2.forward(&self.norm2.forward(&x)?, Some(context))?, &x)?;
+        add(self.ff.forward(&self.norm3.forward(&x)?)?, &x)
     }
 }
 
@@ -228,8 +245,12 @@ impl Transformer2D {
 
     pub fn forward(&self, x: &Tensor, context: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = x.dims4()?;
-        let to_tokens = |t: Tensor| t.permute((0, 2, 3, 1))?.contiguous()?.reshape((b, h * w, c));
-        let to_map = |t: Tensor| t.reshape((b, h, w, c))?.permute((0, 3, 1, 2))?.contiguous();
+        let to_tokens = |t: Tensor| {
+            profile::time(Op::Layout, || t.permute((0, 2, 3, 1))?.contiguous()?.reshape((b, h * w, c)))
+        };
+        let to_map = |t: Tensor| {
+            profile::time(Op::Layout, || t.reshape((b, h, w, c))?.permute((0, 3, 1, 2))?.contiguous())
+        };
         let normed = self.norm.forward(x)?;
         let mut t = match &self.proj_in {
             Proj::Conv(p) => to_tokens(p.forward(&normed)?)?,
@@ -242,7 +263,7 @@ impl Transformer2D {
             Proj::Conv(p) => p.forward(&to_map(t)?)?,
             Proj::Linear(p) => to_map(p.forward(&t)?)?,
         };
-        y + x
+        profile::time(Op::Elementwise, || y + x)
     }
 }
 

@@ -5,6 +5,7 @@
 use super::attention::{Transformer2D, TransformerSpec};
 use super::config::DownPathConfig;
 use super::nn::{self, Conv2d, Linear};
+use super::profile::{self, Op};
 use super::resnet::{Downsample2D, ResnetBlock2D, ResnetSpec, Upsample2D};
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -268,7 +269,8 @@ impl UpBlock {
         let mut x = x.clone();
         for (j, r) in self.resnets.iter().enumerate() {
             let Some(skip) = skips.pop() else { candle_core::bail!("up block: ran out of skip connections") };
-            x = r.forward(&Tensor::cat(&[&x, &skip], 1)?, Some(temb))?;
+            let joined = profile::time(Op::Elementwise, || Tensor::cat(&[&x, &skip], 1))?;
+            x = r.forward(&joined, Some(temb))?;
             if let Some(a) = self.attentions.get(j) {
                 x = a.forward(&x, ctx)?;
             }

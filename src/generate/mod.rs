@@ -19,6 +19,7 @@ pub mod nn;
 pub mod noise;
 pub mod npy;
 pub mod params;
+pub mod profile;
 pub mod resnet;
 pub mod scheduler;
 pub mod text;

@@ -1,6 +1,7 @@
 //! The few layers the models are built from, owned here so the hot paths (group norm, 1x1
 //! convolutions, linear layers) can be made fast in one place without touching model code.
 
+use super::profile::{self, Op};
 use candle_core::{CpuStorage, CustomOp1, D, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
@@ -36,6 +37,13 @@ impl Conv2d {
 
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let one = self.weight.dim(2)? == 1 && self.weight.dim(3)? == 1;
+        profile::time(if one { Op::Conv1x1 } else { Op::Conv3x3 }, || self.run(x))
+    }
+}
+
+impl Conv2d {
+    fn run(&self, x: &Tensor) -> Result<Tensor> {
         let (c_out, c_in, kh, kw) = self.weight.dims4()?;
         let y = if kh == 1 && kw == 1 && self.stride == 1 && self.padding == 0 {
             // A 1x1 convolution is one matrix product per image: (out, in) x (in, h*w).
@@ -69,6 +77,12 @@ pub fn linear(vb: VarBuilder, d_in: usize, d_out: usize, bias: bool) -> Result<L
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        profile::time(Op::Linear, || self.run(x))
+    }
+}
+
+impl Linear {
+    fn run(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let d_in = *dims.last().unwrap_or(&0);
         let rows = x.elem_count() / d_in.max(1);
@@ -99,7 +113,9 @@ pub fn layer_norm(vb: VarBuilder, dim: usize, eps: f64) -> Result<LayerNorm> {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps)
+        profile::time(Op::LayerNorm, || {
+            candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps)
+        })
     }
 }
 
@@ -127,6 +143,10 @@ impl GroupNorm {
     }
 
     fn run(&self, x: &Tensor, silu: bool) -> Result<Tensor> {
+        profile::time(Op::GroupNorm, || self.run_inner(x, silu))
+    }
+
+    fn run_inner(&self, x: &Tensor, silu: bool) -> Result<Tensor> {
         if x.device().is_cpu() && x.dtype() == DType::F32 {
             let op = GroupNormOp {
                 groups: self.groups,

@@ -1,6 +1,7 @@
 //! diffusers `ResnetBlock2D`, `Downsample2D` and `Upsample2D` (UNet, ControlNet and VAE).
 
 use super::nn::{self, Conv2d, GroupNorm, Linear};
+use super::profile::{self, Op};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
@@ -54,7 +55,10 @@ impl ResnetBlock2D {
     pub fn forward(&self, x: &Tensor, temb_silu: Option<&Tensor>) -> Result<Tensor> {
         let h = self.conv1.forward(&self.norm1.forward_silu(x)?)?;
         let h = match (&self.time_emb_proj, temb_silu) {
-            (Some(p), Some(t)) => h.broadcast_add(&p.forward(t)?.unsqueeze(2)?.unsqueeze(3)?)?,
+            (Some(p), Some(t)) => {
+                let t = p.forward(t)?.unsqueeze(2)?.unsqueeze(3)?;
+                profile::time(Op::Elementwise, || h.broadcast_add(&t))?
+            }
             _ => h,
         };
         let h = self.conv2.forward(&self.norm2.forward_silu(&h)?)?;
@@ -62,8 +66,10 @@ impl ResnetBlock2D {
             Some(c) => c.forward(x)?,
             None => x.clone(),
         };
-        let y = (skip + h)?;
-        if self.output_scale_factor == 1.0 { Ok(y) } else { y / self.output_scale_factor }
+        profile::time(Op::Elementwise, || {
+            let y = (skip + h)?;
+            if self.output_scale_factor == 1.0 { Ok(y) } else { y / self.output_scale_factor }
+        })
     }
 }
 
@@ -109,6 +115,7 @@ impl Upsample2D {
     pub fn forward(&self, x: &Tensor, size: Option<(usize, usize)>) -> Result<Tensor> {
         let (_, _, h, w) = x.dims4()?;
         let (th, tw) = size.unwrap_or((2 * h, 2 * w));
-        self.conv.forward(&x.upsample_nearest2d(th, tw)?)
+        let up = profile::time(Op::Elementwise, || x.upsample_nearest2d(th, tw))?;
+        self.conv.forward(&up)
     }
 }

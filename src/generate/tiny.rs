@@ -106,6 +106,43 @@ pub fn sd15_scheduler_config() -> Value {
     })
 }
 
+/// Stable Diffusion 1.5's `unet/config.json` (what runwayml / stable-diffusion-v1-5 ship).
+pub fn sd15_unet_config() -> Value {
+    json!({
+        "_class_name": "UNet2DConditionModel",
+        "act_fn": "silu",
+        "attention_head_dim": 8,
+        "block_out_channels": [320, 640, 1280, 1280],
+        "center_input_sample": false,
+        "cross_attention_dim": 768,
+        "down_block_types": ["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"],
+        "downsample_padding": 1,
+        "flip_sin_to_cos": true,
+        "freq_shift": 0,
+        "in_channels": 4,
+        "layers_per_block": 2,
+        "mid_block_scale_factor": 1,
+        "norm_eps": 1e-05,
+        "norm_num_groups": 32,
+        "out_channels": 4,
+        "sample_size": 64,
+        "up_block_types": ["UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"]
+    })
+}
+
+/// lllyasviel/sd-controlnet-depth's `config.json` (control_v11f1p_sd15_depth's is the same).
+pub fn sd15_controlnet_config() -> Value {
+    let mut c = sd15_unet_config();
+    let m = c.as_object_mut().expect("object");
+    m.insert("_class_name".into(), json!("ControlNetModel"));
+    for k in ["out_channels", "up_block_types", "sample_size", "center_input_sample"] {
+        m.remove(k);
+    }
+    m.insert("conditioning_embedding_out_channels".into(), json!([16, 32, 96, 256]));
+    m.insert("controlnet_conditioning_channel_order".into(), json!("rgb"));
+    c
+}
+
 /// GPT-2/CLIP's reversible byte-to-character table, in CLIP's vocabulary order.
 pub fn bytes_to_unicode() -> Vec<(u8, char)> {
     let mut bs: Vec<u32> = (b'!' as u32..=b'~' as u32).chain(0xA1..=0xAC).chain(0xAE..=0xFF).collect();

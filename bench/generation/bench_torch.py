@@ -1,0 +1,63 @@
+#!/usr/bin/env python3
+"""PyTorch side of `gpcr bench generation`: one classifier-free-guided step (batch 2) of
+diffusers' SD 1.5 UNet + ControlNet with random weights on a coupled canvas (view on top of view),
+f32, CPU, `--threads` threads. Prints one JSON line: seconds, peak RSS (ru_maxrss).
+
+    /tmp/torch/bin/python bench/generation/bench_torch.py --view 512 --threads 2
+"""
+import argparse, json, resource, time
+import torch
+import diffusers
+from diffusers import ControlNetModel, UNet2DConditionModel
+
+SD15 = dict(attention_head_dim=8, block_out_channels=[320, 640, 1280, 1280], cross_attention_dim=768,
+            down_block_types=["CrossAttnDownBlock2D"] * 3 + ["DownBlock2D"], layers_per_block=2,
+            up_block_types=["UpBlock2D"] + ["CrossAttnUpBlock2D"] * 3, norm_num_groups=32, sample_size=64)
+TINY = dict(attention_head_dim=[2, 2, 4], block_out_channels=[32, 32, 64], cross_attention_dim=32,
+            down_block_types=["CrossAttnDownBlock2D"] * 2 + ["DownBlock2D"], layers_per_block=2,
+            up_block_types=["UpBlock2D"] + ["CrossAttnUpBlock2D"] * 2, norm_num_groups=32, sample_size=16)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--view", type=int, default=512)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--tiny", action="store_true")
+    ap.add_argument("--unet-only", action="store_true")
+    ap.add_argument("--repeat", type=int, default=1)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    cfg = TINY if a.tiny else SD15
+    with torch.no_grad():
+        unet = UNet2DConditionModel(**cfg).eval()
+        cn = None
+        if not a.unet_only:
+            cn_cfg = {k: v for k, v in cfg.items() if k not in ("up_block_types", "sample_size")}
+            cond_ch = [16, 16, 32, 32] if a.tiny else [16, 32, 96, 256]
+            cn = ControlNetModel(**cn_cfg, conditioning_embedding_out_channels=cond_ch).eval()
+        h, w = 2 * a.view // 8, a.view // 8
+        x = torch.randn(2, 4, h, w)
+        ctx = torch.randn(2, 77, cfg["cross_attention_dim"])
+        cond = torch.rand(2, 3, 2 * a.view, a.view)
+        best = None
+        for _ in range(max(1, a.repeat)):
+            t0 = time.perf_counter()
+            kw = {}
+            if cn is not None:
+                down, mid = cn(x, 501, encoder_hidden_states=ctx, controlnet_cond=cond, return_dict=False)
+                kw = dict(down_block_additional_residuals=down, mid_block_additional_residual=mid)
+            t1 = time.perf_counter()
+            unet(x, 501, encoder_hidden_states=ctx, **kw).sample.sum().item()
+            t2 = time.perf_counter()
+            if best is None or t2 - t0 < best[0]:
+                best = (t2 - t0, t1 - t0, t2 - t1)
+    print(json.dumps({
+        "impl": f"PyTorch {torch.__version__}, diffusers {diffusers.__version__}",
+        "view": a.view, "threads": a.threads, "seconds": best[0], "controlnet_seconds": best[1],
+        "unet_seconds": best[2], "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+    }))
+
+
+if __name__ == "__main__":
+    main()

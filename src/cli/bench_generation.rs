@@ -1,0 +1,249 @@
+//! `gpcr bench generation`: time one classifier-free-guided denoising step (ControlNet + UNet,
+//! batch 2) on a coupled canvas, report seconds, peak RSS and where the time goes, and run the
+//! PyTorch side (bench/generation/bench_torch.py) in the same run for comparison.
+
+use candle_core::{DType, Device, Tensor};
+use clap::{Args, Subcommand};
+use gpcr::error::{Error, Result};
+use gpcr::generate::config::{ControlNetConfig, UNetConfig};
+use gpcr::generate::controlnet::{ControlNet, build_controlnet};
+use gpcr::generate::noise::SplitMix;
+use gpcr::generate::unet::{UNet, build_unet};
+use gpcr::generate::weights::{RandomBackend, run_err};
+use gpcr::generate::{profile, tiny};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    #[command(subcommand)]
+    pub what: BenchWhat,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum BenchWhat {
+    /// One CFG step of SD 1.5 UNet + ControlNet on a coupled canvas (view on top of view).
+    Generation(GenerationBench),
+}
+
+#[derive(Args, Debug)]
+pub struct GenerationBench {
+    /// Side of one view in pixels: the canvas is VIEW x 2*VIEW (256, 512; 64 with --tiny).
+    #[arg(long, default_value_t = 512)]
+    pub view: usize,
+    /// Random weights of SD 1.5's shapes (the default unless --sd and --controlnet are given).
+    #[arg(long)]
+    pub random_weights: bool,
+    /// The tiny test model instead of SD 1.5's shapes (runs in seconds).
+    #[arg(long)]
+    pub tiny: bool,
+    /// Real weights: an SD folder (its unet/) and a ControlNet folder.
+    #[arg(long)]
+    pub sd: Option<PathBuf>,
+    #[arg(long)]
+    pub controlnet: Option<PathBuf>,
+    /// Python with torch + diffusers: also run bench/generation/bench_torch.py and compare.
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// Time the UNet alone (no ControlNet).
+    #[arg(long)]
+    pub unet_only: bool,
+    /// Timed repetitions (the best is reported).
+    #[arg(long, default_value_t = 1)]
+    pub repeat: usize,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// (VmRSS, VmHWM) of this process in bytes (Linux; 0 elsewhere).
+fn rss() -> (u64, u64) {
+    let text = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let field = |name: &str| {
+        text.lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(0)
+            * 1024
+    };
+    (field("VmRSS:"), field("VmHWM:"))
+}
+
+fn randn(shape: &[usize], seed: u64, scale: f32) -> Result<Tensor> {
+    let n = shape.iter().product();
+    let v: Vec<f32> = SplitMix::new(seed).normals(n).into_iter().map(|x| x * scale).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).map_err(run_err("bench input"))
+}
+
+fn parse<T: serde::de::DeserializeOwned>(v: serde_json::Value) -> Result<T> {
+    serde_json::from_value(v).map_err(|e| Error::internal(e.to_string()))
+}
+
+pub fn run(a: BenchArgs) -> Result<i32> {
+    let BenchWhat::Generation(b) = a.what;
+    generation(b)
+}
+
+fn generation(b: GenerationBench) -> Result<i32> {
+    if b.view == 0 || b.view % 8 != 0 {
+        return Err(Error::invalid_argument("view", b.view, "must be a positive multiple of 8"));
+    }
+    let dev = Device::Cpu;
+    let t_load = Instant::now();
+    let real = !b.random_weights && b.sd.is_some() && b.controlnet.is_some();
+    let (unet, cn): (UNet, Option<ControlNet>) = if real {
+        let sd = b.sd.as_ref().map(|p| p.join("unet")).unwrap_or_default();
+        let unet = build_unet(&sd, &dev, DType::F32)?;
+        let cn = if b.unet_only {
+            None
+        } else {
+            Some(build_controlnet(b.controlnet.as_ref().unwrap_or(&sd), &dev, DType::F32)?)
+        };
+        (unet, cn)
+    } else {
+        let (ucfg, ccfg) = if b.tiny {
+            (tiny::tiny_unet_config(), tiny::tiny_controlnet_config())
+        } else {
+            (tiny::sd15_unet_config(), tiny::sd15_controlnet_config())
+        };
+        // Plain tensors from a seeded generator (never `Var`s: nothing autograd-related stays alive).
+        let (vb, _) = RandomBackend::var_builder(1, false, &dev, DType::F32);
+        let unet = UNet::new(vb, parse::<UNetConfig>(ucfg)?).map_err(run_err("random UNet"))?;
+        let cn = if b.unet_only {
+            None
+        } else {
+            let (vb, _) = RandomBackend::var_builder(2, false, &dev, DType::F32);
+            Some(
+                ControlNet::new(vb, parse::<ControlNetConfig>(ccfg)?)
+                    .map_err(run_err("random ControlNet"))?,
+            )
+        };
+        (unet, cn)
+    };
+    let load_s = t_load.elapsed().as_secs_f64();
+    let (rss_weights, _) = rss();
+    let cross = unet.config.base.cross_attention_dim;
+    let (h, w) = (2 * b.view / 8, b.view / 8);
+    // CFG: the unconditional and the conditional row of one pair.
+    let x = randn(&[2, 4, h, w], 3, 1.0)?;
+    let ctx = randn(&[2, 77, cross], 4, 1.0)?;
+    let cond = randn(&[2, 3, 2 * b.view, b.view], 5, 0.5)?.abs().map_err(run_err("cond"))?;
+    profile::enable(true);
+    let mut best = (f64::INFINITY, 0.0, 0.0);
+    for _ in 0..b.repeat.max(1) {
+        profile::reset();
+        let t0 = Instant::now();
+        let res = match &cn {
+            Some(cn) => Some(cn.forward(&x, 501.0, &ctx, &cond, 1.0).map_err(run_err("ControlNet"))?),
+            None => None,
+        };
+        let t1 = Instant::now();
+        let eps = unet.forward(&x, 501.0, &ctx, res.as_ref()).map_err(run_err("UNet"))?;
+        let _ = eps.sum_all().map_err(run_err("sum"))?;
+        let (cn_s, unet_s) = ((t1 - t0).as_secs_f64(), t1.elapsed().as_secs_f64());
+        if cn_s + unet_s < best.0 {
+            best = (cn_s + unet_s, cn_s, unet_s);
+        }
+    }
+    let profile = profile::report();
+    let (_, peak) = rss();
+    let ours = serde_json::json!({
+        "impl": "gpcr (candle 0.11.1)",
+        "view": b.view,
+        "canvas": [2 * b.view, b.view],
+        "model": if b.tiny { "tiny" } else if real { "weights" } else { "sd15-random" },
+        "threads": rayon::current_num_threads(),
+        "seconds": best.0,
+        "controlnet_seconds": best.1,
+        "unet_seconds": best.2,
+        "load_seconds": load_s,
+        "rss_weights_bytes": rss_weights,
+        "peak_rss_bytes": peak,
+        "profile": profile.iter().map(|(n, s, c)| serde_json::json!({"op": n, "seconds": s, "calls": c})).collect::<Vec<_>>(),
+    });
+    let torch = match &b.python {
+        Some(py) => Some(run_torch(py, &b)?),
+        None => None,
+    };
+    if b.json {
+        println!("{}", serde_json::json!({"gpcr": ours, "torch": torch}));
+        return Ok(0);
+    }
+    let gb = |x: u64| x as f64 / (1u64 << 30) as f64;
+    println!(
+        "one CFG step (batch 2{}) on a {}x{} canvas, {} weights, {} threads",
+        if cn.is_some() { ", ControlNet + UNet" } else { ", UNet only" },
+        2 * b.view,
+        b.view,
+        ours["model"].as_str().unwrap_or(""),
+        rayon::current_num_threads()
+    );
+    println!(
+        "gpcr:    {:>8.2} s   (ControlNet {:.2} s, UNet {:.2} s)   peak RSS {:.2} GiB (weights {:.2} GiB)",
+        best.0,
+        best.1,
+        best.2,
+        gb(peak),
+        gb(rss_weights)
+    );
+    if let Some(t) = &torch {
+        let ts = t["seconds"].as_f64().unwrap_or(f64::NAN);
+        let tp = t["peak_rss_bytes"].as_u64().unwrap_or(0);
+        println!(
+            "PyTorch: {:>8.2} s   (ControlNet {:.2} s, UNet {:.2} s)   peak RSS {:.2} GiB   [{}]",
+            ts,
+            t["controlnet_seconds"].as_f64().unwrap_or(f64::NAN),
+            t["unet_seconds"].as_f64().unwrap_or(f64::NAN),
+            gb(tp),
+            t["impl"].as_str().unwrap_or("")
+        );
+        println!(
+            "ratio gpcr / PyTorch: time {:.2}, peak memory {:.2}",
+            best.0 / ts,
+            peak as f64 / tp.max(1) as f64
+        );
+    }
+    println!("where gpcr's time goes:");
+    let total: f64 = profile.iter().map(|p| p.1).sum();
+    for (name, s, calls) in &profile {
+        println!("  {name:<32} {s:>8.2} s {:>5.1}%  {calls:>6} calls", 100.0 * s / best.0.max(1e-9));
+    }
+    println!(
+        "  {:<32} {:>8.2} s {:>5.1}%",
+        "other (glue)",
+        best.0 - total,
+        100.0 * (best.0 - total) / best.0.max(1e-9)
+    );
+    Ok(0)
+}
+
+fn run_torch(py: &PathBuf, b: &GenerationBench) -> Result<serde_json::Value> {
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("bench/generation/bench_torch.py");
+    let mut cmd = std::process::Command::new(py);
+    cmd.arg(&script).args([
+        "--view",
+        &b.view.to_string(),
+        "--threads",
+        &rayon::current_num_threads().to_string(),
+    ]);
+    if b.tiny {
+        cmd.arg("--tiny");
+    }
+    if b.unet_only {
+        cmd.arg("--unet-only");
+    }
+    cmd.args(["--repeat", &b.repeat.to_string()]);
+    let out = cmd.output().map_err(|e| Error::io(py, &e))?;
+    if !out.status.success() {
+        return Err(Error::internal(format!(
+            "{} failed: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        )));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let last = text.lines().last().unwrap_or("");
+    serde_json::from_str(last)
+        .map_err(|e| Error::internal(format!("bench_torch.py printed no JSON ({e}): {text}")))
+}

@@ -86,7 +86,7 @@ pub fn run(a: BenchArgs) -> Result<i32> {
 }
 
 fn generation(b: GenerationBench) -> Result<i32> {
-    if b.view == 0 || b.view % 8 != 0 {
+    if b.view == 0 || !b.view.is_multiple_of(8) {
         return Err(Error::invalid_argument("view", b.view, "must be a positive multiple of 8"));
     }
     let dev = Device::Cpu;

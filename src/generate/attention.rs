@@ -106,6 +106,12 @@ impl Attention {
     /// Self-attention when `context` is `None`, cross-attention otherwise.
     pub fn forward(&self, x: &Tensor, context: Option<&Tensor>) -> Result<Tensor> {
         let ctx = context.unwrap_or(x);
+        if nn::fast(x) {
+            let (q, k, v) = (self.to_q.forward(x)?, self.to_k.forward(ctx)?, self.to_v.forward(ctx)?);
+            let op = super::cpu::attention::AttentionOp { heads: self.heads, scale: self.scale as f32 };
+            let o = profile::time(Op::Attention, || q.apply_op3_no_bwd(&k, &v, &op))?;
+            return self.to_out.forward(&o);
+        }
         let q = split_heads(&self.to_q.forward(x)?, self.heads)?;
         let k = split_heads(&self.to_k.forward(ctx)?, self.heads)?;
         let v = split_heads(&self.to_v.forward(ctx)?, self.heads)?;
@@ -138,6 +144,9 @@ impl Module for GegluFeedForward {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let hg = self.proj.forward(x)?;
         let gated = profile::time(Op::Geglu, || {
+            if nn::fast(&hg) {
+                return hg.contiguous()?.apply_op1_no_bwd(&super::cpu::math::GegluOp);
+            }
             let last = hg.rank() - 1;
             let h = hg.narrow(last, 0, self.inner)?;
             let g = hg.narrow(last, self.inner, self.inner)?.gelu_erf()?;

@@ -12,6 +12,7 @@ pub mod condition;
 pub mod config;
 pub mod controlnet;
 pub mod coupled;
+pub mod cpu;
 pub mod features;
 #[cfg(feature = "fetch")]
 pub mod fetch;

@@ -6,6 +6,11 @@ use candle_core::{CpuStorage, CustomOp1, D, DType, Layout, Module, Result, Shape
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
+/// Whether the CPU kernels of `super::cpu` apply: contiguous-able f32 on the CPU.
+pub fn fast(x: &Tensor) -> bool {
+    x.device().is_cpu() && x.dtype() == DType::F32
+}
+
 /// A 2-D convolution with PyTorch's weight layout `(out, in, kh, kw)` and optional bias.
 #[derive(Debug, Clone)]
 pub struct Conv2d {
@@ -45,6 +50,10 @@ impl Module for Conv2d {
 impl Conv2d {
     fn run(&self, x: &Tensor) -> Result<Tensor> {
         let (c_out, c_in, kh, kw) = self.weight.dims4()?;
+        if let (true, Some(bias)) = (fast(x), &self.bias) {
+            let op = super::cpu::conv::Conv2dOp { stride: self.stride, padding: self.padding };
+            return x.contiguous()?.apply_op3_no_bwd(&self.weight, bias, &op);
+        }
         let y = if kh == 1 && kw == 1 && self.stride == 1 && self.padding == 0 {
             // A 1x1 convolution is one matrix product per image: (out, in) x (in, h*w).
             let (b, _, h, w) = x.dims4()?;
@@ -147,7 +156,7 @@ impl GroupNorm {
     }
 
     fn run_inner(&self, x: &Tensor, silu: bool) -> Result<Tensor> {
-        if x.device().is_cpu() && x.dtype() == DType::F32 {
+        if fast(x) {
             let op = GroupNormOp {
                 groups: self.groups,
                 eps: self.eps,

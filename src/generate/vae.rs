@@ -58,7 +58,13 @@ impl VaeAttention {
         let (b, c, h, w) = x.dims4()?;
         let t = self.group_norm.forward(x)?.reshape((b, c, h * w))?.transpose(1, 2)?.contiguous()?;
         let (q, k, v) = (self.q.forward(&t)?, self.k.forward(&t)?, self.v.forward(&t)?);
-        let o = chunked_attention(&q, &k, &v, 1.0 / (self.channels as f64).sqrt())?;
+        let scale = 1.0 / (self.channels as f64).sqrt();
+        let o = if nn::fast(&q) {
+            let op = super::cpu::attention::AttentionOp { heads: 1, scale: scale as f32 };
+            q.apply_op3_no_bwd(&k, &v, &op)?
+        } else {
+            chunked_attention(&q, &k, &v, scale)?
+        };
         let o = self.out.forward(&o)?.transpose(1, 2)?.reshape((b, c, h, w))?;
         o + x
     }

@@ -17,7 +17,7 @@ fn exp1(x: f32) -> f32 {
     let y = (((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
         + 1.666_666_5e-1)
         * r
-        + 5.000_000_1e-1)
+        + 0.5)
         * z
         + r
         + 1.0;
@@ -116,6 +116,30 @@ pub fn geglu(hg: &[f32], out: &mut [f32], inner: usize) {
     });
 }
 
+/// `[h | g] -> h * gelu_erf(g)` over the last dimension, as a candle op.
+pub struct GegluOp;
+
+impl candle_core::CustomOp1 for GegluOp {
+    fn name(&self) -> &'static str {
+        "gpcr-geglu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let x = super::slice(s, l, "geglu")?;
+        let mut dims = l.shape().dims().to_vec();
+        let last = dims.last_mut().ok_or_else(|| candle_core::Error::Msg("geglu: scalar input".into()))?;
+        let inner = *last / 2;
+        *last = inner;
+        let mut out = vec![0f32; x.len() / 2];
+        geglu(x, &mut out, inner);
+        Ok((candle_core::CpuStorage::F32(out), candle_core::Shape::from(dims)))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -161,29 +185,5 @@ mod tests {
         for (a, b) in row.iter().zip(&want) {
             assert!((*a as f64 / s as f64 - b).abs() < 1e-6);
         }
-    }
-}
-
-/// `[h | g] -> h * gelu_erf(g)` over the last dimension, as a candle op.
-pub struct GegluOp;
-
-impl candle_core::CustomOp1 for GegluOp {
-    fn name(&self) -> &'static str {
-        "gpcr-geglu"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s: &candle_core::CpuStorage,
-        l: &candle_core::Layout,
-    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let x = super::slice(s, l, "geglu")?;
-        let mut dims = l.shape().dims().to_vec();
-        let last = dims.last_mut().ok_or_else(|| candle_core::Error::Msg("geglu: scalar input".into()))?;
-        let inner = *last / 2;
-        *last = inner;
-        let mut out = vec![0f32; x.len() / 2];
-        geglu(x, &mut out, inner);
-        Ok((candle_core::CpuStorage::F32(out), candle_core::Shape::from(dims)))
     }
 }

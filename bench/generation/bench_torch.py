@@ -40,8 +40,10 @@ def main():
         x = torch.randn(2, 4, h, w)
         ctx = torch.randn(2, 77, cfg["cross_attention_dim"])
         cond = torch.rand(2, 3, 2 * a.view, a.view)
-        best = None
+        best, best_cpu = None, float("inf")
+        cpu = lambda: sum(resource.getrusage(resource.RUSAGE_SELF)[:2])
         for _ in range(max(1, a.repeat)):
+            c0 = cpu()
             t0 = time.perf_counter()
             kw = {}
             if cn is not None:
@@ -50,11 +52,12 @@ def main():
             t1 = time.perf_counter()
             unet(x, 501, encoder_hidden_states=ctx, **kw).sample.sum().item()
             t2 = time.perf_counter()
+            best_cpu = min(best_cpu, cpu() - c0)
             if best is None or t2 - t0 < best[0]:
                 best = (t2 - t0, t1 - t0, t2 - t1)
     print(json.dumps({
         "impl": f"PyTorch {torch.__version__}, diffusers {diffusers.__version__}",
-        "view": a.view, "threads": a.threads, "seconds": best[0], "controlnet_seconds": best[1],
+        "view": a.view, "threads": a.threads, "seconds": best[0], "cpu_seconds": best_cpu, "controlnet_seconds": best[1],
         "unet_seconds": best[2], "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
     }))
 

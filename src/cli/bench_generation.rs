@@ -70,6 +70,16 @@ fn rss() -> (u64, u64) {
     (field("VmRSS:"), field("VmHWM:"))
 }
 
+/// User + system CPU seconds of this process so far (Linux /proc; 0 elsewhere): less sensitive
+/// than wall time to other work on a shared machine.
+fn cpu_seconds() -> f64 {
+    let text = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the parenthesised command name; utime and stime are the 12th and 13th.
+    let rest = text.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    let f: Vec<f64> = rest.split_whitespace().map(|x| x.parse().unwrap_or(0.0)).collect();
+    (f.get(11).unwrap_or(&0.0) + f.get(12).unwrap_or(&0.0)) / 100.0
+}
+
 fn randn(shape: &[usize], seed: u64, scale: f32) -> Result<Tensor> {
     let n = shape.iter().product();
     let v: Vec<f32> = SplitMix::new(seed).normals(n).into_iter().map(|x| x * scale).collect();
@@ -131,8 +141,10 @@ fn generation(b: GenerationBench) -> Result<i32> {
     let cond = randn(&[2, 3, 2 * b.view, b.view], 5, 0.5)?.abs().map_err(run_err("cond"))?;
     profile::enable(true);
     let mut best = (f64::INFINITY, 0.0, 0.0);
+    let mut best_cpu = f64::INFINITY;
     for _ in 0..b.repeat.max(1) {
         profile::reset();
+        let c0 = cpu_seconds();
         let t0 = Instant::now();
         let res = match &cn {
             Some(cn) => Some(cn.forward(&x, 501.0, &ctx, &cond, 1.0).map_err(run_err("ControlNet"))?),
@@ -142,6 +154,7 @@ fn generation(b: GenerationBench) -> Result<i32> {
         let eps = unet.forward(&x, 501.0, &ctx, res.as_ref()).map_err(run_err("UNet"))?;
         let _ = eps.sum_all().map_err(run_err("sum"))?;
         let (cn_s, unet_s) = ((t1 - t0).as_secs_f64(), t1.elapsed().as_secs_f64());
+        best_cpu = best_cpu.min(cpu_seconds() - c0);
         if cn_s + unet_s < best.0 {
             best = (cn_s + unet_s, cn_s, unet_s);
         }
@@ -155,12 +168,13 @@ fn generation(b: GenerationBench) -> Result<i32> {
         "model": if b.tiny { "tiny" } else if real { "weights" } else { "sd15-random" },
         "threads": rayon::current_num_threads(),
         "seconds": best.0,
+        "cpu_seconds": best_cpu,
         "controlnet_seconds": best.1,
         "unet_seconds": best.2,
         "load_seconds": load_s,
         "rss_weights_bytes": rss_weights,
         "peak_rss_bytes": peak,
-        "profile": profile.iter().map(|(n, s, c)| serde_json::json!({"op": n, "seconds": s, "calls": c})).collect::<Vec<_>>(),
+        "profile": profile,
     });
     let torch = match &b.python {
         Some(py) => Some(run_torch(py, &b)?),
@@ -180,8 +194,9 @@ fn generation(b: GenerationBench) -> Result<i32> {
         rayon::current_num_threads()
     );
     println!(
-        "gpcr:    {:>8.2} s   (ControlNet {:.2} s, UNet {:.2} s)   peak RSS {:.2} GiB (weights {:.2} GiB)",
+        "gpcr:    {:>8.2} s wall, {:>7.2} s CPU   (ControlNet {:.2} s, UNet {:.2} s)   peak RSS {:.2} GiB (weights {:.2} GiB)",
         best.0,
+        best_cpu,
         best.1,
         best.2,
         gb(peak),
@@ -190,24 +205,38 @@ fn generation(b: GenerationBench) -> Result<i32> {
     if let Some(t) = &torch {
         let ts = t["seconds"].as_f64().unwrap_or(f64::NAN);
         let tp = t["peak_rss_bytes"].as_u64().unwrap_or(0);
+        let tc = t["cpu_seconds"].as_f64().unwrap_or(f64::NAN);
         println!(
-            "PyTorch: {:>8.2} s   (ControlNet {:.2} s, UNet {:.2} s)   peak RSS {:.2} GiB   [{}]",
+            "PyTorch: {:>8.2} s wall, {:>7.2} s CPU   (ControlNet {:.2} s, UNet {:.2} s)   peak RSS {:.2} GiB   [{}]",
             ts,
+            tc,
             t["controlnet_seconds"].as_f64().unwrap_or(f64::NAN),
             t["unet_seconds"].as_f64().unwrap_or(f64::NAN),
             gb(tp),
             t["impl"].as_str().unwrap_or("")
         );
         println!(
-            "ratio gpcr / PyTorch: time {:.2}, peak memory {:.2}",
+            "ratio gpcr / PyTorch: wall time {:.2}, CPU time {:.2}, peak memory {:.2}",
             best.0 / ts,
+            best_cpu / tc,
             peak as f64 / tp.max(1) as f64
         );
     }
     println!("where gpcr's time goes:");
-    let total: f64 = profile.iter().map(|p| p.1).sum();
-    for (name, s, calls) in &profile {
-        println!("  {name:<32} {s:>8.2} s {:>5.1}%  {calls:>6} calls", 100.0 * s / best.0.max(1e-9));
+    let total: f64 = profile.iter().map(|p| p.seconds).sum();
+    for p in &profile {
+        let rate = if p.gflop > 0.0 {
+            format!("{:>6.1} GFLOP, {:>5.0} GFLOP/s", p.gflop, p.gflop / p.seconds.max(1e-9))
+        } else {
+            String::new()
+        };
+        println!(
+            "  {:<32} {:>8.2} s {:>5.1}%  {:>6} calls  {rate}",
+            p.op,
+            p.seconds,
+            100.0 * p.seconds / best.0.max(1e-9),
+            p.calls
+        );
     }
     println!(
         "  {:<32} {:>8.2} s {:>5.1}%",

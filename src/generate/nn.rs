@@ -42,8 +42,12 @@ impl Conv2d {
 
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let one = self.weight.dim(2)? == 1 && self.weight.dim(3)? == 1;
-        profile::time(if one { Op::Conv1x1 } else { Op::Conv3x3 }, || self.run(x))
+        let (c_out, c_in, kh, kw) = self.weight.dims4()?;
+        let op = if kh == 1 && kw == 1 { Op::Conv1x1 } else { Op::Conv3x3 };
+        let y = profile::time(op, || self.run(x))?;
+        let (b, _, oh, ow) = y.dims4()?;
+        profile::flops(op, 2 * (b * c_out * c_in * kh * kw * oh * ow) as u64);
+        Ok(y)
     }
 }
 
@@ -86,12 +90,23 @@ pub fn linear(vb: VarBuilder, d_in: usize, d_out: usize, bias: bool) -> Result<L
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (d_in, d_out) = self.weight_t.dims2()?;
+        profile::flops(Op::Linear, 2 * (x.elem_count() * d_out) as u64);
+        let _ = d_in;
         profile::time(Op::Linear, || self.run(x))
     }
 }
 
 impl Linear {
     fn run(&self, x: &Tensor) -> Result<Tensor> {
+        if fast(x) {
+            let x = x.contiguous()?;
+            let op = super::cpu::linear::LinearOp;
+            return match &self.bias {
+                Some(b) => x.apply_op3_no_bwd(&self.weight_t, b, &op),
+                None => x.apply_op2_no_bwd(&self.weight_t, &op),
+            };
+        }
         let dims = x.dims().to_vec();
         let d_in = *dims.last().unwrap_or(&0);
         let rows = x.elem_count() / d_in.max(1);

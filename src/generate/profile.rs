@@ -33,6 +33,7 @@ pub const OPS: [(Op, &str); 9] = [
 static ENABLED: AtomicBool = AtomicBool::new(false);
 static NANOS: [AtomicU64; 9] = [const { AtomicU64::new(0) }; 9];
 static CALLS: [AtomicU64; 9] = [const { AtomicU64::new(0) }; 9];
+static FLOPS: [AtomicU64; 9] = [const { AtomicU64::new(0) }; 9];
 
 pub fn enable(on: bool) {
     ENABLED.store(on, Ordering::Relaxed);
@@ -42,6 +43,7 @@ pub fn reset() {
     for i in 0..NANOS.len() {
         NANOS[i].store(0, Ordering::Relaxed);
         CALLS[i].store(0, Ordering::Relaxed);
+        FLOPS[i].store(0, Ordering::Relaxed);
     }
 }
 
@@ -58,12 +60,35 @@ pub fn time<T>(op: Op, f: impl FnOnce() -> T) -> T {
     out
 }
 
-/// (name, seconds, calls) per kind of operation, in table order.
-pub fn report() -> Vec<(&'static str, f64, u64)> {
+/// Count `flops` floating-point operations (multiply-adds count 2) against `op`.
+#[inline]
+pub fn flops(op: Op, flops: u64) {
+    if ENABLED.load(Ordering::Relaxed) {
+        FLOPS[op as usize].fetch_add(flops, Ordering::Relaxed);
+    }
+}
+
+/// One row of the profile.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Row {
+    pub op: &'static str,
+    pub seconds: f64,
+    pub calls: u64,
+    /// Matrix-product FLOPs counted for this kind of op (0 where not counted).
+    pub gflop: f64,
+}
+
+/// One row per kind of operation, in table order.
+pub fn report() -> Vec<Row> {
     OPS.iter()
         .map(|(op, name)| {
             let i = *op as usize;
-            (*name, NANOS[i].load(Ordering::Relaxed) as f64 * 1e-9, CALLS[i].load(Ordering::Relaxed))
+            Row {
+                op: name,
+                seconds: NANOS[i].load(Ordering::Relaxed) as f64 * 1e-9,
+                calls: CALLS[i].load(Ordering::Relaxed),
+                gflop: FLOPS[i].load(Ordering::Relaxed) as f64 * 1e-9,
+            }
         })
         .collect()
 }

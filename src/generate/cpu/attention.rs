@@ -2,7 +2,7 @@
 //! `(B, N, heads * d)` (no head split/merge copies) and writing the output in the same layout.
 //!
 //! Work is cut into (batch, head, block of query rows) tasks run in parallel; each task keeps
-//! its `rows x M` scores in a thread-local buffer sized to stay in L2 (so memory is bounded
+//! its `rows x M` scores in a thread-local buffer of a few MiB (so memory is bounded
 //! whatever the canvas: this is the chunked attention the coupled canvas needs), computes
 //! `S = scale * Q K^T` with gemm, `exp(S - max)` in place, `O = P V` with gemm straight into
 //! the output, then divides each output row by its softmax sum.
@@ -12,8 +12,9 @@ use super::{SendPtr, slice};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape};
 use rayon::prelude::*;
 
-/// Scores kept per task, in floats (1 MiB: fits the 2 MiB L2 of the machines here).
-const SCORE_FLOATS: usize = 1 << 18;
+/// Scores kept per task, in floats (4 MiB). Smaller blocks fit L2 better but make gemm's
+/// panels too thin: at 8192 keys, 32-row blocks ran 1.5x slower than 128-row ones here.
+const SCORE_FLOATS: usize = 1 << 20;
 
 pub struct AttentionOp {
     pub heads: usize,
@@ -48,6 +49,7 @@ impl CustomOp3 for AttentionOp {
             );
         }
         let (heads, d) = (self.heads, c / self.heads);
+        crate::generate::profile::flops(crate::generate::profile::Op::Attention, 4 * (b * n * m * c) as u64);
         let rows = (SCORE_FLOATS / m.max(1)).clamp(1, n.max(1));
         let blocks = n.div_ceil(rows);
         let mut out = vec![0f32; b * n * c];
@@ -152,5 +154,39 @@ mod tests {
         let want = o.transpose(1, 2).unwrap().contiguous().unwrap().reshape((b, n, heads * d)).unwrap();
         let err = (ours - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(err < 1e-5, "max abs error {err}");
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    use super::*;
+    use candle_core::{Device, Tensor};
+
+    /// `cargo test --release attention_timing -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn attention_timing() {
+        let dev = Device::Cpu;
+        for (n, heads, d) in [(2048usize, 8usize, 40usize), (8192, 8, 40), (512, 8, 80)] {
+            let c = heads * d;
+            let q = Tensor::randn(0f32, 1.0, (2, n, c), &dev).unwrap();
+            let op = AttentionOp { heads, scale: 1.0 / (d as f32).sqrt() };
+            let _ = q.apply_op3_no_bwd(&q, &q, &op).unwrap();
+            let t = std::time::Instant::now();
+            let _ = q.apply_op3_no_bwd(&q, &q, &op).unwrap();
+            let dt = t.elapsed().as_secs_f64();
+            let flops = 4.0 * (2 * n * n * c) as f64;
+            // The exp-only cost of the same number of scores.
+            let mut row = vec![0.5f32; n];
+            let t = std::time::Instant::now();
+            for _ in 0..2 * heads * n {
+                crate::generate::cpu::math::softmax_unnormalised(&mut row);
+            }
+            let de = t.elapsed().as_secs_f64();
+            eprintln!(
+                "N={n} heads={heads} d={d}: {dt:.3} s ({:.0} GFLOP/s), softmax alone {de:.3} s single-thread",
+                flops / dt / 1e9
+            );
+        }
     }
 }

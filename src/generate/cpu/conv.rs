@@ -49,7 +49,48 @@ impl CustomOp3 for Conv2dOp {
         out.par_chunks_mut(npos).enumerate().for_each(|(i, row)| row.fill(bias[i % c_out]));
         let direct = kh == 1 && kw == 1 && s == 1 && p == 0;
         let tile = if direct { npos } else { (COL_BUDGET / (4 * k)).clamp(64, npos.max(64)).min(npos) };
-        let mut col = if direct { Vec::new() } else { vec![0f32; k * tile] };
+        let g = Geometry { b, c_in, h, w: wd, c_out, kh, kw, ow, npos, k, tile, direct };
+        COL.with_borrow_mut(|col| {
+            if col.len() < k * tile {
+                col.resize(k * tile, 0.0);
+            }
+            self.images(x, w, &mut out, col, &g)
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, c_out, oh, ow))))
+    }
+}
+
+thread_local! {
+    /// The im2col buffer, kept per thread between calls (at most `COL_BUDGET` bytes): a fresh
+    /// 32 MiB allocation per convolution costs page faults every time.
+    static COL: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Sizes of one convolution call.
+#[derive(Clone, Copy)]
+struct Geometry {
+    b: usize,
+    c_in: usize,
+    h: usize,
+    w: usize,
+    c_out: usize,
+    kh: usize,
+    kw: usize,
+    ow: usize,
+    npos: usize,
+    /// Rows of the im2col matrix: c_in * kh * kw.
+    k: usize,
+    /// Output positions per gemm.
+    tile: usize,
+    /// 1x1, stride 1, no padding: the input itself is the im2col matrix.
+    direct: bool,
+}
+
+impl Conv2dOp {
+    /// Every image of the batch, tile by tile, onto `out` (already holding the bias).
+    fn images(&self, x: &[f32], w: &[f32], out: &mut [f32], col: &mut [f32], g: &Geometry) {
+        let (s, p) = (self.stride, self.padding);
+        let Geometry { b, c_in, h, w: wd, c_out, kh, kw, ow, npos, k, tile, direct } = *g;
         for bi in 0..b {
             let xb = &x[bi * c_in * h * wd..(bi + 1) * c_in * h * wd];
             let ob = SendPtr(out[bi * c_out * npos..].as_mut_ptr());
@@ -90,7 +131,6 @@ impl CustomOp3 for Conv2dOp {
                 t0 += tl;
             }
         }
-        Ok((CpuStorage::F32(out), Shape::from((b, c_out, oh, ow))))
     }
 }
 

@@ -1,6 +1,7 @@
 //! Vectorisable `exp`, softmax and GEGLU for f32 slices. The loops are written branch-free so
-//! LLVM vectorises them; on x86-64 they are compiled a second time with AVX2 + FMA enabled and
-//! chosen at run time.
+//! LLVM vectorises them; on x86-64 they are compiled again with AVX2 + FMA and with AVX-512
+//! enabled, and the widest the CPU has is chosen at run time. (`mul_add` is a real FMA there;
+//! on a baseline x86-64 without FMA it is a slow but exact library call.)
 //!
 //! `exp`: Cephes `expf` (range reduction by ln 2, degree-6 polynomial), about 1 ulp.
 //! `erf`: Abramowitz & Stegun 7.1.26 (max abs error 1.5e-7), the approximation PyTorch's own
@@ -8,40 +9,68 @@
 
 use rayon::prelude::*;
 
-#[inline(always)]
-fn exp1(x: f32) -> f32 {
-    let x = x.clamp(-87.336_54, 88.376_26);
-    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
-    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
-    let z = r * r;
-    let y = (((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
-        + 1.666_666_5e-1)
-        * r
-        + 0.5)
-        * z
-        + r
-        + 1.0;
-    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+/// 1.5 * 2^23: adding it rounds an f32 of magnitude < 2^22 to an integer, held in the low
+/// mantissa bits (no `floor`, no float-to-int cast: both keep LLVM from vectorising).
+const ROUND: f32 = 12_582_912.0;
+
+/// `a * b + c`: fused where the function is compiled with FMA, plain otherwise (a fused
+/// multiply-add without the instruction is a slow library call).
+trait MulAdd {
+    fn ma(a: f32, b: f32, c: f32) -> f32;
+}
+
+struct Fused;
+struct Plain;
+
+impl MulAdd for Fused {
+    #[inline(always)]
+    fn ma(a: f32, b: f32, c: f32) -> f32 {
+        a.mul_add(b, c)
+    }
+}
+
+impl MulAdd for Plain {
+    #[inline(always)]
+    fn ma(a: f32, b: f32, c: f32) -> f32 {
+        a * b + c
+    }
 }
 
 #[inline(always)]
-fn erf1(x: f32) -> f32 {
+fn exp1<M: MulAdd>(x: f32) -> f32 {
+    let x = x.max(-87.336_54).min(88.376_26);
+    let t = M::ma(x, std::f32::consts::LOG2_E, ROUND);
+    let n = t - ROUND;
+    let two_n = f32::from_bits(t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23);
+    let r = M::ma(n, 2.121_944_4e-4, M::ma(n, -0.693_359_4, x));
+    let mut p = 1.987_569_1e-4f32;
+    for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
+        p = M::ma(p, r, c);
+    }
+    M::ma(p * r, r, r + 1.0) * two_n
+}
+
+#[inline(always)]
+fn erf1<M: MulAdd>(x: f32) -> f32 {
     let a = x.abs();
     let t = 1.0 / (1.0 + 0.327_591_1 * a);
     let poly =
         ((((1.061_405_4 * t - 1.453_152_1) * t + 1.421_413_8) * t - 0.284_496_74) * t + 0.254_829_6) * t;
-    let y = 1.0 - poly * exp1(-a * a);
+    let y = 1.0 - poly * exp1::<M>(-a * a);
     y.copysign(x)
 }
 
+/// Lanes per vector step: one AVX-512 register, two AVX2 ones.
+const LANES: usize = 16;
+
 /// Row softmax body: `row = exp(row - max)`, returns the sum (the caller divides).
 #[inline(always)]
-fn softmax_body(row: &mut [f32]) -> f32 {
-    let mut m = [f32::NEG_INFINITY; 8];
-    let chunks = row.chunks_exact(8);
+fn softmax_body<M: MulAdd>(row: &mut [f32]) -> f32 {
+    let mut m = [f32::NEG_INFINITY; LANES];
+    let chunks = row.chunks_exact(LANES);
     let rest = chunks.remainder();
     for c in chunks {
-        for i in 0..8 {
+        for i in 0..LANES {
             m[i] = m[i].max(c[i]);
         }
     }
@@ -49,70 +78,94 @@ fn softmax_body(row: &mut [f32]) -> f32 {
     for &v in rest {
         max = max.max(v);
     }
-    let mut s = [0f32; 8];
-    let mut chunks = row.chunks_exact_mut(8);
+    let mut s = [0f32; LANES];
+    let mut chunks = row.chunks_exact_mut(LANES);
     for c in &mut chunks {
-        for i in 0..8 {
-            c[i] = exp1(c[i] - max);
+        for i in 0..LANES {
+            c[i] = exp1::<M>(c[i] - max);
             s[i] += c[i];
         }
     }
     let mut sum: f32 = s.iter().sum();
     for v in chunks.into_remainder() {
-        *v = exp1(*v - max);
+        *v = exp1::<M>(*v - max);
         sum += *v;
     }
     sum
 }
 
 #[inline(always)]
-fn geglu_body(hg: &[f32], out: &mut [f32]) {
+fn geglu_body<M: MulAdd>(hg: &[f32], out: &mut [f32]) {
     let inner = out.len();
     let (h, g) = hg.split_at(inner);
     for ((o, &h), &g) in out.iter_mut().zip(h).zip(g) {
-        *o = h * (0.5 * g * (1.0 + erf1(g * std::f32::consts::FRAC_1_SQRT_2)));
+        *o = h * (0.5 * g * (1.0 + erf1::<M>(g * std::f32::consts::FRAC_1_SQRT_2)));
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn softmax_avx512(row: &mut [f32]) -> f32 {
+    softmax_body::<Fused>(row)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn geglu_avx512(hg: &[f32], out: &mut [f32]) {
+    geglu_body::<Fused>(hg, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn softmax_avx2(row: &mut [f32]) -> f32 {
-    softmax_body(row)
+    softmax_body::<Fused>(row)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn geglu_avx2(hg: &[f32], out: &mut [f32]) {
-    geglu_body(hg, out)
+    geglu_body::<Fused>(hg, out)
 }
 
+/// The widest vector unit: 2 = AVX-512, 1 = AVX2 + FMA, 0 = baseline.
 #[cfg(target_arch = "x86_64")]
-fn has_avx2() -> bool {
+fn simd_level() -> u8 {
     use std::sync::OnceLock;
-    static F: OnceLock<bool> = OnceLock::new();
-    *F.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+    static F: OnceLock<u8> = OnceLock::new();
+    *F.get_or_init(|| {
+        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
+            2
+        } else if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            1
+        } else {
+            0
+        }
+    })
 }
 
 /// `row = exp(row - max(row))`; returns the sum of the new row.
 pub fn softmax_unnormalised(row: &mut [f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
-    if has_avx2() {
-        // SAFETY: the CPU supports AVX2 and FMA (checked above).
-        return unsafe { softmax_avx2(row) };
+    match simd_level() {
+        // SAFETY: the CPU supports the enabled features (checked at run time).
+        2 => return unsafe { softmax_avx512(row) },
+        1 => return unsafe { softmax_avx2(row) },
+        _ => {}
     }
-    softmax_body(row)
+    softmax_body::<Plain>(row)
 }
 
 /// GEGLU over rows of `[h | g]` (each `2 * inner` wide): `out = h * gelu_erf(g)`.
 pub fn geglu(hg: &[f32], out: &mut [f32], inner: usize) {
     out.par_chunks_mut(inner).zip(hg.par_chunks(2 * inner)).for_each(|(o, x)| {
         #[cfg(target_arch = "x86_64")]
-        if has_avx2() {
-            // SAFETY: the CPU supports AVX2 and FMA (checked above).
-            unsafe { geglu_avx2(x, o) };
-            return;
+        match simd_level() {
+            // SAFETY: the CPU supports the enabled features (checked at run time).
+            2 => return unsafe { geglu_avx512(x, o) },
+            1 => return unsafe { geglu_avx2(x, o) },
+            _ => {}
         }
-        geglu_body(x, o)
+        geglu_body::<Plain>(x, o)
     });
 }
 
@@ -149,14 +202,16 @@ mod tests {
         let mut worst = 0f64;
         for i in -8000..8000 {
             let x = i as f32 * 0.01;
-            let e = exp1(x) as f64;
+            let e = exp1::<Plain>(x) as f64;
             worst = worst.max((e - (x as f64).exp()).abs() / (x as f64).exp());
         }
         assert!(worst < 3e-7, "exp relative error {worst}");
         for i in -600..600 {
             let x = i as f32 * 0.01;
             let want = libm_erf(x as f64);
-            assert!((erf1(x) as f64 - want).abs() < 3e-7, "erf({x})");
+            // A&S 7.1.26 is within 1.5e-7; f32 evaluation adds a few ulps.
+            let (p, f) = (erf1::<Plain>(x) as f64, erf1::<Fused>(x) as f64);
+            assert!((p - want).abs() < 4e-7 && (f - want).abs() < 4e-7, "erf({x}): {p} / {f} vs {want}");
         }
     }
 
@@ -185,5 +240,27 @@ mod tests {
         for (a, b) in row.iter().zip(&want) {
             assert!((*a as f64 / s as f64 - b).abs() < 1e-6);
         }
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    #[test]
+    #[ignore]
+    fn exp_timing() {
+        let mut row: Vec<f32> = (0..8192).map(|i| (i as f32 * 0.001).sin()).collect();
+        let t = std::time::Instant::now();
+        let mut acc = 0.0;
+        for _ in 0..1000 {
+            acc += super::softmax_unnormalised(&mut row);
+        }
+        eprintln!("softmax: {:.3} ns/elem ({acc})", t.elapsed().as_secs_f64() * 1e9 / 8192e3);
+        let t = std::time::Instant::now();
+        for _ in 0..1000 {
+            for v in row.iter_mut() {
+                *v = super::exp1::<super::Plain>(*v * 1e-3);
+            }
+        }
+        eprintln!("exp1 plain loop: {:.3} ns/elem", t.elapsed().as_secs_f64() * 1e9 / 8192e3);
     }
 }

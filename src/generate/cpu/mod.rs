@@ -6,6 +6,7 @@
 
 pub mod attention;
 pub mod conv;
+pub mod linear;
 pub mod math;
 
 use candle_core::{CpuStorage, Layout, Result};
@@ -36,5 +37,50 @@ impl SendPtr {
     /// The pointer (a method, so closures capture the `Send` wrapper, not the raw field).
     pub fn get(self) -> *mut f32 {
         self.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// `cargo test --release gemm_throughput -- --ignored --nocapture`: what the gemm crate
+    /// reaches on this machine for the UNet's typical shapes.
+    #[test]
+    #[ignore]
+    fn gemm_throughput() {
+        for (m, n, k) in [(2048, 2048, 2048), (640, 2048, 5760), (4096, 320, 320), (4096, 2560, 320)] {
+            let a = vec![0.5f32; m * k];
+            let b = vec![0.25f32; k * n];
+            let mut c = vec![0f32; m * n];
+            let run = |c: &mut Vec<f32>| unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    c.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    false,
+                    a.as_ptr(),
+                    1,
+                    k as isize,
+                    b.as_ptr(),
+                    1,
+                    n as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    super::gemm_par(),
+                )
+            };
+            run(&mut c);
+            let t = std::time::Instant::now();
+            for _ in 0..3 {
+                run(&mut c);
+            }
+            let dt = t.elapsed().as_secs_f64() / 3.0;
+            eprintln!("{m} {n} {k}: {:.0} GFLOP/s", 2.0 * (m * n * k) as f64 / dt / 1e9);
+        }
     }
 }

@@ -38,6 +38,8 @@ impl MulAdd for Plain {
 
 #[inline(always)]
 fn exp1<M: MulAdd>(x: f32) -> f32 {
+    // max/min rather than clamp: NaN-free selects that vectorise (clamp keeps NaN and asserts).
+    #[allow(clippy::manual_clamp)]
     let x = x.max(-87.336_54).min(88.376_26);
     let t = M::ma(x, std::f32::consts::LOG2_E, ROUND);
     let n = t - ROUND;

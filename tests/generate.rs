@@ -142,6 +142,13 @@ impl Progress for Count {
 }
 
 #[test]
+fn generator_can_live_on_a_worker_thread() {
+    fn send_sync<T: Send + Sync>() {}
+    send_sync::<Generator>();
+    send_sync::<gpcr::generate::PairOutput>();
+}
+
+#[test]
 fn empty_batch_is_empty() {
     let c = Count(AtomicUsize::new(0));
     assert!(generator().generate(&params(), &[], &c).unwrap().is_empty());

@@ -62,6 +62,9 @@ pub struct GenerateArgs {
     pub per_view_normalization: bool,
     #[arg(long)]
     pub out: PathBuf,
+    /// Compute precision: f32 (default; the fastest on CPUs), f16 or bf16 (for the cuda build).
+    #[arg(long, default_value = "f32", value_parser = generate::parse_dtype)]
+    pub dtype: candle_core::DType,
     #[command(flatten)]
     pub clouds: CloudFlags,
 }
@@ -136,7 +139,7 @@ pub fn run(a: GenerateArgs) -> Result<i32> {
         None => None,
     };
     let t0 = Instant::now();
-    let g = Generator::load(sd, cn, &generate::default_device(), candle_core::DType::F32)?;
+    let g = Generator::load(sd, cn, &generate::default_device(), a.dtype)?;
     let load_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let pair = PairRequest { condition, seed: a.seed, init_latents };

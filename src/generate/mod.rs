@@ -52,6 +52,16 @@ pub fn not_configured() -> Error {
     )
 }
 
+/// `f32`, `f16` or `bf16` (command-line and config spelling).
+pub fn parse_dtype(s: &str) -> Result<candle_core::DType, String> {
+    match s {
+        "f32" | "float32" => Ok(candle_core::DType::F32),
+        "f16" | "float16" | "fp16" => Ok(candle_core::DType::F16),
+        "bf16" | "bfloat16" => Ok(candle_core::DType::BF16),
+        _ => Err(format!("unknown dtype {s:?}: expected f32, f16 or bf16")),
+    }
+}
+
 /// The device models run on: the first CUDA GPU when built with the `cuda` feature and one is
 /// present, else the CPU.
 pub fn default_device() -> candle_core::Device {

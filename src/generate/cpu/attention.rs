@@ -190,3 +190,84 @@ mod timing {
         }
     }
 }
+
+#[cfg(test)]
+mod split_timing {
+    /// `cargo test --release attention_split -- --ignored --nocapture`: one task's parts.
+    #[test]
+    #[ignore]
+    fn attention_split() {
+        let (m, d, c, rows) = (8192usize, 40usize, 320usize, 128usize);
+        let q = vec![0.01f32; rows * c];
+        let k = vec![0.02f32; m * c];
+        let mut s = vec![0f32; rows * m];
+        let mut o = vec![0f32; rows * c];
+        let (mut t_s, mut t_e, mut t_o) = (0.0, 0.0, 0.0);
+        for _ in 0..20 {
+            let t = std::time::Instant::now();
+            unsafe {
+                gemm::gemm(
+                    rows,
+                    m,
+                    d,
+                    s.as_mut_ptr(),
+                    1,
+                    m as isize,
+                    false,
+                    q.as_ptr(),
+                    1,
+                    c as isize,
+                    k.as_ptr(),
+                    c as isize,
+                    1,
+                    0.0,
+                    0.1,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+            t_s += t.elapsed().as_secs_f64();
+            let t = std::time::Instant::now();
+            for row in s.chunks_exact_mut(m) {
+                super::softmax_unnormalised(row);
+            }
+            t_e += t.elapsed().as_secs_f64();
+            let t = std::time::Instant::now();
+            unsafe {
+                gemm::gemm(
+                    rows,
+                    d,
+                    m,
+                    o.as_mut_ptr(),
+                    1,
+                    c as isize,
+                    false,
+                    s.as_ptr(),
+                    1,
+                    m as isize,
+                    k.as_ptr(),
+                    1,
+                    c as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+            t_o += t.elapsed().as_secs_f64();
+        }
+        let g = |t: f64| 2.0 * (rows * m * d) as f64 * 20.0 / t / 1e9;
+        eprintln!(
+            "QK^T {:.1} ms ({:.0} GFLOP/s), softmax {:.1} ms, PV {:.1} ms ({:.0} GFLOP/s) per task",
+            t_s * 50.0,
+            g(t_s),
+            t_e * 50.0,
+            t_o * 50.0,
+            g(t_o)
+        );
+    }
+}

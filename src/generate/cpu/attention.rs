@@ -271,3 +271,49 @@ mod split_timing {
         );
     }
 }
+
+#[cfg(test)]
+mod flash_timing {
+    /// Online-softmax variant timing (kv blocks kept in L2).
+    #[test]
+    #[ignore]
+    fn attention_flash_split() {
+        let (m, d, c, rows) = (8192usize, 40usize, 320usize, 128usize);
+        let q = vec![0.01f32; rows * c];
+        let k = vec![0.02f32; m * c];
+        for kvb in [256usize, 512, 1024, 2048] {
+            let mut s = vec![0f32; rows * kvb];
+            let mut o = vec![0f32; rows * d];
+            let mut mx = vec![f32::NEG_INFINITY; rows];
+            let mut l = vec![0f32; rows];
+            let t = std::time::Instant::now();
+            for _ in 0..20 {
+                mx.fill(f32::NEG_INFINITY);
+                l.fill(0.0);
+                for j0 in (0..m).step_by(kvb) {
+                    unsafe {
+                        gemm::gemm(rows, kvb, d, s.as_mut_ptr(), 1, kvb as isize, false, q.as_ptr(), 1, c as isize, k[j0 * c..].as_ptr(), c as isize, 1, 0.0, 0.1, false, false, false, gemm::Parallelism::None);
+                    }
+                    for (i, row) in s.chunks_exact_mut(kvb).enumerate() {
+                        let bm = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+                        let nm = mx[i].max(bm);
+                        let corr = (mx[i] - nm).exp();
+                        for v in row.iter_mut() {
+                            *v -= nm;
+                        }
+                        let sum = super::softmax_unnormalised(row);
+                        l[i] = l[i] * corr + sum;
+                        mx[i] = nm;
+                        for x in &mut o[i * d..(i + 1) * d] {
+                            *x *= corr;
+                        }
+                    }
+                    unsafe {
+                        gemm::gemm(rows, d, kvb, o.as_mut_ptr(), 1, d as isize, true, s.as_ptr(), 1, kvb as isize, k[j0 * c..].as_ptr(), 1, c as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+                    }
+                }
+            }
+            eprintln!("kv block {kvb}: {:.2} ms per task", t.elapsed().as_secs_f64() * 50.0);
+        }
+    }
+}

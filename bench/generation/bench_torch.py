@@ -8,7 +8,7 @@ f32, CPU, `--threads` threads. Prints one JSON line: seconds, peak RSS (ru_maxrs
 import argparse, json, resource, time
 import torch
 import diffusers
-from diffusers import ControlNetModel, UNet2DConditionModel
+from diffusers import AutoencoderKL, ControlNetModel, UNet2DConditionModel
 
 SD15 = dict(attention_head_dim=8, block_out_channels=[320, 640, 1280, 1280], cross_attention_dim=768,
             down_block_types=["CrossAttnDownBlock2D"] * 3 + ["DownBlock2D"], layers_per_block=2,
@@ -25,6 +25,7 @@ def main():
     ap.add_argument("--tiny", action="store_true")
     ap.add_argument("--unet-only", action="store_true")
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--vae", action="store_true")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -55,10 +56,20 @@ def main():
             best_cpu = min(best_cpu, cpu() - c0)
             if best is None or t2 - t0 < best[0]:
                 best = (t2 - t0, t1 - t0, t2 - t1)
+    vae_s = None
+    if a.vae:
+        vcfg = dict(block_out_channels=[32, 32, 32, 32], layers_per_block=1) if a.tiny else dict(
+            block_out_channels=[128, 256, 512, 512], layers_per_block=2)
+        vae = AutoencoderKL(down_block_types=["DownEncoderBlock2D"] * 4, up_block_types=["UpDecoderBlock2D"] * 4,
+                            latent_channels=4, norm_num_groups=32, **vcfg).eval()
+        with torch.no_grad():
+            t0 = time.perf_counter()
+            vae.decode(x[:1] / 0.18215).sample.sum().item()
+            vae_s = time.perf_counter() - t0
     print(json.dumps({
         "impl": f"PyTorch {torch.__version__}, diffusers {diffusers.__version__}",
         "view": a.view, "threads": a.threads, "seconds": best[0], "cpu_seconds": best_cpu, "controlnet_seconds": best[1],
-        "unet_seconds": best[2], "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+        "unet_seconds": best[2], "vae_decode_seconds": vae_s, "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
     }))
 
 

@@ -51,6 +51,12 @@ pub struct GenerationBench {
     /// Timed repetitions (the best is reported).
     #[arg(long, default_value_t = 1)]
     pub repeat: usize,
+    /// Also time the VAE decode of the canvas latents (batch 1).
+    #[arg(long)]
+    pub vae: bool,
+    /// Time only the VAE decode (no UNet / ControlNet step; gpcr side only).
+    #[arg(long)]
+    pub vae_only: bool,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -102,6 +108,19 @@ fn generation(b: GenerationBench) -> Result<i32> {
     let dev = Device::Cpu;
     let t_load = Instant::now();
     let real = !b.random_weights && b.sd.is_some() && b.controlnet.is_some();
+    if b.vae_only {
+        profile::enable(true);
+        let z = randn(&[1, 4, 2 * b.view / 8, b.view / 8], 3, 1.0)?;
+        let v = time_vae(&b, real, &z)?;
+        let (_, peak) = rss();
+        println!(
+            "VAE decode of a {}x{} canvas: {v:.2} s, peak RSS {:.2} GiB",
+            2 * b.view,
+            b.view,
+            peak as f64 / (1u64 << 30) as f64
+        );
+        return Ok(0);
+    }
     let (unet, cn): (UNet, Option<ControlNet>) = if real {
         let sd = b.sd.as_ref().map(|p| p.join("unet")).unwrap_or_default();
         let unet = build_unet(&sd, &dev, DType::F32)?;
@@ -140,6 +159,7 @@ fn generation(b: GenerationBench) -> Result<i32> {
     let ctx = randn(&[2, 77, cross], 4, 1.0)?;
     let cond = randn(&[2, 3, 2 * b.view, b.view], 5, 0.5)?.abs().map_err(run_err("cond"))?;
     profile::enable(true);
+
     let mut best = (f64::INFINITY, 0.0, 0.0);
     let mut best_cpu = f64::INFINITY;
     for _ in 0..b.repeat.max(1) {
@@ -160,6 +180,7 @@ fn generation(b: GenerationBench) -> Result<i32> {
         }
     }
     let profile = profile::report();
+    let vae_s = if b.vae { Some(time_vae(&b, real, &x)?) } else { None };
     let (_, peak) = rss();
     let ours = serde_json::json!({
         "impl": "gpcr (candle 0.11.1)",
@@ -172,6 +193,7 @@ fn generation(b: GenerationBench) -> Result<i32> {
         "controlnet_seconds": best.1,
         "unet_seconds": best.2,
         "load_seconds": load_s,
+        "vae_decode_seconds": vae_s,
         "rss_weights_bytes": rss_weights,
         "peak_rss_bytes": peak,
         "profile": profile,
@@ -222,7 +244,12 @@ fn generation(b: GenerationBench) -> Result<i32> {
             peak as f64 / tp.max(1) as f64
         );
     }
-    println!("where gpcr's time goes:");
+    if let Some(v) = vae_s {
+        let tv = torch.as_ref().and_then(|t| t["vae_decode_seconds"].as_f64());
+        let shown = tv.map(|t| format!(", PyTorch {t:.2} s, ratio {:.2}", v / t)).unwrap_or_default();
+        println!("VAE decode of the canvas (batch 1): gpcr {v:.2} s{shown}");
+    }
+    println!("where gpcr's time goes (ControlNet + UNet step):");
     let total: f64 = profile.iter().map(|p| p.seconds).sum();
     for p in &profile {
         let rate = if p.gflop > 0.0 {
@@ -247,6 +274,32 @@ fn generation(b: GenerationBench) -> Result<i32> {
     Ok(0)
 }
 
+/// One VAE decode of latents shaped like one row of `x`.
+fn time_vae(b: &GenerationBench, real: bool, x: &Tensor) -> Result<f64> {
+    use gpcr::generate::config::VaeConfig;
+    use gpcr::generate::vae::{Vae, build_vae};
+    let vae = if real {
+        build_vae(&b.sd.as_ref().map(|p| p.join("vae")).unwrap_or_default(), &Device::Cpu, DType::F32)?
+    } else {
+        let cfg = if b.tiny { tiny::tiny_vae_config() } else { tiny::sd15_vae_config() };
+        let (vb, _) = RandomBackend::var_builder(6, false, &Device::Cpu, DType::F32);
+        Vae::new(vb, parse::<VaeConfig>(cfg)?).map_err(run_err("random VAE"))?
+    };
+    let z = x.narrow(0, 0, 1).map_err(run_err("latents"))?;
+    profile::reset();
+    let t = Instant::now();
+    let img = vae.decode(&z).map_err(run_err("VAE decode"))?;
+    let _ = img.sum_all().map_err(run_err("sum"))?;
+    let s = t.elapsed().as_secs_f64();
+    if !b.json {
+        println!("VAE decode profile:");
+        for p in profile::report().iter().filter(|p| p.seconds > 0.0) {
+            println!("  {:<32} {:>8.2} s  {:>6} calls  {:>7.1} GFLOP", p.op, p.seconds, p.calls, p.gflop);
+        }
+    }
+    Ok(s)
+}
+
 fn run_torch(py: &PathBuf, b: &GenerationBench) -> Result<serde_json::Value> {
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("bench/generation/bench_torch.py");
     let mut cmd = std::process::Command::new(py);
@@ -261,6 +314,9 @@ fn run_torch(py: &PathBuf, b: &GenerationBench) -> Result<serde_json::Value> {
     }
     if b.unet_only {
         cmd.arg("--unet-only");
+    }
+    if b.vae {
+        cmd.arg("--vae");
     }
     cmd.args(["--repeat", &b.repeat.to_string()]);
     let out = cmd.output().map_err(|e| Error::io(py, &e))?;

@@ -201,7 +201,8 @@ impl GroupNorm {
 }
 
 /// Group norm on the CPU: one parallel task per (image, group) region, each contiguous in NCHW;
-/// statistics accumulated in f64 (two passes) so large groups do not lose precision.
+/// two-pass statistics with f64 block sums (see `cpu::math::mean_var`) so large groups do not
+/// lose precision, then one vectorised affine (+SiLU) pass.
 struct GroupNormOp {
     groups: usize,
     eps: f64,
@@ -236,9 +237,7 @@ impl CustomOp1 for GroupNormOp {
         let mut out = vec![0f32; src.len()];
         out.par_chunks_mut(region).zip(src.par_chunks(region)).enumerate().for_each(|(i, (dst, x))| {
             let g = i % self.groups;
-            let n = x.len() as f64;
-            let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
-            let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+            let (mean, var) = super::cpu::math::mean_var(x);
             let inv = 1.0 / (var + self.eps).sqrt();
             for ch in 0..cpg {
                 let cc = g * cpg + ch;
@@ -246,16 +245,7 @@ impl CustomOp1 for GroupNormOp {
                 let shift = (self.bias[cc] as f64 - mean * inv * self.weight[cc] as f64) as f32;
                 let (d, s) =
                     (&mut dst[ch * spatial..(ch + 1) * spatial], &x[ch * spatial..(ch + 1) * spatial]);
-                if self.silu {
-                    for (o, &v) in d.iter_mut().zip(s) {
-                        let y = v * scale + shift;
-                        *o = y / (1.0 + (-y).exp());
-                    }
-                } else {
-                    for (o, &v) in d.iter_mut().zip(s) {
-                        *o = v * scale + shift;
-                    }
-                }
+                super::cpu::math::affine(s, d, scale, shift, self.silu);
             }
         });
         let _ = b;

@@ -143,6 +143,23 @@ pub fn sd15_controlnet_config() -> Value {
     c
 }
 
+/// Stable Diffusion 1.5's `vae/config.json`.
+pub fn sd15_vae_config() -> Value {
+    json!({
+        "_class_name": "AutoencoderKL",
+        "act_fn": "silu",
+        "block_out_channels": [128, 256, 512, 512],
+        "down_block_types": ["DownEncoderBlock2D", "DownEncoderBlock2D", "DownEncoderBlock2D", "DownEncoderBlock2D"],
+        "in_channels": 3,
+        "latent_channels": 4,
+        "layers_per_block": 2,
+        "norm_num_groups": 32,
+        "out_channels": 3,
+        "sample_size": 512,
+        "up_block_types": ["UpDecoderBlock2D", "UpDecoderBlock2D", "UpDecoderBlock2D", "UpDecoderBlock2D"]
+    })
+}
+
 /// GPT-2/CLIP's reversible byte-to-character table, in CLIP's vocabulary order.
 pub fn bytes_to_unicode() -> Vec<(u8, char)> {
     let mut bs: Vec<u32> = (b'!' as u32..=b'~' as u32).chain(0xA1..=0xAC).chain(0xAE..=0xFF).collect();

@@ -292,7 +292,27 @@ mod flash_timing {
                 l.fill(0.0);
                 for j0 in (0..m).step_by(kvb) {
                     unsafe {
-                        gemm::gemm(rows, kvb, d, s.as_mut_ptr(), 1, kvb as isize, false, q.as_ptr(), 1, c as isize, k[j0 * c..].as_ptr(), c as isize, 1, 0.0, 0.1, false, false, false, gemm::Parallelism::None);
+                        gemm::gemm(
+                            rows,
+                            kvb,
+                            d,
+                            s.as_mut_ptr(),
+                            1,
+                            kvb as isize,
+                            false,
+                            q.as_ptr(),
+                            1,
+                            c as isize,
+                            k[j0 * c..].as_ptr(),
+                            c as isize,
+                            1,
+                            0.0,
+                            0.1,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::None,
+                        );
                     }
                     for (i, row) in s.chunks_exact_mut(kvb).enumerate() {
                         let bm = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
@@ -309,7 +329,27 @@ mod flash_timing {
                         }
                     }
                     unsafe {
-                        gemm::gemm(rows, d, kvb, o.as_mut_ptr(), 1, d as isize, true, s.as_ptr(), 1, kvb as isize, k[j0 * c..].as_ptr(), 1, c as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+                        gemm::gemm(
+                            rows,
+                            d,
+                            kvb,
+                            o.as_mut_ptr(),
+                            1,
+                            d as isize,
+                            true,
+                            s.as_ptr(),
+                            1,
+                            kvb as isize,
+                            k[j0 * c..].as_ptr(),
+                            1,
+                            c as isize,
+                            1.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::None,
+                        );
                     }
                 }
             }

@@ -171,6 +171,104 @@ pub fn geglu(hg: &[f32], out: &mut [f32], inner: usize) {
     });
 }
 
+/// Sums of `x - c` and of its squares: f32 lanes within blocks of 1024, blocks added in f64
+/// (vectorised, and as accurate as a plain f64 sum for these sizes).
+#[inline(always)]
+fn sums_body<M: MulAdd>(x: &[f32], c: f32) -> (f64, f64) {
+    let (mut s, mut q) = (0f64, 0f64);
+    for blk in x.chunks(1024) {
+        let (mut ls, mut lq) = ([0f32; LANES], [0f32; LANES]);
+        let chunks = blk.chunks_exact(LANES);
+        let rest = chunks.remainder();
+        for ch in chunks {
+            for i in 0..LANES {
+                let d = ch[i] - c;
+                ls[i] += d;
+                lq[i] = M::ma(d, d, lq[i]);
+            }
+        }
+        let (mut bs, mut bq): (f32, f32) = (ls.iter().sum(), lq.iter().sum());
+        for &v in rest {
+            let d = v - c;
+            bs += d;
+            bq += d * d;
+        }
+        s += bs as f64;
+        q += bq as f64;
+    }
+    (s, q)
+}
+
+/// `dst = src * scale + shift`, then SiLU when asked.
+#[inline(always)]
+fn affine_body<M: MulAdd>(src: &[f32], dst: &mut [f32], scale: f32, shift: f32, silu: bool) {
+    if silu {
+        for (o, &v) in dst.iter_mut().zip(src) {
+            let y = M::ma(v, scale, shift);
+            *o = y / (1.0 + exp1::<M>(-y));
+        }
+    } else {
+        for (o, &v) in dst.iter_mut().zip(src) {
+            *o = M::ma(v, scale, shift);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn sums_avx512(x: &[f32], c: f32) -> (f64, f64) {
+    sums_body::<Fused>(x, c)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn sums_avx2(x: &[f32], c: f32) -> (f64, f64) {
+    sums_body::<Fused>(x, c)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn affine_avx512(src: &[f32], dst: &mut [f32], scale: f32, shift: f32, silu: bool) {
+    affine_body::<Fused>(src, dst, scale, shift, silu)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn affine_avx2(src: &[f32], dst: &mut [f32], scale: f32, shift: f32, silu: bool) {
+    affine_body::<Fused>(src, dst, scale, shift, silu)
+}
+
+/// Mean and (biased) variance of `x`, two passes.
+pub fn mean_var(x: &[f32]) -> (f64, f64) {
+    let sums = |c: f32| -> (f64, f64) {
+        #[cfg(target_arch = "x86_64")]
+        match simd_level() {
+            // SAFETY: the CPU supports the enabled features (checked at run time).
+            2 => return unsafe { sums_avx512(x, c) },
+            1 => return unsafe { sums_avx2(x, c) },
+            _ => {}
+        }
+        sums_body::<Plain>(x, c)
+    };
+    let n = x.len().max(1) as f64;
+    let mean = sums(0.0).0 / n;
+    let (s, q) = sums(mean as f32);
+    let d = s / n;
+    (mean + d, (q / n - d * d).max(0.0))
+}
+
+/// `dst = src * scale + shift` (then SiLU when `silu`).
+pub fn affine(src: &[f32], dst: &mut [f32], scale: f32, shift: f32, silu: bool) {
+    #[cfg(target_arch = "x86_64")]
+    match simd_level() {
+        // SAFETY: the CPU supports the enabled features (checked at run time).
+        2 => return unsafe { affine_avx512(src, dst, scale, shift, silu) },
+        1 => return unsafe { affine_avx2(src, dst, scale, shift, silu) },
+        _ => {}
+    }
+    affine_body::<Plain>(src, dst, scale, shift, silu)
+}
+
 /// `[h | g] -> h * gelu_erf(g)` over the last dimension, as a candle op.
 pub struct GegluOp;
 
@@ -227,6 +325,16 @@ mod tests {
             s += (-t * t).exp();
         }
         s * h * 2.0 / std::f64::consts::PI.sqrt()
+    }
+
+    #[test]
+    fn mean_var_is_accurate() {
+        let x: Vec<f32> = (0..100_003).map(|i| 3.0 + ((i * 7919) % 1000) as f32 * 1e-3).collect();
+        let n = x.len() as f64;
+        let m = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+        let v = x.iter().map(|&a| (a as f64 - m).powi(2)).sum::<f64>() / n;
+        let (mm, vv) = mean_var(&x);
+        assert!((mm - m).abs() < 1e-6 && (vv - v).abs() / v < 1e-5, "{mm} {m} {vv} {v}");
     }
 
     #[test]

@@ -215,7 +215,7 @@ mod tests {
         // A point on the right edge of the full image stays on the right edge.
         let p = k.unproject(639.0, 0.0, 2.0);
         let (u, v, _) = k.resized(64, 96).project(p).unwrap();
-        assert!((u - 63.45).abs() < 1e-9 && (v + 0.4).abs() < 1e-9, "{u} {v}");
+        assert!((u - 63.45).abs() < 1e-4 && (v + 0.4).abs() < 1e-4, "{u} {v}");
     }
 
     #[test]

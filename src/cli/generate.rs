@@ -32,20 +32,25 @@ pub struct GenerateArgs {
     /// Target cloud.
     #[arg(long)]
     pub target: Option<PathBuf>,
+    /// The coupled prompt (both views are one stacked image).
     #[arg(long, default_value = DEFAULT_PROMPT)]
     pub prompt: String,
+    /// Negative prompt (the unconditional half of classifier-free guidance).
     #[arg(long, default_value = "")]
     pub negative_prompt: String,
+    /// Denoising steps.
     #[arg(long, default_value_t = 20)]
     pub steps: usize,
     /// Classifier-free guidance scale (1 or less: no guidance).
     #[arg(long, default_value_t = 7.5)]
     pub guidance: f64,
+    /// ControlNet conditioning scale (multiplies every residual).
     #[arg(long, default_value_t = 1.0)]
     pub controlnet_scale: f64,
     /// Sampler: ddim or dpm-solver++.
     #[arg(long, default_value = "ddim", value_parser = |s: &str| SamplerKind::parse(s).map_err(|e| e.message))]
     pub scheduler: SamplerKind,
+    /// Seed of the initial noise (gpcr's own generator: not the noise diffusers draws for a seed).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Start from these latents (.npy, float32/64, (1,4,2H/8,W/8)) instead of seeded noise.
@@ -60,6 +65,7 @@ pub struct GenerateArgs {
     /// Normalise each view's inverse depth by its own min/max instead of jointly.
     #[arg(long)]
     pub per_view_normalization: bool,
+    /// Output folder: source.png, target.png, canvas.png, condition.png, latents.npy, generation.json.
     #[arg(long)]
     pub out: PathBuf,
     /// Compute precision: f32 (default; the fastest on CPUs), f16 or bf16 (for the cuda build).

@@ -5,6 +5,25 @@
 //! ([`GenerationParams`] for the shared settings, [`PairRequest`] per pair); depth conditions
 //! from [`condition`]; decoder features for fusion from [`Generator::decoder_features`].
 //! Model code never sees the server or the CLI: plain structs in, images and latents out.
+//!
+//! ```no_run
+//! use gpcr::generate::{self, GenerationParams, Generator, NoProgress, PairRequest};
+//! # fn main() -> gpcr::Result<()> {
+//! # let (source_cloud, target_cloud) = (gpcr::cloud::PointCloud::default(), gpcr::cloud::PointCloud::default());
+//! let device = generate::default_device();
+//! let g = Generator::load("sd15".as_ref(), "controlnet-depth".as_ref(), &device, candle_core::DType::F32)?;
+//! let params = GenerationParams { steps: 20, ..Default::default() }; // 512 x 512 views
+//! let (src, src_cam) = generate::render_view(&source_cloud, params.width, params.height)?;
+//! let (tgt, _) = generate::render_view(&target_cloud, params.width, params.height)?;
+//! let condition = generate::condition_image(&src, &tgt, generate::DepthNormalization::Joint)?;
+//! let pair = PairRequest { condition, seed: 7, init_latents: None };
+//! let out = g.generate(&params, &[pair], &NoProgress)?.remove(0);
+//! out.source.save("source.png").ok(); // also out.target, out.canvas, out.condition, out.latents
+//! # let _ = src_cam; Ok(()) }
+//! ```
+//!
+//! Numerics follow diffusers exactly (see `tests/generate_parity.rs`); on the CPU the hot paths
+//! run in the kernels of [`cpu`] (f32), elsewhere in candle's ops (`cuda` feature).
 
 pub mod attention;
 pub mod blocks;

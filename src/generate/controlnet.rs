@@ -95,6 +95,14 @@ impl ControlNet {
         cond: &Tensor,
         scale: f64,
     ) -> candle_core::Result<ControlResiduals> {
+        let emb = self.embed_condition(cond)?;
+        self.forward_embedded(x, timestep, context, &emb, scale)
+    }
+
+    /// The conditioning embedding of control images `(B, 3, 8h, 8w)` -> `(B, C0, h, w)`. It does
+    /// not depend on the timestep or the latents: the sampler computes it once per generation
+    /// (it runs at pixel resolution, a few percent of a step) and reuses it every step.
+    pub fn embed_condition(&self, cond: &Tensor) -> candle_core::Result<Tensor> {
         let cond = if self.config.controlnet_conditioning_channel_order == "bgr" {
             let ch: Vec<Tensor> =
                 (0..cond.dim(1)?).rev().map(|i| cond.narrow(1, i, 1)).collect::<candle_core::Result<_>>()?;
@@ -102,10 +110,21 @@ impl ControlNet {
         } else {
             cond.clone()
         };
+        self.cond_embedding.forward(&cond)
+    }
+
+    /// [`ControlNet::forward`] from an embedding made by [`ControlNet::embed_condition`]
+    /// (batch 1 broadcasts over the latents' batch).
+    pub fn forward_embedded(
+        &self,
+        x: &Tensor,
+        timestep: f64,
+        context: &Tensor,
+        emb: &Tensor,
+        scale: f64,
+    ) -> candle_core::Result<ControlResiduals> {
         let temb = self.down.time_embedding.forward_silu(timestep, x.device(), x.dtype())?;
-        let h0 = self.down.conv_in.forward(x)?;
-        let emb = self.cond_embedding.forward(&cond)?;
-        let h0 = h0.broadcast_add(&emb)?;
+        let h0 = self.down.conv_in.forward(x)?.broadcast_add(emb)?;
         let (mid, skips) = self.down.encode(&h0, &temb, context)?;
         let pool = |t: Tensor| -> candle_core::Result<Tensor> {
             if self.config.global_pool_conditions { t.mean_keepdim(3)?.mean_keepdim(2) } else { Ok(t) }

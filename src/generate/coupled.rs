@@ -189,11 +189,11 @@ impl Generator {
         let mut x = Tensor::cat(&latents, 0).map_err(run_err("latents"))?;
         let cond = Tensor::cat(&conds, 0).map_err(run_err("conditions"))?;
         let ctx = self.context(params, b)?;
-        let cond = if params.guided() {
-            Tensor::cat(&[&cond, &cond], 0).map_err(run_err("conditions"))?
-        } else {
-            cond
-        };
+        // The conditioning embedding depends on neither timestep nor latents: once per run.
+        let emb =
+            self.controlnet.embed_condition(&cond).map_err(run_err("ControlNet conditioning embedding"))?;
+        let emb =
+            if params.guided() { Tensor::cat(&[&emb, &emb], 0).map_err(run_err("conditions"))? } else { emb };
         let mut s: Box<dyn Sampler> = sampler(params.scheduler, &self.schedule, params.steps)?;
         let timesteps = s.timesteps().to_vec();
         for (i, &t) in timesteps.iter().enumerate() {
@@ -204,7 +204,7 @@ impl Generator {
                 ));
             }
             let eps = self
-                .predict_noise(&x, t as f64, &ctx, &cond, params)
+                .predict_noise(&x, t as f64, &ctx, &emb, params)
                 .map_err(run_err(format!("denoising step {}", i + 1)))?;
             x = s.step(&eps, &x).map_err(run_err("sampler step"))?;
             progress.on_step(i + 1, timesteps.len());
@@ -252,17 +252,18 @@ impl Generator {
             .map_err(run_err("latents"))
     }
 
-    /// Noise prediction with ControlNet residuals and classifier-free guidance.
+    /// Noise prediction with ControlNet residuals and classifier-free guidance; `emb` is the
+    /// ControlNet's conditioning embedding, laid out like the model input.
     fn predict_noise(
         &self,
         x: &Tensor,
         t: f64,
         ctx: &Tensor,
-        cond: &Tensor,
+        emb: &Tensor,
         p: &GenerationParams,
     ) -> candle_core::Result<Tensor> {
         let input = if p.guided() { Tensor::cat(&[x, x], 0)? } else { x.clone() };
-        let res = self.controlnet.forward(&input, t, ctx, cond, p.controlnet_scale)?;
+        let res = self.controlnet.forward_embedded(&input, t, ctx, emb, p.controlnet_scale)?;
         let eps = self.unet.forward(&input, t, ctx, Some(&res))?;
         if !p.guided() {
             return Ok(eps);

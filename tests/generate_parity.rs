@@ -66,6 +66,23 @@ fn token_ids_match_transformers_clip_tokenizer() {
     }
 }
 
+/// Opt-in: the full 49408-token CLIP vocabulary (not committed: see make.py --real-clip).
+#[test]
+fn real_clip_vocabulary_matches() {
+    let Ok(dir) = std::env::var("GPCR_REAL_CLIP_DIR") else {
+        eprintln!("GPCR_REAL_CLIP_DIR not set: skipped");
+        return;
+    };
+    let dir = PathBuf::from(dir);
+    let tok = gpcr::generate::text::ClipTokenizer::from_dir(&dir, 77).unwrap();
+    let want: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("ids.json")).unwrap()).unwrap();
+    for (p, ids) in want["prompts"].as_array().unwrap().iter().zip(want["ids"].as_array().unwrap()) {
+        let ids: Vec<u32> = ids.as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32).collect();
+        assert_eq!(tok.encode(p.as_str().unwrap()).unwrap(), ids, "prompt {p}");
+    }
+}
+
 #[test]
 fn text_embeddings_match() {
     let want = r("text_embeddings");

@@ -266,3 +266,83 @@ fn rust_tiny_writer_uses_diffusers_keys() {
     // And the Rust-written folders load back strictly.
     Generator::load(&m.sd, &m.controlnet, &Device::Cpu, DType::F32).unwrap();
 }
+
+/// The SD 1.5-sized models ask for exactly the tensors (names and shapes) diffusers /
+/// transformers hold for SD 1.5 and a depth ControlNet (keys from a meta-device dump, no weights:
+/// `make.py --sd15-keys`), so real checkpoints load strictly. Peak memory ~1.2 GB (the linear
+/// layers' transposed copies touch their zero pages).
+#[test]
+fn sd15_shaped_models_use_diffusers_keys() {
+    use candle_nn::var_builder::SimpleBackend;
+    use std::sync::{Arc, Mutex};
+    let path = fixture("sd15_keys.json");
+    type Seen = Arc<Mutex<std::collections::BTreeMap<String, Vec<usize>>>>;
+    struct Shapes(Seen);
+    impl SimpleBackend for Shapes {
+        fn get(
+            &self,
+            s: candle_core::Shape,
+            name: &str,
+            _: candle_nn::Init,
+            dt: DType,
+            dev: &Device,
+        ) -> candle_core::Result<Tensor> {
+            self.0.lock().unwrap().insert(name.to_string(), s.dims().to_vec());
+            // Zeroed pages are never touched: no memory is really used.
+            Tensor::zeros(s, dt, dev)
+        }
+        fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
+            candle_core::bail!("no shape for {name}")
+        }
+        fn contains_tensor(&self, _: &str) -> bool {
+            false
+        }
+    }
+    let want: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let build = |what: &str| -> std::collections::BTreeMap<String, Vec<usize>> {
+        let seen: Seen = Default::default();
+        let vb = candle_nn::VarBuilder::from_backend(Box::new(Shapes(seen.clone())), DType::F32, Device::Cpu);
+        use gpcr::generate::tiny;
+        match what {
+            "unet" => drop(
+                gpcr::generate::unet::UNet::new(
+                    vb,
+                    serde_json::from_value(tiny::sd15_unet_config()).unwrap(),
+                )
+                .unwrap(),
+            ),
+            "controlnet" => drop(
+                gpcr::generate::controlnet::ControlNet::new(
+                    vb,
+                    serde_json::from_value(tiny::sd15_controlnet_config()).unwrap(),
+                )
+                .unwrap(),
+            ),
+            "vae" => drop(
+                gpcr::generate::vae::Vae::new(vb, serde_json::from_value(tiny::sd15_vae_config()).unwrap())
+                    .unwrap(),
+            ),
+            _ => {
+                let cfg = serde_json::json!({"hidden_size": 768, "intermediate_size": 3072, "num_hidden_layers": 12,
+                    "num_attention_heads": 12, "max_position_embeddings": 77, "vocab_size": 49408, "hidden_act": "quick_gelu"});
+                drop(gpcr::generate::text::ClipText::new(vb, serde_json::from_value(cfg).unwrap()).unwrap())
+            }
+        }
+        seen.lock().unwrap().clone()
+    };
+    for what in ["unet", "controlnet", "vae", "clip"] {
+        let ours = build(what);
+        let theirs: std::collections::BTreeMap<String, Vec<usize>> =
+            serde_json::from_value(want[what].clone()).unwrap();
+        let missing: Vec<&String> = theirs.keys().filter(|k| !ours.contains_key(*k)).collect();
+        let extra: Vec<&String> = ours.keys().filter(|k| !theirs.contains_key(*k)).collect();
+        assert!(
+            missing.is_empty() && extra.is_empty(),
+            "{what}: not loaded {missing:?}, not in diffusers {extra:?}"
+        );
+        for (k, s) in &theirs {
+            assert_eq!(&ours[k], s, "{what}: shape of {k}");
+        }
+        eprintln!("{what}: {} tensors, names and shapes as in diffusers", ours.len());
+    }
+}

@@ -10,6 +10,7 @@ pub mod engine;
 pub mod error;
 pub mod eval;
 pub mod features;
+pub mod generate;
 pub mod register;
 pub mod server;
 

@@ -28,6 +28,12 @@ enum Command {
         #[arg(long, default_value = "http://127.0.0.1:8080/healthz")]
         url: String,
     },
+    /// Generate a cross-view consistent image pair (SD 1.5 + depth ControlNet on one canvas).
+    Generate(Box<cli::generate::GenerateArgs>),
+    /// Tiny random models, model checks and downloads.
+    Models(cli::models::ModelsArgs),
+    /// Benchmarks (`bench generation`: one CFG step of SD 1.5 + ControlNet vs PyTorch).
+    Bench(cli::bench_generation::BenchArgs),
 }
 
 fn main() {
@@ -43,6 +49,9 @@ fn main() {
         Command::Eval(a) => cli::eval::run(a),
         Command::Serve(a) => cli::serve::run(a),
         Command::Healthcheck { url } => cli::healthcheck::run(&url),
+        Command::Generate(a) => cli::generate::run(*a),
+        Command::Models(a) => cli::models::run(a),
+        Command::Bench(a) => cli::bench_generation::run(a),
     };
     match outcome {
         Ok(code) => std::process::exit(code),

@@ -1,8 +1,11 @@
 //! Subcommands of the `gpcr` binary.
 
 pub mod args;
+pub mod bench_generation;
 pub mod eval;
 pub mod fusion_args;
 pub mod healthcheck;
+pub mod generate;
+pub mod models;
 pub mod register;
 pub mod serve;

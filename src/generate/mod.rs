@@ -1,0 +1,92 @@
+//! Match-ControlNet: Stable Diffusion 1.5 + a depth ControlNet generating a cross-view
+//! consistent image pair on one coupled canvas (source on top of target), in candle.
+//!
+//! Entry points: [`Generator::load`] once, then [`Generator::generate`] per batch of pairs
+//! ([`GenerationParams`] for the shared settings, [`PairRequest`] per pair); depth conditions
+//! from [`condition`]; decoder features for fusion from [`Generator::decoder_features`].
+//! Model code never sees the server or the CLI: plain structs in, images and latents out.
+//!
+//! ```no_run
+//! use gpcr::generate::{self, GenerationParams, Generator, NoProgress, PairRequest};
+//! # fn main() -> gpcr::Result<()> {
+//! # let (source_cloud, target_cloud) = (gpcr::cloud::PointCloud::default(), gpcr::cloud::PointCloud::default());
+//! let device = generate::default_device();
+//! let g = Generator::load("sd15".as_ref(), "controlnet-depth".as_ref(), &device, candle_core::DType::F32)?;
+//! let params = GenerationParams { steps: 20, ..Default::default() }; // 512 x 512 views
+//! let (src, src_cam) = generate::render_view(&source_cloud, params.width, params.height)?;
+//! let (tgt, _) = generate::render_view(&target_cloud, params.width, params.height)?;
+//! let condition = generate::condition_image(&src, &tgt, generate::DepthNormalization::Joint)?;
+//! let pair = PairRequest { condition, seed: 7, init_latents: None };
+//! let out = g.generate(&params, &[pair], &NoProgress)?.remove(0);
+//! out.source.save("source.png").ok(); // also out.target, out.canvas, out.condition, out.latents
+//! # let _ = src_cam; Ok(()) }
+//! ```
+//!
+//! Numerics follow diffusers exactly (see `tests/generate_parity.rs`); on the CPU the hot paths
+//! run in the kernels of [`cpu`] (f32), elsewhere in candle's ops (`cuda` feature).
+
+pub mod attention;
+pub mod blocks;
+pub mod condition;
+pub mod config;
+pub mod controlnet;
+pub mod coupled;
+pub mod cpu;
+pub mod features;
+#[cfg(feature = "fetch")]
+pub mod fetch;
+pub mod nn;
+pub mod noise;
+pub mod npy;
+pub mod params;
+pub mod profile;
+pub mod resnet;
+pub mod scheduler;
+pub mod text;
+pub mod tiny;
+pub mod unet;
+pub mod vae;
+pub mod weights;
+
+pub use condition::{
+    CameraKind, DepthNormalization, ViewCamera, condition_image, read_depth_png, render_view,
+};
+pub use coupled::{Generator, ModelInfo, split_canvas};
+pub use features::{FeatureMap, FeatureParams};
+pub use params::{
+    Callbacks, DEFAULT_PROMPT, GenerationParams, Latents, NoProgress, PairOutput, PairRequest, Progress,
+};
+pub use scheduler::SamplerKind;
+
+use crate::error::{Error, ErrorCode};
+
+/// The error every entry point gives when no weights are configured: generation is
+/// unavailable, and this says why and how to enable it.
+pub fn not_configured() -> Error {
+    Error::new(
+        ErrorCode::ModelUnavailable,
+        "generation is unavailable: no Stable Diffusion / ControlNet weights are configured \
+         (pass --sd SD_DIR --controlnet CN_DIR with diffusers-layout folders, e.g. from `gpcr models fetch`, \
+         or use `gpcr models init-tiny DIR` for a tiny random model that only exercises the code)",
+    )
+}
+
+/// `f32`, `f16` or `bf16` (command-line and config spelling).
+pub fn parse_dtype(s: &str) -> Result<candle_core::DType, String> {
+    match s {
+        "f32" | "float32" => Ok(candle_core::DType::F32),
+        "f16" | "float16" | "fp16" => Ok(candle_core::DType::F16),
+        "bf16" | "bfloat16" => Ok(candle_core::DType::BF16),
+        _ => Err(format!("unknown dtype {s:?}: expected f32, f16 or bf16")),
+    }
+}
+
+/// The device models run on: the first CUDA GPU when built with the `cuda` feature and one is
+/// present, else the CPU.
+pub fn default_device() -> candle_core::Device {
+    #[cfg(feature = "cuda")]
+    if let Ok(d) = candle_core::Device::new_cuda(0) {
+        return d;
+    }
+    candle_core::Device::Cpu
+}

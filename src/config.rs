@@ -77,6 +77,7 @@ pub struct RegistrationDefaults {
 pub struct ModelSettings {
     pub sd: String,
     pub controlnet: String,
+    pub dtype: String,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -202,6 +203,22 @@ impl Settings {
             return Err(config_error(format!(
                 "generation.width/height = {}x{}: must be multiples of 8 (the VAE downsamples by 8)",
                 self.generation.width, self.generation.height
+            )));
+        }
+        if self.models.sd.is_empty() != self.models.controlnet.is_empty() {
+            let (set, unset) =
+                if self.models.sd.is_empty() { ("controlnet", "sd") } else { ("sd", "controlnet") };
+            return Err(config_error(format!(
+                "models.{set} is set but models.{unset} is empty: generation needs both (or neither)"
+            )));
+        }
+        if let Err(e) = crate::generate::parse_dtype(&self.models.dtype) {
+            return Err(config_error(format!("models.dtype = {:?}: {e}", self.models.dtype)));
+        }
+        if crate::generate::SamplerKind::parse(&self.generation.scheduler).is_err() {
+            return Err(config_error(format!(
+                "generation.scheduler = {:?}: use \"ddim\" or \"dpm-solver++\"",
+                self.generation.scheduler
             )));
         }
         for (name, dir) in [("models.sd", &self.models.sd), ("models.controlnet", &self.models.controlnet)] {

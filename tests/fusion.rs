@@ -17,7 +17,7 @@ fn color(i: usize) -> image::RgbImage {
 }
 
 fn inputs(s: usize, t: usize) -> FusionInputs {
-    FusionInputs { source_image: Some(color(s)), target_image: Some(color(t)) }
+    FusionInputs { source_image: Some(color(s)), target_image: Some(color(t)), ..Default::default() }
 }
 
 fn options(b: &[ImageBackend], f: FusionStrategy) -> FusionOptions {
@@ -151,8 +151,9 @@ fn cli_register_takes_fusion_flags_and_reports_them() {
         .arg(frame_path(100, "color.jpg"))
         .output()
         .unwrap();
-    assert_eq!(bad.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("weights not configured"));
+    assert_eq!(bad.status.code(), Some(5), "model_unavailable");
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("dinov2") && err.contains("weights"), "{err}");
     let bad = gpcr().args(["register", "a.ply", "b.ply", "--fusion", "sum"]).output().unwrap();
     assert!(String::from_utf8_lossy(&bad.stderr).contains("concat, noisy-and, none"));
 }

@@ -26,7 +26,8 @@ fn match_set_precision() {
         let (s, _) = read_cloud(&pair.dir.join("source.ply"), &ro).unwrap();
         let (t, _) = read_cloud(&pair.dir.join("target.ply"), &ro).unwrap();
         let img = |r: &str| image::open(pair.dir.join(format!("{r}.color.jpg"))).ok().map(|i| i.to_rgb8());
-        let inputs = FusionInputs { source_image: img("source"), target_image: img("target") };
+        let inputs =
+            FusionInputs { source_image: img("source"), target_image: img("target"), ..Default::default() };
         let gt = read_matrix(&pair.dir.join("gt.txt")).unwrap();
         let mut pp = prepare(&s, &t, &p, &Quiet).unwrap();
         let geo = geometric_matches(&mut pp, &p);
@@ -37,7 +38,7 @@ fn match_set_precision() {
             if b == ImageBackend::Keypoints {
                 sets.push(keypoint_set(&pp, &vs, &vt, &o, 0));
             } else {
-                sets.extend(dense_sets(&pp, &vs, &vt, b, &o, &p).unwrap());
+                sets.extend(dense_sets(&pp, &vs, &vt, b, &o, &p, &Default::default()).unwrap());
             }
         }
         let v = pp.voxel.voxel;
@@ -99,7 +100,8 @@ fn descriptor_ranks() {
         let (s, _) = read_cloud(&pair.dir.join("source.ply"), &ro).unwrap();
         let (t, _) = read_cloud(&pair.dir.join("target.ply"), &ro).unwrap();
         let img = |r: &str| image::open(pair.dir.join(format!("{r}.color.jpg"))).ok().map(|i| i.to_rgb8());
-        let inputs = FusionInputs { source_image: img("source"), target_image: img("target") };
+        let inputs =
+            FusionInputs { source_image: img("source"), target_image: img("target"), ..Default::default() };
         let gt = read_matrix(&pair.dir.join("gt.txt")).unwrap();
         let pp = prepare(&s, &t, &p, &Quiet).unwrap();
         let mut report = Default::default();
@@ -118,7 +120,9 @@ fn descriptor_ranks() {
             })
             .collect();
         let (is, it, _, _, _) =
-            lifted_image_features(&pp, &vs, &vt, ImageBackend::Color, &o).unwrap().unwrap();
+            lifted_image_features(&pp, &vs, &vt, ImageBackend::Color, &o, &Default::default())
+                .unwrap()
+                .unwrap();
         let geo = ranks(&pp.source.features, &pp.target.features, &truth);
         let image = ranks(&is, &it, &truth);
         let cat = ranks(&concat(&pp.source.features, &is, w), &concat(&pp.target.features, &it, w), &truth);

@@ -272,3 +272,73 @@ fn cli_generate_from_clouds_reports_the_virtual_camera() {
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(text.contains("virtual pinhole at the sensor origin"), "{text}");
 }
+
+/// A 4x4 float64 NPY (C order), as GeoTransformer stores its ground truth.
+fn npy_matrix(path: &Path) -> gpcr::register::Transform {
+    let bytes = std::fs::read(path).unwrap();
+    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    let v: Vec<f64> =
+        bytes[10 + header_len..].chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
+    gpcr::register::Transform::from_row_slice(&v)
+}
+
+#[test]
+fn register_with_the_generator_uses_generated_views_and_stays_right() {
+    // A real 3DMatch pair (no camera, no colour): auto image source means generated images,
+    // rendered through virtual cameras. Random tiny weights give meaningless images, so the
+    // fused sets must not pull the estimate away from ground truth (the fallback rule).
+    let data = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/3dmatch-fragment-pairs/geotransformer-demo");
+    let dir = tempfile::tempdir().unwrap();
+    let images = dir.path().join("images");
+    let out = Command::new(env!("CARGO_BIN_EXE_gpcr"))
+        .arg("register")
+        .arg(data.join("src.npy"))
+        .arg(data.join("ref.npy"))
+        .arg("--sd")
+        .arg(fixture("tiny/sd"))
+        .arg("--controlnet")
+        .arg(fixture("tiny/controlnet"))
+        .args(["--gen-width", "64", "--gen-height", "48", "--steps", "2", "--voxel", "0.05", "--seed", "5"])
+        .args(["--image-features", "sd,color", "--format", "json", "--write-images"])
+        .arg(&images)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("denoising step 2/2"));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let g = &doc["generation"];
+    assert_eq!(g["ran"], true, "{g}");
+    assert_eq!(g["seed"], 5);
+    assert!(g["source_camera"].as_str().unwrap().contains("virtual"), "{g}");
+    let f = &doc["result"]["fusion"];
+    assert!(f["image_source"].as_str().unwrap().starts_with("generated"), "{f}");
+    let labels: Vec<String> = f["sets"].as_array().unwrap().iter().map(|s| s["label"].to_string()).collect();
+    assert!(labels.len() >= 3, "geometry plus fused sets from the generated views: {labels:?}");
+    let rows: [[f64; 4]; 4] = serde_json::from_value(doc["result"]["transform"].clone()).unwrap();
+    let t = gpcr::register::Transform::from_fn(|i, j| rows[i][j]);
+    let (re, te) = gpcr::eval::pose_errors(&t, &npy_matrix(&data.join("gt.npy")));
+    assert!(re < 5.0 && te < 0.15, "rotation error {re:.2} deg, translation error {te:.3} m");
+    for (name, (w, h)) in
+        [("condition", (64, 96)), ("canvas", (64, 96)), ("source", (64, 48)), ("target", (64, 48))]
+    {
+        let img = image::open(images.join(format!("{name}.png"))).unwrap();
+        assert_eq!((img.width(), img.height()), (w, h), "{name}.png");
+    }
+}
+
+#[test]
+fn register_refuses_generated_images_without_weights() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/3dmatch-fragment-pairs/geotransformer-demo");
+    let out = Command::new(env!("CARGO_BIN_EXE_gpcr"))
+        .arg("register")
+        .arg(data.join("src.npy"))
+        .arg(data.join("ref.npy"))
+        .args(["--image-source", "generated"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("model_unavailable") && err.contains("--sd"), "{err}");
+}

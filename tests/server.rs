@@ -19,7 +19,7 @@ impl TestServer {
     async fn start(env: &[(&str, &str)]) -> TestServer {
         let env: Vec<(String, String)> = env.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
         let settings = Settings::load(None, env, &FlagOverrides::default()).unwrap();
-        let state = gpcr::server::build_state(settings);
+        let state = gpcr::server::build_state(settings).expect("server state");
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let base = format!("http://{}", listener.local_addr().unwrap());
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
@@ -374,5 +374,97 @@ async fn colour_uploads_are_fused_and_reported() {
         error_code(http.post(srv.url("/v1/registrations")).multipart(form).send().await.unwrap()).await;
     assert_eq!((s, c.as_str()), (415, "unsupported_format"), "{body}");
     assert_eq!(body["error"]["details"]["part"], "source_color");
+    srv.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn configured_generator_batches_pairs_in_lockstep_and_serves_the_images() {
+    // Tiny random SD + ControlNet in diffusers layout: the real loading and generation code on
+    // weights small enough for CI. Depth uploads without colour: `auto` generates.
+    let fixtures = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/generate/tiny");
+    let (sd, cn) = (format!("{fixtures}/sd"), format!("{fixtures}/controlnet"));
+    let srv = TestServer::start(&[
+        ("GPCR_MODELS__SD", sd.as_str()),
+        ("GPCR_MODELS__CONTROLNET", cn.as_str()),
+        ("GPCR_GENERATION__WIDTH", "64"),
+        ("GPCR_GENERATION__HEIGHT", "48"),
+        ("GPCR_GENERATION__STEPS", "3"),
+        ("GPCR_QUEUE__BATCH_WINDOW_MS", "500"),
+    ])
+    .await;
+    let http = reqwest::Client::new();
+    let models: Value = http.get(srv.url("/v1/models")).send().await.unwrap().json().await.unwrap();
+    assert!(models.to_string().contains("match-controlnet"), "{models}");
+    assert_eq!(models["generation"], true, "{models}");
+
+    let form = Form::new()
+        .part("source_0", Part::bytes(png(100)).file_name("a.png"))
+        .part("target_0", Part::bytes(png(150)).file_name("b.png"))
+        .part("source_1", Part::bytes(png(300)).file_name("c.png"))
+        .part("target_1", Part::bytes(png(330)).file_name("d.png"))
+        .text("options", KINECT);
+    let resp = http.post(srv.url("/v1/batches")).multipart(form).send().await.unwrap();
+    assert_eq!(resp.status().as_u16(), 202);
+    let batch: Value = resp.json().await.unwrap();
+    let url = srv.url(batch["links"]["self"].as_str().unwrap());
+    let mut finished = false;
+    for _ in 0..600 {
+        let b: Value = http.get(&url).send().await.unwrap().json().await.unwrap();
+        if b["done"] == true {
+            assert_eq!(b["counts"]["succeeded"], 2, "{b}");
+            finished = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(finished, "the batch finished");
+    for (i, (s, t)) in batch["jobs"].as_array().unwrap().iter().zip([(100, 150), (300, 330)]) {
+        let id = i.as_str().unwrap();
+        let view: Value =
+            http.get(srv.url(&format!("/v1/registrations/{id}"))).send().await.unwrap().json().await.unwrap();
+        let g = &view["generation"];
+        assert_eq!((g["requested"].clone(), g["ran"].clone()), (Value::Bool(true), Value::Bool(true)), "{g}");
+        assert_eq!(g["batch_size"], 2, "both pairs denoised in one lockstep batch: {g}");
+        assert_eq!(g["seed"], 0);
+        let fusion = &view["result"]["fusion"];
+        assert!(fusion["image_source"].as_str().unwrap().starts_with("generated"), "{fusion}");
+        let rows: [[f64; 4]; 4] = serde_json::from_value(view["result"]["transform"].clone()).unwrap();
+        let (re, te) = pose_errors(&as_matrix(&rows), &frame_gt(s, t));
+        assert!(re < 3.0 && te < 0.08, "pair {s}-{t}: {re} deg {te} m");
+        for (name, (w, h)) in
+            [("condition", (64, 96)), ("canvas", (64, 96)), ("source", (64, 48)), ("target", (64, 48))]
+        {
+            let link =
+                view["links"]["images"][name].as_str().unwrap_or_else(|| panic!("no {name} link: {view}"));
+            let resp = http.get(srv.url(link)).send().await.unwrap();
+            assert_eq!(resp.headers()["content-type"], "image/png");
+            let img = image::load_from_memory(&resp.bytes().await.unwrap()).unwrap();
+            assert_eq!((img.width(), img.height()), (w, h), "{name}");
+        }
+    }
+    let text = http.get(srv.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    let value = |name: &str| {
+        text.lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.rsplit(' ').next())
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or_else(|| panic!("{name} missing from /metrics"))
+    };
+    assert!(value("gpcr_diffusion_step_duration_seconds_count") >= 3.0);
+    assert!(value("gpcr_models_loaded{model=\"match-controlnet\"}") == 1.0);
+    // Generation the server cannot run is refused at submission.
+    let (s, c, body) = error_code(
+        http.post(srv.url("/v1/registrations"))
+            .multipart(pair_form(
+                100,
+                150,
+                r#"{"intrinsics": [585, 585, 320, 240], "image_features": ["dinov2"]}"#,
+            ))
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!((s, c.as_str()), (503, "model_unavailable"), "{body}");
     srv.stop().await;
 }

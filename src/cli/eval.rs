@@ -57,6 +57,7 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs) -> Result<Outcome> {
         FusionInputs {
             source_image: pair_image(&pair.dir, "source")?,
             target_image: pair_image(&pair.dir, "target")?,
+            ..Default::default()
         }
     } else {
         FusionInputs::default()

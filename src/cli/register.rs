@@ -2,13 +2,14 @@
 
 use super::args::{CloudFlags, RegistrationFlags};
 use super::fusion_args::{FusionFlags, read_image};
+use super::generation_args::GenerationFlags;
 use clap::{Args, ValueEnum};
 use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::{LoadReport, read_cloud, write_ply};
 use gpcr::error::Result;
 use gpcr::features::lift::{View, colorize};
 use gpcr::features::register::register_fused;
-use gpcr::features::{FusionInputs, ImageSource};
+use gpcr::features::{FusionInputs, GeneratedView, ImageSource};
 use gpcr::register::pipeline::Quiet;
 use gpcr::register::result::RegistrationResult;
 use gpcr::register::{Transform, aligned_cloud};
@@ -51,6 +52,8 @@ pub struct RegisterArgs {
     pub clouds: CloudFlags,
     #[command(flatten)]
     pub fusion: FusionFlags,
+    #[command(flatten)]
+    pub generation: GenerationFlags,
 }
 
 pub fn run(a: RegisterArgs) -> Result<i32> {
@@ -64,10 +67,18 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
         FusionInputs {
             source_image: image(&a.clouds.source_color)?,
             target_image: image(&a.clouds.target_color)?,
+            ..Default::default()
         }
     } else {
         FusionInputs::default()
     };
+    let colour_views = [(&source, &inputs.source_image), (&target, &inputs.target_image)]
+        .iter()
+        .all(|(c, img)| c.camera.is_some() && (img.is_some() || c.colors.is_some()));
+    let generated = a.generation.run(&source, &target, &fusion, colour_views, params.seed)?;
+    let mut inputs = inputs;
+    inputs.generated = generated.views;
+    inputs.models = generated.models;
     let result = register_fused(&source, &target, &inputs, &params, &fusion, &Quiet)?;
     if let Some(path) = &a.write_aligned {
         let t = Transform::from_fn(|i, j| result.transform[i][j]);
@@ -83,6 +94,7 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
                 "source": {"file": a.source.display().to_string(), "load": src_report},
                 "target": {"file": a.target.display().to_string(), "load": tgt_report},
                 "result": result,
+                "generation": generated.report,
             });
             println!("{}", serde_json::to_string_pretty(&doc).unwrap_or_default());
         }
@@ -91,15 +103,21 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
     Ok(if result.success { 0 } else { EXIT_UNTRUSTED })
 }
 
-/// Each cloud's colours from its view's image (uploaded, or its own per-point colours), grey
-/// where a cloud has no image.
+/// Each cloud's colours from its view's image (uploaded, its own per-point colours, or the
+/// generated one: the XYZ-RGB output), grey where a cloud has no image.
 fn image_colors(source: &PointCloud, target: &PointCloud, inputs: &FusionInputs, voxel: f32) -> Vec<[u8; 3]> {
-    let one = |c: &PointCloud, img: Option<&image::RgbImage>| match View::new(c, img) {
-        Some(v) => colorize(&c.points, &v, voxel, [128; 3]),
-        None => c.colors.clone().unwrap_or_else(|| vec![[128; 3]; c.len()]),
+    let one = |c: &PointCloud, img: Option<&image::RgbImage>, generated: Option<&GeneratedView>| {
+        let view = View::new(c, img).or_else(|| {
+            generated.map(|g| View::generated(g.image.clone(), g.depth.clone(), g.camera, g.pose))
+        });
+        match view {
+            Some(v) => colorize(&c.points, &v, voxel, [128; 3]),
+            None => c.colors.clone().unwrap_or_else(|| vec![[128; 3]; c.len()]),
+        }
     };
-    let mut out = one(source, inputs.source_image.as_ref());
-    out.extend(one(target, inputs.target_image.as_ref()));
+    let g = inputs.generated.as_ref();
+    let mut out = one(source, inputs.source_image.as_ref(), g.map(|g| &g.source));
+    out.extend(one(target, inputs.target_image.as_ref(), g.map(|g| &g.target)));
     out
 }
 

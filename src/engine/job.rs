@@ -71,9 +71,17 @@ impl GenerationRequest {
     /// Jobs whose generation settings agree can be denoised in lockstep in one batch.
     pub fn batch_key(&self) -> Option<String> {
         self.enabled.then(|| {
+            // One batch shares one prompt encoding, so the prompts are part of the key.
             format!(
-                "{}|{}x{}|{}|{}|{}",
-                self.steps, self.width, self.height, self.scheduler, self.guidance, self.controlnet_scale
+                "{}|{}x{}|{}|{}|{}|{:?}|{:?}",
+                self.steps,
+                self.width,
+                self.height,
+                self.scheduler,
+                self.guidance,
+                self.controlnet_scale,
+                self.prompt,
+                self.negative_prompt
             )
         })
     }
@@ -126,6 +134,15 @@ pub struct GenerationReport {
     pub ran: bool,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
+    /// Seed of the initial noise (the registration seed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// Pairs denoised together in this job's lockstep batch.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub batch_size: Option<usize>,
+    /// Seconds the batch's generation took (all its pairs together).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seconds: Option<f64>,
 }
 
 /// A finished job's products.

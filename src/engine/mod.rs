@@ -2,6 +2,7 @@
 //! that forms batches from the bounded queue one ahead of it. Geometry runs on the rayon pool,
 //! never on the async runtime's threads. The server only submits, reads and cancels.
 
+pub mod generation;
 pub mod job;
 pub mod preview;
 pub mod queue;
@@ -9,6 +10,7 @@ pub mod store;
 mod worker;
 
 use crate::error::{Error, ErrorCode, Result};
+use crate::features::FeatureModels;
 use job::{JobId, JobInput, JobRecord, JobStatus, Progress};
 use queue::{JobQueue, PushError};
 use serde::Serialize;
@@ -46,6 +48,8 @@ pub struct ModelConfig {
     /// Diffusers-layout Stable Diffusion folder; empty = generation off.
     pub sd: String,
     pub controlnet: String,
+    /// Compute precision of the diffusion models ("f32", "f16", "bf16"; empty = f32).
+    pub dtype: String,
 }
 
 /// One model as `/v1/models` shows it.
@@ -73,9 +77,10 @@ pub struct Capabilities {
 }
 
 impl Capabilities {
-    /// Load (or decline to load) the configured models. No weights configured is a normal
-    /// state: the server then registers geometrically and says so everywhere.
-    fn load(cfg: &ModelConfig) -> Self {
+    /// Load the configured models. No weights configured is a normal state: the server then
+    /// registers geometrically and says so everywhere. Weights configured but unloadable stop
+    /// the start (the caller asked for them), with the loader's message naming the file.
+    fn load(cfg: &ModelConfig) -> Result<(Self, FeatureModels)> {
         let builtin = ModelInfo {
             name: "fpfh-kcore-ransac-gicp".into(),
             kind: "geometric registration".into(),
@@ -83,47 +88,48 @@ impl Capabilities {
             path: None,
             reason: None,
         };
-        let (generation, reason, diffusion) = if cfg.sd.is_empty() || cfg.controlnet.is_empty() {
+        let kind = "coupled image generation (SD 1.5 + depth ControlNet)".to_string();
+        let mut models = FeatureModels::default();
+        let (reason, diffusion) = if cfg.sd.is_empty() || cfg.controlnet.is_empty() {
             let why = "no diffusion weights configured: set models.sd and models.controlnet \
                        (GPCR_MODELS__SD, GPCR_MODELS__CONTROLNET) to diffusers-layout folders of Stable \
                        Diffusion 1.5 and a depth ControlNet"
                 .to_string();
-            (
-                false,
-                Some(why.clone()),
-                vec![ModelInfo {
-                    name: "match-controlnet".into(),
-                    kind: "coupled image generation (SD 1.5 + depth ControlNet)".into(),
-                    loaded: false,
-                    path: None,
-                    reason: Some(why),
-                }],
-            )
+            let info = ModelInfo {
+                name: "match-controlnet".into(),
+                kind,
+                loaded: false,
+                path: None,
+                reason: Some(why.clone()),
+            };
+            (Some(why), info)
         } else {
-            let why = "this build does not include the Stable Diffusion generator yet; the configured \
-                       weights were not loaded"
-                .to_string();
-            (
-                false,
-                Some(why.clone()),
-                vec![ModelInfo {
-                    name: "match-controlnet".into(),
-                    kind: "coupled image generation (SD 1.5 + depth ControlNet)".into(),
-                    loaded: false,
-                    path: Some(format!("{} + {}", cfg.sd, cfg.controlnet)),
-                    reason: Some(why),
-                }],
-            )
+            let dtype = if cfg.dtype.is_empty() { "f32" } else { cfg.dtype.as_str() };
+            let dtype = crate::generate::parse_dtype(dtype)
+                .map_err(|e| Error::new(ErrorCode::InvalidArgument, format!("models.dtype: {e}")))?;
+            let device = crate::generate::default_device();
+            let t0 = Instant::now();
+            let g =
+                crate::generate::Generator::load(cfg.sd.as_ref(), cfg.controlnet.as_ref(), &device, dtype)?;
+            tracing::info!(sd = %cfg.sd, controlnet = %cfg.controlnet, seconds = t0.elapsed().as_secs_f64(), "diffusion models loaded");
+            models.sd = Some(Arc::new(g));
+            let info = ModelInfo {
+                name: "match-controlnet".into(),
+                kind,
+                loaded: true,
+                path: Some(format!("{} + {}", cfg.sd, cfg.controlnet)),
+                reason: None,
+            };
+            (None, info)
         };
-        let mut models = vec![builtin];
-        models.extend(diffusion);
-        Capabilities {
+        let caps = Capabilities {
             geometric_registration: true,
             colour_registration: true,
-            generation,
+            generation: models.sd.is_some(),
             generation_reason: reason,
-            models,
-        }
+            models: vec![builtin, diffusion],
+        };
+        Ok((caps, models))
     }
 }
 
@@ -139,7 +145,9 @@ pub struct Engine {
 }
 
 impl Engine {
-    pub fn start(cfg: EngineConfig, telemetry: Arc<dyn Telemetry>) -> Arc<Engine> {
+    /// Load the configured models and start the threads; fails only when configured weights
+    /// cannot be loaded.
+    pub fn start(cfg: EngineConfig, telemetry: Arc<dyn Telemetry>) -> Result<Arc<Engine>> {
         Self::start_with_runner(cfg, telemetry, worker::run_job)
     }
 
@@ -147,10 +155,10 @@ impl Engine {
         cfg: EngineConfig,
         telemetry: Arc<dyn Telemetry>,
         runner: worker::Runner,
-    ) -> Arc<Engine> {
+    ) -> Result<Arc<Engine>> {
+        let (capabilities, models) = Capabilities::load(&cfg.models)?;
         let store = Arc::new(JobStore::new(cfg.result_ttl, cfg.memory_budget_bytes));
         let queue = Arc::new(JobQueue::new(cfg.queue_capacity));
-        let capabilities = Capabilities::load(&cfg.models);
         let avg_job_us = Arc::new(AtomicU64::new(500_000));
         let running = Arc::new(AtomicU64::new(0));
         let idle = Arc::new(AtomicBool::new(true));
@@ -181,7 +189,7 @@ impl Engine {
             telemetry,
             avg_job_us: avg_job_us.clone(),
             running: running.clone(),
-            capabilities: capabilities.clone(),
+            models: worker::Models { capabilities: capabilities.clone(), features: models },
         });
         let engine = Arc::new(Engine {
             store,
@@ -204,7 +212,7 @@ impl Engine {
                 }
             })
             .expect("spawn evictor thread");
-        engine
+        Ok(engine)
     }
 
     pub fn capabilities(&self) -> &Capabilities {
@@ -416,6 +424,7 @@ mod tests {
             Arc::new(NoTelemetry),
             runner,
         )
+        .unwrap()
     }
 
     fn wait_terminal(e: &Engine, id: &str) -> JobStatus {
@@ -463,13 +472,14 @@ mod tests {
     /// Panics on clouds with exactly 5x5x3 points, runs normally otherwise.
     fn panicky(
         i: &JobInput,
+        generated: Option<worker::Generated>,
         obs: &dyn crate::register::pipeline::Observer,
-        caps: &Capabilities,
+        models: &worker::Models,
     ) -> Result<job::JobOutput> {
         if i.source.cloud.len() == 75 {
             panic!("injected failure");
         }
-        worker::run_job(i, obs, caps)
+        worker::run_job(i, generated, obs, models)
     }
 
     #[test]

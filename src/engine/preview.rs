@@ -40,6 +40,11 @@ pub fn render_preview(source: &PointCloud, target: &PointCloud, t: &Transform) -
     let right = draw(&src, &tgt, &above);
     image::imageops::replace(&mut img, &left, 0, 0);
     image::imageops::replace(&mut img, &right, (PANEL_W + 8) as i64, 0);
+    encode_png(&img)
+}
+
+/// PNG bytes of an image (in memory: encoding an RGB8 buffer fails only without memory).
+pub fn encode_png(img: &RgbImage) -> Vec<u8> {
     let mut png = Vec::new();
     let _ = img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png);
     png

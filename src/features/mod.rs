@@ -123,6 +123,28 @@ pub struct FusionOptions {
     pub keypoints: keypoints::KeypointParams,
     /// Depth tolerance of the lifting visibility test, as a factor of the voxel size.
     pub visibility_tolerance_factor: f32,
+    pub sd: SdFeatureOptions,
+}
+
+/// What the `sd` backend extracts (DIFT-style: one up block's output for the image noised to a
+/// moderate timestep).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SdFeatureOptions {
+    /// Prompt of the feature pass (DIFT: empty works about as well as a caption).
+    pub prompt: String,
+    /// Training timestep the image latents are noised to (DIFT uses 261 for SD).
+    pub timestep: usize,
+    /// Up block whose output is taken (0 = coarsest, 1/32 of the image; 1 = 1/16; 2 = 1/8).
+    pub block: usize,
+    /// Seed of the noise added to the latents.
+    pub seed: u64,
+}
+
+impl Default for SdFeatureOptions {
+    fn default() -> Self {
+        SdFeatureOptions { prompt: String::new(), timestep: 261, block: 1, seed: 0 }
+    }
 }
 
 impl Default for FusionOptions {
@@ -143,6 +165,7 @@ impl Default for FusionOptions {
             color: color::ColorParams::default(),
             keypoints: keypoints::KeypointParams::default(),
             visibility_tolerance_factor: 1.0,
+            sd: SdFeatureOptions::default(),
         }
     }
 }
@@ -199,11 +222,47 @@ impl FusionOptions {
     }
 }
 
-/// Colour images the caller has for each view (decoded, on or resizable to the camera's grid).
+/// What a registration has besides the clouds: the caller's colour images for each view
+/// (decoded, on or resizable to the camera's grid), the generated pair when the generator ran,
+/// and the loaded models of the learned backends.
 #[derive(Debug, Clone, Default)]
 pub struct FusionInputs {
     pub source_image: Option<image::RgbImage>,
     pub target_image: Option<image::RgbImage>,
+    pub generated: Option<GeneratedViews>,
+    pub models: FeatureModels,
+}
+
+/// One generated view: the image, on the pixel grid of the depth it was generated from.
+#[derive(Debug, Clone)]
+pub struct GeneratedView {
+    pub image: image::RgbImage,
+    pub depth: crate::camera::DepthImage,
+    pub camera: crate::camera::Intrinsics,
+    /// Cloud frame to camera frame when the camera was virtual.
+    pub pose: Option<lift::Pose>,
+    /// Which camera rendered it, for reports.
+    pub camera_description: String,
+}
+
+/// The Match-ControlNet pair of one registration.
+#[derive(Debug, Clone)]
+pub struct GeneratedViews {
+    pub source: GeneratedView,
+    pub target: GeneratedView,
+}
+
+/// Loaded models the learned backends run on (`None`: that backend is unavailable).
+#[derive(Clone, Default)]
+pub struct FeatureModels {
+    /// The generator, whose UNet gives the `sd` backend's decoder features.
+    pub sd: Option<std::sync::Arc<crate::generate::Generator>>,
+}
+
+impl std::fmt::Debug for FeatureModels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FeatureModels").field("sd", &self.sd.is_some()).finish()
+    }
 }
 
 #[cfg(test)]

@@ -6,12 +6,12 @@
 //! poses over one common pool, the correspondences of every set, so that a small set (keypoints)
 //! and a large one (FPFH) are compared on the same evidence.
 
-use super::backend::{dense_backend, weights_missing};
+use super::backend::{available, dense_backend, weights_missing};
 use super::fuse::{NoisyAndParams, concat, noisy_and_matches};
 use super::keypoints::{detect, match_keypoints};
 use super::lift::{Lifted, View, lift};
 use super::pca::Pca;
-use super::{FusionInputs, FusionOptions, FusionStrategy, ImageBackend, ImageSource};
+use super::{FeatureModels, FusionInputs, FusionOptions, FusionStrategy, ImageBackend, ImageSource};
 use crate::cloud::PointCloud;
 use crate::error::{Error, ErrorCode, Result};
 use crate::register::matching::{Features, Match, nearest_table, select_matches};
@@ -38,14 +38,15 @@ pub fn register_fused(
 ) -> Result<RegistrationResult> {
     o.validate()?;
     // Requests that cannot be served fail before any work.
-    if o.image_source == ImageSource::Generated {
+    if o.image_source == ImageSource::Generated && inputs.generated.is_none() {
         return Err(Error::new(
             ErrorCode::InvalidArgument,
-            "image source \"generated\": the generator is not configured (no Stable Diffusion weights)",
+            "image source \"generated\": no generated images (the generator is not configured: no Stable \
+             Diffusion / ControlNet weights)",
         )
         .with("image_source", "generated"));
     }
-    if let Some(b) = o.image_features.iter().find(|b| matches!(b, ImageBackend::Dinov2 | ImageBackend::Sd)) {
+    if let Some(b) = o.image_features.iter().find(|b| !available(**b, &inputs.models)) {
         return Err(weights_missing(*b));
     }
     let mut pair = prepare(source, target, p, obs)?;
@@ -74,7 +75,7 @@ pub fn register_fused(
             report.backends.push(b.as_str().to_string());
             let made = match b {
                 ImageBackend::Keypoints => vec![keypoint_set(&pair, vs, vt, o, p.seed)],
-                _ => dense_sets(&pair, vs, vt, b, o, p)?,
+                _ => dense_sets(&pair, vs, vt, b, o, p, &inputs.models)?,
             };
             for (set, stats) in made {
                 report.sets.push(FusionSet { label: set.label.into(), matches: set.matches.len(), stats });
@@ -124,6 +125,23 @@ pub fn resolve_views(
         report.image_source = "none (asked for no image features)".into();
         return Ok(None);
     }
+    let generated = || {
+        inputs.generated.as_ref().map(|g| {
+            let view = |v: &super::GeneratedView| {
+                View::generated(v.image.clone(), v.depth.clone(), v.camera, v.pose)
+            };
+            (view(&g.source), view(&g.target), g)
+        })
+    };
+    if o.image_source == ImageSource::Generated {
+        let (vs, vt, g) = generated().ok_or_else(|| {
+            Error::new(ErrorCode::InvalidArgument, "image source \"generated\": no generated images")
+        })?;
+        report.image_source = "generated".into();
+        report.source_view = format!("generated: {}", g.source.camera_description);
+        report.target_view = format!("generated: {}", g.target.camera_description);
+        return Ok(Some((vs, vt)));
+    }
     let (vs, vt) = rayon::join(
         || View::new(source, inputs.source_image.as_ref()),
         || View::new(target, inputs.target_image.as_ref()),
@@ -149,11 +167,19 @@ pub fn resolve_views(
                 report.source_view, report.target_view
             ),
         )),
-        _ => {
-            // Auto: no uploaded colour and no generator configured, so geometry only.
-            report.image_source = "none (auto: no colour for both views, no generator configured)".into();
-            Ok(None)
-        }
+        _ => match generated() {
+            // Auto without uploaded colour for both views: the generated pair when there is one.
+            Some((vs, vt, g)) => {
+                report.image_source = "generated (auto: no colour for both views)".into();
+                report.source_view = format!("generated: {}", g.source.camera_description);
+                report.target_view = format!("generated: {}", g.target.camera_description);
+                Ok(Some((vs, vt)))
+            }
+            None => {
+                report.image_source = "none (auto: no colour for both views, no generated images)".into();
+                Ok(None)
+            }
+        },
     }
 }
 
@@ -209,8 +235,9 @@ pub fn lifted_image_features(
     vt: &View,
     b: ImageBackend,
     o: &FusionOptions,
+    models: &FeatureModels,
 ) -> Result<Option<LiftedPair>> {
-    let Some(backend) = dense_backend(b, &o.color) else { return Ok(None) };
+    let Some(backend) = dense_backend(b, o, models) else { return Ok(None) };
     let t0 = Instant::now();
     let v = pair.voxel.voxel;
     let (ms, mt) = rayon::join(|| backend.feature_map(vs, v), || backend.feature_map(vt, v));
@@ -242,12 +269,13 @@ pub fn dense_sets(
     b: ImageBackend,
     o: &FusionOptions,
     p: &RegistrationParams,
+    models: &FeatureModels,
 ) -> Result<Vec<(MatchSet, serde_json::Value)>> {
     let strategies = o.strategies();
     if strategies.is_empty() {
         return Ok(vec![]);
     }
-    let Some((is, it, ls, lt, stats)) = lifted_image_features(pair, vs, vt, b, o)? else {
+    let Some((is, it, ls, lt, stats)) = lifted_image_features(pair, vs, vt, b, o, models)? else {
         return Ok(vec![]);
     };
     let (gs, gt) = (&pair.source.features, &pair.target.features);

@@ -20,7 +20,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 /// Build the engine and the application state from settings (also used by tests).
-pub fn build_state(settings: Settings) -> AppState {
+pub fn build_state(settings: Settings) -> Result<AppState> {
     let metrics = Arc::new(metrics::Metrics::new());
     let engine = Engine::start(
         EngineConfig {
@@ -32,18 +32,19 @@ pub fn build_state(settings: Settings) -> AppState {
             models: ModelConfig {
                 sd: settings.models.sd.clone(),
                 controlnet: settings.models.controlnet.clone(),
+                dtype: settings.models.dtype.clone(),
             },
         },
         metrics.clone(),
-    );
-    AppState {
+    )?;
+    Ok(AppState {
         parse_slots: Arc::new(tokio::sync::Semaphore::new(settings.server.max_concurrent_parses)),
         settings: Arc::new(settings),
         engine,
         metrics,
         ready: Arc::new(AtomicBool::new(false)),
         batches: Default::default(),
-    }
+    })
 }
 
 /// Run until SIGTERM or Ctrl-C: readiness goes false, new jobs get 503, running jobs get the
@@ -51,7 +52,7 @@ pub fn build_state(settings: Settings) -> AppState {
 pub async fn serve(settings: Settings) -> Result<()> {
     let addr = settings.bind_addr()?;
     let grace = Duration::from_secs(settings.server.shutdown_grace_s);
-    let state = build_state(settings);
+    let state = build_state(settings)?;
     let listener = tokio::net::TcpListener::bind(addr).await.map_err(|e| {
         Error::new(crate::error::ErrorCode::Io, format!("cannot listen on {addr}: {e}"))
             .with("bind", addr.to_string())

@@ -141,8 +141,8 @@ impl RequestOptions {
         if !(r.controlnet_scale.is_finite() && r.controlnet_scale >= 0.0) {
             return Err(invalid("controlnet_scale", format!("{}: use a number >= 0", r.controlnet_scale)));
         }
-        if !matches!(r.scheduler.as_str(), "ddim" | "dpm_solver_pp" | "unipc") {
-            return Err(invalid("scheduler", format!("{:?}: use ddim, dpm_solver_pp or unipc", r.scheduler)));
+        if crate::generate::SamplerKind::parse(&r.scheduler).is_err() {
+            return Err(invalid("scheduler", format!("{:?}: use ddim or dpm-solver++", r.scheduler)));
         }
         Ok(r)
     }

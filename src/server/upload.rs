@@ -123,6 +123,7 @@ pub async fn job_from_parts(
     let colour = crate::features::FusionInputs {
         source_image: decode(format!("source_color{suffix}"), &source_color)?,
         target_image: decode(format!("target_color{suffix}"), &target_color)?,
+        ..Default::default()
     };
     let read = |is_source: bool, color: Option<Vec<u8>>| ReadOptions {
         intrinsics: side_intrinsics(options, is_source),
@@ -136,7 +137,18 @@ pub async fn job_from_parts(
         parse_part(state, &sname, source, read(true, source_color)),
         parse_part(state, &tname, target, read(false, target_color)),
     );
-    Ok(JobInput { source: src?, target: tgt?, params, generation, fusion, colour, images })
+    let (source, target) = (src?, tgt?);
+    let mut generation = generation;
+    let colour_views = [(&source, &colour.source_image), (&target, &colour.target_image)]
+        .iter()
+        .all(|(c, img)| c.cloud.camera.is_some() && (img.is_some() || c.cloud.colors.is_some()));
+    generation.enabled = crate::engine::generation::decide(
+        options.generation,
+        &fusion,
+        state.engine.capabilities(),
+        colour_views,
+    )?;
+    Ok(JobInput { source, target, params, generation, fusion, colour, images })
 }
 
 /// The shared `options` part, if any.

@@ -24,6 +24,15 @@ pub struct GenerationView {
     pub ran: bool,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
+    /// Seed of the initial noise, once generated.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// Pairs denoised together in this job's lockstep batch.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub batch_size: Option<usize>,
+    /// Seconds the batch's generation took.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seconds: Option<f64>,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -157,6 +166,9 @@ pub fn job_view(
             reason: output
                 .and_then(|o| o.generation.reason.clone())
                 .or_else(|| (!generation_available).then(|| generation_reason.unwrap_or("").to_string())),
+            seed: output.and_then(|o| o.generation.seed),
+            batch_size: output.and_then(|o| o.generation.batch_size),
+            seconds: output.and_then(|o| o.generation.seconds),
         },
         source: r
             .input

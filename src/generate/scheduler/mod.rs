@@ -28,7 +28,9 @@ impl SamplerKind {
     pub fn parse(s: &str) -> Result<Self> {
         match s {
             "ddim" => Ok(SamplerKind::Ddim),
-            "dpm" | "dpm++" | "dpm-solver++" | "dpmpp" | "dpm-solver-pp" => Ok(SamplerKind::DpmSolverPp),
+            "dpm" | "dpm++" | "dpm-solver++" | "dpmpp" | "dpm-solver-pp" | "dpm_solver_pp" => {
+                Ok(SamplerKind::DpmSolverPp)
+            }
             _ => Err(Error::invalid_argument("scheduler", s, "expected ddim or dpm-solver++")),
         }
     }

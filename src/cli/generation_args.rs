@@ -1,0 +1,147 @@
+//! Generation flags of `gpcr register`: with `--sd` and `--controlnet` the clouds are rendered
+//! to depth, a Match-ControlNet image pair is generated, and the fusion may use it.
+
+use clap::Args;
+use gpcr::cloud::PointCloud;
+use gpcr::engine::Capabilities;
+use gpcr::engine::generation::{conditions, decide};
+use gpcr::error::{Error, Result};
+use gpcr::features::{FeatureModels, FusionOptions, GeneratedViews};
+use gpcr::generate::{self, DEFAULT_PROMPT, GenerationParams, Generator, Progress, SamplerKind};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(Args, Debug)]
+pub struct GenerationFlags {
+    /// Stable Diffusion 1.5 folder (diffusers layout); with --controlnet, images are generated
+    /// for the fusion when the clouds carry no colour (or --image-source generated).
+    #[arg(long, requires = "controlnet")]
+    pub sd: Option<PathBuf>,
+    /// Depth ControlNet folder (config.json + diffusion_pytorch_model[.fp16].safetensors).
+    #[arg(long, requires = "sd")]
+    pub controlnet: Option<PathBuf>,
+    /// Generate (true) or not (false) regardless of the automatic choice.
+    #[arg(long)]
+    pub generation: Option<bool>,
+    /// The coupled prompt (both views on one stacked canvas).
+    #[arg(long, default_value = DEFAULT_PROMPT)]
+    pub prompt: String,
+    #[arg(long, default_value = "")]
+    pub negative_prompt: String,
+    /// Denoising steps.
+    #[arg(long, default_value_t = 20)]
+    pub steps: usize,
+    /// Classifier-free guidance scale (1 or less: none).
+    #[arg(long, default_value_t = 7.5)]
+    pub guidance: f64,
+    #[arg(long, default_value_t = 1.0)]
+    pub controlnet_scale: f64,
+    /// Sampler: ddim or dpm-solver++.
+    #[arg(long, default_value = "ddim", value_parser = |s: &str| SamplerKind::parse(s).map_err(|e| e.message))]
+    pub scheduler: SamplerKind,
+    /// Size of one generated view (the canvas is twice as tall).
+    #[arg(long, default_value_t = 512)]
+    pub gen_width: u32,
+    #[arg(long, default_value_t = 512)]
+    pub gen_height: u32,
+    /// Precision of the diffusion models: f32, f16 or bf16 (GPU builds).
+    #[arg(long, default_value = "f32", value_parser = generate::parse_dtype)]
+    pub dtype: candle_core::DType,
+    /// Write condition.png, source.png, target.png and canvas.png here.
+    #[arg(long)]
+    pub write_images: Option<PathBuf>,
+}
+
+struct StepsOnStderr;
+impl Progress for StepsOnStderr {
+    fn on_step(&self, step: usize, total: usize) {
+        eprintln!("gpcr: denoising step {step}/{total}");
+    }
+}
+
+/// What generation did for one registration.
+pub struct GenerationOutcome {
+    pub views: Option<GeneratedViews>,
+    pub models: FeatureModels,
+    pub report: serde_json::Value,
+}
+
+impl GenerationFlags {
+    fn params(&self) -> GenerationParams {
+        GenerationParams {
+            prompt: self.prompt.clone(),
+            negative_prompt: self.negative_prompt.clone(),
+            steps: self.steps,
+            guidance_scale: self.guidance,
+            controlnet_scale: self.controlnet_scale,
+            scheduler: self.scheduler,
+            width: self.gen_width,
+            height: self.gen_height,
+        }
+    }
+
+    /// Load the models when configured, decide like the server does, and generate the pair.
+    pub fn run(
+        &self,
+        source: &PointCloud,
+        target: &PointCloud,
+        fusion: &FusionOptions,
+        colour_views: bool,
+        seed: u64,
+    ) -> Result<GenerationOutcome> {
+        let params = self.params();
+        params.validate(8)?;
+        let t0 = Instant::now();
+        let generator = match (&self.sd, &self.controlnet) {
+            (Some(sd), Some(cn)) => {
+                Some(Arc::new(Generator::load(sd, cn, &generate::default_device(), self.dtype)?))
+            }
+            _ => None,
+        };
+        let load_s = t0.elapsed().as_secs_f64();
+        let caps = Capabilities {
+            geometric_registration: true,
+            colour_registration: true,
+            generation: generator.is_some(),
+            generation_reason: generator.is_none().then(|| generate::not_configured().message),
+            models: vec![],
+        };
+        let models = FeatureModels { sd: generator.clone() };
+        let wanted = decide(self.generation, fusion, &caps, colour_views)?;
+        let (Some(g), true) = (generator, wanted) else {
+            let report = serde_json::json!({"ran": false, "reason": caps.generation_reason.unwrap_or_else(|| "not needed: both views carry colour".into())});
+            return Ok(GenerationOutcome { views: None, models, report });
+        };
+        let c = conditions(source, target, &params)?;
+        let t1 = Instant::now();
+        let out = g.generate(&params, &[c.request(seed)], &StepsOnStderr)?.remove(0);
+        let gen_s = t1.elapsed().as_secs_f64();
+        if let Some(dir) = &self.write_images {
+            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, &e))?;
+            for (name, img) in [
+                ("condition", &out.condition),
+                ("source", &out.source),
+                ("target", &out.target),
+                ("canvas", &out.canvas),
+            ] {
+                save_png(img, &dir.join(format!("{name}.png")))?;
+            }
+        }
+        let views = c.views(&out);
+        let report = serde_json::json!({
+            "ran": true,
+            "seed": seed,
+            "params": params,
+            "source_camera": views.source.camera_description,
+            "target_camera": views.target.camera_description,
+            "images": self.write_images.as_ref().map(|d| d.display().to_string()),
+            "seconds": {"load": load_s, "generate": gen_s},
+        });
+        Ok(GenerationOutcome { views: Some(views), models, report })
+    }
+}
+
+fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
+    img.save(path).map_err(|e| Error::io(path, &std::io::Error::other(e.to_string())))
+}

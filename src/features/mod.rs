@@ -12,6 +12,7 @@
 
 pub mod backend;
 pub mod color;
+pub mod dinov2;
 pub mod fuse;
 pub mod keypoints;
 pub mod lift;

@@ -342,8 +342,15 @@ fn candle_shapes(a: &Arch) -> Vec<(String, Vec<usize>)> {
     v
 }
 
-/// The transformers name of a candle-layout tensor (all but the fused qkv, which has three).
-fn transformers_name(candle: &str) -> Option<String> {
+/// Where a candle-layout tensor comes from in a transformers checkpoint.
+enum Source {
+    One(String),
+    /// Query, key and value, stacked on the output axis (candle splits its qkv output as
+    /// [q; k; v], each head a contiguous slice, like transformers' own split).
+    Qkv([String; 3]),
+}
+
+fn transformers_source(candle: &str) -> Option<Source> {
     let fixed = match candle {
         "cls_token" => Some("embeddings.cls_token"),
         "pos_embed" => Some("embeddings.position_embeddings"),
@@ -354,10 +361,14 @@ fn transformers_name(candle: &str) -> Option<String> {
         _ => None,
     };
     if let Some(f) = fixed {
-        return Some(f.to_string());
+        return Some(Source::One(f.to_string()));
     }
-    let rest = candle.strip_prefix("blocks.")?;
-    let (i, part) = rest.split_once('.')?;
+    let (i, part) = candle.strip_prefix("blocks.")?.split_once('.')?;
+    let layer = format!("encoder.layer.{i}.");
+    if let Some(kind) = part.strip_prefix("attn.qkv.") {
+        let qkv = ["query", "key", "value"].map(|q| format!("{layer}attention.attention.{q}.{kind}"));
+        return Some(Source::Qkv(qkv));
+    }
     let part = match part {
         "attn.proj.weight" => "attention.output.dense.weight",
         "attn.proj.bias" => "attention.output.dense.bias",
@@ -367,12 +378,10 @@ fn transformers_name(candle: &str) -> Option<String> {
         "mlp.fc1.weight" | "mlp.fc1.bias" | "mlp.fc2.weight" | "mlp.fc2.bias" => part,
         _ => return None,
     };
-    Some(format!("encoder.layer.{i}.{part}"))
+    Some(Source::One(format!("{layer}{part}")))
 }
 
-/// transformers `Dinov2Model` tensors renamed onto candle's layout, query/key/value fused (in that
-/// order: candle splits its qkv output as [q; k; v], each head a contiguous slice like
-/// transformers' own split).
+/// transformers `Dinov2Model` tensors renamed onto candle's layout, query/key/value fused.
 fn from_transformers(
     tensors: HashMap<String, Tensor>,
     a: &Arch,
@@ -381,21 +390,15 @@ fn from_transformers(
     let mut t = Take { tensors, file, what: "transformers Dinov2Model" };
     let mut out = HashMap::new();
     for (name, shape) in candle_shapes(a) {
-        let tensor = if let Some(kind) = name
-            .strip_suffix(".attn.qkv.weight")
-            .map(|_| "weight")
-            .or_else(|| name.strip_suffix(".attn.qkv.bias").map(|_| "bias"))
-        {
-            let block = name.split('.').nth(1).unwrap_or_default();
-            let one: Vec<usize> = std::iter::once(a.dim).chain(shape.iter().skip(1).copied()).collect();
-            let parts = ["query", "key", "value"]
-                .map(|q| t.take(&format!("encoder.layer.{block}.attention.attention.{q}.{kind}"), &one));
-            let [q, k, v] = parts;
-            Tensor::cat(&[q?, k?, v?], 0).map_err(|e| unavailable(file, format!("fusing {name}: {e}")))?
-        } else {
-            let src = transformers_name(&name)
-                .ok_or_else(|| Error::internal(format!("no transformers name for {name}")))?;
-            t.take(&src, &shape)?
+        let tensor = match transformers_source(&name) {
+            Some(Source::One(src)) => t.take(&src, &shape)?,
+            Some(Source::Qkv(srcs)) => {
+                // Each of the three has a third of the fused output rows.
+                let one: Vec<usize> = std::iter::once(a.dim).chain(shape.iter().skip(1).copied()).collect();
+                let parts = srcs.iter().map(|s| t.take(s, &one)).collect::<Result<Vec<_>>>()?;
+                Tensor::cat(&parts, 0).map_err(|e| unavailable(file, format!("fusing {name}: {e}")))?
+            }
+            None => return Err(Error::internal(format!("dinov2: no transformers name for {name}"))),
         };
         out.insert(name, tensor);
     }
@@ -565,6 +568,12 @@ impl Dinov2 {
 
     /// Patch tokens `(37 * 37, dim)` of a `(1, 3, 518, 518)` input (see [`PatchGrid`]).
     pub fn patch_tokens(&self, pixels: &Tensor) -> Result<Tensor> {
+        let side = INPUT_SIZE as usize;
+        if pixels.dims() != [1, 3, side, side] {
+            // Any other size would make candle interpolate the position embeddings (see above).
+            let why = "must be (1, 3, 518, 518): use pixel_values";
+            return Err(Error::invalid_argument("pixels", format!("{:?}", pixels.dims()), why));
+        }
         let run = || -> candle_core::Result<Tensor> {
             let last = self.arch.depth - 1;
             // (layers, batch, tokens, dim) with layers = batch = 1.
@@ -810,6 +819,11 @@ mod tests {
         assert_eq!((g1.grid_h, g1.grid_w, g1.dim), (GRID, GRID, d));
         assert!(g1.data.iter().all(|v| v.is_finite()));
         assert_eq!(g1.data, g2.data);
+        // Inputs candle would run with interpolated position embeddings are refused.
+        let small = Tensor::zeros((1, 3, 224, 224), DType::F32, &Device::Cpu).unwrap();
+        assert_eq!(m_hf.patch_tokens(&small).unwrap_err().code, ErrorCode::InvalidArgument);
+        let empty = RgbImage::new(0, 5);
+        assert_eq!(m_hf.patch_features(&empty).unwrap_err().code, ErrorCode::InvalidArgument);
 
         hub.insert("register_tokens".into(), filled(&[1, 4, d], 4));
         let e = Dinov2::load(folder(&hub, None).path(), &Device::Cpu).unwrap_err();

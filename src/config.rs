@@ -78,6 +78,7 @@ pub struct ModelSettings {
     pub sd: String,
     pub controlnet: String,
     pub dtype: String,
+    pub dinov2: String,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -221,7 +222,11 @@ impl Settings {
                 self.generation.scheduler
             )));
         }
-        for (name, dir) in [("models.sd", &self.models.sd), ("models.controlnet", &self.models.controlnet)] {
+        for (name, dir) in [
+            ("models.sd", &self.models.sd),
+            ("models.controlnet", &self.models.controlnet),
+            ("models.dinov2", &self.models.dinov2),
+        ] {
             if !dir.is_empty() && !Path::new(dir).is_dir() {
                 return Err(config_error(format!(
                     "{name} = {dir:?}: no such folder (point it at a diffusers-layout model folder, or leave it empty to serve without generation)"

@@ -17,7 +17,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Register SOURCE onto TARGET and print the transform with its verdict.
-    Register(cli::register::RegisterArgs),
+    Register(Box<cli::register::RegisterArgs>),
     /// Register every pair of a benchmark folder and write results.jsonl.
     Eval(cli::eval::EvalArgs),
     /// Run the HTTP inference server (embedded default configuration; see config/default.toml).
@@ -45,7 +45,7 @@ fn main() {
         std::process::exit(1);
     }
     let outcome = match args.command {
-        Command::Register(a) => cli::register::run(a),
+        Command::Register(a) => cli::register::run(*a),
         Command::Eval(a) => cli::eval::run(a),
         Command::Serve(a) => cli::serve::run(a),
         Command::Healthcheck { url } => cli::healthcheck::run(&url),

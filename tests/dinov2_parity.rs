@@ -104,7 +104,7 @@ fn view(image: RgbImage) -> View {
         Intrinsics { fx: 100.0, fy: 100.0, cx: w as f64 / 2.0, cy: h as f64 / 2.0, width: w, height: h };
     let depth =
         DepthImage { width: w, height: h, depth: vec![f32::INFINITY; (w * h) as usize], intrinsics: camera };
-    View { camera, depth, image, origin: ImageOrigin::UploadedImage }
+    View { camera, depth, image, origin: ImageOrigin::UploadedImage, pose: None }
 }
 
 #[test]

@@ -196,3 +196,30 @@ fn cli_eval_uses_the_pair_colour_images() {
         assert!(r["match_set"].is_string());
     }
 }
+
+#[test]
+fn cli_register_runs_dinov2_features_from_a_weights_folder() {
+    // The tiny random DINOv2 of the parity fixture: the real loader and backend through the
+    // whole fusion; random features must not pull the estimate away from ground truth.
+    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/dinov2/tiny");
+    let out = gpcr()
+        .args(["register", "--format", "json", "--intrinsics", "585,585,320,240", "--seed", "2"])
+        .arg(frame_path(100, "depth.png"))
+        .arg(frame_path(150, "depth.png"))
+        .arg("--source-color")
+        .arg(frame_path(100, "color.jpg"))
+        .arg("--target-color")
+        .arg(frame_path(150, "color.jpg"))
+        .args(["--image-features", "dinov2", "--fusion", "noisy-and", "--dinov2", weights])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let f = &doc["result"]["fusion"];
+    assert_eq!(f["backends"][0], "dinov2", "{f}");
+    let set = f["sets"].as_array().unwrap().iter().find(|s| s["stats"]["backend"] == "dinov2").unwrap();
+    assert!(set["stats"]["valid_points"][0].as_u64().unwrap() > 100, "{set}");
+    let rows: [[f64; 4]; 4] = serde_json::from_value(doc["result"]["transform"].clone()).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&rows), &frame_gt(100, 150));
+    assert!(re < 3.0 && te < 0.08, "{re} deg {te} m");
+}

@@ -6,6 +6,7 @@ use gpcr::cloud::PointCloud;
 use gpcr::engine::Capabilities;
 use gpcr::engine::generation::{conditions, decide};
 use gpcr::error::{Error, Result};
+use gpcr::features::dinov2::Dinov2;
 use gpcr::features::{FeatureModels, FusionOptions, GeneratedViews};
 use gpcr::generate::{self, DEFAULT_PROMPT, GenerationParams, Generator, Progress, SamplerKind};
 use std::path::{Path, PathBuf};
@@ -48,6 +49,10 @@ pub struct GenerationFlags {
     /// Precision of the diffusion models: f32, f16 or bf16 (GPU builds).
     #[arg(long, default_value = "f32", value_parser = generate::parse_dtype)]
     pub dtype: candle_core::DType,
+    /// DINOv2 weights folder (config.json + model.safetensors, as facebook/dinov2-small ships)
+    /// for --image-features dinov2.
+    #[arg(long)]
+    pub dinov2: Option<PathBuf>,
     /// Write condition.png, source.png, target.png and canvas.png here.
     #[arg(long)]
     pub write_images: Option<PathBuf>,
@@ -100,14 +105,19 @@ impl GenerationFlags {
             _ => None,
         };
         let load_s = t0.elapsed().as_secs_f64();
+        let dinov2 = match &self.dinov2 {
+            Some(dir) => Some(Arc::new(Dinov2::load(dir, &generate::default_device())?)),
+            None => None,
+        };
+        let models = FeatureModels { sd: generator.clone(), dinov2 };
         let caps = Capabilities {
             geometric_registration: true,
             colour_registration: true,
             generation: generator.is_some(),
             generation_reason: generator.is_none().then(|| generate::not_configured().message),
+            image_features: Capabilities::feature_names(&models),
             models: vec![],
         };
-        let models = FeatureModels { sd: generator.clone() };
         let wanted = decide(self.generation, fusion, &caps, colour_views)?;
         let (Some(g), true) = (generator, wanted) else {
             let report = serde_json::json!({"ran": false, "reason": caps.generation_reason.unwrap_or_else(|| "not needed: both views carry colour".into())});

@@ -67,15 +67,16 @@ pub fn decide(
             ),
         )
     };
-    if let Some(b) = fusion.image_features.iter().find(|b| **b == ImageBackend::Sd) {
-        if !caps.generation {
-            return Err(unavailable(&format!("image_features asks for {:?}", b.as_str())));
-        }
+    if fusion.image_features.contains(&ImageBackend::Sd) && !caps.generation {
+        return Err(unavailable("image_features asks for \"sd\""));
     }
-    if fusion.image_features.contains(&ImageBackend::Dinov2) {
+    if fusion.image_features.contains(&ImageBackend::Dinov2)
+        && !caps.image_features.iter().any(|f| f == "dinov2")
+    {
         return Err(Error::new(
             ErrorCode::ModelUnavailable,
-            "image_features asks for \"dinov2\", but no DINOv2 weights are configured",
+            "image_features asks for \"dinov2\", but no DINOv2 weights are configured (models.dinov2, \
+             or --dinov2 DIR: a folder with config.json and model.safetensors as facebook/dinov2-small ships)",
         ));
     }
     let generated = fusion.image_source == ImageSource::Generated;

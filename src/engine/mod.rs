@@ -50,6 +50,8 @@ pub struct ModelConfig {
     pub controlnet: String,
     /// Compute precision of the diffusion models ("f32", "f16", "bf16"; empty = f32).
     pub dtype: String,
+    /// DINOv2 weights folder (transformers or torch-hub layout); empty = no `dinov2` features.
+    pub dinov2: String,
 }
 
 /// One model as `/v1/models` shows it.
@@ -73,10 +75,23 @@ pub struct Capabilities {
     /// Why generation is off, when it is.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub generation_reason: Option<String>,
+    /// Image-feature backends this server can run ("color", "keypoints", and "sd" / "dinov2"
+    /// when their weights are loaded).
+    pub image_features: Vec<String>,
     pub models: Vec<ModelInfo>,
 }
 
 impl Capabilities {
+    /// The image-feature backends `models` allow.
+    pub fn feature_names(models: &FeatureModels) -> Vec<String> {
+        use crate::features::ImageBackend as B;
+        [B::Color, B::Keypoints, B::Sd, B::Dinov2]
+            .into_iter()
+            .filter(|b| crate::features::backend::available(*b, models))
+            .map(|b| b.as_str().to_string())
+            .collect()
+    }
+
     /// Load the configured models. No weights configured is a normal state: the server then
     /// registers geometrically and says so everywhere. Weights configured but unloadable stop
     /// the start (the caller asked for them), with the loader's message naming the file.
@@ -122,12 +137,35 @@ impl Capabilities {
             };
             (None, info)
         };
+        let dinov2 = if cfg.dinov2.is_empty() {
+            ModelInfo {
+                name: "dinov2".into(),
+                kind: "image features (DINOv2 ViT, candle-transformers)".into(),
+                loaded: false,
+                path: None,
+                reason: Some("no DINOv2 weights configured: set models.dinov2 (GPCR_MODELS__DINOV2)".into()),
+            }
+        } else {
+            let m = crate::features::dinov2::Dinov2::load(
+                cfg.dinov2.as_ref(),
+                &crate::generate::default_device(),
+            )?;
+            models.dinov2 = Some(Arc::new(m));
+            ModelInfo {
+                name: "dinov2".into(),
+                kind: "image features (DINOv2 ViT, candle-transformers)".into(),
+                loaded: true,
+                path: Some(cfg.dinov2.clone()),
+                reason: None,
+            }
+        };
         let caps = Capabilities {
             geometric_registration: true,
             colour_registration: true,
             generation: models.sd.is_some(),
             generation_reason: reason,
-            models: vec![builtin, diffusion],
+            image_features: Capabilities::feature_names(&models),
+            models: vec![builtin, diffusion, dinov2],
         };
         Ok((caps, models))
     }

@@ -129,7 +129,7 @@ pub fn available(b: ImageBackend, models: &FeatureModels) -> bool {
     match b {
         ImageBackend::Color | ImageBackend::Keypoints => true,
         ImageBackend::Sd => models.sd.is_some(),
-        ImageBackend::Dinov2 => false,
+        ImageBackend::Dinov2 => models.dinov2.is_some(),
     }
 }
 
@@ -145,7 +145,10 @@ pub fn dense_backend(
             Some(g) => Some(Box::new(SdBackend { generator: g.clone(), options: o.sd.clone() })),
             None => Some(Box::new(Unconfigured(b))),
         },
-        ImageBackend::Dinov2 => Some(Box::new(Unconfigured(b))),
+        ImageBackend::Dinov2 => match &models.dinov2 {
+            Some(m) => Some(Box::new(super::dinov2::Dinov2Backend(m.clone()))),
+            None => Some(Box::new(Unconfigured(b))),
+        },
         ImageBackend::Keypoints => None,
     }
 }

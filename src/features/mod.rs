@@ -258,11 +258,16 @@ pub struct GeneratedViews {
 pub struct FeatureModels {
     /// The generator, whose UNet gives the `sd` backend's decoder features.
     pub sd: Option<std::sync::Arc<crate::generate::Generator>>,
+    /// DINOv2 ViT (candle-transformers) for the `dinov2` backend.
+    pub dinov2: Option<std::sync::Arc<dinov2::Dinov2>>,
 }
 
 impl std::fmt::Debug for FeatureModels {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FeatureModels").field("sd", &self.sd.is_some()).finish()
+        f.debug_struct("FeatureModels")
+            .field("sd", &self.sd.is_some())
+            .field("dinov2", &self.dinov2.is_some())
+            .finish()
     }
 }
 

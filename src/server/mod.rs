@@ -33,6 +33,7 @@ pub fn build_state(settings: Settings) -> Result<AppState> {
                 sd: settings.models.sd.clone(),
                 controlnet: settings.models.controlnet.clone(),
                 dtype: settings.models.dtype.clone(),
+                dinov2: settings.models.dinov2.clone(),
             },
         },
         metrics.clone(),

@@ -10,7 +10,10 @@
 //! the checkpoint's 1e-6) moves the output by 1.7e-1 on this fixture, the erf GELU that real
 //! checkpoints name by 5.3e-5 (reference.safetensors metadata).
 
-use candle_core::{DType, Device, IndexOp, Tensor};
+mod common;
+
+use candle_core::{Device, IndexOp, Tensor};
+use common::rel_l2;
 use gpcr::camera::{DepthImage, Intrinsics};
 use gpcr::features::backend::DenseBackend;
 use gpcr::features::dinov2::{self, Dinov2, Dinov2Backend, Gelu};
@@ -41,15 +44,6 @@ fn model() -> Arc<Dinov2> {
 
 fn image() -> RgbImage {
     image::open(fixture("image.png")).unwrap().to_rgb8()
-}
-
-fn rel_l2(ours: &Tensor, want: &Tensor) -> f64 {
-    assert_eq!(ours.dims(), want.dims(), "shapes differ");
-    let a = ours.to_dtype(DType::F64).unwrap();
-    let b = want.to_dtype(DType::F64).unwrap();
-    let num = (a - &b).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap().sqrt();
-    let den = b.sqr().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap().sqrt();
-    num / den.max(1e-30)
 }
 
 #[test]

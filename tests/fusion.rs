@@ -112,18 +112,21 @@ fn gpcr() -> Command {
     Command::new(env!("CARGO_BIN_EXE_gpcr"))
 }
 
+/// `gpcr register --format json` on Kinect frames 100 and 150 with their colour images.
+fn register_colour_pair() -> Command {
+    let mut c = gpcr();
+    c.args(["register", "--format", "json", "--intrinsics", "585,585,320,240"]);
+    c.arg(frame_path(100, "depth.png")).arg(frame_path(150, "depth.png"));
+    c.arg("--source-color").arg(frame_path(100, "color.jpg"));
+    c.arg("--target-color").arg(frame_path(150, "color.jpg"));
+    c
+}
+
 #[test]
 fn cli_register_takes_fusion_flags_and_reports_them() {
     let dir = tempfile::tempdir().unwrap();
     let aligned = dir.path().join("aligned.ply");
-    let out = gpcr()
-        .args(["register", "--format", "json", "--intrinsics", "585,585,320,240"])
-        .arg(frame_path(100, "depth.png"))
-        .arg(frame_path(150, "depth.png"))
-        .arg("--source-color")
-        .arg(frame_path(100, "color.jpg"))
-        .arg("--target-color")
-        .arg(frame_path(150, "color.jpg"))
+    let out = register_colour_pair()
         .args(["--image-source", "color", "--image-features", "color", "--fusion", "concat"])
         .args(["--fusion-weight", "0.6", "--fusion-set", "color.shells=3"])
         .arg("--write-aligned")
@@ -202,15 +205,8 @@ fn cli_register_runs_dinov2_features_from_a_weights_folder() {
     // The tiny random DINOv2 of the parity fixture: the real loader and backend through the
     // whole fusion; random features must not pull the estimate away from ground truth.
     let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/dinov2/tiny");
-    let out = gpcr()
-        .args(["register", "--format", "json", "--intrinsics", "585,585,320,240", "--seed", "2"])
-        .arg(frame_path(100, "depth.png"))
-        .arg(frame_path(150, "depth.png"))
-        .arg("--source-color")
-        .arg(frame_path(100, "color.jpg"))
-        .arg("--target-color")
-        .arg(frame_path(150, "color.jpg"))
-        .args(["--image-features", "dinov2", "--fusion", "noisy-and", "--dinov2", weights])
+    let out = register_colour_pair()
+        .args(["--seed", "2", "--image-features", "dinov2", "--fusion", "noisy-and", "--dinov2", weights])
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

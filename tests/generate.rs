@@ -1,6 +1,8 @@
 //! Generator behaviour (batching, seeds, progress, cancellation, errors) and the
 //! `gpcr generate` / `gpcr models` command lines, on tiny random models.
 
+mod common;
+
 use candle_core::{DType, Device};
 use gpcr::error::ErrorCode;
 use gpcr::generate::{
@@ -159,6 +161,14 @@ fn gpcr() -> Command {
     Command::new(env!("CARGO_BIN_EXE_gpcr"))
 }
 
+/// `gpcr generate` on the models of `init-tiny` and two depth PNGs.
+fn generate_depths(models: &Path, a: &Path, b: &Path) -> Command {
+    let mut c = gpcr();
+    c.args(["generate", "--sd"]).arg(models.join("sd")).arg("--controlnet").arg(models.join("controlnet"));
+    c.arg("--source-depth").arg(a).arg("--target-depth").arg(b);
+    c
+}
+
 fn write_depth(path: &Path, f: impl Fn(u32, u32) -> u16) {
     let img =
         image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_fn(64, 64, |u, v| image::Luma([f(u, v)]));
@@ -175,15 +185,7 @@ fn cli_init_tiny_then_generate_writes_every_file() {
     write_depth(&a, |u, _| if u < 5 { 0 } else { 1000 + 10 * u as u16 });
     write_depth(&b, |_, v| 1200 + 7 * v as u16);
     let out = dir.path().join("out");
-    let o = gpcr()
-        .args(["generate", "--sd"])
-        .arg(models.join("sd"))
-        .arg("--controlnet")
-        .arg(models.join("controlnet"))
-        .arg("--source-depth")
-        .arg(&a)
-        .arg("--target-depth")
-        .arg(&b)
+    let o = generate_depths(&models, &a, &b)
         .args(["--steps", "2", "--width", "64", "--height", "64", "--seed", "5", "--out"])
         .arg(&out)
         .output()
@@ -198,15 +200,7 @@ fn cli_init_tiny_then_generate_writes_every_file() {
     assert_eq!(cond.dimensions(), (64, 128));
     assert_eq!(cond.get_pixel(0, 0).0, [0, 0, 0], "invalid depth is 0");
     // The final latents fed back as initial latents with 1 step run (shape check of --init-latents).
-    let o = gpcr()
-        .args(["generate", "--sd"])
-        .arg(models.join("sd"))
-        .arg("--controlnet")
-        .arg(models.join("controlnet"))
-        .arg("--source-depth")
-        .arg(&a)
-        .arg("--target-depth")
-        .arg(&b)
+    let o = generate_depths(&models, &a, &b)
         .args([
             "--steps",
             "1",
@@ -273,15 +267,6 @@ fn cli_generate_from_clouds_reports_the_virtual_camera() {
     assert!(text.contains("virtual pinhole at the sensor origin"), "{text}");
 }
 
-/// A 4x4 float64 NPY (C order), as GeoTransformer stores its ground truth.
-fn npy_matrix(path: &Path) -> gpcr::register::Transform {
-    let bytes = std::fs::read(path).unwrap();
-    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
-    let v: Vec<f64> =
-        bytes[10 + header_len..].chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
-    gpcr::register::Transform::from_row_slice(&v)
-}
-
 #[test]
 fn register_with_the_generator_uses_generated_views_and_stays_right() {
     // A real 3DMatch pair (no camera, no colour): auto image source means generated images,
@@ -317,7 +302,7 @@ fn register_with_the_generator_uses_generated_views_and_stays_right() {
     assert!(labels.len() >= 3, "geometry plus fused sets from the generated views: {labels:?}");
     let rows: [[f64; 4]; 4] = serde_json::from_value(doc["result"]["transform"].clone()).unwrap();
     let t = gpcr::register::Transform::from_fn(|i, j| rows[i][j]);
-    let (re, te) = gpcr::eval::pose_errors(&t, &npy_matrix(&data.join("gt.npy")));
+    let (re, te) = gpcr::eval::pose_errors(&t, &common::npy_matrix(&data.join("gt.npy")));
     assert!(re < 5.0 && te < 0.15, "rotation error {re:.2} deg, translation error {te:.3} m");
     for (name, (w, h)) in
         [("condition", (64, 96)), ("canvas", (64, 96)), ("source", (64, 48)), ("target", (64, 48))]

@@ -5,7 +5,10 @@
 //! asks; measured values are ~1e-6 (f32 rounding: different summation orders in matmul, conv and
 //! softmax; f32 exp/sin in the timestep embedding). Token ids must match exactly.
 
+mod common;
+
 use candle_core::{DType, Device, IndexOp, Tensor};
+use common::rel_l2;
 use gpcr::generate::scheduler::{self, Ddim, SamplerKind};
 use gpcr::generate::unet::ControlResiduals;
 use gpcr::generate::{GenerationParams, Generator, Latents, NoProgress, PairRequest};
@@ -33,15 +36,6 @@ fn generator() -> &'static Generator {
     G.get_or_init(|| {
         Generator::load(&fixture("tiny/sd"), &fixture("tiny/controlnet"), &Device::Cpu, DType::F32).unwrap()
     })
-}
-
-fn rel_l2(ours: &Tensor, want: &Tensor) -> f64 {
-    assert_eq!(ours.dims(), want.dims(), "shapes differ");
-    let a = ours.to_dtype(DType::F64).unwrap();
-    let b = want.to_dtype(DType::F64).unwrap();
-    let num = (a - &b).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap().sqrt();
-    let den = b.sqr().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap().sqrt();
-    num / den.max(1e-30)
 }
 
 fn close(what: &str, ours: &Tensor, want: &Tensor) {

@@ -73,22 +73,12 @@ fn fused_3dmatch_fragments_from_npy() {
     let opts = ReadOptions::default();
     let (source, _) = read_cloud(&dir.join("src.npy"), &opts).unwrap();
     let (target, _) = read_cloud(&dir.join("ref.npy"), &opts).unwrap();
-    let gt = read_npy_matrix(&dir.join("gt.npy"));
+    let gt = npy_matrix(&dir.join("gt.npy"));
     let p = RegistrationParams { voxel: Some(0.05), ..Default::default() };
     let r = register(&source, &target, &p, &Quiet).unwrap();
     let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
     assert!(re < 5.0 && te < 0.15, "rotation error {re:.2} deg, translation error {te:.3} m");
     assert!(r.visibility.is_none());
-}
-
-/// A 4x4 float64 NPY (C order), as GeoTransformer stores its ground truth.
-fn read_npy_matrix(path: &std::path::Path) -> gpcr::register::Transform {
-    let bytes = std::fs::read(path).unwrap();
-    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
-    let body = &bytes[10 + header_len..];
-    let v: Vec<f64> = body.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
-    assert_eq!(v.len(), 16);
-    gpcr::register::Transform::from_row_slice(&v)
 }
 
 #[test]

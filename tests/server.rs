@@ -63,6 +63,18 @@ fn pair_form(src: usize, tgt: usize, options: &str) -> Form {
 
 const KINECT: &str = r#"{"intrinsics": [585, 585, 320, 240], "depth_scale": 1000}"#;
 
+/// Poll a batch until every job is finished (at most a minute); its last view.
+async fn wait_batch(http: &reqwest::Client, url: &str) -> Value {
+    for _ in 0..600 {
+        let b: Value = http.get(url).send().await.unwrap().json().await.unwrap();
+        if b["done"] == true {
+            return b;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    panic!("batch {url} did not finish within a minute");
+}
+
 async fn error_code(resp: reqwest::Response) -> (u16, String, Value) {
     let status = resp.status().as_u16();
     let body: Value = resp.json().await.unwrap();
@@ -323,18 +335,8 @@ async fn events_stream_progress_until_done_and_batches_summarise() {
     assert_eq!(resp.status().as_u16(), 202);
     let batch: Value = resp.json().await.unwrap();
     assert_eq!(batch["jobs"].as_array().unwrap().len(), 2);
-    let url = srv.url(batch["links"]["self"].as_str().unwrap());
-    let mut done = false;
-    for _ in 0..300 {
-        let b: Value = http.get(&url).send().await.unwrap().json().await.unwrap();
-        if b["done"] == true {
-            assert_eq!(b["counts"]["succeeded"], 2, "{b}");
-            done = true;
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-    assert!(done);
+    let done = wait_batch(&http, &srv.url(batch["links"]["self"].as_str().unwrap())).await;
+    assert_eq!(done["counts"]["succeeded"], 2, "{done}");
     // The served document is the committed one.
     let served = http.get(srv.url("/openapi.json")).send().await.unwrap().text().await.unwrap();
     let committed =
@@ -406,18 +408,8 @@ async fn configured_generator_batches_pairs_in_lockstep_and_serves_the_images() 
     let resp = http.post(srv.url("/v1/batches")).multipart(form).send().await.unwrap();
     assert_eq!(resp.status().as_u16(), 202);
     let batch: Value = resp.json().await.unwrap();
-    let url = srv.url(batch["links"]["self"].as_str().unwrap());
-    let mut finished = false;
-    for _ in 0..600 {
-        let b: Value = http.get(&url).send().await.unwrap().json().await.unwrap();
-        if b["done"] == true {
-            assert_eq!(b["counts"]["succeeded"], 2, "{b}");
-            finished = true;
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-    assert!(finished, "the batch finished");
+    let done = wait_batch(&http, &srv.url(batch["links"]["self"].as_str().unwrap())).await;
+    assert_eq!(done["counts"]["succeeded"], 2, "{done}");
     for (i, (s, t)) in batch["jobs"].as_array().unwrap().iter().zip([(100, 150), (300, 330)]) {
         let id = i.as_str().unwrap();
         let view: Value =

@@ -1,14 +1,12 @@
 //! `gpcr generate`: one coupled image pair from two depth maps or two clouds.
 
 use super::args::CloudFlags;
+use super::generation_args::DiffusionFlags;
 use clap::Args;
 use gpcr::camera::DepthImage;
 use gpcr::cloud::io::read_cloud;
 use gpcr::error::{Error, Result};
-use gpcr::generate::{
-    self, DEFAULT_PROMPT, DepthNormalization, GenerationParams, Generator, Latents, PairRequest, Progress,
-    SamplerKind, ViewCamera, npy,
-};
+use gpcr::generate::{self, DepthNormalization, Generator, Latents, PairRequest, Progress, ViewCamera, npy};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -32,24 +30,6 @@ pub struct GenerateArgs {
     /// Target cloud.
     #[arg(long)]
     pub target: Option<PathBuf>,
-    /// The coupled prompt (both views are one stacked image).
-    #[arg(long, default_value = DEFAULT_PROMPT)]
-    pub prompt: String,
-    /// Negative prompt (the unconditional half of classifier-free guidance).
-    #[arg(long, default_value = "")]
-    pub negative_prompt: String,
-    /// Denoising steps.
-    #[arg(long, default_value_t = 20)]
-    pub steps: usize,
-    /// Classifier-free guidance scale (1 or less: no guidance).
-    #[arg(long, default_value_t = 7.5)]
-    pub guidance: f64,
-    /// ControlNet conditioning scale (multiplies every residual).
-    #[arg(long, default_value_t = 1.0)]
-    pub controlnet_scale: f64,
-    /// Sampler: ddim or dpm-solver++.
-    #[arg(long, default_value = "ddim", value_parser = |s: &str| SamplerKind::parse(s).map_err(|e| e.message))]
-    pub scheduler: SamplerKind,
     /// Seed of the initial noise (gpcr's own generator: not the noise diffusers draws for a seed).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -68,9 +48,8 @@ pub struct GenerateArgs {
     /// Output folder: source.png, target.png, canvas.png, condition.png, latents.npy, generation.json.
     #[arg(long)]
     pub out: PathBuf,
-    /// Compute precision: f32 (default; the fastest on CPUs), f16 or bf16 (for the cuda build).
-    #[arg(long, default_value = "f32", value_parser = generate::parse_dtype)]
-    pub dtype: candle_core::DType,
+    #[command(flatten)]
+    pub diffusion: DiffusionFlags,
     #[command(flatten)]
     pub clouds: CloudFlags,
 }
@@ -111,16 +90,7 @@ pub fn run(a: GenerateArgs) -> Result<i32> {
     let (Some(sd), Some(cn)) = (&a.sd, &a.controlnet) else {
         return Err(generate::not_configured());
     };
-    let params = GenerationParams {
-        prompt: a.prompt.clone(),
-        negative_prompt: a.negative_prompt.clone(),
-        steps: a.steps,
-        guidance_scale: a.guidance,
-        controlnet_scale: a.controlnet_scale,
-        scheduler: a.scheduler,
-        width: a.width,
-        height: a.height,
-    };
+    let params = a.diffusion.params(a.width, a.height);
     params.validate(8)?;
     let (src, src_cam) = view(&a, true)?;
     let (tgt, tgt_cam) = view(&a, false)?;
@@ -145,7 +115,7 @@ pub fn run(a: GenerateArgs) -> Result<i32> {
         None => None,
     };
     let t0 = Instant::now();
-    let g = Generator::load(sd, cn, &generate::default_device(), a.dtype)?;
+    let g = Generator::load(sd, cn, &generate::default_device(), a.diffusion.dtype)?;
     let load_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let pair = PairRequest { condition, seed: a.seed, init_latents };

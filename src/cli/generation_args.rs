@@ -25,30 +25,13 @@ pub struct GenerationFlags {
     /// Generate (true) or not (false) regardless of the automatic choice.
     #[arg(long)]
     pub generation: Option<bool>,
-    /// The coupled prompt (both views on one stacked canvas).
-    #[arg(long, default_value = DEFAULT_PROMPT)]
-    pub prompt: String,
-    #[arg(long, default_value = "")]
-    pub negative_prompt: String,
-    /// Denoising steps.
-    #[arg(long, default_value_t = 20)]
-    pub steps: usize,
-    /// Classifier-free guidance scale (1 or less: none).
-    #[arg(long, default_value_t = 7.5)]
-    pub guidance: f64,
-    #[arg(long, default_value_t = 1.0)]
-    pub controlnet_scale: f64,
-    /// Sampler: ddim or dpm-solver++.
-    #[arg(long, default_value = "ddim", value_parser = |s: &str| SamplerKind::parse(s).map_err(|e| e.message))]
-    pub scheduler: SamplerKind,
     /// Size of one generated view (the canvas is twice as tall).
     #[arg(long, default_value_t = 512)]
     pub gen_width: u32,
     #[arg(long, default_value_t = 512)]
     pub gen_height: u32,
-    /// Precision of the diffusion models: f32, f16 or bf16 (GPU builds).
-    #[arg(long, default_value = "f32", value_parser = generate::parse_dtype)]
-    pub dtype: candle_core::DType,
+    #[command(flatten)]
+    pub diffusion: DiffusionFlags,
     /// DINOv2 weights folder (config.json + model.safetensors, as facebook/dinov2-small ships)
     /// for --image-features dinov2.
     #[arg(long)]
@@ -56,6 +39,48 @@ pub struct GenerationFlags {
     /// Write condition.png, source.png, target.png and canvas.png here.
     #[arg(long)]
     pub write_images: Option<PathBuf>,
+}
+
+/// The denoising settings `gpcr generate` and `gpcr register` share.
+#[derive(Args, Debug)]
+pub struct DiffusionFlags {
+    /// The coupled prompt (both views are one stacked image).
+    #[arg(long, default_value = DEFAULT_PROMPT)]
+    pub prompt: String,
+    /// Negative prompt (the unconditional half of classifier-free guidance).
+    #[arg(long, default_value = "")]
+    pub negative_prompt: String,
+    /// Denoising steps.
+    #[arg(long, default_value_t = 20)]
+    pub steps: usize,
+    /// Classifier-free guidance scale (1 or less: no guidance).
+    #[arg(long, default_value_t = 7.5)]
+    pub guidance: f64,
+    /// ControlNet conditioning scale (multiplies every residual).
+    #[arg(long, default_value_t = 1.0)]
+    pub controlnet_scale: f64,
+    /// Sampler: ddim or dpm-solver++.
+    #[arg(long, default_value = "ddim", value_parser = |s: &str| SamplerKind::parse(s).map_err(|e| e.message))]
+    pub scheduler: SamplerKind,
+    /// Compute precision: f32 (default; the fastest on CPUs), f16 or bf16 (for the cuda build).
+    #[arg(long, default_value = "f32", value_parser = generate::parse_dtype)]
+    pub dtype: candle_core::DType,
+}
+
+impl DiffusionFlags {
+    /// The generator's settings for views of `width` x `height`.
+    pub fn params(&self, width: u32, height: u32) -> GenerationParams {
+        GenerationParams {
+            prompt: self.prompt.clone(),
+            negative_prompt: self.negative_prompt.clone(),
+            steps: self.steps,
+            guidance_scale: self.guidance,
+            controlnet_scale: self.controlnet_scale,
+            scheduler: self.scheduler,
+            width,
+            height,
+        }
+    }
 }
 
 struct StepsOnStderr;
@@ -73,19 +98,6 @@ pub struct GenerationOutcome {
 }
 
 impl GenerationFlags {
-    fn params(&self) -> GenerationParams {
-        GenerationParams {
-            prompt: self.prompt.clone(),
-            negative_prompt: self.negative_prompt.clone(),
-            steps: self.steps,
-            guidance_scale: self.guidance,
-            controlnet_scale: self.controlnet_scale,
-            scheduler: self.scheduler,
-            width: self.gen_width,
-            height: self.gen_height,
-        }
-    }
-
     /// Load the models when configured, decide like the server does, and generate the pair.
     pub fn run(
         &self,
@@ -95,12 +107,12 @@ impl GenerationFlags {
         colour_views: bool,
         seed: u64,
     ) -> Result<GenerationOutcome> {
-        let params = self.params();
+        let params = self.diffusion.params(self.gen_width, self.gen_height);
         params.validate(8)?;
         let t0 = Instant::now();
         let generator = match (&self.sd, &self.controlnet) {
             (Some(sd), Some(cn)) => {
-                Some(Arc::new(Generator::load(sd, cn, &generate::default_device(), self.dtype)?))
+                Some(Arc::new(Generator::load(sd, cn, &generate::default_device(), self.diffusion.dtype)?))
             }
             _ => None,
         };

@@ -532,4 +532,77 @@ mod tests {
         assert_eq!(wait_terminal(&e, &ids[1]), JobStatus::Failed, "an empty cloud is an error, not a panic");
         assert_eq!(wait_terminal(&e, &ids[2]), JobStatus::Succeeded, "the worker lives on");
     }
+
+    fn generating_engine() -> Arc<Engine> {
+        let tiny = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/generate/tiny");
+        Engine::start(
+            EngineConfig {
+                queue_capacity: 8,
+                batch_max_pairs: 4,
+                batch_window: Duration::from_millis(200),
+                result_ttl: Duration::from_secs(60),
+                memory_budget_bytes: 1 << 30,
+                models: ModelConfig {
+                    sd: format!("{tiny}/sd"),
+                    controlnet: format!("{tiny}/controlnet"),
+                    ..Default::default()
+                },
+            },
+            Arc::new(NoTelemetry),
+        )
+        .unwrap()
+    }
+
+    fn generation_job(steps: usize) -> JobInput {
+        let mut i = input(12);
+        i.generation.enabled = true;
+        i.generation.steps = steps;
+        (i.generation.width, i.generation.height) = (32, 32);
+        i
+    }
+
+    #[test]
+    fn canceling_one_generating_job_leaves_its_batch_mate_running() {
+        let e = generating_engine();
+        assert!(e.capabilities().generation);
+        let ids = e.submit(vec![generation_job(400), generation_job(400)], None).unwrap();
+        // Wait until both are generating, then cancel the first.
+        let stage = |id: &str| e.store.read(id, |r| (r.progress.stage.clone(), r.progress.step)).unwrap();
+        let mut seen = false;
+        for _ in 0..2000 {
+            let (a, b) = (stage(&ids[0]), stage(&ids[1]));
+            if a.0 == "generating" && b.0 == "generating" && a.1 > 0 {
+                seen = true;
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert!(seen, "both jobs report denoising steps: {:?} {:?}", stage(&ids[0]), stage(&ids[1]));
+        assert_eq!(e.cancel(&ids[0], "test").unwrap(), JobStatus::Running);
+        assert_eq!(wait_terminal(&e, &ids[0]), JobStatus::Canceled);
+        assert_eq!(wait_terminal(&e, &ids[1]), JobStatus::Succeeded, "the batch-mate was not canceled");
+        let out = e.store.read(&ids[1], |r| r.output.clone()).unwrap().unwrap();
+        assert!(out.generation.ran && out.generation.batch_size == Some(2));
+        for name in ["condition", "source", "target", "canvas", "preview"] {
+            assert!(out.images.contains_key(name), "{name}");
+        }
+    }
+
+    #[test]
+    fn canceling_every_job_of_a_batch_stops_the_denoising() {
+        let e = generating_engine();
+        let id = e.submit(vec![generation_job(999)], None).unwrap().remove(0);
+        for _ in 0..2000 {
+            if e.store.read(&id, |r| r.progress.step).unwrap() > 0 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let t0 = Instant::now();
+        e.cancel(&id, "test").unwrap();
+        assert_eq!(wait_terminal(&e, &id), JobStatus::Canceled);
+        assert!(t0.elapsed() < Duration::from_secs(5), "stopped within a step or so: {:?}", t0.elapsed());
+        let msg = e.store.read(&id, |r| r.error.as_ref().unwrap().message.clone()).unwrap();
+        assert!(msg.contains("canceled"), "{msg}");
+    }
 }

@@ -2,7 +2,7 @@
 
 use super::error::ErrorDetail;
 use crate::cloud::io::LoadReport;
-use crate::engine::job::{JobRecord, JobStatus, Progress};
+use crate::engine::job::{GenerationReport, JobRecord, JobStatus, Progress};
 use crate::register::result::RegistrationResult;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -16,23 +16,13 @@ pub struct CloudView {
     pub load: LoadReport,
 }
 
+/// What generation did for a job (the engine's report), and whether this server can generate.
 #[derive(Serialize, ToSchema)]
 pub struct GenerationView {
-    pub requested: bool,
     /// Whether this server can generate at all.
     pub available: bool,
-    pub ran: bool,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub reason: Option<String>,
-    /// Seed of the initial noise, once generated.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub seed: Option<u64>,
-    /// Pairs denoised together in this job's lockstep batch.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub batch_size: Option<usize>,
-    /// Seconds the batch's generation took.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub seconds: Option<f64>,
+    #[serde(flatten)]
+    pub job: GenerationReport,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -160,15 +150,18 @@ pub fn job_view(
         queued_seconds: seconds_between(r.created, queued_until),
         running_seconds: r.started.map_or(0.0, |s| seconds_between(s, r.finished)),
         generation: GenerationView {
-            requested: requested.unwrap_or(false),
             available: generation_available,
-            ran: output.is_some_and(|o| o.generation.ran),
-            reason: output
-                .and_then(|o| o.generation.reason.clone())
-                .or_else(|| (!generation_available).then(|| generation_reason.unwrap_or("").to_string())),
-            seed: output.and_then(|o| o.generation.seed),
-            batch_size: output.and_then(|o| o.generation.batch_size),
-            seconds: output.and_then(|o| o.generation.seconds),
+            job: match output {
+                Some(o) => o.generation.clone(),
+                None => GenerationReport {
+                    requested: requested.unwrap_or(false),
+                    ran: false,
+                    reason: (!generation_available).then(|| generation_reason.unwrap_or("").to_string()),
+                    seed: None,
+                    batch_size: None,
+                    seconds: None,
+                },
+            },
         },
         source: r
             .input

@@ -49,3 +49,24 @@ pub fn frame_gt(src: usize, tgt: usize) -> Transform {
 pub fn as_matrix(rows: &[[f64; 4]; 4]) -> Transform {
     Transform::from_fn(|i, j| rows[i][j])
 }
+
+/// Relative L2 error ||ours - want|| / ||want|| (f64 accumulation), for parity checks.
+pub fn rel_l2(ours: &candle_core::Tensor, want: &candle_core::Tensor) -> f64 {
+    use candle_core::DType;
+    assert_eq!(ours.dims(), want.dims(), "shapes differ");
+    let a = ours.to_dtype(DType::F64).unwrap();
+    let b = want.to_dtype(DType::F64).unwrap();
+    let num = (a - &b).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap().sqrt();
+    let den = b.sqr().unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap().sqrt();
+    num / den.max(1e-30)
+}
+
+/// A 4x4 float64 NPY (C order), as GeoTransformer stores its ground truth.
+pub fn npy_matrix(path: &std::path::Path) -> Transform {
+    let bytes = std::fs::read(path).unwrap();
+    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    let v: Vec<f64> =
+        bytes[10 + header_len..].chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
+    assert_eq!(v.len(), 16, "{}: not a 4x4 matrix", path.display());
+    Transform::from_row_slice(&v)
+}

@@ -60,10 +60,25 @@ pub fn sampler(kind: SamplerKind, config: &SchedulerConfig, steps: usize) -> Res
             format!("must be between 1 and {} (the model's training timesteps)", config.num_train_timesteps),
         ));
     }
-    Ok(match kind {
+    let s: Box<dyn Sampler> = match kind {
         SamplerKind::Ddim => Box::new(Ddim::new(config, steps)),
         SamplerKind::DpmSolverPp => Box::new(DpmSolverPp::new(config, steps)),
-    })
+    };
+    // "leading" spacing adds `steps_offset` to multiples of train/steps: with (nearly) as many
+    // steps as training timesteps the first one falls off the schedule (diffusers fails there
+    // with an IndexError). Refuse that with the limit instead.
+    if let Some(&t) = s.timesteps().iter().find(|&&t| t >= config.num_train_timesteps) {
+        return Err(Error::invalid_argument(
+            "steps",
+            steps,
+            format!(
+                "timestep {t} falls outside the model's {} training timesteps with this scheduler's \
+                 steps_offset {}: use fewer steps",
+                config.num_train_timesteps, config.steps_offset
+            ),
+        ));
+    }
+    Ok(s)
 }
 
 /// `alphas_cumprod` of the training schedule, computed in f32 as diffusers does in PyTorch
@@ -155,6 +170,18 @@ pub fn add_noise(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn step_counts_whose_schedule_leaves_the_training_range_are_refused() {
+        let c = SchedulerConfig::sd15();
+        for kind in [SamplerKind::Ddim, SamplerKind::DpmSolverPp] {
+            assert!(sampler(kind, &c, 999).is_ok());
+            assert!(sampler(kind, &c, 0).is_err());
+        }
+        // Leading spacing with offset 1: 1000 steps would start at timestep 1000.
+        let e = sampler(SamplerKind::Ddim, &c, 1000).err().expect("refused");
+        assert!(e.message.contains("steps_offset 1"), "{}", e.message);
+    }
 
     #[test]
     fn timesteps_match_diffusers() {

@@ -154,3 +154,41 @@ fn eval_writes_one_scored_line_per_pair() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("pairs 4  failed 1") && text.contains("RR(15deg,30cm)  75.0"), "{text}");
 }
+
+#[test]
+fn eval_generates_images_per_pair_with_the_generator() {
+    // Tiny random SD + ControlNet: the generated views feed the fusion of every pair, images
+    // land in one folder per pair, and ground truth still holds.
+    let dir = tempfile::tempdir().unwrap();
+    let pairs = dir.path().join("pairs");
+    write_pairs(&pairs, &[(100, 150), (300, 350)]);
+    let tiny = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/generate/tiny");
+    let (results, images) = (dir.path().join("results.jsonl"), dir.path().join("images"));
+    let out = gpcr()
+        .arg("eval")
+        .arg(&pairs)
+        .arg("--out")
+        .arg(&results)
+        .arg("--sd")
+        .arg(tiny.join("sd"))
+        .arg("--controlnet")
+        .arg(tiny.join("controlnet"))
+        .args(["--image-source", "generated", "--gen-width", "32", "--gen-height", "24", "--steps", "1"])
+        .arg("--write-images")
+        .arg(&images)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = std::fs::read_to_string(&results).unwrap();
+    for (k, line) in text.lines().enumerate() {
+        let l: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert_eq!(l["generation"]["ran"], true, "{l}");
+        assert_eq!(l["fusion"]["image_source"], "generated", "{l}");
+        let rows: [[f64; 4]; 4] = serde_json::from_value(l["transform"].clone()).unwrap();
+        let gt = gpcr::eval::read_matrix(&pairs.join(format!("{k:03}/gt.txt"))).unwrap();
+        let (re, te) = pose_errors(&as_matrix(&rows), &gt);
+        assert!(re < 5.0 && te < 0.1, "pair {k}: {re} deg {te} m");
+        let canvas = image::open(images.join(format!("{k:03}/canvas.png"))).unwrap();
+        assert_eq!((canvas.width(), canvas.height()), (32, 48));
+    }
+}

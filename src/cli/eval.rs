@@ -3,6 +3,7 @@
 
 use super::args::RegistrationFlags;
 use super::fusion_args::{FusionFlags, pair_image};
+use super::generation_args::{GenerationFlags, LoadedModels, colour_views};
 use clap::Args;
 use gpcr::cloud::io::{ReadOptions, read_cloud};
 use gpcr::error::{Error, Result};
@@ -32,6 +33,8 @@ pub struct EvalArgs {
     pub reg: RegistrationFlags,
     #[command(flatten)]
     pub fusion: FusionFlags,
+    #[command(flatten)]
+    pub generation: GenerationFlags,
 }
 
 struct Outcome {
@@ -40,7 +43,7 @@ struct Outcome {
     seconds: Option<f64>,
 }
 
-fn run_pair(pair: &PairEntry, a: &EvalArgs) -> Result<Outcome> {
+fn run_pair(pair: &PairEntry, a: &EvalArgs, loaded: &LoadedModels) -> Result<Outcome> {
     let params = a.reg.params()?;
     let camera = read_camera(&pair.dir)?;
     let opts = ReadOptions {
@@ -62,6 +65,20 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs) -> Result<Outcome> {
     } else {
         FusionInputs::default()
     };
+    let colour =
+        colour_views([(&source, inputs.source_image.is_some()), (&target, inputs.target_image.is_some())]);
+    let generated = a.generation.run(
+        loaded,
+        &source,
+        &target,
+        &fusion,
+        colour,
+        params.seed,
+        a.generation.write_images.as_ref().map(|d| d.join(&pair.id)).as_deref(),
+    )?;
+    let mut inputs = inputs;
+    inputs.generated = generated.views;
+    inputs.models = generated.models;
     let r = register_fused(&source, &target, &inputs, &params, &fusion, &Quiet)?;
     let line = serde_json::json!({
         "id": pair.id,
@@ -78,6 +95,7 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs) -> Result<Outcome> {
         "seed": r.seed,
         "timings": r.timings,
         "candidates": r.candidates,
+        "generation": generated.report,
     });
     Ok(Outcome {
         line,
@@ -91,6 +109,7 @@ pub fn run(a: EvalArgs) -> Result<i32> {
     if let Some(n) = a.limit {
         pairs.truncate(n);
     }
+    let loaded = a.generation.load()?;
     let mut out = std::fs::File::create(&a.out).map_err(|e| Error::io(&a.out, &e))?;
     let bar = ProgressBar::with_draw_target(Some(pairs.len() as u64), ProgressDrawTarget::stderr());
     bar.set_style(
@@ -101,7 +120,7 @@ pub fn run(a: EvalArgs) -> Result<i32> {
     let mut seconds = Vec::new();
     for pair in &pairs {
         bar.set_message(pair.id.clone());
-        let outcome = run_pair(pair, &a).unwrap_or_else(|e| Outcome {
+        let outcome = run_pair(pair, &a, &loaded).unwrap_or_else(|e| Outcome {
             line: serde_json::json!({"id": pair.id, "error": e.to_string()}),
             transform: None,
             seconds: None,

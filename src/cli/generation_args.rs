@@ -36,7 +36,8 @@ pub struct GenerationFlags {
     /// for --image-features dinov2.
     #[arg(long)]
     pub dinov2: Option<PathBuf>,
-    /// Write condition.png, source.png, target.png and canvas.png here.
+    /// Write condition.png, source.png, target.png and canvas.png here (`eval`: one sub-folder
+    /// per pair).
     #[arg(long)]
     pub write_images: Option<PathBuf>,
 }
@@ -97,49 +98,63 @@ pub struct GenerationOutcome {
     pub report: serde_json::Value,
 }
 
+/// The models the flags name, loaded once (for every pair of an eval).
+pub struct LoadedModels {
+    pub models: FeatureModels,
+    caps: Capabilities,
+    load_s: f64,
+}
+
 impl GenerationFlags {
-    /// Load the models when configured, decide like the server does, and generate the pair.
+    /// Load the generator and DINOv2 when their folders are given.
+    pub fn load(&self) -> Result<LoadedModels> {
+        self.diffusion.params(self.gen_width, self.gen_height).validate(8)?;
+        let t0 = Instant::now();
+        let device = generate::default_device();
+        let generator = match (&self.sd, &self.controlnet) {
+            (Some(sd), Some(cn)) => Some(Arc::new(Generator::load(sd, cn, &device, self.diffusion.dtype)?)),
+            _ => None,
+        };
+        let dinov2 = match &self.dinov2 {
+            Some(dir) => Some(Arc::new(Dinov2::load(dir, &device)?)),
+            None => None,
+        };
+        let models = FeatureModels { sd: generator, dinov2 };
+        let caps = Capabilities {
+            geometric_registration: true,
+            colour_registration: true,
+            generation: models.sd.is_some(),
+            generation_reason: models.sd.is_none().then(|| generate::not_configured().message),
+            image_features: Capabilities::feature_names(&models),
+            models: vec![],
+        };
+        Ok(LoadedModels { models, caps, load_s: t0.elapsed().as_secs_f64() })
+    }
+
+    /// Decide like the server does and generate the pair when the fusion will use it.
     pub fn run(
         &self,
+        loaded: &LoadedModels,
         source: &PointCloud,
         target: &PointCloud,
         fusion: &FusionOptions,
         colour_views: bool,
         seed: u64,
+        images: Option<&Path>,
     ) -> Result<GenerationOutcome> {
         let params = self.diffusion.params(self.gen_width, self.gen_height);
-        params.validate(8)?;
-        let t0 = Instant::now();
-        let generator = match (&self.sd, &self.controlnet) {
-            (Some(sd), Some(cn)) => {
-                Some(Arc::new(Generator::load(sd, cn, &generate::default_device(), self.diffusion.dtype)?))
-            }
-            _ => None,
-        };
-        let load_s = t0.elapsed().as_secs_f64();
-        let dinov2 = match &self.dinov2 {
-            Some(dir) => Some(Arc::new(Dinov2::load(dir, &generate::default_device())?)),
-            None => None,
-        };
-        let models = FeatureModels { sd: generator.clone(), dinov2 };
-        let caps = Capabilities {
-            geometric_registration: true,
-            colour_registration: true,
-            generation: generator.is_some(),
-            generation_reason: generator.is_none().then(|| generate::not_configured().message),
-            image_features: Capabilities::feature_names(&models),
-            models: vec![],
-        };
-        let wanted = decide(self.generation, fusion, &caps, colour_views)?;
-        let (Some(g), true) = (generator, wanted) else {
-            let report = serde_json::json!({"ran": false, "reason": caps.generation_reason.unwrap_or_else(|| "not needed: both views carry colour".into())});
+        let models = loaded.models.clone();
+        let wanted = decide(self.generation, fusion, &loaded.caps, colour_views)?;
+        let (Some(g), true) = (&models.sd, wanted) else {
+            let why = loaded.caps.generation_reason.clone();
+            let report = serde_json::json!({"ran": false, "reason": why.unwrap_or_else(|| "not needed: both views carry colour".into())});
             return Ok(GenerationOutcome { views: None, models, report });
         };
         let c = conditions(source, target, &params)?;
         let t1 = Instant::now();
         let out = g.generate(&params, &[c.request(seed)], &StepsOnStderr)?.remove(0);
         let gen_s = t1.elapsed().as_secs_f64();
-        if let Some(dir) = &self.write_images {
+        if let Some(dir) = images {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, &e))?;
             for (name, img) in [
                 ("condition", &out.condition),
@@ -157,11 +172,17 @@ impl GenerationFlags {
             "params": params,
             "source_camera": views.source.camera_description,
             "target_camera": views.target.camera_description,
-            "images": self.write_images.as_ref().map(|d| d.display().to_string()),
-            "seconds": {"load": load_s, "generate": gen_s},
+            "images": images.map(|d| d.display().to_string()),
+            "seconds": {"load": loaded.load_s, "generate": gen_s},
         });
         Ok(GenerationOutcome { views: Some(views), models, report })
     }
+}
+
+/// Whether both clouds can be seen with colour through a camera (uploaded images or per-point
+/// colours): the `auto` image source then uses colour, not generated images.
+pub fn colour_views(clouds: [(&PointCloud, bool); 2]) -> bool {
+    clouds.iter().all(|(c, image)| c.camera.is_some() && (*image || c.colors.is_some()))
 }
 
 fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {

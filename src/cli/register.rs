@@ -2,7 +2,7 @@
 
 use super::args::{CloudFlags, RegistrationFlags};
 use super::fusion_args::{FusionFlags, read_image};
-use super::generation_args::GenerationFlags;
+use super::generation_args::{GenerationFlags, colour_views};
 use clap::{Args, ValueEnum};
 use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::{LoadReport, read_cloud, write_ply};
@@ -72,10 +72,18 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
     } else {
         FusionInputs::default()
     };
-    let colour_views = [(&source, &inputs.source_image), (&target, &inputs.target_image)]
-        .iter()
-        .all(|(c, img)| c.camera.is_some() && (img.is_some() || c.colors.is_some()));
-    let generated = a.generation.run(&source, &target, &fusion, colour_views, params.seed)?;
+    let colour =
+        colour_views([(&source, inputs.source_image.is_some()), (&target, inputs.target_image.is_some())]);
+    let loaded = a.generation.load()?;
+    let generated = a.generation.run(
+        &loaded,
+        &source,
+        &target,
+        &fusion,
+        colour,
+        params.seed,
+        a.generation.write_images.as_deref(),
+    )?;
     let mut inputs = inputs;
     inputs.generated = generated.views;
     inputs.models = generated.models;

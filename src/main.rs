@@ -19,7 +19,7 @@ enum Command {
     /// Register SOURCE onto TARGET and print the transform with its verdict.
     Register(Box<cli::register::RegisterArgs>),
     /// Register every pair of a benchmark folder and write results.jsonl.
-    Eval(cli::eval::EvalArgs),
+    Eval(Box<cli::eval::EvalArgs>),
     /// Run the HTTP inference server (embedded default configuration; see config/default.toml).
     Serve(cli::serve::ServeArgs),
     /// Exit 0 when a local server answers /healthz (for container health checks).
@@ -46,7 +46,7 @@ fn main() {
     }
     let outcome = match args.command {
         Command::Register(a) => cli::register::run(*a),
-        Command::Eval(a) => cli::eval::run(a),
+        Command::Eval(a) => cli::eval::run(*a),
         Command::Serve(a) => cli::serve::run(a),
         Command::Healthcheck { url } => cli::healthcheck::run(&url),
         Command::Generate(a) => cli::generate::run(*a),

@@ -69,8 +69,7 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs, loaded: &LoadedModels) -> Result<Out
         colour_views([(&source, inputs.source_image.is_some()), (&target, inputs.target_image.is_some())]);
     let generated = a.generation.run(
         loaded,
-        &source,
-        &target,
+        [&source, &target],
         &fusion,
         colour,
         params.seed,

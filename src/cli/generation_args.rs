@@ -135,8 +135,7 @@ impl GenerationFlags {
     pub fn run(
         &self,
         loaded: &LoadedModels,
-        source: &PointCloud,
-        target: &PointCloud,
+        [source, target]: [&PointCloud; 2],
         fusion: &FusionOptions,
         colour_views: bool,
         seed: u64,

@@ -77,8 +77,7 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
     let loaded = a.generation.load()?;
     let generated = a.generation.run(
         &loaded,
-        &source,
-        &target,
+        [&source, &target],
         &fusion,
         colour,
         params.seed,

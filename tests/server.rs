@@ -61,6 +61,17 @@ fn pair_form(src: usize, tgt: usize, options: &str) -> Form {
         .text("options", options.to_string())
 }
 
+/// Two depth-frame pairs as one batch upload (`source_K`/`target_K` parts) with Kinect options.
+fn batch_form(pairs: [(usize, usize); 2]) -> Form {
+    let mut form = Form::new().text("options", KINECT);
+    for (k, (s, t)) in pairs.into_iter().enumerate() {
+        form = form
+            .part(format!("source_{k}"), Part::bytes(png(s)).file_name(format!("{s}.png")))
+            .part(format!("target_{k}"), Part::bytes(png(t)).file_name(format!("{t}.png")));
+    }
+    form
+}
+
 const KINECT: &str = r#"{"intrinsics": [585, 585, 320, 240], "depth_scale": 1000}"#;
 
 /// Poll a batch until every job is finished (at most a minute); its last view.
@@ -325,13 +336,8 @@ async fn events_stream_progress_until_done_and_batches_summarise() {
     assert_eq!(done["status"], "succeeded");
 
     // A batch of two pairs, one shared options part.
-    let form = Form::new()
-        .part("source_0", Part::bytes(png(0)).file_name("a.png"))
-        .part("target_0", Part::bytes(png(20)).file_name("b.png"))
-        .part("source_1", Part::bytes(png(300)).file_name("c.png"))
-        .part("target_1", Part::bytes(png(330)).file_name("d.png"))
-        .text("options", KINECT);
-    let resp = http.post(srv.url("/v1/batches")).multipart(form).send().await.unwrap();
+    let resp =
+        http.post(srv.url("/v1/batches")).multipart(batch_form([(0, 20), (300, 330)])).send().await.unwrap();
     assert_eq!(resp.status().as_u16(), 202);
     let batch: Value = resp.json().await.unwrap();
     assert_eq!(batch["jobs"].as_array().unwrap().len(), 2);
@@ -399,13 +405,12 @@ async fn configured_generator_batches_pairs_in_lockstep_and_serves_the_images() 
     assert!(models.to_string().contains("match-controlnet"), "{models}");
     assert_eq!(models["generation"], true, "{models}");
 
-    let form = Form::new()
-        .part("source_0", Part::bytes(png(100)).file_name("a.png"))
-        .part("target_0", Part::bytes(png(150)).file_name("b.png"))
-        .part("source_1", Part::bytes(png(300)).file_name("c.png"))
-        .part("target_1", Part::bytes(png(330)).file_name("d.png"))
-        .text("options", KINECT);
-    let resp = http.post(srv.url("/v1/batches")).multipart(form).send().await.unwrap();
+    let resp = http
+        .post(srv.url("/v1/batches"))
+        .multipart(batch_form([(100, 150), (300, 330)]))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(resp.status().as_u16(), 202);
     let batch: Value = resp.json().await.unwrap();
     let done = wait_batch(&http, &srv.url(batch["links"]["self"].as_str().unwrap())).await;

@@ -565,7 +565,7 @@ mod tests {
     fn canceling_one_generating_job_leaves_its_batch_mate_running() {
         let e = generating_engine();
         assert!(e.capabilities().generation);
-        let ids = e.submit(vec![generation_job(400), generation_job(400)], None).unwrap();
+        let ids = e.submit(vec![generation_job(150), generation_job(150)], None).unwrap();
         // Wait until both are generating, then cancel the first.
         let stage = |id: &str| e.store.read(id, |r| (r.progress.stage.clone(), r.progress.step)).unwrap();
         let mut seen = false;

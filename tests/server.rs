@@ -9,6 +9,17 @@ use reqwest::multipart::{Form, Part};
 use serde_json::Value;
 use std::time::Duration;
 
+/// Send a request and read its JSON body (tests fail loudly on either).
+trait JsonValue {
+    async fn json_value(self) -> Value;
+}
+
+impl JsonValue for reqwest::RequestBuilder {
+    async fn json_value(self) -> Value {
+        self.send().await.unwrap().json().await.unwrap()
+    }
+}
+
 struct TestServer {
     base: String,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
@@ -77,7 +88,7 @@ const KINECT: &str = r#"{"intrinsics": [585, 585, 320, 240], "depth_scale": 1000
 /// Poll a batch until every job is finished (at most a minute); its last view.
 async fn wait_batch(http: &reqwest::Client, url: &str) -> Value {
     for _ in 0..600 {
-        let b: Value = http.get(url).send().await.unwrap().json().await.unwrap();
+        let b: Value = http.get(url).json_value().await;
         if b["done"] == true {
             return b;
         }
@@ -118,7 +129,7 @@ async fn registers_a_real_pair_and_serves_its_products() {
     assert!(view["generation"]["reason"].as_str().unwrap().contains("models.sd"));
 
     // Poll view, preview image, aligned clouds.
-    let polled: Value = http.get(srv.url(&loc)).send().await.unwrap().json().await.unwrap();
+    let polled: Value = http.get(srv.url(&loc)).json_value().await;
     assert_eq!(polled["id"], view["id"]);
     let png = http.get(srv.url(view["links"]["images"]["preview"].as_str().unwrap())).send().await.unwrap();
     assert_eq!(png.headers()["content-type"], "image/png");
@@ -280,25 +291,13 @@ async fn full_queue_cancel_and_auth() {
 
     // Cancel the last accepted job (still queued): it is removed and marked canceled.
     let last = ids.last().unwrap().clone();
-    let view: Value = auth(http.delete(srv.url(&format!("/v1/registrations/{last}"))))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let view: Value = auth(http.delete(srv.url(&format!("/v1/registrations/{last}")))).json_value().await;
     assert_eq!(view["status"], "canceled", "{view}");
     // The others finish; none is lost.
     for id in &ids[..ids.len() - 1] {
         let mut status = String::new();
         for _ in 0..300 {
-            let v: Value = auth(http.get(srv.url(&format!("/v1/registrations/{id}"))))
-                .send()
-                .await
-                .unwrap()
-                .json()
-                .await
-                .unwrap();
+            let v: Value = auth(http.get(srv.url(&format!("/v1/registrations/{id}")))).json_value().await;
             status = v["status"].as_str().unwrap().to_string();
             if status == "succeeded" || status == "failed" {
                 break;
@@ -314,15 +313,8 @@ async fn full_queue_cancel_and_auth() {
 async fn events_stream_progress_until_done_and_batches_summarise() {
     let srv = TestServer::start(&[]).await;
     let http = reqwest::Client::new();
-    let view: Value = http
-        .post(srv.url("/v1/registrations"))
-        .multipart(pair_form(200, 250, KINECT))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let view: Value =
+        http.post(srv.url("/v1/registrations")).multipart(pair_form(200, 250, KINECT)).json_value().await;
     let events = http.get(srv.url(view["links"]["events"].as_str().unwrap())).send().await.unwrap();
     assert!(events.headers()["content-type"].to_str().unwrap().starts_with("text/event-stream"));
     let text = tokio::time::timeout(Duration::from_secs(60), events.text())
@@ -359,15 +351,7 @@ async fn colour_uploads_are_fused_and_reported() {
     let form = pair_form(100, 150, KINECT)
         .part("source_color", Part::bytes(jpg(100)).file_name("a.jpg"))
         .part("target_color", Part::bytes(jpg(150)).file_name("b.jpg"));
-    let view: Value = http
-        .post(srv.url("/v1/registrations?wait=120"))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let view: Value = http.post(srv.url("/v1/registrations?wait=120")).multipart(form).json_value().await;
     assert_eq!(view["status"], "succeeded", "{view}");
     let fusion = &view["result"]["fusion"];
     assert!(fusion.is_object(), "the result reports the fusion choice: {view}");
@@ -401,7 +385,7 @@ async fn configured_generator_batches_pairs_in_lockstep_and_serves_the_images() 
     ])
     .await;
     let http = reqwest::Client::new();
-    let models: Value = http.get(srv.url("/v1/models")).send().await.unwrap().json().await.unwrap();
+    let models: Value = http.get(srv.url("/v1/models")).json_value().await;
     assert!(models.to_string().contains("match-controlnet"), "{models}");
     assert_eq!(models["generation"], true, "{models}");
 
@@ -417,8 +401,7 @@ async fn configured_generator_batches_pairs_in_lockstep_and_serves_the_images() 
     assert_eq!(done["counts"]["succeeded"], 2, "{done}");
     for (i, (s, t)) in batch["jobs"].as_array().unwrap().iter().zip([(100, 150), (300, 330)]) {
         let id = i.as_str().unwrap();
-        let view: Value =
-            http.get(srv.url(&format!("/v1/registrations/{id}"))).send().await.unwrap().json().await.unwrap();
+        let view: Value = http.get(srv.url(&format!("/v1/registrations/{id}"))).json_value().await;
         let g = &view["generation"];
         assert_eq!((g["requested"].clone(), g["ran"].clone()), (Value::Bool(true), Value::Bool(true)), "{g}");
         assert_eq!(g["batch_size"], 2, "both pairs denoised in one lockstep batch: {g}");

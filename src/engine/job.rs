@@ -5,6 +5,7 @@ use crate::cloud::PointCloud;
 use crate::cloud::io::LoadReport;
 use crate::error::Error;
 use crate::features::{FusionInputs, FusionOptions};
+use crate::generate::GenerationParams;
 use crate::register::params::RegistrationParams;
 use crate::register::result::RegistrationResult;
 use serde::{Deserialize, Serialize};
@@ -53,18 +54,12 @@ pub struct Progress {
     pub queue_position: Option<usize>,
 }
 
-/// Generation settings of one request (Match-ControlNet).
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema, PartialEq)]
+/// Generation settings of one request (Match-ControlNet): whether it generates, and the
+/// generator's own settings, validated at submission.
+#[derive(Debug, Clone, PartialEq)]
 pub struct GenerationRequest {
     pub enabled: bool,
-    pub prompt: String,
-    pub negative_prompt: String,
-    pub steps: usize,
-    pub guidance: f64,
-    pub controlnet_scale: f64,
-    pub scheduler: String,
-    pub width: u32,
-    pub height: u32,
+    pub params: GenerationParams,
 }
 
 impl GenerationRequest {
@@ -72,16 +67,17 @@ impl GenerationRequest {
     pub fn batch_key(&self) -> Option<String> {
         self.enabled.then(|| {
             // One batch shares one prompt encoding, so the prompts are part of the key.
+            let p = &self.params;
             format!(
                 "{}|{}x{}|{}|{}|{}|{:?}|{:?}",
-                self.steps,
-                self.width,
-                self.height,
-                self.scheduler,
-                self.guidance,
-                self.controlnet_scale,
-                self.prompt,
-                self.negative_prompt
+                p.steps,
+                p.width,
+                p.height,
+                p.scheduler.as_str(),
+                p.guidance_scale,
+                p.controlnet_scale,
+                p.prompt,
+                p.negative_prompt
             )
         })
     }

@@ -432,14 +432,13 @@ mod tests {
             colour: Default::default(),
             generation: GenerationRequest {
                 enabled: false,
-                prompt: String::new(),
-                negative_prompt: String::new(),
-                steps: 1,
-                guidance: 1.0,
-                controlnet_scale: 1.0,
-                scheduler: "ddim".into(),
-                width: 8,
-                height: 8,
+                params: crate::generate::GenerationParams {
+                    steps: 1,
+                    guidance_scale: 1.0,
+                    width: 8,
+                    height: 8,
+                    ..Default::default()
+                },
             },
             images: vec!["preview".into()],
         }
@@ -556,8 +555,8 @@ mod tests {
     fn generation_job(steps: usize) -> JobInput {
         let mut i = input(12);
         i.generation.enabled = true;
-        i.generation.steps = steps;
-        (i.generation.width, i.generation.height) = (32, 32);
+        i.generation.params.steps = steps;
+        (i.generation.params.width, i.generation.params.height) = (32, 32);
         i
     }
 

@@ -5,14 +5,14 @@
 //! groups jobs whose generation settings agree), then registers each job in turn.
 
 use super::generation::{PairConditions, conditions};
-use super::job::{GenerationReport, GenerationRequest, JobId, JobInput, JobOutput, JobStatus, Progress};
+use super::job::{GenerationReport, JobId, JobInput, JobOutput, JobStatus, Progress};
 use super::preview::{encode_png, render_preview};
 use super::store::JobStore;
 use super::{Capabilities, Telemetry};
 use crate::error::{Error, ErrorCode, Result};
 use crate::features::register::register_fused;
 use crate::features::{FeatureModels, GeneratedViews};
-use crate::generate::{Callbacks, GenerationParams, SamplerKind};
+use crate::generate::Callbacks;
 use crate::register::Transform;
 use crate::register::pipeline::{Observer, Stage};
 use std::collections::BTreeMap;
@@ -209,20 +209,6 @@ fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".into())
 }
 
-/// The generator's settings for a job's generation request (validated at submission).
-pub fn generation_params(g: &GenerationRequest) -> Result<GenerationParams> {
-    Ok(GenerationParams {
-        prompt: g.prompt.clone(),
-        negative_prompt: g.negative_prompt.clone(),
-        steps: g.steps,
-        guidance_scale: g.guidance,
-        controlnet_scale: g.controlnet_scale,
-        scheduler: SamplerKind::parse(&g.scheduler)?,
-        width: g.width,
-        height: g.height,
-    })
-}
-
 /// Generate the image pairs of the batch's generation jobs in lockstep. Every job taking part
 /// is marked running with a per-step progress; a job whose clouds cannot be rendered fails
 /// alone; the run stops early only when every job in it was canceled.
@@ -250,10 +236,8 @@ fn generate_batch(ctx: &WorkerContext, ids: &[JobId]) -> Vec<(JobId, Result<Gene
         return Vec::new();
     }
     let mut out: Vec<(JobId, Result<Generated>)> = Vec::new();
-    let params = match generation_params(&jobs[0].1.generation) {
-        Ok(p) => p,
-        Err(e) => return jobs.into_iter().map(|(id, _, _)| (id, Err(e.clone()))).collect(),
-    };
+    // The batcher groups jobs by these settings: the first one's are everyone's.
+    let params = jobs[0].1.generation.params.clone();
     let progress = |step: usize, total: usize| Progress {
         stage: "generating".into(),
         step,

@@ -5,6 +5,7 @@ use crate::config::Settings;
 use crate::engine::job::{GenerationRequest, IntrinsicsSpec};
 use crate::error::{Error, ErrorCode, Result};
 use crate::features::FusionOptions;
+use crate::generate::{GenerationParams, SamplerKind};
 use crate::register::params::{Method, RegistrationParams};
 use crate::register::refine::RefineMethod;
 use serde::Deserialize;
@@ -121,30 +122,28 @@ impl RequestOptions {
 
     pub fn generation(&self, s: &Settings) -> Result<GenerationRequest> {
         let g = &s.generation;
-        let r = GenerationRequest {
-            enabled: self.generation.unwrap_or(false),
+        let scheduler = self.scheduler.clone().unwrap_or_else(|| g.scheduler.clone());
+        let p = GenerationParams {
             prompt: self.prompt.clone().unwrap_or_else(|| g.prompt.clone()),
             negative_prompt: self.negative_prompt.clone().unwrap_or_else(|| g.negative_prompt.clone()),
             steps: self.steps.unwrap_or(g.steps),
-            guidance: self.guidance.unwrap_or(g.guidance),
+            guidance_scale: self.guidance.unwrap_or(g.guidance),
             controlnet_scale: self.controlnet_scale.unwrap_or(g.controlnet_scale),
-            scheduler: self.scheduler.clone().unwrap_or_else(|| g.scheduler.clone()),
+            scheduler: SamplerKind::parse(&scheduler)
+                .map_err(|_| invalid("scheduler", format!("{scheduler:?}: use ddim or dpm-solver++")))?,
             width: g.width,
             height: g.height,
         };
-        if !(1..=1000).contains(&r.steps) {
-            return Err(invalid("steps", format!("{}: use 1 to 1000", r.steps)));
+        if !(1..=1000).contains(&p.steps) {
+            return Err(invalid("steps", format!("{}: use 1 to 1000", p.steps)));
         }
-        if !(r.guidance.is_finite() && r.guidance >= 0.0) {
-            return Err(invalid("guidance", format!("{}: use a number >= 0", r.guidance)));
+        if !(p.guidance_scale.is_finite() && p.guidance_scale >= 0.0) {
+            return Err(invalid("guidance", format!("{}: use a number >= 0", p.guidance_scale)));
         }
-        if !(r.controlnet_scale.is_finite() && r.controlnet_scale >= 0.0) {
-            return Err(invalid("controlnet_scale", format!("{}: use a number >= 0", r.controlnet_scale)));
+        if !(p.controlnet_scale.is_finite() && p.controlnet_scale >= 0.0) {
+            return Err(invalid("controlnet_scale", format!("{}: use a number >= 0", p.controlnet_scale)));
         }
-        if crate::generate::SamplerKind::parse(&r.scheduler).is_err() {
-            return Err(invalid("scheduler", format!("{:?}: use ddim or dpm-solver++", r.scheduler)));
-        }
-        Ok(r)
+        Ok(GenerationRequest { enabled: self.generation.unwrap_or(false), params: p })
     }
 
     /// Fusion options: the defaults (colour + noisy-AND when both views carry colour), then these.

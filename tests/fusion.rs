@@ -219,3 +219,36 @@ fn cli_register_runs_dinov2_features_from_a_weights_folder() {
     let (re, te) = pose_errors(&as_matrix(&rows), &frame_gt(100, 150));
     assert!(re < 3.0 && te < 0.08, "{re} deg {te} m");
 }
+
+#[test]
+fn two_dense_backends_keep_apart_and_the_winner_reports_its_own_correspondences() {
+    // Colour and (tiny random) DINOv2 each fused both ways: four dense sets besides geometry.
+    // Each needs its own label, and the reported correspondences must be the winning set's own
+    // (they once came from the first set sharing its label, and indexed past its end).
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dinov2/tiny");
+    let dinov2 = gpcr::features::dinov2::Dinov2::load(&dir, &candle_core::Device::Cpu).unwrap();
+    let mut inputs = inputs(100, 150);
+    inputs.models.dinov2 = Some(std::sync::Arc::new(dinov2));
+    let o = FusionOptions {
+        image_source: ImageSource::Color,
+        image_features: vec![ImageBackend::Color, ImageBackend::Dinov2],
+        fusion: vec![FusionStrategy::NoisyAnd, FusionStrategy::Concat],
+        fallback: false,
+        ..Default::default()
+    };
+    let p = RegistrationParams::default();
+    let r = register_fused(&frame_cloud(100), &frame_cloud(150), &inputs, &p, &o, &Quiet).unwrap();
+    let f = r.fusion.as_ref().unwrap();
+    let labels: Vec<&str> = f.sets.iter().map(|s| s.label.as_str()).collect();
+    assert_eq!(labels, ["geometry", "color+noisy_and", "color+concat", "dinov2+noisy_and", "dinov2+concat"]);
+    assert!(labels.contains(&r.match_set) && f.winner == r.match_set, "{} {labels:?}", r.match_set);
+    // Inliers are decided on voxel centroids and reported as each voxel's original point, which
+    // lies within a voxel diagonal of it on either side.
+    let (v, inlier_dist) = (r.voxel.voxel, (p.inlier_factor * r.voxel.voxel as f64) as f32);
+    assert!(r.correspondences.len() >= 6, "{}", r.correspondences.len());
+    for c in &r.correspondences {
+        assert!(c.residual <= inlier_dist + 2.0 * v, "{c:?} beyond {inlier_dist} + 2 voxels");
+    }
+    let (re, te) = pose_errors(&as_matrix(&r.transform), &frame_gt(100, 150));
+    assert!(r.success && re < 3.0 && te < 0.08, "{re} deg {te} m");
+}

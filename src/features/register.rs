@@ -279,13 +279,15 @@ pub fn dense_sets(
         return Ok(vec![]);
     };
     let (gs, gt) = (&pair.source.features, &pair.target.features);
+    let several = o.image_features.iter().filter(|b| **b != ImageBackend::Keypoints).count() > 1;
     let mut out = Vec::new();
     for f in strategies {
         let t0 = Instant::now();
         let set = match f {
             FusionStrategy::Concat => {
                 let (cs, ct) = (concat(gs, &is, o.fusion_weight), concat(gt, &it, o.fusion_weight));
-                MatchSet { label: "concat", matches: select_matches(&nearest_table(&cs, &ct), &p.matching) }
+                let matches = select_matches(&nearest_table(&cs, &ct), &p.matching);
+                MatchSet { label: dense_label(b, FusionStrategy::Concat, several), matches }
             }
             FusionStrategy::NoisyAnd => {
                 // FPFH is non-negative: centred on the pair's mean, its cosine similarities
@@ -299,7 +301,7 @@ pub fn dense_sets(
                 let mut mp = p.matching;
                 mp.min_correspondences = o.noisy_and_min_correspondences.unwrap_or(mp.min_correspondences);
                 MatchSet {
-                    label: "noisy_and",
+                    label: dense_label(b, FusionStrategy::NoisyAnd, several),
                     matches: noisy_and_matches(&cs, &ct, &is, &it, &ls, &lt, &np, &mp),
                 }
             }
@@ -310,6 +312,26 @@ pub fn dense_sets(
         out.push((set, stats));
     }
     Ok(out)
+}
+
+/// A dense set's label: the strategy's name, prefixed by the backend when several dense
+/// backends run. Labels must be unique within a registration: results name the winning set by
+/// its label, and two `noisy_and` sets from two backends would be indistinguishable.
+fn dense_label(b: ImageBackend, f: FusionStrategy, several: bool) -> &'static str {
+    use {FusionStrategy as F, ImageBackend as B};
+    match (several, b, f) {
+        (false, _, F::Concat) => "concat",
+        (false, _, _) => "noisy_and",
+        (true, B::Color, F::Concat) => "color+concat",
+        (true, B::Color, _) => "color+noisy_and",
+        (true, B::Dinov2, F::Concat) => "dinov2+concat",
+        (true, B::Dinov2, _) => "dinov2+noisy_and",
+        (true, B::Sd, F::Concat) => "sd+concat",
+        (true, B::Sd, _) => "sd+noisy_and",
+        // Keypoints are their own set (see `keypoint_set`), never a dense one.
+        (true, B::Keypoints, F::Concat) => "keypoints+concat",
+        (true, B::Keypoints, _) => "keypoints+noisy_and",
+    }
 }
 
 pub fn centred(a: &Features, b: &Features) -> (Features, Features) {
@@ -432,6 +454,21 @@ mod tests {
     use super::*;
     use crate::register::result::matrix_rows;
     use crate::register::visibility::Visibility;
+
+    #[test]
+    fn dense_set_labels_are_unique_when_several_backends_run() {
+        let backends = [ImageBackend::Color, ImageBackend::Dinov2, ImageBackend::Sd, ImageBackend::Keypoints];
+        let strategies = [FusionStrategy::Concat, FusionStrategy::NoisyAnd];
+        let mut labels: Vec<&str> =
+            backends.iter().flat_map(|&b| strategies.iter().map(move |&f| dense_label(b, f, true))).collect();
+        labels.push(GEOMETRY);
+        labels.push("keypoints");
+        let n = labels.len();
+        labels.sort();
+        labels.dedup();
+        assert_eq!(labels.len(), n, "{labels:?}");
+        assert_eq!(dense_label(ImageBackend::Dinov2, FusionStrategy::NoisyAnd, false), "noisy_and");
+    }
 
     fn candidate(set: &'static str, shift: f64, score: f64, ratio: f64) -> Candidate {
         let mut t = Transform::identity();

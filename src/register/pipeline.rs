@@ -293,7 +293,7 @@ pub fn finish_with(
     obs.stage(Stage::Refining);
     let (fs, ft) = std::mem::replace(&mut pair.fine, (empty_downsampled(), empty_downsampled()));
     let (src, tgt) = (&pair.source, &pair.target);
-    let (candidates, verdict, fine_counts) = timed(&mut pair.timings.refinement, || {
+    let (candidates, verdict, fine_counts, set_of) = timed(&mut pair.timings.refinement, || {
         // Every candidate gets a cheap point-to-plane pass at the descriptor resolution, which
         // is enough to tell a right pose from a wrong one; only the chosen one is polished at the
         // refinement resolution.
@@ -352,12 +352,11 @@ pub fn finish_with(
         let sets_xyz: Vec<quality::SetPositions> =
             set_of.iter().map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice())).collect();
         let verdict = quality::judge(&candidates, &finals, polish, &sets_xyz, inlier_dist, v, p);
-        (candidates, verdict, (fine_src.points.len(), fine_tgt.points.len()))
+        (candidates, verdict, (fine_src.points.len(), fine_tgt.points.len()), set_of)
     });
     let verdict: Verdict = verdict;
-    let chosen_set = verdict
-        .candidate
-        .map_or(0, |c| sets.iter().position(|s| s.label == candidates[c].match_set).unwrap_or(0));
+    // By index, not label: the correspondences the verdict's inlier indices point into.
+    let chosen_set = verdict.candidate.map_or(0, |c| set_of[c]);
     let matches: &[Match] = sets.get(chosen_set).map_or(&[], |s| &s.matches);
     let t = verdict.transform;
     let mut support: Vec<SupportingPair> = verdict

@@ -18,7 +18,9 @@
 //!   view's own pixel grid when upsampling.
 //! * Its MLP uses the tanh approximation of GELU; DINOv2 checkpoints say `gelu` (erf). This is not
 //!   corrected (it is inside candle's block); on the parity fixture the two differ by a relative
-//!   L2 of 5e-5 (tests/fixtures/dinov2/README.md). Configs that ask for the tanh GELU
+//!   L2 of 5e-5 (tests/fixtures/dinov2/README.md); on a full-size ViT-S/14 with random weights
+//!   scaled so the MLP inputs have a standard deviation of 1.5, 9.5e-5 (torch, swapping the
+//!   activation; patch-token cosines >= 0.9999997). Configs that ask for the tanh GELU
 //!   (`gelu_pytorch_tanh`, `gelu_new`) run exactly.
 //! * Its `forward` is the ImageNet classifier and needs a 1000-class head: the head is built from
 //!   zeros and never run; features come from `get_intermediate_layers` (last block, final norm).

@@ -3,6 +3,8 @@
 //! Metrics follow `shared/bench/score.py` exactly, so numbers printed here and there agree.
 
 use crate::camera::Intrinsics;
+use crate::cloud::PointCloud;
+use crate::cloud::io::{ReadOptions, read_cloud};
 use crate::error::{Error, ErrorCode, Result};
 use crate::register::Transform;
 use serde::Serialize;
@@ -13,6 +15,42 @@ use std::path::{Path, PathBuf};
 pub struct PairEntry {
     pub id: String,
     pub dir: PathBuf,
+}
+
+impl PairEntry {
+    /// Both clouds, read with the pair's camera (intrinsics and depth scale) when it has one.
+    pub fn clouds(&self, max_points: usize) -> Result<(PointCloud, PointCloud)> {
+        let camera = read_camera(&self.dir)?;
+        let opts = ReadOptions {
+            intrinsics: camera.map(|c| c.0),
+            depth_scale: camera.map_or(1000.0, |c| c.1),
+            max_points,
+            ..Default::default()
+        };
+        let (source, _) = read_cloud(&self.dir.join("source.ply"), &opts)?;
+        let (target, _) = read_cloud(&self.dir.join("target.ply"), &opts)?;
+        Ok((source, target))
+    }
+
+    /// The colour image next to a cloud (`source.color.jpg` or `.png`, `role` = source or
+    /// target), if there is one.
+    pub fn color_image(&self, role: &str) -> Result<Option<image::RgbImage>> {
+        for ext in ["jpg", "png"] {
+            let p = self.dir.join(format!("{role}.color.{ext}"));
+            if p.exists() {
+                return read_rgb(&p).map(Some);
+            }
+        }
+        Ok(None)
+    }
+}
+
+/// A colour image file decoded to RGB.
+pub fn read_rgb(path: &Path) -> Result<image::RgbImage> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, &e))?;
+    image::load_from_memory(&bytes)
+        .map(|i| i.to_rgb8())
+        .map_err(|e| Error::invalid_argument("image", path.display(), format!("cannot decode: {e}")))
 }
 
 /// The ids listed in `pairs.tsv` (first column, header skipped), in file order.

@@ -3,8 +3,7 @@
 //! `GPCR_DIAG_PAIRS=/tmp/pairs/7s-gap200 cargo test --release --test fusion_diag -- --ignored --nocapture`
 //! (`GPCR_DIAG_OPTIONS` takes a JSON object of fusion options).
 
-use gpcr::cloud::io::{ReadOptions, read_cloud};
-use gpcr::eval::{list_pairs, read_camera, read_matrix};
+use gpcr::eval::{list_pairs, read_matrix};
 use gpcr::features::register::{dense_sets, keypoint_set, resolve_views};
 use gpcr::features::{FusionInputs, FusionOptions, ImageBackend};
 use gpcr::register::params::RegistrationParams;
@@ -21,11 +20,8 @@ fn match_set_precision() {
     let p = RegistrationParams::default();
     let mut totals = std::collections::BTreeMap::<String, (usize, usize)>::new();
     for pair in list_pairs(std::path::Path::new(&dir)).unwrap() {
-        let cam = read_camera(&pair.dir).unwrap().unwrap();
-        let ro = ReadOptions { intrinsics: Some(cam.0), depth_scale: cam.1, ..Default::default() };
-        let (s, _) = read_cloud(&pair.dir.join("source.ply"), &ro).unwrap();
-        let (t, _) = read_cloud(&pair.dir.join("target.ply"), &ro).unwrap();
-        let img = |r: &str| image::open(pair.dir.join(format!("{r}.color.jpg"))).ok().map(|i| i.to_rgb8());
+        let (s, t) = pair.clouds(usize::MAX).unwrap();
+        let img = |r: &str| pair.color_image(r).unwrap();
         let inputs =
             FusionInputs { source_image: img("source"), target_image: img("target"), ..Default::default() };
         let gt = read_matrix(&pair.dir.join("gt.txt")).unwrap();
@@ -95,11 +91,8 @@ fn descriptor_ranks() {
         (h1, h10)
     };
     for pair in list_pairs(std::path::Path::new(&dir)).unwrap() {
-        let cam = read_camera(&pair.dir).unwrap().unwrap();
-        let ro = ReadOptions { intrinsics: Some(cam.0), depth_scale: cam.1, ..Default::default() };
-        let (s, _) = read_cloud(&pair.dir.join("source.ply"), &ro).unwrap();
-        let (t, _) = read_cloud(&pair.dir.join("target.ply"), &ro).unwrap();
-        let img = |r: &str| image::open(pair.dir.join(format!("{r}.color.jpg"))).ok().map(|i| i.to_rgb8());
+        let (s, t) = pair.clouds(usize::MAX).unwrap();
+        let img = |r: &str| pair.color_image(r).unwrap();
         let inputs =
             FusionInputs { source_image: img("source"), target_image: img("target"), ..Default::default() };
         let gt = read_matrix(&pair.dir.join("gt.txt")).unwrap();

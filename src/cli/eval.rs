@@ -2,12 +2,11 @@
 //! each in the format `shared/bench/score.py` reads.
 
 use super::args::RegistrationFlags;
-use super::fusion_args::{FusionFlags, pair_image};
+use super::fusion_args::FusionFlags;
 use super::generation_args::{GenerationFlags, LoadedModels, colour_views};
 use clap::Args;
-use gpcr::cloud::io::{ReadOptions, read_cloud};
 use gpcr::error::{Error, Result};
-use gpcr::eval::{PairEntry, list_pairs, pose_errors, read_camera, read_matrix, score};
+use gpcr::eval::{PairEntry, list_pairs, pose_errors, read_matrix, score};
 use gpcr::features::register::register_fused;
 use gpcr::features::{FusionInputs, ImageSource};
 use gpcr::register::Transform;
@@ -45,21 +44,13 @@ struct Outcome {
 
 fn run_pair(pair: &PairEntry, a: &EvalArgs, loaded: &LoadedModels) -> Result<Outcome> {
     let params = a.reg.params()?;
-    let camera = read_camera(&pair.dir)?;
-    let opts = ReadOptions {
-        intrinsics: camera.map(|c| c.0),
-        depth_scale: camera.map_or(1000.0, |c| c.1),
-        max_points: a.reg.max_points,
-        ..Default::default()
-    };
-    let (source, _) = read_cloud(&pair.dir.join("source.ply"), &opts)?;
-    let (target, _) = read_cloud(&pair.dir.join("target.ply"), &opts)?;
+    let (source, target) = pair.clouds(a.reg.max_points)?;
     let fusion = a.fusion.options()?;
     // The pair's colour images are the uploaded colour when the fusion may use colour.
     let inputs = if matches!(fusion.image_source, ImageSource::Auto | ImageSource::Color) {
         FusionInputs {
-            source_image: pair_image(&pair.dir, "source")?,
-            target_image: pair_image(&pair.dir, "target")?,
+            source_image: pair.color_image("source")?,
+            target_image: pair.color_image("target")?,
             ..Default::default()
         }
     } else {

@@ -3,7 +3,6 @@
 use clap::Args;
 use gpcr::error::{Error, Result};
 use gpcr::features::{FusionOptions, FusionStrategy, ImageBackend, ImageSource};
-use std::path::Path;
 
 #[derive(Args, Debug, Clone)]
 pub struct FusionFlags {
@@ -66,23 +65,4 @@ fn apply_overrides(o: FusionOptions, overrides: &[String]) -> Result<FusionOptio
         *slot = serde_json::from_str(value).unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
     }
     serde_json::from_value(doc).map_err(|e| Error::invalid_argument("fusion-set", overrides.join(" "), e))
-}
-
-/// A colour image file decoded to RGB, for a view's uploaded colour.
-pub fn read_image(path: &Path) -> Result<image::RgbImage> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, &e))?;
-    image::load_from_memory(&bytes)
-        .map(|i| i.to_rgb8())
-        .map_err(|e| Error::invalid_argument("image", path.display(), format!("cannot decode: {e}")))
-}
-
-/// The colour image next to a benchmark pair's cloud (`source.color.jpg` or `.png`), if any.
-pub fn pair_image(dir: &Path, role: &str) -> Result<Option<image::RgbImage>> {
-    for ext in ["jpg", "png"] {
-        let p = dir.join(format!("{role}.color.{ext}"));
-        if p.exists() {
-            return read_image(&p).map(Some);
-        }
-    }
-    Ok(None)
 }

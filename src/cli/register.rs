@@ -1,7 +1,7 @@
 //! `gpcr register SOURCE TARGET`: one pair, printed as JSON or a readable summary.
 
 use super::args::{CloudFlags, RegistrationFlags};
-use super::fusion_args::{FusionFlags, read_image};
+use super::fusion_args::FusionFlags;
 use super::generation_args::{GenerationFlags, colour_views};
 use clap::{Args, ValueEnum};
 use gpcr::cloud::PointCloud;
@@ -62,7 +62,7 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
     let (target, tgt_report) = read_cloud(&a.target, &a.clouds.read_options(false, a.reg.max_points)?)?;
     let fusion = a.fusion.options()?;
     // --source-color/--target-color images are the views' uploaded colour for image features too.
-    let image = |p: &Option<PathBuf>| p.as_deref().map(read_image).transpose();
+    let image = |p: &Option<PathBuf>| p.as_deref().map(gpcr::eval::read_rgb).transpose();
     let inputs = if matches!(fusion.image_source, ImageSource::Auto | ImageSource::Color) {
         FusionInputs {
             source_image: image(&a.clouds.source_color)?,

@@ -1,17 +1,10 @@
-//! gpcr: generative point cloud registration.
-//!
-//! Layers, arrows pointing down: `server` -> `engine` -> (`generate`, `features`, `register`)
-//! -> `cloud`, `camera` -> `error`.
+//! gpcr: generative point cloud registration. This package is the top of the workspace: the
+//! `gpcr` command line (`src/main.rs`, `src/cli/`) and the integration tests. The library
+//! below is every layer's crate under one name, for the CLI and the tests:
+//! `gpcr-geometry` (cloud, camera, register, eval, error) < `gpcr-models` (generate, features)
+//! < `gpcr-engine` (the use case, queue, store, settings) < `gpcr-server` (HTTP).
 
-pub mod camera;
-pub mod cloud;
-pub mod config;
-pub mod engine;
-pub mod error;
-pub mod eval;
-pub mod features;
-pub mod generate;
-pub mod register;
-pub mod server;
-
-pub use error::{Error, ErrorCode, Result};
+pub use gpcr_engine::{self as engine, config};
+pub use gpcr_geometry::{Error, ErrorCode, Result, camera, cloud, error, eval, register};
+pub use gpcr_models::{features, generate};
+pub use gpcr_server as server;

@@ -14,6 +14,7 @@ fn gpcr() -> Command {
 
 #[test]
 fn register_depth_pngs_prints_json_and_writes_aligned_ply() {
+    require_test_data!();
     let dir = tempfile::tempdir().unwrap();
     let aligned = dir.path().join("aligned.ply");
     let out = gpcr()
@@ -58,6 +59,7 @@ fn register_depth_pngs_prints_json_and_writes_aligned_ply() {
 
 #[test]
 fn readable_summary_by_default() {
+    require_test_data!();
     let out = gpcr()
         .args(["register", "--intrinsics", "585,585,320,240"])
         .arg(frame_path(0, "depth.png"))
@@ -72,6 +74,7 @@ fn readable_summary_by_default() {
 
 #[test]
 fn broken_inputs_give_coded_errors_naming_the_file() {
+    require_test_data!();
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("broken.ply");
     std::fs::write(&bad, b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\nproperty float y\nproperty float z\nend_header\n\x00\x00").unwrap();
@@ -124,6 +127,7 @@ fn write_pairs(root: &Path, pairs: &[(usize, usize)]) {
 
 #[test]
 fn eval_writes_one_scored_line_per_pair() {
+    require_test_data!();
     let dir = tempfile::tempdir().unwrap();
     let pairs = dir.path().join("pairs");
     write_pairs(&pairs, &[(0, 50), (100, 150), (300, 350)]);
@@ -157,6 +161,7 @@ fn eval_writes_one_scored_line_per_pair() {
 
 #[test]
 fn eval_generates_images_per_pair_with_the_generator() {
+    require_test_data!();
     // Tiny random SD + ControlNet: the generated views feed the fusion of every pair, images
     // land in one folder per pair, and ground truth still holds.
     let dir = tempfile::tempdir().unwrap();

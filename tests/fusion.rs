@@ -31,6 +31,7 @@ fn options(b: &[ImageBackend], f: FusionStrategy) -> FusionOptions {
 
 #[test]
 fn every_combination_registers_an_overlapping_pair_and_reports_its_choice() {
+    require_test_data!();
     let (s, t) = (frame_cloud(100), frame_cloud(150));
     let p = RegistrationParams::default();
     let gt = frame_gt(100, 150);
@@ -57,6 +58,7 @@ fn every_combination_registers_an_overlapping_pair_and_reports_its_choice() {
 
 #[test]
 fn per_point_colours_are_an_image_source_too() {
+    require_test_data!();
     // Depth PNG + colour image read together: the colours live on the points, no image is kept.
     let cloud = |i: usize| {
         let o = ReadOptions {
@@ -79,6 +81,7 @@ fn per_point_colours_are_an_image_source_too() {
 
 #[test]
 fn without_colour_auto_is_exactly_geometry() {
+    require_test_data!();
     let (s, t) = (frame_cloud(100), frame_cloud(150));
     let p = RegistrationParams::default();
     let fused =
@@ -96,6 +99,7 @@ fn without_colour_auto_is_exactly_geometry() {
 
 #[test]
 fn learned_backends_and_generated_images_refuse_without_weights() {
+    require_test_data!();
     let (s, t) = (frame_cloud(100), frame_cloud(150));
     let p = RegistrationParams::default();
     for b in [ImageBackend::Dinov2, ImageBackend::Sd] {
@@ -124,6 +128,7 @@ fn register_colour_pair() -> Command {
 
 #[test]
 fn cli_register_takes_fusion_flags_and_reports_them() {
+    require_test_data!();
     let dir = tempfile::tempdir().unwrap();
     let aligned = dir.path().join("aligned.ply");
     let out = register_colour_pair()
@@ -163,6 +168,7 @@ fn cli_register_takes_fusion_flags_and_reports_them() {
 
 #[test]
 fn cli_eval_uses_the_pair_colour_images() {
+    require_test_data!();
     // A two-pair suite in the shared benchmark layout, written from the real frames.
     let dir = tempfile::tempdir().unwrap();
     let k = kinect();
@@ -202,6 +208,7 @@ fn cli_eval_uses_the_pair_colour_images() {
 
 #[test]
 fn cli_register_runs_dinov2_features_from_a_weights_folder() {
+    require_test_data!();
     // The tiny random DINOv2 of the parity fixture: the real loader and backend through the
     // whole fusion; random features must not pull the estimate away from ground truth.
     let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/dinov2/tiny");
@@ -222,6 +229,7 @@ fn cli_register_runs_dinov2_features_from_a_weights_folder() {
 
 #[test]
 fn two_dense_backends_keep_apart_and_the_winner_reports_its_own_correspondences() {
+    require_test_data!();
     // Colour and (tiny random) DINOv2 each fused both ways: four dense sets besides geometry.
     // Each needs its own label, and the reported correspondences must be the winning set's own
     // (they once came from the first set sharing its label, and indexed past its end).

@@ -10,6 +10,7 @@ use gpcr::register::pipeline::{Quiet, register};
 
 #[test]
 fn kinect_frames_fifty_apart_match_ground_truth() {
+    require_test_data!();
     // Frames 100 -> 150 of 7-Scenes redkitchen: 9.3 degrees, 0.40 m, overlap about 0.58.
     let (source, target) = (frame_cloud(100), frame_cloud(150));
     let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
@@ -31,6 +32,7 @@ fn kinect_frames_fifty_apart_match_ground_truth() {
 
 #[test]
 fn both_estimators_alone_register_an_easy_pair() {
+    require_test_data!();
     let (source, target) = (frame_cloud(0), frame_cloud(30));
     let gt = frame_gt(0, 30);
     for method in [Method::Kcore, Method::Ransac] {
@@ -48,6 +50,7 @@ fn both_estimators_alone_register_an_easy_pair() {
 
 #[test]
 fn same_seed_same_result_and_seed_reported() {
+    require_test_data!();
     let (source, target) = (frame_cloud(200), frame_cloud(250));
     let p = RegistrationParams { seed: 7, ..Default::default() };
     let a = register(&source, &target, &p, &Quiet).unwrap();
@@ -58,6 +61,7 @@ fn same_seed_same_result_and_seed_reported() {
 
 #[test]
 fn non_overlapping_frames_are_not_reported_as_success() {
+    require_test_data!();
     // Frames 0 and 400 look at different parts of the kitchen (4% overlap under ground truth).
     let (source, target) = (frame_cloud(0), frame_cloud(400));
     let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
@@ -67,6 +71,7 @@ fn non_overlapping_frames_are_not_reported_as_success() {
 
 #[test]
 fn fused_3dmatch_fragments_from_npy() {
+    require_test_data!();
     // GeoTransformer's demo pair (3DMatch redkitchen cloud_bin_6 -> cloud_bin_0), float64 NPY,
     // no camera: ranking falls back to fitness.
     let dir = shared_data().join("3dmatch-fragment-pairs/geotransformer-demo");
@@ -83,6 +88,7 @@ fn fused_3dmatch_fragments_from_npy() {
 
 #[test]
 fn lidar_scan_pair_agrees_with_reference() {
+    require_test_data!();
     // small_gicp's LiDAR pair; its transform is a registration result, not sensor ground truth.
     let dir = shared_data().join("lidar-small_gicp");
     let (source, _) = read_cloud(&dir.join("source.ply"), &ReadOptions::default()).unwrap();

@@ -105,6 +105,7 @@ async fn error_code(resp: reqwest::Response) -> (u16, String, Value) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn registers_a_real_pair_and_serves_its_products() {
+    require_test_data!();
     let srv = TestServer::start(&[]).await;
     let http = reqwest::Client::new();
     let resp = http
@@ -171,6 +172,7 @@ async fn registers_a_real_pair_and_serves_its_products() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_error_code_is_reachable() {
+    require_test_data!();
     let srv = TestServer::start(&[("GPCR_SERVER__BODY_LIMIT_MIB", "1"), ("GPCR_RESULTS__TTL_S", "1")]).await;
     let http = reqwest::Client::new();
     let post = |form: Form| http.post(srv.url("/v1/registrations")).multipart(form).send();
@@ -256,6 +258,7 @@ async fn every_error_code_is_reachable() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn full_queue_cancel_and_auth() {
+    require_test_data!();
     let srv =
         TestServer::start(&[("GPCR_QUEUE__CAPACITY", "2"), ("GPCR_SERVER__AUTH_TOKEN", "s3cret")]).await;
     let http = reqwest::Client::new();
@@ -311,6 +314,7 @@ async fn full_queue_cancel_and_auth() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn events_stream_progress_until_done_and_batches_summarise() {
+    require_test_data!();
     let srv = TestServer::start(&[]).await;
     let http = reqwest::Client::new();
     let view: Value =
@@ -345,6 +349,7 @@ async fn events_stream_progress_until_done_and_batches_summarise() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn colour_uploads_are_fused_and_reported() {
+    require_test_data!();
     let srv = TestServer::start(&[]).await;
     let http = reqwest::Client::new();
     let jpg = |i: usize| std::fs::read(frame_path(i, "color.jpg")).unwrap();
@@ -371,6 +376,7 @@ async fn colour_uploads_are_fused_and_reported() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn configured_generator_batches_pairs_in_lockstep_and_serves_the_images() {
+    require_test_data!();
     // Tiny random SD + ControlNet in diffusers layout: the real loading and generation code on
     // weights small enough for CI. Depth uploads without colour: `auto` generates.
     let fixtures = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/generate/tiny");

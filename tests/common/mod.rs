@@ -8,8 +8,49 @@ use gpcr::register::Transform;
 use nalgebra::Matrix3;
 use std::path::PathBuf;
 
+/// The real data the tests read: `GPCR_TEST_DATA`, default `../shared/data` beside the clone.
 pub fn shared_data() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data")
+    match std::env::var_os("GPCR_TEST_DATA") {
+        Some(dir) => PathBuf::from(dir),
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"),
+    }
+}
+
+/// Whether the real data is there. When it is not, the test says so loudly on the terminal
+/// (straight to stderr: the test harness captures `eprintln!` of passing tests) and returns
+/// early; with `GPCR_REQUIRE_TEST_DATA=1` (what `.ci/run` sets) a missing folder fails instead,
+/// so CI can never skip these tests silently.
+pub fn have_test_data() -> bool {
+    use std::io::Write;
+    // libtest names each test's thread after the test.
+    let test = std::thread::current().name().unwrap_or("a test").to_string();
+    let dir = shared_data();
+    if dir.join("7scenes-redkitchen").is_dir() {
+        return true;
+    }
+    let required = std::env::var("GPCR_REQUIRE_TEST_DATA").is_ok_and(|v| v == "1");
+    assert!(
+        !required,
+        "{test}: the test data is missing at {} and GPCR_REQUIRE_TEST_DATA=1 forbids skipping \
+         (set GPCR_TEST_DATA to the folder holding 7scenes-redkitchen/)",
+        dir.display()
+    );
+    let _ = writeln!(
+        std::io::stderr(),
+        "SKIPPED {test}: no test data at {} (set GPCR_TEST_DATA to ../shared/data's copy to run it)",
+        dir.display()
+    );
+    false
+}
+
+/// Return from the test, loudly, when the real data is not there (see [`have_test_data`]).
+#[macro_export]
+macro_rules! require_test_data {
+    () => {
+        if !common::have_test_data() {
+            return;
+        }
+    };
 }
 
 pub fn kinect() -> Intrinsics {

@@ -2,10 +2,10 @@
 
 use super::read_upload;
 use crate::error::{Error, ErrorCode};
-use crate::server::error::{ApiError, ApiResult, ErrorBody};
-use crate::server::state::AppState;
-use crate::server::upload::{job_from_parts, options_part};
-use crate::server::views::{BatchLinks, BatchView};
+use crate::api_error::{ApiError, ApiResult, ErrorBody};
+use crate::state::AppState;
+use crate::upload::{job_from_parts, options_part};
+use crate::views::{BatchLinks, BatchView};
 use axum::Json;
 use axum::extract::{Path, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};

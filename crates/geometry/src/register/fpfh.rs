@@ -173,7 +173,7 @@ mod open3d_parity {
     type Fixture = (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<Vec<f64>>, serde_json::Value);
 
     fn fixture() -> Fixture {
-        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/fpfh/");
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/fpfh/");
         let ply = std::fs::read_to_string(format!("{dir}cloud.ply")).unwrap();
         let body = ply.split("end_header").nth(1).unwrap();
         let (mut pts, mut nrm) = (Vec::new(), Vec::new());

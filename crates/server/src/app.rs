@@ -1,7 +1,7 @@
 //! The router and its tower layers: request ids, tracing, metrics, auth, CORS, body limits,
 //! upload timeouts, panic catching, and JSON errors for unknown routes and methods.
 
-use super::error::ApiError;
+use crate::api_error::ApiError;
 use super::metrics;
 use super::routes::{batches, registrations, system};
 use super::state::AppState;

@@ -1,8 +1,8 @@
 //! Health, readiness, models, metrics and the OpenAPI document.
 
 use crate::engine::Capabilities;
-use crate::server::error::ErrorBody;
-use crate::server::state::AppState;
+use crate::api_error::ErrorBody;
+use crate::state::AppState;
 use axum::Json;
 use axum::extract::State;
 use axum::http::{StatusCode, header};
@@ -79,5 +79,5 @@ pub async fn metrics(State(state): State<AppState>) -> Response {
 #[utoipa::path(get, path = "/openapi.json", tag = "system", responses(
         (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),(status = 200, content_type = "application/json", body = Object)))]
 pub async fn openapi() -> Response {
-    ([(header::CONTENT_TYPE, "application/json")], crate::server::openapi::document()).into_response()
+    ([(header::CONTENT_TYPE, "application/json")], crate::openapi::document()).into_response()
 }

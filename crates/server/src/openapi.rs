@@ -13,7 +13,7 @@ use utoipa::OpenApi;
         batches::submit, batches::get,
         system::healthz, system::readyz, system::models, system::metrics, system::openapi,
     ),
-    components(schemas(crate::server::options::RequestOptions)),
+    components(schemas(crate::options::RequestOptions)),
     modifiers(&BearerAuth),
     tags(
         (name = "registrations", description = "One pair at a time"),
@@ -45,7 +45,7 @@ pub fn document() -> String {
 mod tests {
     #[test]
     fn committed_spec_matches_the_code() {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi.json");
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../openapi/openapi.json");
         let now = super::document();
         if std::env::var_os("GPCR_WRITE_OPENAPI").is_some() {
             std::fs::write(path, format!("{now}\n")).unwrap();

@@ -1,6 +1,6 @@
 //! What clients see of jobs and batches (JSON, described in the OpenAPI document).
 
-use super::error::ErrorDetail;
+use crate::api_error::ErrorDetail;
 use crate::cloud::io::LoadReport;
 use crate::engine::job::{GenerationReport, JobRecord, JobStatus, Progress};
 use crate::register::result::RegistrationResult;

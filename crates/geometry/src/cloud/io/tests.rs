@@ -112,74 +112,44 @@ fn missing_file_is_not_found() {
     assert_eq!(e.code, ErrorCode::NotFound);
 }
 
-fn shared(rel: &str) -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data").join(rel)
+/// Small real files committed under `tests/fixtures/io` (cut from `../shared/data`; the full
+/// files are read by the top-level `tests/real_data.rs`).
+fn fixture(name: &str) -> Vec<u8> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/io").join(name);
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
 #[test]
-fn reads_the_small_gicp_lidar_scan() {
-    let (c, r) = read_cloud(&shared("lidar-small_gicp/source.ply"), &opts()).unwrap();
+fn reads_a_binary_lidar_ply_with_an_extra_property() {
+    // The first 1000 points of small_gicp's LiDAR scan: x y z plus a float intensity.
+    let (c, r) = parse_cloud("lidar.ply", &fixture("lidar_small_gicp_1000.ply"), &opts()).unwrap();
     assert_eq!(r.format, Format::Ply);
-    assert_eq!(r.sanitize.points_in, 69792);
-    assert!(c.len() > 69000 && !r.has_colors && !r.has_normals);
+    assert_eq!(r.sanitize.points_in, 1000);
+    assert!(c.len() == 1000 && !r.has_colors && !r.has_normals);
     let (lo, hi) = c.bounds();
-    assert!((0..3).all(|a| hi[a] - lo[a] > 1.0 && hi[a] - lo[a] < 200.0), "{lo:?} {hi:?}");
+    assert!((lo[2] + 1.5568).abs() < 1e-3 && (hi[1] - 2.7587).abs() < 1e-3, "{lo:?} {hi:?}");
 }
 
 #[test]
-fn reads_a_7scenes_depth_frame_with_colour() {
-    let frame = shared("7scenes-redkitchen/frames/frame-000000");
-    let depth = std::fs::read(frame.with_extension("depth.png")).unwrap();
-    let color = std::fs::read(frame.with_extension("color.jpg")).unwrap();
-    let o = ReadOptions { intrinsics: Some(k()), depth_scale: 1000.0, color_image: Some(color), ..opts() };
-    let (c, r) = parse_cloud("frame-000000.depth.png", &depth, &o).unwrap();
+fn reads_a_kinect_depth_crop_with_colour() {
+    // An 80x60 window of 7-Scenes frame 0 (millimetres) and the same window of its colour image.
+    let depth = fixture("frame000000_crop.depth.png");
+    let color = fixture("frame000000_crop.color.png");
+    let k = Intrinsics { cx: 40.0, cy: 30.0, ..k() };
+    let o = ReadOptions { intrinsics: Some(k), depth_scale: 1000.0, color_image: Some(color), ..opts() };
+    let (c, r) = parse_cloud("crop.depth.png", &depth, &o).unwrap();
     assert_eq!(r.format, Format::DepthPng);
     assert!(r.has_colors && c.colors.as_ref().unwrap().len() == c.len());
-    // 273943 non-zero pixels, the count /work/shared/bench/rgbd_pairs.py writes for this frame.
-    assert_eq!(c.len(), 273_943);
+    // 4700 non-zero pixels in the window, 1284..1986 mm.
+    assert_eq!(c.len(), 4700);
     let (lo, hi) = c.bounds();
-    assert!(lo[2] >= 0.5 && hi[2] <= 5.0, "depth {}..{}", lo[2], hi[2]);
-    assert_eq!(c.camera.unwrap().width, 640);
-    // A JPEG frame's colours are not all one value.
+    assert!((lo[2] - 1.284).abs() < 1e-4 && (hi[2] - 1.986).abs() < 1e-4, "depth {}..{}", lo[2], hi[2]);
+    assert_eq!(c.camera.unwrap().width, 80);
     let first = c.colors.as_ref().unwrap()[0];
     assert!(c.colors.as_ref().unwrap().iter().any(|&x| x != first));
     let o = ReadOptions { depth_trunc: Some(1.5), ..o };
-    let (t, _) = parse_cloud("frame-000000.depth.png", &depth, &o).unwrap();
-    assert!(t.len() < c.len() && t.bounds().1[2] <= 1.5);
-}
-
-fn time_parse(name: &str, bytes: &[u8]) -> (f64, usize) {
-    let mut best = f64::MAX;
-    let mut n = 0;
-    for _ in 0..20 {
-        let t = std::time::Instant::now();
-        let (c, _) = parse_cloud(name, bytes, &opts()).unwrap();
-        best = best.min(t.elapsed().as_secs_f64());
-        n = c.len();
-    }
-    (best * 1e3, n)
-}
-
-/// `cargo test --release --lib cloud::io::tests::bench_binary_ply -- --ignored --nocapture`;
-/// set GPCR_BENCH_PLY to a file (e.g. one written by shared/bench/rgbd_pairs.py) to time it too.
-#[test]
-#[ignore]
-fn bench_binary_ply() {
-    if let Ok(path) = std::env::var("GPCR_BENCH_PLY") {
-        let bytes = std::fs::read(&path).unwrap();
-        let (ms, n) = time_parse(&path, &bytes);
-        println!("{path}: {n} points, best of 20 = {ms:.2} ms");
-    }
-    let n = 270_000;
-    let cloud = PointCloud {
-        points: (0..n).map(|i| [i as f32 * 1e-3, (i % 640) as f32, 1.0 + (i % 97) as f32]).collect(),
-        colors: Some((0..n).map(|i| [i as u8, (i >> 8) as u8, 7]).collect()),
-        ..Default::default()
-    };
-    let bytes = encode_ply(&cloud);
-    let (ms, read) = time_parse("bench.ply", &bytes);
-    assert_eq!(read, n);
-    println!("270k-point binary PLY ({} bytes, encode_ply): best of 20 = {ms:.2} ms", bytes.len());
+    let (t, _) = parse_cloud("crop.depth.png", &depth, &o).unwrap();
+    assert_eq!(t.len(), 3435, "pixels at or below 1.5 m");
 }
 
 /// Valid files of every format, with the length of their header, for the property tests.

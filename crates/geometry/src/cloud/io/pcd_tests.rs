@@ -6,7 +6,7 @@ const MAX: usize = 1_000_000;
 /// 64 grid points with normals and colours, written by Open3D 0.20 as binary_compressed: a real
 /// LZF stream with back references, which `lzf_literals` below never produces.
 pub(crate) const OPEN3D_COMPRESSED: &[u8] =
-    include_bytes!("../../../tests/fixtures/io/grid64_open3d_compressed.pcd");
+    include_bytes!("../../../../../tests/fixtures/io/grid64_open3d_compressed.pcd");
 
 /// LZF stream of literal runs only: valid input for the decoder, no compressor needed.
 pub(crate) fn lzf_literals(data: &[u8]) -> Vec<u8> {

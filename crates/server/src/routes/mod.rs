@@ -4,7 +4,7 @@ pub mod batches;
 pub mod registrations;
 pub mod system;
 
-use super::error::ApiError;
+use crate::api_error::ApiError;
 use super::state::AppState;
 use super::upload::{Part, collect_parts};
 use crate::error::{Error, ErrorCode};

@@ -2,7 +2,7 @@
 //! Nothing here touches tensors or geometry internals.
 
 pub mod app;
-pub mod error;
+pub mod api_error;
 pub mod metrics;
 pub mod openapi;
 pub mod options;
@@ -10,6 +10,11 @@ pub mod routes;
 pub mod state;
 pub mod upload;
 pub mod views;
+
+// The layers below under their usual names.
+use gpcr_engine::{self as engine, config};
+use gpcr_geometry::{camera, cloud, error, register};
+use gpcr_models::{features, generate};
 
 use crate::config::Settings;
 use crate::engine::{Engine, EngineConfig, ModelConfig};

@@ -7,9 +7,9 @@
 //! Model code never sees the server or the CLI: plain structs in, images and latents out.
 //!
 //! ```no_run
-//! use gpcr::generate::{self, GenerationParams, Generator, NoProgress, PairRequest};
-//! # fn main() -> gpcr::Result<()> {
-//! # let (source_cloud, target_cloud) = (gpcr::cloud::PointCloud::default(), gpcr::cloud::PointCloud::default());
+//! use gpcr_models::generate::{self, GenerationParams, Generator, NoProgress, PairRequest};
+//! # fn main() -> gpcr_geometry::Result<()> {
+//! # let (source_cloud, target_cloud) = (gpcr_geometry::cloud::PointCloud::default(), gpcr_geometry::cloud::PointCloud::default());
 //! let device = generate::default_device();
 //! let g = Generator::load("sd15".as_ref(), "controlnet-depth".as_ref(), &device, candle_core::DType::F32)?;
 //! let params = GenerationParams { steps: 20, ..Default::default() }; // 512 x 512 views

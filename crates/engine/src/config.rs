@@ -10,7 +10,7 @@ use std::net::SocketAddr;
 use std::path::Path;
 
 /// The defaults, embedded so `gpcr serve` works from any directory with no file.
-pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
+pub const DEFAULT_TOML: &str = include_str!("../../../config/default.toml");
 
 // No `#[serde(default)]` anywhere: the embedded file must name every field (a test checks it
 // parses), and `deny_unknown_fields` turns typos in user files into start-up errors.

@@ -2,12 +2,17 @@
 //! that forms batches from the bounded queue one ahead of it. Geometry runs on the rayon pool,
 //! never on the async runtime's threads. The server only submits, reads and cancels.
 
+pub mod config;
 pub mod generation;
 pub mod job;
 pub mod preview;
 pub mod queue;
 pub mod store;
 mod worker;
+
+// The layers below under their usual names.
+use gpcr_geometry::{camera, cloud, error, register};
+use gpcr_models::{features, generate};
 
 use crate::error::{Error, ErrorCode, Result};
 use crate::features::FeatureModels;
@@ -401,7 +406,7 @@ mod tests {
     use super::*;
     use crate::cloud::PointCloud;
     use crate::cloud::io::{Format, LoadReport};
-    use crate::engine::job::{CloudInput, GenerationRequest};
+    use crate::job::{CloudInput, GenerationRequest};
     use crate::register::params::RegistrationParams;
 
     fn input(n: usize) -> JobInput {
@@ -533,7 +538,7 @@ mod tests {
     }
 
     fn generating_engine() -> Arc<Engine> {
-        let tiny = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/generate/tiny");
+        let tiny = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/generate/tiny");
         Engine::start(
             EngineConfig {
                 queue_capacity: 8,

@@ -3,6 +3,9 @@
 //! change.
 
 use crate::error::{Error, ErrorCode, Result};
+use crate::generate::{Precision, SamplerKind};
+use crate::register::params::Method;
+use crate::register::refine::RefineMethod;
 use figment::Figment;
 use figment::providers::{Format, Serialized, Toml};
 use serde::{Deserialize, Serialize};
@@ -36,7 +39,7 @@ pub struct ServerSettings {
     pub max_wait_s: u64,
     pub cors_origins: Vec<String>,
     pub auth_token: String,
-    pub log_format: String,
+    pub log_format: LogFormat,
     pub shutdown_grace_s: u64,
 }
 
@@ -67,9 +70,17 @@ pub struct ResultSettings {
 #[serde(deny_unknown_fields)]
 pub struct RegistrationDefaults {
     pub voxel: f32,
-    pub method: String,
-    pub refine: String,
+    pub method: Method,
+    pub refine: RefineMethod,
     pub seed: u64,
+    pub correspondences: usize,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    Text,
+    Json,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -77,7 +88,7 @@ pub struct RegistrationDefaults {
 pub struct ModelSettings {
     pub sd: String,
     pub controlnet: String,
-    pub dtype: String,
+    pub dtype: Precision,
     pub dinov2: String,
 }
 
@@ -87,7 +98,7 @@ pub struct GenerationDefaults {
     pub steps: usize,
     pub guidance: f64,
     pub controlnet_scale: f64,
-    pub scheduler: String,
+    pub scheduler: SamplerKind,
     pub width: u32,
     pub height: u32,
     pub prompt: String,
@@ -139,6 +150,15 @@ impl Settings {
         Ok(s)
     }
 
+    /// The settings as `--print-config` shows them: the bearer token masked.
+    pub fn printable(&self) -> Settings {
+        let mut s = self.clone();
+        if !s.server.auth_token.is_empty() {
+            s.server.auth_token = "***".into();
+        }
+        s
+    }
+
     /// The embedded defaults.
     pub fn defaults() -> Settings {
         Settings::load(None, Vec::new(), &FlagOverrides::default()).expect("embedded defaults are valid")
@@ -178,26 +198,10 @@ impl Settings {
                 )));
             }
         }
-        if !matches!(self.server.log_format.as_str(), "text" | "json") {
-            return Err(config_error(format!(
-                "server.log_format = {:?}: use \"text\" or \"json\"",
-                self.server.log_format
-            )));
-        }
         if !(self.registration.voxel.is_finite() && self.registration.voxel >= 0.0) {
             return Err(config_error(format!(
                 "registration.voxel = {}: use 0 (automatic) or a positive size",
                 self.registration.voxel
-            )));
-        }
-        self.registration
-            .method
-            .parse::<crate::register::params::Method>()
-            .map_err(|e| config_error(format!("registration.method: {e}")))?;
-        if !matches!(self.registration.refine.as_str(), "gicp" | "point_to_plane" | "none") {
-            return Err(config_error(format!(
-                "registration.refine = {:?}: use \"gicp\", \"point_to_plane\" or \"none\"",
-                self.registration.refine
             )));
         }
         if !self.generation.width.is_multiple_of(8) || !self.generation.height.is_multiple_of(8) {
@@ -211,15 +215,6 @@ impl Settings {
                 if self.models.sd.is_empty() { ("controlnet", "sd") } else { ("sd", "controlnet") };
             return Err(config_error(format!(
                 "models.{set} is set but models.{unset} is empty: generation needs both (or neither)"
-            )));
-        }
-        if let Err(e) = crate::generate::parse_dtype(&self.models.dtype) {
-            return Err(config_error(format!("models.dtype = {:?}: {e}", self.models.dtype)));
-        }
-        if crate::generate::SamplerKind::parse(&self.generation.scheduler).is_err() {
-            return Err(config_error(format!(
-                "generation.scheduler = {:?}: use \"ddim\" or \"dpm-solver++\"",
-                self.generation.scheduler
             )));
         }
         for (name, dir) in [
@@ -339,5 +334,17 @@ mod tests {
         let e = Settings::load(None, env(&[("GPCR_MODELS__SD", "/no/such/dir")]), &FlagOverrides::default())
             .unwrap_err();
         assert!(e.message.contains("models.sd"), "{}", e.message);
+        let e = Settings::load(None, env(&[("GPCR_REGISTRATION__REFINE", "gicpp")]), &FlagOverrides::default())
+            .unwrap_err();
+        assert!(e.message.contains("refine") && e.message.contains("point_to_plane"), "{}", e.message);
+    }
+
+    #[test]
+    fn printed_settings_mask_the_token() {
+        let s = Settings::load(None, env(&[("GPCR_SERVER__AUTH_TOKEN", "s3cret")]), &FlagOverrides::default())
+            .unwrap();
+        assert_eq!(s.server.auth_token, "s3cret");
+        let shown = toml::to_string(&s.printable()).unwrap();
+        assert!(!shown.contains("s3cret") && shown.contains("***"), "{shown}");
     }
 }

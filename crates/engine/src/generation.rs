@@ -1,13 +1,11 @@
 //! Match-ControlNet for registrations: render both clouds to depth, build the coupled control
-//! image, and turn a generated pair into the views the fusion lifts features from. Shared by
-//! the worker (batches in lockstep) and `gpcr register`.
+//! image, and turn a generated pair into the views the fusion lifts features from.
 
-use super::Capabilities;
 use crate::camera::DepthImage;
 use crate::cloud::PointCloud;
-use crate::error::{Error, ErrorCode, Result};
+use crate::error::Result;
 use crate::features::lift::Pose;
-use crate::features::{FusionOptions, GeneratedView, GeneratedViews, ImageBackend, ImageSource};
+use crate::features::{GeneratedView, GeneratedViews};
 use crate::generate::{
     CameraKind, DepthNormalization, GenerationParams, PairOutput, PairRequest, ViewCamera, condition_image,
     render_view,
@@ -46,51 +44,5 @@ impl PairConditions {
             camera_description: cam.describe(),
         };
         GeneratedViews { source: view(&self.source, &out.source), target: view(&self.target, &out.target) }
-    }
-}
-
-/// Whether a job generates images: as asked, else when its fusion will use them (image source
-/// `generated`, or `auto` without uploaded colour for both views) and the generator is loaded.
-/// Asking for what this server cannot do fails at submission, not minutes later in the queue.
-pub fn decide(
-    asked: Option<bool>,
-    fusion: &FusionOptions,
-    caps: &Capabilities,
-    colour_views: bool,
-) -> Result<bool> {
-    let unavailable = |what: &str| {
-        Error::new(
-            ErrorCode::ModelUnavailable,
-            format!(
-                "{what}, but {}",
-                caps.generation_reason.as_deref().unwrap_or("the generator is not loaded")
-            ),
-        )
-    };
-    if fusion.image_features.contains(&ImageBackend::Sd) && !caps.generation {
-        return Err(unavailable("image_features asks for \"sd\""));
-    }
-    if fusion.image_features.contains(&ImageBackend::Dinov2)
-        && !caps.image_features.iter().any(|f| f == "dinov2")
-    {
-        return Err(Error::new(
-            ErrorCode::ModelUnavailable,
-            "image_features asks for \"dinov2\", but no DINOv2 weights are configured (models.dinov2, \
-             or --dinov2 DIR: a folder with config.json and model.safetensors as facebook/dinov2-small ships)",
-        ));
-    }
-    let generated = fusion.image_source == ImageSource::Generated;
-    match asked {
-        Some(true) if !caps.generation => Err(unavailable("generation is requested")),
-        Some(false) if generated => Err(Error::new(
-            ErrorCode::ValidationFailed,
-            "image_source is \"generated\" but generation is turned off: drop one of them",
-        )
-        .with("field", "generation")),
-        Some(b) => Ok(b),
-        None if generated && !caps.generation => Err(unavailable("image_source is \"generated\"")),
-        None => Ok(caps.generation
-            && !fusion.image_features.is_empty()
-            && (generated || (fusion.image_source == ImageSource::Auto && !colour_views))),
     }
 }

@@ -1,23 +1,20 @@
-//! What a job is: its input, options, lifecycle and the views the server shows of it.
+//! What a job is: its plan, lifecycle and products, as the store keeps them.
 
-use crate::camera::Intrinsics;
-use crate::cloud::PointCloud;
-use crate::cloud::io::LoadReport;
 use crate::error::Error;
-use crate::features::{FusionInputs, FusionOptions};
-use crate::generate::GenerationParams;
-use crate::register::params::RegistrationParams;
+use crate::register::pipeline::Stage;
 use crate::register::result::RegistrationResult;
+use crate::registrar::Plan;
+use crate::request::ImageName;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::SystemTime;
-use utoipa::ToSchema;
 
 pub type JobId = String;
+pub type BatchId = String;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum JobStatus {
     Queued,
@@ -27,105 +24,84 @@ pub enum JobStatus {
     Canceled,
 }
 
+gpcr_geometry::choice_names!(JobStatus => "job status");
+
 impl JobStatus {
+    pub const ALL: [JobStatus; 5] =
+        [JobStatus::Queued, JobStatus::Running, JobStatus::Succeeded, JobStatus::Failed, JobStatus::Canceled];
+
     pub fn is_terminal(self) -> bool {
         matches!(self, JobStatus::Succeeded | JobStatus::Failed | JobStatus::Canceled)
     }
-    pub fn as_str(self) -> &'static str {
-        match self {
-            JobStatus::Queued => "queued",
-            JobStatus::Running => "running",
-            JobStatus::Succeeded => "succeeded",
-            JobStatus::Failed => "failed",
-            JobStatus::Canceled => "canceled",
+}
+
+/// Where a job is: waiting, generating, one of the registration's stages, or finished.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobStage {
+    Queued,
+    Generating,
+    Downsampling,
+    Normals,
+    Features,
+    Matching,
+    Estimating,
+    Refining,
+    Rendering,
+    /// The registration returned; the status follows.
+    Done,
+    Succeeded,
+    Failed,
+    Canceled,
+}
+
+gpcr_geometry::choice_names!(JobStage => "job stage");
+
+impl From<Stage> for JobStage {
+    fn from(s: Stage) -> JobStage {
+        match s {
+            Stage::Downsampling => JobStage::Downsampling,
+            Stage::Normals => JobStage::Normals,
+            Stage::Features => JobStage::Features,
+            Stage::Matching => JobStage::Matching,
+            Stage::Estimating => JobStage::Estimating,
+            Stage::Refining => JobStage::Refining,
+            Stage::Rendering => JobStage::Rendering,
+        }
+    }
+}
+
+impl From<JobStatus> for JobStage {
+    fn from(s: JobStatus) -> JobStage {
+        match s {
+            JobStatus::Queued => JobStage::Queued,
+            JobStatus::Running => JobStage::Done,
+            JobStatus::Succeeded => JobStage::Succeeded,
+            JobStatus::Failed => JobStage::Failed,
+            JobStatus::Canceled => JobStage::Canceled,
         }
     }
 }
 
 /// Where a job is. `step`/`total` count pipeline stages, or denoising steps while generating.
-#[derive(Debug, Clone, Serialize, ToSchema, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Progress {
-    pub stage: String,
+    pub stage: JobStage,
     pub step: usize,
     pub total: usize,
     pub percent: f64,
-    /// Jobs ahead of this one while queued (0 = next).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub queue_position: Option<usize>,
 }
 
-/// Generation settings of one request (Match-ControlNet): whether it generates, and the
-/// generator's own settings, validated at submission.
-#[derive(Debug, Clone, PartialEq)]
-pub struct GenerationRequest {
-    pub enabled: bool,
-    pub params: GenerationParams,
-}
-
-impl GenerationRequest {
-    /// Jobs whose generation settings agree can be denoised in lockstep in one batch.
-    pub fn batch_key(&self) -> Option<String> {
-        self.enabled.then(|| {
-            // One batch shares one prompt encoding, so the prompts are part of the key.
-            let p = &self.params;
-            format!(
-                "{}|{}x{}|{}|{}|{}|{:?}|{:?}",
-                p.steps,
-                p.width,
-                p.height,
-                p.scheduler.as_str(),
-                p.guidance_scale,
-                p.controlnet_scale,
-                p.prompt,
-                p.negative_prompt
-            )
-        })
-    }
-}
-
-/// One uploaded cloud after parsing.
-#[derive(Debug)]
-pub struct CloudInput {
-    /// Upload part or file name, used in messages.
-    pub name: String,
-    pub cloud: PointCloud,
-    pub load: LoadReport,
-}
-
-/// Everything the worker needs to run one registration.
-#[derive(Debug)]
-pub struct JobInput {
-    pub source: CloudInput,
-    pub target: CloudInput,
-    pub params: RegistrationParams,
-    pub generation: GenerationRequest,
-    /// Image-feature fusion settings and the uploaded colour images.
-    pub fusion: FusionOptions,
-    pub colour: FusionInputs,
-    /// Image names the client asked for (the preview is always made).
-    pub images: Vec<String>,
-}
-
-impl JobInput {
-    /// Rough bytes held, for the results memory budget.
-    pub fn approx_bytes(&self) -> usize {
-        let cloud = |c: &PointCloud| {
-            c.points.len() * 12
-                + c.normals.as_ref().map_or(0, |n| n.len() * 12)
-                + c.colors.as_ref().map_or(0, |c| c.len() * 3)
-        };
-        let image = |i: &Option<image::RgbImage>| i.as_ref().map_or(0, |i| i.as_raw().len());
-        cloud(&self.source.cloud)
-            + cloud(&self.target.cloud)
-            + image(&self.colour.source_image)
-            + image(&self.colour.target_image)
-            + 1024
+impl Progress {
+    pub fn at(stage: JobStage, step: usize, total: usize) -> Progress {
+        Progress { stage, step, total, percent: 100.0 * step as f64 / total.max(1) as f64 }
     }
 }
 
 /// What generation did for a job, always reported (off, and why, when it did not run).
-#[derive(Debug, Clone, Serialize, ToSchema, PartialEq)]
+#[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct GenerationReport {
+    /// Whether the plan generates.
     pub requested: bool,
     pub ran: bool,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -145,8 +121,8 @@ pub struct GenerationReport {
 #[derive(Debug, Clone)]
 pub struct JobOutput {
     pub result: RegistrationResult,
-    /// PNG-encoded images by name ("preview", "condition", "source", "target", "canvas").
-    pub images: BTreeMap<String, Arc<Vec<u8>>>,
+    /// PNG-encoded images by name.
+    pub images: BTreeMap<ImageName, Arc<Vec<u8>>>,
     pub generation: GenerationReport,
 }
 
@@ -156,35 +132,18 @@ impl JobOutput {
     }
 }
 
-/// Intrinsics given per cloud in a request's options.
-#[derive(Debug, Clone, Copy, Deserialize, Serialize, ToSchema, PartialEq)]
-#[serde(untagged)]
-pub enum IntrinsicsSpec {
-    /// [fx, fy, cx, cy]
-    List([f64; 4]),
-    Object(Intrinsics),
-}
-
-impl IntrinsicsSpec {
-    pub fn to_intrinsics(self) -> Intrinsics {
-        match self {
-            IntrinsicsSpec::List([fx, fy, cx, cy]) => Intrinsics { fx, fy, cx, cy, width: 0, height: 0 },
-            IntrinsicsSpec::Object(k) => k,
-        }
-    }
-}
-
-/// The lifecycle record of one job.
-#[derive(Debug)]
+/// The lifecycle record of one job. Cloning is cheap (the plan and the products are shared):
+/// readers take a copy and build their views outside the store's lock.
+#[derive(Debug, Clone)]
 pub struct JobRecord {
     pub id: JobId,
-    pub batch: Option<String>,
+    pub batch: Option<BatchId>,
     pub status: JobStatus,
     pub progress: Progress,
     pub created: SystemTime,
     pub started: Option<SystemTime>,
     pub finished: Option<SystemTime>,
-    pub input: Option<Arc<JobInput>>,
+    pub input: Option<Arc<Plan>>,
     pub output: Option<Arc<JobOutput>>,
     pub error: Option<Error>,
     pub cancel: Arc<AtomicBool>,

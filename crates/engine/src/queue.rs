@@ -9,18 +9,19 @@ use std::collections::VecDeque;
 use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-struct Queued {
+struct Queued<K> {
     id: JobId,
-    key: Option<String>,
+    key: Option<K>,
 }
 
-struct State {
-    items: VecDeque<Queued>,
+struct State<K> {
+    items: VecDeque<Queued<K>>,
     closed: bool,
 }
 
-pub struct JobQueue {
-    state: Mutex<State>,
+/// The queue, generic over the batch key (the engine's is `registrar::BatchKey`).
+pub struct JobQueue<K> {
+    state: Mutex<State<K>>,
     wake: Condvar,
     pub capacity: usize,
 }
@@ -32,7 +33,7 @@ pub enum PushError {
     Closed,
 }
 
-impl JobQueue {
+impl<K: PartialEq + Clone> JobQueue<K> {
     pub fn new(capacity: usize) -> Self {
         JobQueue {
             state: Mutex::new(State { items: VecDeque::new(), closed: false }),
@@ -41,16 +42,16 @@ impl JobQueue {
         }
     }
 
-    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, State<K>> {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    pub fn push(&self, id: JobId, key: Option<String>) -> Result<(), PushError> {
+    pub fn push(&self, id: JobId, key: Option<K>) -> Result<(), PushError> {
         self.push_all(vec![(id, key)])
     }
 
     /// All or nothing: either every job is queued or none is.
-    pub fn push_all(&self, jobs: Vec<(JobId, Option<String>)>) -> Result<(), PushError> {
+    pub fn push_all(&self, jobs: Vec<(JobId, Option<K>)>) -> Result<(), PushError> {
         let mut st = self.lock();
         if st.closed {
             return Err(PushError::Closed);
@@ -144,7 +145,7 @@ mod tests {
 
     #[test]
     fn bounded_and_all_or_nothing() {
-        let q = JobQueue::new(2);
+        let q = JobQueue::<String>::new(2);
         q.push("a".into(), None).unwrap();
         assert_eq!(q.push_all(vec![("b".into(), None), ("c".into(), None)]), Err(PushError::Full { len: 1 }));
         assert_eq!(q.len(), 1, "nothing of the refused batch was queued");
@@ -156,7 +157,7 @@ mod tests {
 
     #[test]
     fn batches_group_equal_keys_in_order() {
-        let q = JobQueue::new(10);
+        let q = JobQueue::<String>::new(10);
         let k = Some("20|512x512|ddim".to_string());
         q.push("g1".into(), k.clone()).unwrap();
         q.push("plain".into(), None).unwrap();
@@ -173,7 +174,7 @@ mod tests {
 
     #[test]
     fn idle_window_waits_for_batch_mates() {
-        let q = std::sync::Arc::new(JobQueue::new(10));
+        let q = std::sync::Arc::new(JobQueue::<String>::new(10));
         let k = Some("k".to_string());
         q.push("a".into(), k.clone()).unwrap();
         let q2 = q.clone();

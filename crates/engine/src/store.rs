@@ -1,7 +1,9 @@
-//! The job store: records by id, change notifications, and eviction by age and memory.
+//! The job store: records by id, batches, change notifications, and eviction by age and memory.
 //! Shared by the server (reads, creates, cancels) and the worker thread (progress, results).
+//! Readers take a copy of a record (cheap: the plan and the products are shared) and build
+//! their views outside the lock.
 
-use super::job::{JobId, JobRecord, JobStatus, Progress};
+use super::job::{BatchId, JobId, JobRecord, JobStage, JobStatus, Progress};
 use crate::error::{Error, ErrorCode, Result};
 use std::collections::{HashMap, VecDeque};
 use std::sync::Mutex;
@@ -15,6 +17,9 @@ struct Entry {
 
 struct State {
     jobs: HashMap<JobId, Entry>,
+    /// Each batch's jobs in submission order: the one place batch membership is kept.
+    batches: HashMap<BatchId, Vec<JobId>>,
+    batch_order: VecDeque<BatchId>,
     /// Ids evicted, oldest first, so their lookups answer 410 instead of 404.
     evicted: VecDeque<JobId>,
     evicted_set: std::collections::HashSet<JobId>,
@@ -28,12 +33,16 @@ pub struct JobStore {
 
 /// How many evicted ids are remembered as "expired" before they become unknown.
 const TOMBSTONES: usize = 100_000;
+/// How many batches are remembered (oldest forgotten first).
+const MAX_BATCHES: usize = 10_000;
 
 impl JobStore {
     pub fn new(ttl: Duration, budget_bytes: usize) -> Self {
         JobStore {
             state: Mutex::new(State {
                 jobs: HashMap::new(),
+                batches: HashMap::new(),
+                batch_order: VecDeque::new(),
                 evicted: VecDeque::new(),
                 evicted_set: Default::default(),
             }),
@@ -47,9 +56,50 @@ impl JobStore {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    pub fn insert(&self, record: JobRecord) {
-        let (tx, _) = watch::channel(record.version);
-        self.lock().jobs.insert(record.id.clone(), Entry { record, changed: tx });
+    /// Add jobs, and their batch when they form one, at once.
+    pub fn insert_all(&self, records: Vec<JobRecord>, batch: Option<BatchId>) {
+        let mut st = self.lock();
+        let ids: Vec<JobId> = records.iter().map(|r| r.id.clone()).collect();
+        for record in records {
+            let (tx, _) = watch::channel(record.version);
+            st.jobs.insert(record.id.clone(), Entry { record, changed: tx });
+        }
+        if let Some(b) = batch {
+            st.batch_order.push_back(b.clone());
+            st.batches.insert(b, ids);
+            while st.batch_order.len() > MAX_BATCHES {
+                if let Some(old) = st.batch_order.pop_front() {
+                    st.batches.remove(&old);
+                }
+            }
+        }
+    }
+
+    /// Take back jobs that were never queued (their submission was refused): they leave no
+    /// trace, and nothing else is touched.
+    pub fn withdraw(&self, ids: &[JobId], batch: Option<&str>) {
+        let mut st = self.lock();
+        for id in ids {
+            st.jobs.remove(id);
+        }
+        if let Some(b) = batch {
+            st.batches.remove(b);
+            st.batch_order.retain(|x| x != b);
+        }
+    }
+
+    /// A batch's jobs in submission order; 404 for unknown batches.
+    pub fn batch(&self, id: &str) -> Result<Vec<JobId>> {
+        self.lock()
+            .batches
+            .get(id)
+            .cloned()
+            .ok_or_else(|| Error::new(ErrorCode::NotFound, format!("no batch with id {id}")).with("id", id))
+    }
+
+    /// A copy of the record (cheap), to build views from outside the lock.
+    pub fn get(&self, id: &str) -> Result<JobRecord> {
+        self.read(id, |r| r.clone())
     }
 
     /// 404 for ids never seen, 410 for evicted ones.
@@ -99,7 +149,7 @@ impl JobStore {
         let mut st = self.lock();
         for e in st.jobs.values_mut() {
             if pred(&e.record) {
-                super::mark_canceled(&mut e.record, reason);
+                mark_canceled(&mut e.record, reason);
                 e.record.version += 1;
                 let _ = e.changed.send(e.record.version);
             }
@@ -156,6 +206,18 @@ impl JobStore {
     }
 }
 
+/// Cancel a job that has not finished: status, time, reason, and the flag a running job polls.
+pub fn mark_canceled(r: &mut JobRecord, reason: &str) {
+    if r.status.is_terminal() {
+        return;
+    }
+    r.cancel.store(true, std::sync::atomic::Ordering::Release);
+    r.status = JobStatus::Canceled;
+    r.finished = Some(SystemTime::now());
+    r.error = Some(Error::new(ErrorCode::Canceled, format!("canceled: {reason}")));
+    r.progress.stage = JobStage::Canceled;
+}
+
 fn record_bytes(r: &JobRecord) -> usize {
     r.input.as_ref().map_or(0, |i| i.approx_bytes()) + r.output.as_ref().map_or(0, |o| o.approx_bytes()) + 512
 }
@@ -171,13 +233,7 @@ mod tests {
             id: id.into(),
             batch: None,
             status,
-            progress: Progress {
-                stage: "queued".into(),
-                step: 0,
-                total: 1,
-                percent: 0.0,
-                queue_position: None,
-            },
+            progress: Progress::at(JobStage::Queued, 0, 1),
             created: SystemTime::UNIX_EPOCH,
             started: None,
             finished,
@@ -193,8 +249,8 @@ mod tests {
     fn unknown_is_404_and_evicted_is_410() {
         let s = JobStore::new(Duration::from_secs(10), 1 << 30);
         let t0 = SystemTime::UNIX_EPOCH + Duration::from_secs(1000);
-        s.insert(record("a", JobStatus::Succeeded, Some(t0)));
-        s.insert(record("b", JobStatus::Running, None));
+        s.insert_all(vec![record("a", JobStatus::Succeeded, Some(t0))], None);
+        s.insert_all(vec![record("b", JobStatus::Running, None)], None);
         assert_eq!(s.evict(t0 + Duration::from_secs(5)), 0);
         assert_eq!(s.evict(t0 + Duration::from_secs(11)), 1, "only the finished job expires");
         assert_eq!(s.read("a", |_| ()).unwrap_err().code, ErrorCode::Expired);
@@ -206,9 +262,9 @@ mod tests {
     fn over_budget_drops_oldest_finished_first() {
         let s = JobStore::new(Duration::from_secs(1 << 30), 1200);
         let t = |k: u64| Some(SystemTime::UNIX_EPOCH + Duration::from_secs(k));
-        s.insert(record("old", JobStatus::Succeeded, t(1)));
-        s.insert(record("new", JobStatus::Failed, t(2)));
-        s.insert(record("live", JobStatus::Queued, None));
+        s.insert_all(vec![record("old", JobStatus::Succeeded, t(1))], None);
+        s.insert_all(vec![record("new", JobStatus::Failed, t(2))], None);
+        s.insert_all(vec![record("live", JobStatus::Queued, None)], None);
         s.evict(SystemTime::UNIX_EPOCH + Duration::from_secs(3));
         assert_eq!(s.read("old", |_| ()).unwrap_err().code, ErrorCode::Expired);
         assert!(s.read("new", |_| ()).is_ok() && s.read("live", |_| ()).is_ok());
@@ -217,10 +273,23 @@ mod tests {
     #[test]
     fn updates_notify_subscribers() {
         let s = JobStore::new(Duration::from_secs(10), 1 << 20);
-        s.insert(record("a", JobStatus::Queued, None));
+        s.insert_all(vec![record("a", JobStatus::Queued, None)], None);
         let mut rx = s.subscribe("a").unwrap();
         s.update("a", |r| r.status = JobStatus::Running).unwrap();
         assert!(rx.has_changed().unwrap());
         assert_eq!(*rx.borrow_and_update(), 1);
+    }
+
+    #[test]
+    fn a_withdrawn_submission_leaves_no_trace_and_touches_nothing_else() {
+        let s = JobStore::new(Duration::from_secs(10), 1 << 30);
+        let t0 = SystemTime::UNIX_EPOCH + Duration::from_secs(1000);
+        s.insert_all(vec![record("done", JobStatus::Succeeded, Some(t0))], None);
+        s.insert_all(vec![record("x", JobStatus::Queued, None), record("y", JobStatus::Queued, None)], Some("b".into()));
+        assert_eq!(s.batch("b").unwrap(), vec!["x", "y"]);
+        s.withdraw(&["x".into(), "y".into()], Some("b"));
+        assert_eq!(s.read("x", |_| ()).unwrap_err().code, ErrorCode::NotFound);
+        assert_eq!(s.batch("b").unwrap_err().code, ErrorCode::NotFound);
+        assert!(s.read("done", |_| ()).is_ok(), "finished jobs of other clients stay");
     }
 }

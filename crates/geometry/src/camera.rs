@@ -7,7 +7,8 @@ use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 
 /// Pinhole intrinsics in pixels. `width`/`height` are the image size when known (0 = unknown).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct Intrinsics {
     pub fx: f64,
     pub fy: f64,

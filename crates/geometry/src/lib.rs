@@ -7,6 +7,7 @@ pub mod camera;
 pub mod cloud;
 pub mod error;
 pub mod eval;
+pub mod names;
 pub mod register;
 
 pub use error::{Error, ErrorCode, Result};

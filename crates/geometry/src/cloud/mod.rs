@@ -26,7 +26,8 @@ pub struct PointCloud {
 }
 
 /// What sanitising did to a cloud, reported with every result.
-#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct SanitizeReport {
     pub points_in: usize,
     pub dropped_non_finite: usize,

@@ -176,7 +176,8 @@ fn dist2(a: [f32; 3], b: [f32; 3]) -> f32 {
 }
 
 /// How a default voxel size was chosen, reported with results.
-#[derive(Debug, Clone, Copy, serde::Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct VoxelChoice {
     pub voxel: f32,
     /// "given" or "auto".

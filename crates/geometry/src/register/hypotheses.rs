@@ -5,7 +5,8 @@ use super::Transform;
 use super::params::{Method, RegistrationParams};
 use super::quality::pose_difference;
 use super::refine::{IcpParams, RefineMethod, RefineTarget, refine};
-use super::result::{Candidate, matrix_rows};
+use super::result::{Candidate, Estimator, matrix_rows};
+use super::sets::MatchSetLabel;
 use super::robust::{self, Estimate, Failure, KcoreParams, RansacParams};
 use super::visibility::VisibilityCheck;
 use rayon::prelude::*;
@@ -13,7 +14,7 @@ use std::time::Instant;
 
 /// One estimator output before refinement.
 pub struct Proposal {
-    pub estimator: &'static str,
+    pub estimator: Estimator,
     pub outcome: Result<Estimate, Failure>,
     pub seconds: f64,
 }
@@ -25,7 +26,7 @@ pub fn propose(sx: &[[f32; 3]], tx: &[[f32; 3]], voxel: f64, p: &RegistrationPar
         let t0 = Instant::now();
         let kp = KcoreParams { noise_bound: inlier_dist, ..KcoreParams::for_voxel(voxel, p.seed) };
         vec![Proposal {
-            estimator: "kcore",
+            estimator: Estimator::Kcore,
             outcome: robust::estimate_kcore(sx, tx, &kp),
             seconds: t0.elapsed().as_secs_f64(),
         }]
@@ -42,9 +43,9 @@ pub fn propose(sx: &[[f32; 3]], tx: &[[f32; 3]], voxel: f64, p: &RegistrationPar
         let seconds = t0.elapsed().as_secs_f64();
         match out {
             Ok(list) => {
-                list.into_iter().map(|e| Proposal { estimator: "ransac", outcome: Ok(e), seconds }).collect()
+                list.into_iter().map(|e| Proposal { estimator: Estimator::Ransac, outcome: Ok(e), seconds }).collect()
             }
-            Err(f) => vec![Proposal { estimator: "ransac", outcome: Err(f), seconds }],
+            Err(f) => vec![Proposal { estimator: Estimator::Ransac, outcome: Err(f), seconds }],
         }
     };
     let all = match p.method {
@@ -106,7 +107,7 @@ pub fn polish(
                 let vis = visibility.map(|v| v.check(&r.transform));
                 let c = Candidate {
                     estimator: prop.estimator,
-                    match_set: "geometry",
+                    match_set: MatchSetLabel::Geometry,
                     ok: true,
                     error: None,
                     inliers: e.inliers.len(),
@@ -122,7 +123,7 @@ pub fn polish(
             Err(f) => {
                 let c = Candidate {
                     estimator: prop.estimator,
-                    match_set: "geometry",
+                    match_set: MatchSetLabel::Geometry,
                     ok: false,
                     error: Some(f.to_string()),
                     inliers: 0,

@@ -113,7 +113,8 @@ pub fn nearest_table(src: &Features, tgt: &Features) -> NearestTable {
 }
 
 /// How putative correspondences are chosen from the nearest-neighbour table.
-#[derive(Debug, Clone, Copy, Serialize, serde::Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(default)]
 pub struct MatchParams {
     /// Lowe's ratio test on distances (not squared): keep one-way matches with

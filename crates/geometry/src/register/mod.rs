@@ -9,6 +9,8 @@ pub mod quality;
 pub mod refine;
 pub mod result;
 pub mod robust;
+pub mod selection;
+pub mod sets;
 pub mod visibility;
 
 use nalgebra::Matrix4;

@@ -6,7 +6,8 @@ use super::refine::RefineMethod;
 use serde::{Deserialize, Serialize};
 
 /// Which robust estimator turns putative matches into a transform.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
     /// Consistency graph, maximum k-core, GNC-TLS rotation, robust translation.
@@ -17,19 +18,10 @@ pub enum Method {
     Auto,
 }
 
-impl std::str::FromStr for Method {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "kcore" => Ok(Method::Kcore),
-            "ransac" => Ok(Method::Ransac),
-            "auto" => Ok(Method::Auto),
-            _ => Err(format!("unknown method {s:?}: expected kcore, ransac or auto")),
-        }
-    }
-}
+crate::choice_names!(Method => "method");
 
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct RegistrationParams {
     /// Voxel size in the clouds' units; `None` chooses one from extent and density.
@@ -83,6 +75,11 @@ pub struct RegistrationParams {
     pub min_fitness: f64,
     /// How many supporting correspondences a result lists (best first).
     pub max_reported_correspondences: usize,
+    /// Two candidate poses disagree when they differ by more than this many degrees or
+    /// `disagreement_voxels` voxel sizes: the verdict then distrusts a close call, and the
+    /// selection's fallback to geometry compares the two estimates' support.
+    pub disagreement_degrees: f64,
+    pub disagreement_voxels: f64,
 }
 
 impl Default for RegistrationParams {
@@ -116,6 +113,8 @@ impl Default for RegistrationParams {
             min_inliers: 12,
             min_fitness: 0.08,
             max_reported_correspondences: 200,
+            disagreement_degrees: 10.0,
+            disagreement_voxels: 4.0,
         }
     }
 }

@@ -8,7 +8,9 @@ use super::matching::{Features, Match, nearest_table, select_matches};
 use super::params::RegistrationParams;
 use super::quality::{self, Polished, Verdict};
 use super::refine::{IcpParams, RefineMethod, RefineTarget, plane_covariances, refine};
-use super::result::{Candidate, CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
+use super::result::{CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
+use super::selection::{self, Fallback, Pool};
+use super::sets::MatchSetLabel;
 use super::visibility::VisibilityCheck;
 use super::{Transform, transform_point};
 use crate::cloud::PointCloud;
@@ -152,7 +154,7 @@ pub struct PreparedPair {
 /// Every set gets its own robust estimates; all candidates compete in one verdict, and the
 /// result says which set won.
 pub struct MatchSet {
-    pub label: &'static str,
+    pub label: MatchSetLabel,
     pub matches: Vec<Match>,
 }
 
@@ -180,7 +182,7 @@ pub fn register(
     let mut pair = prepare(source, target, p, obs)?;
     let set = geometric_matches(&mut pair, p);
     check_canceled(obs)?;
-    finish(source, target, pair, vec![set], p, obs)
+    Ok(finish(source, target, pair, vec![set], p, obs, true)?.0)
 }
 
 /// Downsample, estimate normals and compute FPFH for both clouds.
@@ -245,37 +247,22 @@ pub fn geometric_matches(pair: &mut PreparedPair, p: &RegistrationParams) -> Mat
         let table = nearest_table(&src.features, &tgt.features);
         select_matches(&table, &p.matching)
     });
-    MatchSet { label: "geometry", matches }
+    MatchSet { label: MatchSetLabel::Geometry, matches }
 }
 
-/// Robust estimation on every match set, refinement, verdict.
+/// Robust estimation on every match set, selection, refinement, verdict. With several sets,
+/// the selection's fallback rule ([`selection::fallback`]; `fallback_to_geometry: false` turns
+/// it off) decides which candidates may win, once all of them are polished; its decision comes
+/// back with the result.
 pub fn finish(
-    source: &PointCloud,
-    target: &PointCloud,
-    pair: PreparedPair,
-    sets: Vec<MatchSet>,
-    p: &RegistrationParams,
-    obs: &dyn Observer,
-) -> Result<RegistrationResult> {
-    finish_with(source, target, pair, sets, p, obs, &|c: &[Candidate]| vec![true; c.len()])
-}
-
-/// Which polished candidates may win the verdict: one flag per candidate.
-pub type Eligible<'a> = &'a (dyn Fn(&[Candidate]) -> Vec<bool> + Sync);
-
-/// [`finish`] with a say in which candidates may win: `eligible` sees every candidate after the
-/// per-candidate polish (pose, inliers, free-space score, match set) and before the verdict.
-/// Image-feature fusion needs this for its fallback rule (keep geometry when a fused estimate
-/// disagrees with it on weaker support), which can only be decided once both are polished.
-pub fn finish_with(
     source: &PointCloud,
     target: &PointCloud,
     mut pair: PreparedPair,
     sets: Vec<MatchSet>,
     p: &RegistrationParams,
     obs: &dyn Observer,
-    eligible: Eligible,
-) -> Result<RegistrationResult> {
+    fallback_to_geometry: bool,
+) -> Result<(RegistrationResult, Option<Fallback>)> {
     let v = pair.voxel.voxel as f64;
     let inlier_dist = p.inlier_factor * v;
     let positions: Vec<OwnedPositions> = sets.iter().map(|s| s.positions(&pair)).collect();
@@ -293,7 +280,7 @@ pub fn finish_with(
     obs.stage(Stage::Refining);
     let (fs, ft) = std::mem::replace(&mut pair.fine, (empty_downsampled(), empty_downsampled()));
     let (src, tgt) = (&pair.source, &pair.target);
-    let (candidates, verdict, fine_counts, set_of) = timed(&mut pair.timings.refinement, || {
+    let (candidates, verdict, fine_counts, set_of, fallback) = timed(&mut pair.timings.refinement, || {
         // Every candidate gets a cheap point-to-plane pass at the descriptor resolution, which
         // is enough to tell a right pose from a wrong one; only the chosen one is polished at the
         // refinement resolution.
@@ -321,9 +308,14 @@ pub fn finish_with(
         for (c, &k) in candidates.iter_mut().zip(&set_of) {
             c.match_set = sets[k].label;
         }
-        let allowed = eligible(&candidates);
-        let finals: Vec<Option<Transform>> =
-            finals.into_iter().zip(allowed).map(|(f, ok)| f.filter(|_| ok)).collect();
+        let fallback = (sets.len() > 1).then(|| {
+            let pool = common_pool(&src.down.cloud.points, &tgt.down.cloud.points, &sets);
+            selection::fallback(&candidates, &pool, v, p, fallback_to_geometry)
+        });
+        let finals: Vec<Option<Transform>> = match &fallback {
+            Some(f) => finals.into_iter().zip(&f.allowed).map(|(t, ok)| t.filter(|_| *ok)).collect(),
+            None => finals,
+        };
         let polish = |t: &Transform| {
             let view = RefineTarget {
                 points: &fine_tgt.points,
@@ -352,7 +344,7 @@ pub fn finish_with(
         let sets_xyz: Vec<quality::SetPositions> =
             set_of.iter().map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice())).collect();
         let verdict = quality::judge(&candidates, &finals, polish, &sets_xyz, inlier_dist, v, p);
-        (candidates, verdict, (fine_src.points.len(), fine_tgt.points.len()), set_of)
+        (candidates, verdict, (fine_src.points.len(), fine_tgt.points.len()), set_of, fallback)
     });
     let verdict: Verdict = verdict;
     // By index, not label: the correspondences the verdict's inlier indices point into.
@@ -378,12 +370,12 @@ pub fn finish_with(
     let mut timings = pair.timings.clone();
     timings.total = pair.started.elapsed().as_secs_f64();
 
-    Ok(RegistrationResult {
+    Ok((RegistrationResult {
         success: verdict.success,
         reason: verdict.reason,
         transform: matrix_rows(&t),
         estimator: verdict.estimator,
-        match_set: sets.get(chosen_set).map_or("none", |s| s.label),
+        match_set: sets.get(chosen_set).map_or(MatchSetLabel::Geometry, |s| s.label),
         inliers: verdict.inlier_indices.len(),
         inlier_ratio: if matches.is_empty() {
             0.0
@@ -412,7 +404,21 @@ pub fn finish_with(
         timings,
         params: p.clone(),
         fusion: None,
-    })
+    }, fallback))
+}
+
+/// Every set's correspondences as positions (pairs repeated across sets kept once): the common
+/// evidence the fallback rule counts inliers on.
+fn common_pool(s: &[[f32; 3]], t: &[[f32; 3]], sets: &[MatchSet]) -> Pool {
+    let mut seen = rustc_hash::FxHashSet::default();
+    let mut out = (Vec::new(), Vec::new());
+    for m in sets.iter().flat_map(|set| &set.matches) {
+        if seen.insert((m.source, m.target)) {
+            out.0.push(s[m.source as usize]);
+            out.1.push(t[m.target as usize]);
+        }
+    }
+    out
 }
 
 fn empty_downsampled() -> Downsampled {

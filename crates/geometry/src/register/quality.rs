@@ -2,7 +2,8 @@
 //! A failed registration still returns the best transform found, but never as a success.
 
 use super::params::RegistrationParams;
-use super::result::Candidate;
+use super::result::{Candidate, Estimator};
+use super::selection::{best, disagree, rank_key};
 use super::visibility::Visibility;
 use super::{Transform, transform_point};
 use crate::cloud::normals::covariance;
@@ -14,21 +15,12 @@ pub struct Verdict {
     pub success: bool,
     pub reason: Option<String>,
     pub transform: Transform,
-    pub estimator: &'static str,
+    pub estimator: Estimator,
     /// Indices into the putative correspondences that the final transform explains.
     pub inlier_indices: Vec<usize>,
     pub fitness: f64,
     pub inlier_rmse: f64,
     pub visibility: Option<Visibility>,
-}
-
-/// How candidates are ranked: by the free-space score when the check ran, else by fitness
-/// (then estimator inliers).
-pub fn rank_key(c: &Candidate) -> (f64, f64, usize) {
-    match &c.visibility {
-        Some(v) => (v.score, c.fitness, c.inliers),
-        None => (c.fitness, 0.0, c.inliers),
-    }
 }
 
 /// Rotation angle (degrees) and translation distance between two transforms.
@@ -64,11 +56,7 @@ pub fn judge(
     voxel: f64,
     p: &RegistrationParams,
 ) -> Verdict {
-    let best = (0..candidates.len()).filter(|&i| finals[i].is_some()).max_by(|&a, &b| {
-        let (ka, kb) = (rank_key(&candidates[a]), rank_key(&candidates[b]));
-        ka.0.total_cmp(&kb.0).then(ka.1.total_cmp(&kb.1)).then(ka.2.cmp(&kb.2)).then(b.cmp(&a))
-    });
-    let Some(best) = best else {
+    let Some(best) = best(candidates, |i| finals[i].is_some()) else {
         let why: Vec<String> = candidates
             .iter()
             .map(|c| format!("{}: {}", c.estimator, c.error.as_deref().unwrap_or("failed")))
@@ -78,7 +66,7 @@ pub fn judge(
             success: false,
             reason: Some(format!("no estimate: {}", why.join("; "))),
             transform: Transform::identity(),
-            estimator: "none",
+            estimator: Estimator::None,
             inlier_indices: vec![],
             fitness: 0.0,
             inlier_rmse: 0.0,
@@ -114,7 +102,7 @@ pub fn judge(
             vis.violate, vis.agree, vis.ratio, p.min_visibility_ratio
         ))
     } else {
-        disagreement(candidates, finals, best, voxel)
+        disagreement(candidates, finals, best, voxel, p)
     };
     Verdict {
         candidate: Some(best),
@@ -158,6 +146,7 @@ fn disagreement(
     finals: &[Option<Transform>],
     best: usize,
     voxel: f64,
+    p: &RegistrationParams,
 ) -> Option<String> {
     let tb = finals[best]?;
     let kb = rank_key(&candidates[best]).0;
@@ -166,9 +155,9 @@ fn disagreement(
         if i == best {
             continue;
         }
-        let (deg, dist) = pose_difference(&tb, ti);
+        let (differ, deg, dist) = disagree(&tb, ti, voxel, p);
         let ki = rank_key(&candidates[i]).0;
-        if (deg > 10.0 || dist > 4.0 * voxel) && kb > 0.0 && ki > 0.9 * kb {
+        if differ && kb > 0.0 && ki > 0.9 * kb {
             return Some(format!(
                 "candidates disagree: {} and {} differ by {deg:.1} deg and {dist:.3} yet score {kb:.3} and {ki:.3}",
                 candidates[best].estimator, candidates[i].estimator

@@ -12,13 +12,17 @@ use nalgebra::{Matrix3, Matrix6, Rotation3, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::Serialize;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum RefineMethod {
+    #[serde(alias = "point-to-plane", alias = "icp")]
     PointToPlane,
     Gicp,
     None,
 }
+
+crate::choice_names!(RefineMethod => "refinement");
 
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct IcpParams {

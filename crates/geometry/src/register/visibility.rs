@@ -13,7 +13,8 @@ use crate::camera::{DepthImage, Intrinsics, render_depth};
 use serde::Serialize;
 
 /// Counts of one check (both directions added).
-#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct Visibility {
     pub agree: usize,
     pub violate: usize,

@@ -98,18 +98,6 @@ fn cells_from_channels(m: &crate::generate::FeatureMap, stride: f64) -> FeatureM
     FeatureMap { width: m.width as u32, height: m.height as u32, dim: c, stride, data, valid }
 }
 
-/// A learned backend whose weights are not configured.
-pub struct Unconfigured(pub ImageBackend);
-
-impl DenseBackend for Unconfigured {
-    fn name(&self) -> &'static str {
-        self.0.as_str()
-    }
-    fn feature_map(&self, _view: &View, _voxel: f32) -> Result<FeatureMap> {
-        Err(weights_missing(self.0))
-    }
-}
-
 /// The error every weight-backed backend gives without weights.
 pub fn weights_missing(b: ImageBackend) -> Error {
     let what = match b {
@@ -119,9 +107,9 @@ pub fn weights_missing(b: ImageBackend) -> Error {
     };
     Error::new(
         ErrorCode::ModelUnavailable,
-        format!("image features {:?}: weights not configured: needs {what}", b.as_str()),
+        format!("image features {:?}: weights not configured: needs {what}", b.to_string()),
     )
-    .with("image_features", b.as_str())
+    .with("image_features", b.to_string())
 }
 
 /// Whether `models` can run backend `b`.
@@ -133,24 +121,25 @@ pub fn available(b: ImageBackend, models: &FeatureModels) -> bool {
     }
 }
 
-/// The dense backend for a choice; keypoints are not dense (see `keypoints.rs`).
+/// The dense backend for a choice (`None` for keypoints, which are not dense: see
+/// `keypoints.rs`); a learned backend without its weights is an error.
 pub fn dense_backend(
     b: ImageBackend,
     o: &FusionOptions,
     models: &FeatureModels,
-) -> Option<Box<dyn DenseBackend>> {
-    match b {
+) -> Result<Option<Box<dyn DenseBackend>>> {
+    Ok(match b {
         ImageBackend::Color => Some(Box::new(ColorBackend(o.color.clone()))),
-        ImageBackend::Sd => match &models.sd {
-            Some(g) => Some(Box::new(SdBackend { generator: g.clone(), options: o.sd.clone() })),
-            None => Some(Box::new(Unconfigured(b))),
-        },
-        ImageBackend::Dinov2 => match &models.dinov2 {
-            Some(m) => Some(Box::new(super::dinov2::Dinov2Backend(m.clone()))),
-            None => Some(Box::new(Unconfigured(b))),
-        },
+        ImageBackend::Sd => {
+            let g = models.sd.clone().ok_or_else(|| weights_missing(b))?;
+            Some(Box::new(SdBackend { generator: g, options: o.sd.clone() }))
+        }
+        ImageBackend::Dinov2 => {
+            let m = models.dinov2.clone().ok_or_else(|| weights_missing(b))?;
+            Some(Box::new(super::dinov2::Dinov2Backend(m)))
+        }
         ImageBackend::Keypoints => None,
-    }
+    })
 }
 
 #[cfg(test)]
@@ -164,10 +153,11 @@ mod tests {
             assert!(e.message.contains("weights not configured"), "{}", e.message);
             let (o, m) = (FusionOptions::default(), FeatureModels::default());
             assert!(!available(b, &m));
-            assert_eq!(dense_backend(b, &o, &m).unwrap().name(), b.as_str());
+            let e = dense_backend(b, &o, &m).err().expect("no backend without weights");
+            assert_eq!(e.code, ErrorCode::ModelUnavailable);
         }
         let (o, m) = (FusionOptions::default(), FeatureModels::default());
-        assert!(dense_backend(ImageBackend::Keypoints, &o, &m).is_none());
+        assert!(dense_backend(ImageBackend::Keypoints, &o, &m).unwrap().is_none());
     }
 
     #[test]

@@ -5,7 +5,9 @@
 //! lift it onto the descriptor-resolution points through each point's pixel (with a visibility
 //! test against the cloud's own z-buffer), fuse it with FPFH (`concat`, `noisy-and`) or add
 //! lifted keypoint matches as their own correspondence set, and let every set compete in the
-//! engine's verdict, with an explicit fallback to geometry (`register.rs`).
+//! selection of the registration layer (`gpcr_geometry::register::selection`), which also owns
+//! the fallback to geometry. What to run for a request is the engine's plan; this module builds
+//! the sets (`sets.rs`).
 //!
 //! Everything here is weight-free except the `dinov2`/`sd` backends, which need model weights
 //! and say so instead of producing features (`backend.rs`).
@@ -17,12 +19,12 @@ pub mod fuse;
 pub mod keypoints;
 pub mod lift;
 pub mod pca;
-pub mod register;
+pub mod sets;
 
 use serde::{Deserialize, Serialize};
 
 /// Where a view's image comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ImageSource {
     /// Uploaded colour if present (a colour image, else per-point colours), else generated
@@ -36,65 +38,9 @@ pub enum ImageSource {
     None,
 }
 
-/// Which image feature is computed per view.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ImageBackend {
-    /// Weight-free local colour statistics over a 3-D neighbourhood seen through the image.
-    Color,
-    /// Weight-free 2-D keypoints (oriented FAST + steered BRIEF, `imageproc`), matched between the
-    /// views and lifted to 3-D: an extra correspondence set.
-    Keypoints,
-    /// DINOv2 ViT-S/14 patch features (needs weights).
-    Dinov2,
-    /// Stable Diffusion UNet decoder features (needs weights).
-    Sd,
-}
+pub use crate::register::sets::{FusionStrategy, ImageBackend};
 
-/// How a dense image feature is combined with FPFH.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum FusionStrategy {
-    /// [w * normalised FPFH ; (1 - w) * PCA_k(image feature)], then the usual matching.
-    Concat,
-    /// Per-modality dual-softmax match probabilities combined by a noisy-AND.
-    #[serde(alias = "noisy-and")]
-    NoisyAnd,
-    /// No dense fusion (keypoint sets still run when asked for).
-    None,
-}
-
-macro_rules! from_str_enum {
-    ($ty:ty, $what:literal, $($text:literal => $val:expr),+ $(,)?) => {
-        impl std::str::FromStr for $ty {
-            type Err = String;
-            fn from_str(s: &str) -> Result<Self, String> {
-                match s {
-                    $($text => Ok($val),)+
-                    _ => Err(format!(concat!("unknown ", $what, " {:?}: expected {}"), s,
-                        [$($text),+].join(", "))),
-                }
-            }
-        }
-        impl $ty {
-            /// The name used on the command line and in reports.
-            pub fn as_str(&self) -> &'static str {
-                let all = [$(($val, $text)),+];
-                all.iter().find(|(v, _)| v == self).map_or("?", |(_, t)| t)
-            }
-        }
-    };
-}
-
-from_str_enum!(ImageSource, "image source",
-    "auto" => ImageSource::Auto, "color" => ImageSource::Color,
-    "generated" => ImageSource::Generated, "none" => ImageSource::None);
-from_str_enum!(ImageBackend, "image feature backend",
-    "color" => ImageBackend::Color, "keypoints" => ImageBackend::Keypoints,
-    "dinov2" => ImageBackend::Dinov2, "sd" => ImageBackend::Sd);
-from_str_enum!(FusionStrategy, "fusion strategy",
-    "concat" => FusionStrategy::Concat, "noisy-and" => FusionStrategy::NoisyAnd,
-    "none" => FusionStrategy::None);
+gpcr_geometry::choice_names!(ImageSource => "image source");
 
 /// Every knob of the fusion, with serde so the server's `options` can carry the same fields.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -278,16 +224,16 @@ mod tests {
     #[test]
     fn names_round_trip_and_errors_list_choices() {
         for s in ["auto", "color", "generated", "none"] {
-            assert_eq!(s.parse::<ImageSource>().unwrap().as_str(), s);
+            assert_eq!(s.parse::<ImageSource>().unwrap().to_string(), s);
         }
         for s in ["color", "keypoints", "dinov2", "sd"] {
-            assert_eq!(s.parse::<ImageBackend>().unwrap().as_str(), s);
+            assert_eq!(s.parse::<ImageBackend>().unwrap().to_string(), s);
         }
-        for s in ["concat", "noisy-and", "none"] {
-            assert_eq!(s.parse::<FusionStrategy>().unwrap().as_str(), s);
+        for s in ["concat", "noisy_and", "none"] {
+            assert_eq!(s.parse::<FusionStrategy>().unwrap().to_string(), s);
         }
         let e = "bogus".parse::<FusionStrategy>().unwrap_err();
-        assert!(e.contains("concat, noisy-and, none"), "{e}");
+        assert!(e.contains("concat, noisy_and, none"), "{e}");
     }
 
     #[test]

@@ -71,13 +71,28 @@ pub fn not_configured() -> Error {
     )
 }
 
-/// `f32`, `f16` or `bf16` (command-line and config spelling).
-pub fn parse_dtype(s: &str) -> Result<candle_core::DType, String> {
-    match s {
-        "f32" | "float32" => Ok(candle_core::DType::F32),
-        "f16" | "float16" | "fp16" => Ok(candle_core::DType::F16),
-        "bf16" | "bfloat16" => Ok(candle_core::DType::BF16),
-        _ => Err(format!("unknown dtype {s:?}: expected f32, f16 or bf16")),
+/// Compute precision of the diffusion models: f32 (the fastest on CPUs), f16 or bf16 (GPU).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    #[serde(alias = "float32")]
+    F32,
+    #[serde(alias = "float16", alias = "fp16")]
+    F16,
+    #[serde(alias = "bfloat16")]
+    Bf16,
+}
+
+gpcr_geometry::choice_names!(Precision => "precision");
+
+impl Precision {
+    pub fn dtype(self) -> candle_core::DType {
+        match self {
+            Precision::F32 => candle_core::DType::F32,
+            Precision::F16 => candle_core::DType::F16,
+            Precision::Bf16 => candle_core::DType::BF16,
+        }
     }
 }
 

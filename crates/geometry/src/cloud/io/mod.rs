@@ -22,7 +22,8 @@ use serde::Serialize;
 use std::path::Path;
 
 /// The file formats gpcr reads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum Format {
     Ply,
@@ -60,7 +61,8 @@ impl Default for ReadOptions {
 }
 
 /// What reading a file found, reported with results.
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Serialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct LoadReport {
     pub format: Format,
     pub has_normals: bool,

@@ -14,34 +14,18 @@ use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 /// Which sampler to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 pub enum SamplerKind {
     /// DDIM, deterministic (eta = 0): the paper's sampler.
     #[default]
+    #[serde(rename = "ddim")]
     Ddim,
     /// DPM-Solver++ (2M): similar quality in fewer steps (10-20).
+    #[serde(rename = "dpm-solver++", alias = "dpm", alias = "dpm++", alias = "dpmpp", alias = "dpm-solver-pp")]
     DpmSolverPp,
 }
 
-impl SamplerKind {
-    pub fn parse(s: &str) -> Result<Self> {
-        match s {
-            "ddim" => Ok(SamplerKind::Ddim),
-            "dpm" | "dpm++" | "dpm-solver++" | "dpmpp" | "dpm-solver-pp" | "dpm_solver_pp" => {
-                Ok(SamplerKind::DpmSolverPp)
-            }
-            _ => Err(Error::invalid_argument("scheduler", s, "expected ddim or dpm-solver++")),
-        }
-    }
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            SamplerKind::Ddim => "ddim",
-            SamplerKind::DpmSolverPp => "dpm-solver++",
-        }
-    }
-}
+gpcr_geometry::choice_names!(SamplerKind => "scheduler");
 
 /// One sampling run: the timesteps to visit and the update after each model call.
 pub trait Sampler: Send {

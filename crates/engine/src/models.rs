@@ -1,0 +1,145 @@
+//! The loaded models and what they make possible: loaded once (by the server at start, by
+//! `gpcr register` / `gpcr eval` once per run), then shared by every registration.
+
+use crate::error::{Error, ErrorCode, Result};
+use crate::features::dinov2::Dinov2;
+use crate::features::{FeatureModels, ImageBackend, backend::available};
+use crate::generate::{Generator, Precision, default_device};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Where the weights are. Each caller also says, in its own words, how a user configures a
+/// model that is missing (settings and environment for the server, flags for the CLI): the
+/// engine reports it and does not know about either.
+#[derive(Debug, Clone, Default)]
+pub struct ModelConfig {
+    /// Diffusers-layout Stable Diffusion 1.5 folder and a depth ControlNet folder; both or none.
+    pub sd: Option<PathBuf>,
+    pub controlnet: Option<PathBuf>,
+    pub precision: Precision,
+    /// DINOv2 weights folder (transformers or torch-hub layout).
+    pub dinov2: Option<PathBuf>,
+    /// How to turn generation on, e.g. "set models.sd and models.controlnet".
+    pub generation_hint: String,
+    /// How to turn the `dinov2` features on.
+    pub dinov2_hint: String,
+}
+
+/// One model as `/v1/models` shows it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelInfo {
+    pub name: &'static str,
+    pub kind: &'static str,
+    pub loaded: bool,
+    pub path: Option<String>,
+    pub reason: Option<String>,
+}
+
+/// What the loaded models allow.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Capabilities {
+    pub generation: bool,
+    /// Why generation is off, when it is.
+    pub generation_reason: Option<String>,
+    /// Why the `dinov2` backend is off, when it is.
+    pub dinov2_reason: Option<String>,
+    /// Image-feature backends these models can run.
+    pub image_features: Vec<ImageBackend>,
+    pub models: Vec<ModelInfo>,
+}
+
+/// The models, loaded, with what they allow.
+#[derive(Clone)]
+pub struct LoadedModels {
+    pub features: FeatureModels,
+    pub capabilities: Capabilities,
+    /// Seconds the loading took.
+    pub load_seconds: f64,
+}
+
+const GENERATOR_KIND: &str = "coupled image generation (SD 1.5 + depth ControlNet)";
+const DINOV2_KIND: &str = "image features (DINOv2 ViT, candle-transformers)";
+
+impl LoadedModels {
+    /// Load the configured models. No weights configured is a normal state: registration then
+    /// runs without them and says so everywhere. Weights configured but unloadable are an error
+    /// (the caller asked for them), with the loader's message naming the file.
+    pub fn load(cfg: &ModelConfig) -> Result<LoadedModels> {
+        let t0 = Instant::now();
+        let device = default_device();
+        let mut features = FeatureModels::default();
+        let mut models = vec![ModelInfo {
+            name: "fpfh-kcore-ransac-gicp",
+            kind: "geometric registration",
+            loaded: true,
+            path: None,
+            reason: None,
+        }];
+        let generation_reason = match (&cfg.sd, &cfg.controlnet) {
+            (Some(sd), Some(cn)) => {
+                let g = Generator::load(sd, cn, &device, cfg.precision.dtype())?;
+                tracing::info!(sd = %sd.display(), controlnet = %cn.display(), "diffusion models loaded");
+                features.sd = Some(Arc::new(g));
+                models.push(ModelInfo {
+                    name: "match-controlnet",
+                    kind: GENERATOR_KIND,
+                    loaded: true,
+                    path: Some(format!("{} + {}", sd.display(), cn.display())),
+                    reason: None,
+                });
+                None
+            }
+            (None, None) => {
+                let why = format!("no diffusion weights configured: {}", cfg.generation_hint);
+                models.push(not_loaded("match-controlnet", GENERATOR_KIND, &why));
+                Some(why)
+            }
+            _ => {
+                return Err(Error::new(
+                    ErrorCode::InvalidArgument,
+                    "generation needs both a Stable Diffusion folder and a ControlNet folder (or neither)",
+                ));
+            }
+        };
+        let dinov2_reason = match &cfg.dinov2 {
+            Some(dir) => {
+                features.dinov2 = Some(Arc::new(Dinov2::load(dir, &device)?));
+                models.push(ModelInfo {
+                    name: "dinov2",
+                    kind: DINOV2_KIND,
+                    loaded: true,
+                    path: Some(dir.display().to_string()),
+                    reason: None,
+                });
+                None
+            }
+            None => {
+                let why = format!("no DINOv2 weights configured: {}", cfg.dinov2_hint);
+                models.push(not_loaded("dinov2", DINOV2_KIND, &why));
+                Some(why)
+            }
+        };
+        let image_features = [ImageBackend::Color, ImageBackend::Keypoints, ImageBackend::Sd, ImageBackend::Dinov2]
+            .into_iter()
+            .filter(|b| available(*b, &features))
+            .collect();
+        let capabilities = Capabilities {
+            generation: features.sd.is_some(),
+            generation_reason,
+            dinov2_reason,
+            image_features,
+            models,
+        };
+        Ok(LoadedModels { features, capabilities, load_seconds: t0.elapsed().as_secs_f64() })
+    }
+
+    /// No models at all: geometric and colour registration only.
+    pub fn none() -> LoadedModels {
+        LoadedModels::load(&ModelConfig::default()).expect("loading no models cannot fail")
+    }
+}
+
+fn not_loaded(name: &'static str, kind: &'static str, why: &str) -> ModelInfo {
+    ModelInfo { name, kind, loaded: false, path: None, reason: Some(why.to_string()) }
+}

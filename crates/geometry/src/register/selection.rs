@@ -1,0 +1,201 @@
+//! The selection policy: which candidate pose wins, in one place. Candidates are ranked by the
+//! free-space score when both clouds have a camera, else by fitness (then estimator inliers);
+//! two poses disagree when they differ by more than the parameters' degrees or voxels. When
+//! image-feature sets compete with geometry, one more rule applies: a fused estimate that ranks
+//! first but disagrees with the best geometry-only estimate and has fewer inliers (counted over
+//! the correspondences of every set, so a small keypoint set and a large FPFH set are judged on
+//! the same evidence) gives way to geometry.
+
+use super::params::RegistrationParams;
+use super::quality::{inliers_under, pose_difference};
+use super::result::Candidate;
+use super::sets::MatchSetLabel;
+use super::Transform;
+
+/// How candidates are ranked: by the free-space score when the check ran, else by fitness
+/// (then estimator inliers).
+pub fn rank_key(c: &Candidate) -> (f64, f64, usize) {
+    match &c.visibility {
+        Some(v) => (v.score, c.fitness, c.inliers),
+        None => (c.fitness, 0.0, c.inliers),
+    }
+}
+
+/// The best of the candidates `admissible` admits; ties go to the earlier candidate.
+pub fn best(c: &[Candidate], admissible: impl Fn(usize) -> bool) -> Option<usize> {
+    (0..c.len()).filter(|&i| admissible(i)).max_by(|&a, &b| {
+        let (ka, kb) = (rank_key(&c[a]), rank_key(&c[b]));
+        ka.0.total_cmp(&kb.0).then(ka.1.total_cmp(&kb.1)).then(ka.2.cmp(&kb.2)).then(b.cmp(&a))
+    })
+}
+
+/// Whether two poses disagree, with their difference (degrees, distance).
+pub fn disagree(a: &Transform, b: &Transform, voxel: f64, p: &RegistrationParams) -> (bool, f64, f64) {
+    let (deg, dist) = pose_difference(a, b);
+    (deg > p.disagreement_degrees || dist > p.disagreement_voxels * voxel, deg, dist)
+}
+
+/// Correspondences as positions: source points, target points.
+pub type Pool = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+
+/// What the fallback rule decided: which candidates may win, whether it overruled a fused
+/// estimate, and why.
+pub struct Fallback {
+    pub allowed: Vec<bool>,
+    pub applied: bool,
+    pub why: String,
+}
+
+/// The fallback rule. `enabled: false` lets a fused estimate win regardless (the report says
+/// the rule would have applied).
+///
+/// A geometry estimate that the free-space check itself rejects (ratio below the verdict's
+/// `min_visibility_ratio`) is no reference to fall back to, since the verdict would refuse it
+/// anyway: the fused estimate stands (measured on the 7-Scenes gap-100 suite).
+pub fn fallback(
+    c: &[Candidate],
+    pool: &Pool,
+    voxel: f64,
+    p: &RegistrationParams,
+    enabled: bool,
+) -> Fallback {
+    let stand = |why: String| Fallback { allowed: vec![true; c.len()], applied: false, why };
+    let Some(top) = best(c, |i| c[i].ok) else {
+        return stand("no estimator produced a pose".into());
+    };
+    let label = c[top].match_set;
+    if label == MatchSetLabel::Geometry {
+        return stand("the geometry-only estimate ranked first".into());
+    }
+    let Some(geo) = best(c, |i| c[i].ok && c[i].match_set == MatchSetLabel::Geometry) else {
+        return stand(format!("only the {label} set produced a pose"));
+    };
+    let as_transform = |rows: &[[f64; 4]; 4]| Transform::from_fn(|i, j| rows[i][j]);
+    let (tf, tg) = (as_transform(&c[top].transform), as_transform(&c[geo].transform));
+    let (differ, deg, dist) = disagree(&tf, &tg, voxel, p);
+    if !differ {
+        return stand(format!(
+            "the {label} estimate ranked first and agrees with geometry's ({deg:.1} deg, {dist:.2} m)"
+        ));
+    }
+    let inlier_dist = p.inlier_factor * voxel;
+    let count = |t: &Transform| inliers_under(t, &pool.0, &pool.1, inlier_dist).len();
+    let (nf, ng, n) = (count(&tf), count(&tg), pool.0.len());
+    if nf >= ng {
+        return stand(format!(
+            "the {label} estimate ranked first with at least geometry's inliers ({nf} vs {ng} of {n})"
+        ));
+    }
+    if let Some(v) = c[geo].visibility.filter(|v| v.ratio < p.min_visibility_ratio) {
+        return stand(format!(
+            "the {label} estimate ranked first; it has fewer inliers than geometry's ({nf} vs {ng} of {n}), \
+             but the free-space check rejects the geometry estimate (ratio {:.2} < {:.2}): no fallback",
+            v.ratio, p.min_visibility_ratio
+        ));
+    }
+    if !enabled {
+        return stand(format!(
+            "the {label} estimate ranked first with fewer inliers than geometry's ({nf} vs {ng} of {n}); fallback disabled"
+        ));
+    }
+    Fallback {
+        allowed: c.iter().map(|x| x.match_set == MatchSetLabel::Geometry).collect(),
+        applied: true,
+        why: format!(
+            "fallback: the {label} estimate ranked first but differs from geometry's by {deg:.1} deg, {dist:.2} m \
+             with fewer inliers ({nf} vs {ng} of {n} pooled correspondences): geometry kept"
+        ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::register::result::{Estimator, matrix_rows};
+    use crate::register::sets::FusionStrategy;
+    use crate::register::visibility::Visibility;
+
+    const NOISY_AND: MatchSetLabel = MatchSetLabel::Fused { strategy: FusionStrategy::NoisyAnd, backend: None };
+    const CONCAT: MatchSetLabel = MatchSetLabel::Fused { strategy: FusionStrategy::Concat, backend: None };
+
+    fn candidate(set: MatchSetLabel, shift: f64, score: f64, ratio: f64) -> Candidate {
+        let mut t = Transform::identity();
+        t[(0, 3)] = shift;
+        Candidate {
+            estimator: Estimator::Kcore,
+            match_set: set,
+            ok: true,
+            error: None,
+            inliers: 10,
+            fitness: 0.3,
+            inlier_rmse: 0.01,
+            visibility: Some(Visibility { agree: 100, violate: 10, occluded: 0, ratio, score }),
+            seconds: 0.0,
+            stats: serde_json::Value::Null,
+            transform: matrix_rows(&t),
+        }
+    }
+
+    /// A pool of 30 correspondences: 20 explained by the identity, 10 by a 1 m shift in x.
+    fn pool() -> Pool {
+        let src: Vec<[f32; 3]> = (0..30).map(|i| [i as f32 * 0.1, 0.0, 2.0]).collect();
+        let tgt =
+            src.iter().enumerate().map(|(i, p)| if i < 20 { *p } else { [p[0] + 1.0, p[1], p[2]] }).collect();
+        (src, tgt)
+    }
+
+    /// Voxel 5 cm: inlier distance 7.5 cm, disagreement beyond 10 degrees or 20 cm.
+    const VOXEL: f64 = 0.05;
+
+    fn rule(c: &[Candidate], enabled: bool) -> (Vec<bool>, bool, String) {
+        let f = fallback(c, &pool(), VOXEL, &RegistrationParams::default(), enabled);
+        (f.allowed, f.applied, f.why)
+    }
+
+    #[test]
+    fn a_fused_estimate_with_fewer_inliers_that_disagrees_falls_back_to_geometry() {
+        let c = [candidate(MatchSetLabel::Geometry, 0.0, 50.0, 0.9), candidate(NOISY_AND, 1.0, 80.0, 0.9)];
+        let (allowed, applied, why) = rule(&c, true);
+        assert_eq!(allowed, vec![true, false]);
+        assert!(applied && why.starts_with("fallback"), "{why}");
+        assert!(why.contains("10 vs 20"), "{why}");
+        // Disabled: the fused estimate may win, and the report says the rule was off.
+        let (allowed, applied, why) = rule(&c, false);
+        assert_eq!((allowed, applied), (vec![true, true], false));
+        assert!(why.contains("fallback disabled"), "{why}");
+    }
+
+    #[test]
+    fn agreeing_or_better_supported_fused_estimates_stand() {
+        // Agreement: poses 2 cm apart.
+        let c = [candidate(MatchSetLabel::Geometry, 0.0, 50.0, 0.9), candidate(CONCAT, 0.02, 80.0, 0.9)];
+        let (allowed, applied, why) = rule(&c, true);
+        assert_eq!((allowed, applied), (vec![true, true], false));
+        assert!(why.contains("agrees"), "{why}");
+        // More inliers: the fused pose explains the 20.
+        let c = [candidate(MatchSetLabel::Geometry, 1.0, 50.0, 0.9), candidate(CONCAT, 0.0, 80.0, 0.9)];
+        let (_, applied, why) = rule(&c, true);
+        assert!(!applied && why.contains("20 vs 10"), "{why}");
+        // Geometry first: nothing to decide.
+        let c = [candidate(MatchSetLabel::Geometry, 0.0, 90.0, 0.9), candidate(CONCAT, 1.0, 80.0, 0.9)];
+        assert!(rule(&c, true).2.contains("geometry-only estimate ranked first"));
+    }
+
+    #[test]
+    fn a_geometry_estimate_the_free_space_check_rejects_is_no_fallback() {
+        let c = [candidate(MatchSetLabel::Geometry, 0.0, -50.0, 0.5), candidate(NOISY_AND, 1.0, 80.0, 0.9)];
+        let (allowed, applied, why) = rule(&c, true);
+        assert_eq!((allowed, applied), (vec![true, true], false));
+        assert!(why.contains("free-space check rejects"), "{why}");
+    }
+
+    #[test]
+    fn the_disagreement_thresholds_come_from_the_parameters() {
+        let mut t = Transform::identity();
+        t[(0, 3)] = 0.15;
+        let p = RegistrationParams::default();
+        assert!(!disagree(&Transform::identity(), &t, VOXEL, &p).0, "15 cm < 4 voxels");
+        let tight = RegistrationParams { disagreement_voxels: 2.0, ..p };
+        assert!(disagree(&Transform::identity(), &t, VOXEL, &tight).0, "15 cm > 2 voxels");
+    }
+}

@@ -4,28 +4,63 @@
 mod common;
 
 use common::*;
+use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::{ReadOptions, read_cloud};
+use gpcr::engine::{CloudInput, LoadedModels, ModelConfig, Registrar, Request, RequestOptions};
 use gpcr::eval::pose_errors;
-use gpcr::features::register::register_fused;
-use gpcr::features::{FusionInputs, FusionOptions, FusionStrategy, ImageBackend, ImageSource};
+use gpcr::features::{FusionStrategy, ImageBackend, ImageSource};
 use gpcr::register::params::RegistrationParams;
 use gpcr::register::pipeline::{Quiet, register};
+use gpcr::register::result::{ImageOrigin, ImageSourceUsed, RegistrationResult};
+use gpcr::register::sets::MatchSetLabel;
 use std::process::Command;
 
 fn color(i: usize) -> image::RgbImage {
     image::open(frame_path(i, "color.jpg")).unwrap().to_rgb8()
 }
 
-fn inputs(s: usize, t: usize) -> FusionInputs {
-    FusionInputs { source_image: Some(color(s)), target_image: Some(color(t)), ..Default::default() }
+type Images = (Option<image::RgbImage>, Option<image::RgbImage>);
+
+fn images(s: usize, t: usize) -> Images {
+    (Some(color(s)), Some(color(t)))
 }
 
-fn options(b: &[ImageBackend], f: FusionStrategy) -> FusionOptions {
-    FusionOptions {
-        image_source: ImageSource::Color,
-        image_features: b.to_vec(),
-        fusion: vec![f],
+fn options(b: &[ImageBackend], f: FusionStrategy) -> RequestOptions {
+    RequestOptions {
+        image_source: Some(ImageSource::Color),
+        image_features: Some(b.to_vec()),
+        fusion: Some(vec![f]),
         ..Default::default()
+    }
+}
+
+/// A registrar with no models, or with the tiny random DINOv2 of the parity fixture.
+fn registrar(dinov2: bool) -> Registrar {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dinov2/tiny");
+    let cfg = ModelConfig { dinov2: dinov2.then_some(dir), ..Default::default() };
+    let defaults = gpcr::engine::RequestDefaults::from_settings(&gpcr::config::Settings::defaults());
+    Registrar::new(LoadedModels::load(&cfg).unwrap(), defaults)
+}
+
+/// The use case end to end: plan, then run (no generator here).
+fn register_fused(
+    r: &Registrar,
+    s: &PointCloud,
+    t: &PointCloud,
+    (source_image, target_image): Images,
+    options: RequestOptions,
+) -> gpcr::Result<RegistrationResult> {
+    let input = |c: &PointCloud| CloudInput { name: "frame".into(), cloud: c.clone(), load: load_report(c) };
+    let plan = r.plan(Request { source: input(s), target: input(t), source_image, target_image, options })?;
+    Ok(r.run(&plan, None, &Quiet)?.result)
+}
+
+fn load_report(c: &PointCloud) -> gpcr::cloud::io::LoadReport {
+    gpcr::cloud::io::LoadReport {
+        format: gpcr::cloud::io::Format::DepthPng,
+        has_normals: false,
+        has_colors: c.colors.is_some(),
+        sanitize: Default::default(),
     }
 }
 
@@ -33,26 +68,26 @@ fn options(b: &[ImageBackend], f: FusionStrategy) -> FusionOptions {
 fn every_combination_registers_an_overlapping_pair_and_reports_its_choice() {
     require_test_data!();
     let (s, t) = (frame_cloud(100), frame_cloud(150));
-    let p = RegistrationParams::default();
     let gt = frame_gt(100, 150);
+    let reg = registrar(false);
     let combos = [
         (vec![ImageBackend::Color], FusionStrategy::Concat, "concat"),
         (vec![ImageBackend::Color], FusionStrategy::NoisyAnd, "noisy_and"),
         (vec![ImageBackend::Keypoints], FusionStrategy::None, "keypoints"),
     ];
     for (b, f, label) in combos {
-        let r = register_fused(&s, &t, &inputs(100, 150), &p, &options(&b, f), &Quiet).unwrap();
+        let r = register_fused(&reg, &s, &t, images(100, 150), options(&b, f)).unwrap();
         let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
         assert!(r.success && re < 3.0 && te < 0.08, "{label}: {re:.2} deg {te:.3} m");
         let f = r.fusion.as_ref().expect("fusion report");
-        assert_eq!(f.image_source, "color");
-        assert_eq!((f.source_view.as_str(), f.target_view.as_str()), ("uploaded_image", "uploaded_image"));
-        assert_eq!(f.sets[0].label, "geometry");
-        assert!(f.sets.iter().any(|x| x.label == label && x.matches > 0), "{label}: {:?}", f.sets);
+        assert_eq!(f.image_source, ImageSourceUsed::Color);
+        assert_eq!((f.source_view, f.target_view), (Some(ImageOrigin::UploadedImage), Some(ImageOrigin::UploadedImage)));
+        assert_eq!(f.sets[0].label, MatchSetLabel::Geometry);
+        assert!(f.sets.iter().any(|x| x.label.to_string() == label && x.matches > 0), "{label}: {:?}", f.sets);
         assert_eq!(f.winner, r.match_set);
         assert!(!f.why.is_empty());
         let doc = serde_json::to_value(&r).unwrap();
-        assert_eq!(doc["fusion"]["winner"], r.match_set);
+        assert_eq!(doc["fusion"]["winner"], r.match_set.to_string());
     }
 }
 
@@ -69,12 +104,11 @@ fn per_point_colours_are_an_image_source_too() {
         read_cloud(&frame_path(i, "depth.png"), &o).unwrap().0
     };
     let (s, t) = (cloud(300), cloud(340));
-    let o = FusionOptions { image_source: ImageSource::Auto, ..Default::default() };
-    let r =
-        register_fused(&s, &t, &FusionInputs::default(), &RegistrationParams::default(), &o, &Quiet).unwrap();
+    let o = RequestOptions { image_source: Some(ImageSource::Auto), ..Default::default() };
+    let r = register_fused(&registrar(false), &s, &t, (None, None), o).unwrap();
     let f = r.fusion.as_ref().unwrap();
-    assert_eq!((f.source_view.as_str(), f.target_view.as_str()), ("point_colors", "point_colors"));
-    assert_eq!(f.backends, vec!["color"]);
+    assert_eq!((f.source_view, f.target_view), (Some(ImageOrigin::PointColors), Some(ImageOrigin::PointColors)));
+    assert_eq!(f.backends, vec![ImageBackend::Color]);
     let (re, te) = pose_errors(&as_matrix(&r.transform), &frame_gt(300, 340));
     assert!(re < 3.0 && te < 0.1, "{re:.2} deg {te:.3} m");
 }
@@ -83,17 +117,18 @@ fn per_point_colours_are_an_image_source_too() {
 fn without_colour_auto_is_exactly_geometry() {
     require_test_data!();
     let (s, t) = (frame_cloud(100), frame_cloud(150));
-    let p = RegistrationParams::default();
-    let fused =
-        register_fused(&s, &t, &FusionInputs::default(), &p, &FusionOptions::default(), &Quiet).unwrap();
+    let p = RegistrationParams { max_reported_correspondences: 1000, ..Default::default() };
+    let reg = registrar(false);
+    let fused = register_fused(&reg, &s, &t, (None, None), RequestOptions::default()).unwrap();
     let plain = register(&s, &t, &p, &Quiet).unwrap();
     assert_eq!(fused.transform, plain.transform, "same seed, same sets, same result");
     let f = fused.fusion.unwrap();
-    assert!(f.image_source.starts_with("none"), "{}", f.image_source);
-    assert_eq!((f.winner.as_str(), f.strategy.as_str()), ("geometry", "none"));
-    // Asking for colour explicitly is an error that says what is missing.
-    let o = FusionOptions { image_source: ImageSource::Color, ..Default::default() };
-    let e = register_fused(&s, &t, &FusionInputs::default(), &p, &o, &Quiet).unwrap_err();
+    assert_eq!(f.image_source, ImageSourceUsed::None);
+    assert!(f.why.contains("no colour for both views"), "{}", f.why);
+    assert_eq!((f.winner, serde_json::to_value(&f).unwrap()["strategy"].clone()), (MatchSetLabel::Geometry, "none".into()));
+    // Asking for colour explicitly is refused at planning, saying what is missing.
+    let o = RequestOptions { image_source: Some(ImageSource::Color), ..Default::default() };
+    let e = register_fused(&reg, &s, &t, (None, None), o).unwrap_err();
     assert!(e.message.contains("neither a colour image nor per-point colours"), "{}", e.message);
 }
 
@@ -101,15 +136,16 @@ fn without_colour_auto_is_exactly_geometry() {
 fn learned_backends_and_generated_images_refuse_without_weights() {
     require_test_data!();
     let (s, t) = (frame_cloud(100), frame_cloud(150));
-    let p = RegistrationParams::default();
+    let reg = registrar(false);
     for b in [ImageBackend::Dinov2, ImageBackend::Sd] {
         let o = options(&[b], FusionStrategy::Concat);
-        let e = register_fused(&s, &t, &inputs(100, 150), &p, &o, &Quiet).unwrap_err();
-        assert!(e.message.contains("weights not configured"), "{}", e.message);
+        let e = register_fused(&reg, &s, &t, images(100, 150), o).unwrap_err();
+        assert_eq!(e.code, gpcr::ErrorCode::ModelUnavailable);
+        assert!(e.message.contains("weights configured"), "{}", e.message);
     }
-    let o = FusionOptions { image_source: ImageSource::Generated, ..Default::default() };
-    let e = register_fused(&s, &t, &inputs(100, 150), &p, &o, &Quiet).unwrap_err();
-    assert!(e.message.contains("generator is not configured"), "{}", e.message);
+    let o = RequestOptions { image_source: Some(ImageSource::Generated), ..Default::default() };
+    let e = register_fused(&reg, &s, &t, images(100, 150), o).unwrap_err();
+    assert!(e.message.contains("no diffusion weights configured"), "{}", e.message);
 }
 
 fn gpcr() -> Command {
@@ -163,7 +199,7 @@ fn cli_register_takes_fusion_flags_and_reports_them() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("dinov2") && err.contains("weights"), "{err}");
     let bad = gpcr().args(["register", "a.ply", "b.ply", "--fusion", "sum"]).output().unwrap();
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("concat, noisy-and, none"));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("concat, noisy_and, none"));
 }
 
 #[test]
@@ -201,7 +237,7 @@ fn cli_eval_uses_the_pair_colour_images() {
     for line in std::fs::read_to_string(&results).unwrap().lines() {
         let r: serde_json::Value = serde_json::from_str(line).unwrap();
         assert_eq!(r["fusion"]["source_view"], "uploaded_image", "{line}");
-        assert_eq!(r["fusion"]["strategy"], "noisy-and");
+        assert_eq!(r["fusion"]["strategy"], "noisy_and");
         assert!(r["match_set"].is_string());
     }
 }
@@ -233,23 +269,19 @@ fn two_dense_backends_keep_apart_and_the_winner_reports_its_own_correspondences(
     // Colour and (tiny random) DINOv2 each fused both ways: four dense sets besides geometry.
     // Each needs its own label, and the reported correspondences must be the winning set's own
     // (they once came from the first set sharing its label, and indexed past its end).
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dinov2/tiny");
-    let dinov2 = gpcr::features::dinov2::Dinov2::load(&dir, &candle_core::Device::Cpu).unwrap();
-    let mut inputs = inputs(100, 150);
-    inputs.models.dinov2 = Some(std::sync::Arc::new(dinov2));
-    let o = FusionOptions {
-        image_source: ImageSource::Color,
-        image_features: vec![ImageBackend::Color, ImageBackend::Dinov2],
-        fusion: vec![FusionStrategy::NoisyAnd, FusionStrategy::Concat],
-        fallback: false,
+    let o = RequestOptions {
+        image_source: Some(ImageSource::Color),
+        image_features: Some(vec![ImageBackend::Color, ImageBackend::Dinov2]),
+        fusion: Some(vec![FusionStrategy::NoisyAnd, FusionStrategy::Concat]),
+        fallback: Some(false),
         ..Default::default()
     };
     let p = RegistrationParams::default();
-    let r = register_fused(&frame_cloud(100), &frame_cloud(150), &inputs, &p, &o, &Quiet).unwrap();
+    let r = register_fused(&registrar(true), &frame_cloud(100), &frame_cloud(150), images(100, 150), o).unwrap();
     let f = r.fusion.as_ref().unwrap();
-    let labels: Vec<&str> = f.sets.iter().map(|s| s.label.as_str()).collect();
+    let labels: Vec<String> = f.sets.iter().map(|s| s.label.to_string()).collect();
     assert_eq!(labels, ["geometry", "color+noisy_and", "color+concat", "dinov2+noisy_and", "dinov2+concat"]);
-    assert!(labels.contains(&r.match_set) && f.winner == r.match_set, "{} {labels:?}", r.match_set);
+    assert!(labels.contains(&r.match_set.to_string()) && f.winner == r.match_set, "{} {labels:?}", r.match_set);
     // Inliers are decided on voxel centroids and reported as each voxel's original point, which
     // lies within a voxel diagonal of it on either side.
     let (v, inlier_dist) = (r.voxel.voxel, (p.inlier_factor * r.voxel.voxel as f64) as f32);

@@ -43,7 +43,7 @@ fn both_estimators_alone_register_an_easy_pair() {
         assert!(
             r.candidates
                 .iter()
-                .all(|c| c.estimator == if method == Method::Kcore { "kcore" } else { "ransac" })
+                .all(|c| c.estimator.to_string() == if method == Method::Kcore { "kcore" } else { "ransac" })
         );
     }
 }

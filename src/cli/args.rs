@@ -3,59 +3,64 @@
 use clap::Args;
 use gpcr::camera::Intrinsics;
 use gpcr::cloud::io::ReadOptions;
+use gpcr::engine::RequestOptions;
 use gpcr::error::{Error, Result};
-use gpcr::register::params::{Method, RegistrationParams};
+use gpcr::register::params::Method;
 use gpcr::register::refine::RefineMethod;
 
+/// Registration choices; unset ones take `config/default.toml`'s `[registration]` defaults,
+/// the same as the server's.
 #[derive(Args, Debug, Clone)]
 pub struct RegistrationFlags {
     /// Voxel size in the clouds' units (default: chosen from extent and density, and reported).
     #[arg(long)]
     pub voxel: Option<f32>,
     /// Robust estimator: kcore, ransac, or auto (both; keep the better after refinement).
-    #[arg(long, default_value = "auto")]
-    pub method: Method,
+    #[arg(long)]
+    pub method: Option<Method>,
     /// Seed for every random choice (reported in the result).
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Refinement: point-to-plane, gicp or none.
-    #[arg(long, default_value = "gicp", value_parser = parse_refine)]
-    pub refine: RefineMethod,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Refinement: gicp, point_to_plane (or point-to-plane) or none.
+    #[arg(long)]
+    pub refine: Option<RefineMethod>,
     /// How many supporting correspondences to report.
-    #[arg(long, default_value_t = 200)]
-    pub correspondences: usize,
+    #[arg(long)]
+    pub correspondences: Option<usize>,
     /// Refuse clouds with more points than this.
     #[arg(long, default_value_t = 5_000_000)]
     pub max_points: usize,
     /// Override any registration parameter by name, e.g. `--set fpfh_radius_factor=6`
-    /// (repeatable; names as in the result's `params`).
+    /// (repeatable; names as in the result's `params`, dotted for nested ones).
     #[arg(long = "set", value_name = "NAME=VALUE")]
     pub overrides: Vec<String>,
 }
 
-fn parse_refine(s: &str) -> std::result::Result<RefineMethod, String> {
-    match s {
-        "point-to-plane" | "point_to_plane" | "icp" => Ok(RefineMethod::PointToPlane),
-        "gicp" => Ok(RefineMethod::Gicp),
-        "none" => Ok(RefineMethod::None),
-        _ => Err(format!("unknown refinement {s:?}: expected point-to-plane, gicp or none")),
+impl RegistrationFlags {
+    /// Put the flags into the request's choices.
+    pub fn apply(&self, o: &mut RequestOptions) -> Result<()> {
+        o.voxel = self.voxel;
+        o.method = self.method;
+        o.seed = self.seed;
+        o.refine = self.refine;
+        o.correspondences = self.correspondences;
+        o.params = named_values("set", &self.overrides)?;
+        Ok(())
     }
 }
 
-impl RegistrationFlags {
-    pub fn params(&self) -> Result<RegistrationParams> {
-        let p = RegistrationParams {
-            voxel: self.voxel,
-            method: self.method,
-            seed: self.seed,
-            refine: self.refine,
-            max_reported_correspondences: self.correspondences,
-            ..Default::default()
+/// `NAME=VALUE` pairs; a value is read as JSON when it is JSON (numbers, booleans, lists), else
+/// as a string.
+pub fn named_values(flag: &str, pairs: &[String]) -> Result<serde_json::Map<String, serde_json::Value>> {
+    let mut out = serde_json::Map::new();
+    for text in pairs {
+        let Some((name, value)) = text.split_once('=') else {
+            return Err(Error::invalid_argument(flag, text, "expected NAME=VALUE"));
         };
-        let p = apply_overrides(p, &self.overrides)?;
-        gpcr::register::pipeline::validate(&p)?;
-        Ok(p)
+        let value = serde_json::from_str(value).unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
+        out.insert(name.to_string(), value);
     }
+    Ok(out)
 }
 
 /// How to read the input clouds (intrinsics and depth units for depth PNGs).
@@ -113,31 +118,4 @@ impl CloudFlags {
             max_points,
         })
     }
-}
-
-/// Apply `NAME=VALUE` overrides through the parameters' serde form, so every field is reachable
-/// and a wrong name or type is reported with the accepted names.
-fn apply_overrides(p: RegistrationParams, overrides: &[String]) -> Result<RegistrationParams> {
-    if overrides.is_empty() {
-        return Ok(p);
-    }
-    let mut doc = serde_json::to_value(&p).map_err(|e| Error::internal(e.to_string()))?;
-    for o in overrides {
-        let Some((name, value)) = o.split_once('=') else {
-            return Err(Error::invalid_argument("set", o, "expected NAME=VALUE"));
-        };
-        let map = doc.as_object_mut().ok_or_else(|| Error::internal("parameters are not an object"))?;
-        if !map.contains_key(name) {
-            let names: Vec<&str> = map.keys().map(String::as_str).collect();
-            return Err(Error::invalid_argument(
-                "set",
-                o,
-                format!("unknown parameter; known: {}", names.join(", ")),
-            ));
-        }
-        let parsed =
-            serde_json::from_str(value).unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
-        map.insert(name.to_string(), parsed);
-    }
-    serde_json::from_value(doc).map_err(|e| Error::invalid_argument("set", overrides.join(" "), e))
 }

@@ -3,14 +3,14 @@
 
 use super::args::RegistrationFlags;
 use super::fusion_args::FusionFlags;
-use super::generation_args::{GenerationFlags, LoadedModels, colour_views};
+use super::generation_args::{GenerationFlags, register_request};
 use clap::Args;
+use gpcr::cloud::PointCloud;
+use gpcr::cloud::io::LoadReport;
+use gpcr::engine::{CloudInput, Registrar, Request, RequestOptions};
 use gpcr::error::{Error, Result};
 use gpcr::eval::{PairEntry, list_pairs, pose_errors, read_matrix, score};
-use gpcr::features::register::register_fused;
-use gpcr::features::{FusionInputs, ImageSource};
 use gpcr::register::Transform;
-use gpcr::register::pipeline::Quiet;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::Write;
 use std::path::PathBuf;
@@ -42,34 +42,28 @@ struct Outcome {
     seconds: Option<f64>,
 }
 
-fn run_pair(pair: &PairEntry, a: &EvalArgs, loaded: &LoadedModels) -> Result<Outcome> {
-    let params = a.reg.params()?;
-    let (source, target) = pair.clouds(a.reg.max_points)?;
-    let fusion = a.fusion.options()?;
-    // The pair's colour images are the uploaded colour when the fusion may use colour.
-    let inputs = if matches!(fusion.image_source, ImageSource::Auto | ImageSource::Color) {
-        FusionInputs {
-            source_image: pair.color_image("source")?,
-            target_image: pair.color_image("target")?,
-            ..Default::default()
-        }
-    } else {
-        FusionInputs::default()
+fn run_pair(pair: &PairEntry, a: &EvalArgs, registrar: &Registrar) -> Result<Outcome> {
+    let [source, target] = pair.clouds(a.reg.max_points)?;
+    let mut options = RequestOptions::default();
+    a.reg.apply(&mut options)?;
+    a.fusion.apply(&mut options)?;
+    a.generation.apply(&mut options);
+    let input = |name: &str, (cloud, load): (PointCloud, LoadReport)| CloudInput {
+        name: pair.dir.join(name).display().to_string(),
+        cloud,
+        load,
     };
-    let colour =
-        colour_views([(&source, inputs.source_image.is_some()), (&target, inputs.target_image.is_some())]);
-    let generated = a.generation.run(
-        loaded,
-        [&source, &target],
-        &fusion,
-        colour,
-        params.seed,
-        a.generation.write_images.as_ref().map(|d| d.join(&pair.id)).as_deref(),
-    )?;
-    let mut inputs = inputs;
-    inputs.generated = generated.views;
-    inputs.models = generated.models;
-    let r = register_fused(&source, &target, &inputs, &params, &fusion, &Quiet)?;
+    let request = Request {
+        source: input("source.ply", source),
+        target: input("target.ply", target),
+        // The pair's colour images are its views' uploaded colour.
+        source_image: pair.color_image("source")?,
+        target_image: pair.color_image("target")?,
+        options,
+    };
+    let images = a.generation.write_images.as_ref().map(|d| d.join(&pair.id));
+    let (_, outcome) = register_request(registrar, request, images.as_deref())?;
+    let r = &outcome.result;
     let line = serde_json::json!({
         "id": pair.id,
         "transform": r.transform,
@@ -85,7 +79,7 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs, loaded: &LoadedModels) -> Result<Out
         "seed": r.seed,
         "timings": r.timings,
         "candidates": r.candidates,
-        "generation": generated.report,
+        "generation": outcome.generation,
     });
     Ok(Outcome {
         line,
@@ -99,7 +93,7 @@ pub fn run(a: EvalArgs) -> Result<i32> {
     if let Some(n) = a.limit {
         pairs.truncate(n);
     }
-    let loaded = a.generation.load()?;
+    let registrar = a.generation.registrar()?;
     let mut out = std::fs::File::create(&a.out).map_err(|e| Error::io(&a.out, &e))?;
     let bar = ProgressBar::with_draw_target(Some(pairs.len() as u64), ProgressDrawTarget::stderr());
     bar.set_style(
@@ -110,7 +104,7 @@ pub fn run(a: EvalArgs) -> Result<i32> {
     let mut seconds = Vec::new();
     for pair in &pairs {
         bar.set_message(pair.id.clone());
-        let outcome = run_pair(pair, &a, &loaded).unwrap_or_else(|e| Outcome {
+        let outcome = run_pair(pair, &a, &registrar).unwrap_or_else(|e| Outcome {
             line: serde_json::json!({"id": pair.id, "error": e.to_string()}),
             transform: None,
             seconds: None,

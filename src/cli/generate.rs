@@ -37,11 +37,11 @@ pub struct GenerateArgs {
     #[arg(long)]
     pub init_latents: Option<PathBuf>,
     /// Width of one view in pixels.
-    #[arg(long, default_value_t = 512)]
-    pub width: u32,
-    /// Height of one view in pixels (the canvas is twice as tall).
-    #[arg(long, default_value_t = 512)]
-    pub height: u32,
+    #[arg(long)]
+    pub width: Option<u32>,
+    /// Height of one view in pixels (the canvas is twice as tall; default 512 x 512).
+    #[arg(long)]
+    pub height: Option<u32>,
     /// Normalise each view's inverse depth by its own min/max instead of jointly.
     #[arg(long)]
     pub per_view_normalization: bool,
@@ -61,17 +61,17 @@ impl Progress for Quiet {
     }
 }
 
-fn view(a: &GenerateArgs, is_source: bool) -> Result<(DepthImage, Option<ViewCamera>)> {
+fn view(a: &GenerateArgs, (w, h): (u32, u32), is_source: bool) -> Result<(DepthImage, Option<ViewCamera>)> {
     let (depth, cloud, name) = if is_source {
         (&a.source_depth, &a.source, "source")
     } else {
         (&a.target_depth, &a.target, "target")
     };
     match (depth, cloud) {
-        (Some(p), _) => Ok((generate::read_depth_png(p, a.clouds.depth_scale, a.width, a.height)?, None)),
+        (Some(p), _) => Ok((generate::read_depth_png(p, a.clouds.depth_scale, w, h)?, None)),
         (None, Some(p)) => {
             let (c, _) = read_cloud(p, &a.clouds.read_options(is_source, 5_000_000)?)?;
-            let (d, cam) = generate::render_view(&c, a.width, a.height)?;
+            let (d, cam) = generate::render_view(&c, w, h)?;
             Ok((d, Some(cam)))
         }
         (None, None) => Err(Error::invalid_argument(
@@ -90,10 +90,12 @@ pub fn run(a: GenerateArgs) -> Result<i32> {
     let (Some(sd), Some(cn)) = (&a.sd, &a.controlnet) else {
         return Err(generate::not_configured());
     };
-    let params = a.diffusion.params(a.width, a.height);
-    params.validate(8)?;
-    let (src, src_cam) = view(&a, true)?;
-    let (tgt, tgt_cam) = view(&a, false)?;
+    // The request defaults of `config/default.toml`'s [generation], as everywhere.
+    let mut o = gpcr::engine::RequestOptions { width: a.width, height: a.height, ..Default::default() };
+    a.diffusion.apply(&mut o);
+    let params = o.generation_params(&super::generation_args::defaults())?;
+    let (src, src_cam) = view(&a, (params.width, params.height), true)?;
+    let (tgt, tgt_cam) = view(&a, (params.width, params.height), false)?;
     let norm = if a.per_view_normalization { DepthNormalization::PerView } else { DepthNormalization::Joint };
     let condition = generate::condition_image(&src, &tgt, norm)?;
     let init_latents = match &a.init_latents {
@@ -115,7 +117,7 @@ pub fn run(a: GenerateArgs) -> Result<i32> {
         None => None,
     };
     let t0 = Instant::now();
-    let g = Generator::load(sd, cn, &generate::default_device(), a.diffusion.dtype)?;
+    let g = Generator::load(sd, cn, &generate::default_device(), a.diffusion.dtype.dtype())?;
     let load_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let pair = PairRequest { condition, seed: a.seed, init_latents };

@@ -1,17 +1,14 @@
-//! Generation flags of `gpcr register`: with `--sd` and `--controlnet` the clouds are rendered
-//! to depth, a Match-ControlNet image pair is generated, and the fusion may use it.
+//! Model and generation flags of `gpcr register` and `gpcr eval`: with `--sd` and `--controlnet`
+//! the clouds are rendered to depth, a Match-ControlNet image pair is generated when the fusion
+//! will use it, and `--dinov2` loads the DINOv2 features. Unset generation settings take
+//! `config/default.toml`'s `[generation]` defaults, the same as the server's.
 
 use clap::Args;
-use gpcr::cloud::PointCloud;
-use gpcr::engine::Capabilities;
-use gpcr::engine::generation::{conditions, decide};
+use gpcr::config::Settings;
+use gpcr::engine::{LoadedModels, ModelConfig, Registrar, RequestDefaults, RequestOptions};
 use gpcr::error::{Error, Result};
-use gpcr::features::dinov2::Dinov2;
-use gpcr::features::{FeatureModels, FusionOptions, GeneratedViews};
-use gpcr::generate::{self, DEFAULT_PROMPT, GenerationParams, Generator, Progress, SamplerKind};
+use gpcr::generate::{Precision, SamplerKind};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::time::Instant;
 
 #[derive(Args, Debug)]
 pub struct GenerationFlags {
@@ -25,11 +22,11 @@ pub struct GenerationFlags {
     /// Generate (true) or not (false) regardless of the automatic choice.
     #[arg(long)]
     pub generation: Option<bool>,
-    /// Size of one generated view (the canvas is twice as tall).
-    #[arg(long, default_value_t = 512)]
-    pub gen_width: u32,
-    #[arg(long, default_value_t = 512)]
-    pub gen_height: u32,
+    /// Size of one generated view (the canvas is twice as tall; default 512 x 512).
+    #[arg(long)]
+    pub gen_width: Option<u32>,
+    #[arg(long)]
+    pub gen_height: Option<u32>,
     #[command(flatten)]
     pub diffusion: DiffusionFlags,
     /// DINOv2 weights folder (config.json + model.safetensors, as facebook/dinov2-small ships)
@@ -42,148 +39,108 @@ pub struct GenerationFlags {
     pub write_images: Option<PathBuf>,
 }
 
-/// The denoising settings `gpcr generate` and `gpcr register` share.
+/// The denoising settings `gpcr generate`, `gpcr register` and `gpcr eval` share.
 #[derive(Args, Debug)]
 pub struct DiffusionFlags {
     /// The coupled prompt (both views are one stacked image).
-    #[arg(long, default_value = DEFAULT_PROMPT)]
-    pub prompt: String,
+    #[arg(long)]
+    pub prompt: Option<String>,
     /// Negative prompt (the unconditional half of classifier-free guidance).
-    #[arg(long, default_value = "")]
-    pub negative_prompt: String,
-    /// Denoising steps.
-    #[arg(long, default_value_t = 20)]
-    pub steps: usize,
-    /// Classifier-free guidance scale (1 or less: no guidance).
-    #[arg(long, default_value_t = 7.5)]
-    pub guidance: f64,
-    /// ControlNet conditioning scale (multiplies every residual).
-    #[arg(long, default_value_t = 1.0)]
-    pub controlnet_scale: f64,
-    /// Sampler: ddim or dpm-solver++.
-    #[arg(long, default_value = "ddim", value_parser = |s: &str| SamplerKind::parse(s).map_err(|e| e.message))]
-    pub scheduler: SamplerKind,
+    #[arg(long)]
+    pub negative_prompt: Option<String>,
+    /// Denoising steps (default 20).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Classifier-free guidance scale (1 or less: no guidance; default 7.5).
+    #[arg(long)]
+    pub guidance: Option<f64>,
+    /// ControlNet conditioning scale (multiplies every residual; default 1).
+    #[arg(long)]
+    pub controlnet_scale: Option<f64>,
+    /// Sampler: ddim (default) or dpm-solver++.
+    #[arg(long)]
+    pub scheduler: Option<SamplerKind>,
     /// Compute precision: f32 (default; the fastest on CPUs), f16 or bf16 (for the cuda build).
-    #[arg(long, default_value = "f32", value_parser = generate::parse_dtype)]
-    pub dtype: candle_core::DType,
+    #[arg(long, default_value = "f32")]
+    pub dtype: Precision,
 }
 
 impl DiffusionFlags {
-    /// The generator's settings for views of `width` x `height`.
-    pub fn params(&self, width: u32, height: u32) -> GenerationParams {
-        GenerationParams {
-            prompt: self.prompt.clone(),
-            negative_prompt: self.negative_prompt.clone(),
-            steps: self.steps,
-            guidance_scale: self.guidance,
-            controlnet_scale: self.controlnet_scale,
-            scheduler: self.scheduler,
-            width,
-            height,
-        }
+    pub fn apply(&self, o: &mut RequestOptions) {
+        o.prompt = self.prompt.clone();
+        o.negative_prompt = self.negative_prompt.clone();
+        o.steps = self.steps;
+        o.guidance = self.guidance;
+        o.controlnet_scale = self.controlnet_scale;
+        o.scheduler = self.scheduler;
     }
 }
 
+/// The request defaults of the command line: the embedded `config/default.toml`.
+pub fn defaults() -> RequestDefaults {
+    RequestDefaults::from_settings(&Settings::defaults())
+}
+
+impl GenerationFlags {
+    /// The models the flags name, loaded once (for every pair of an eval), in a registrar.
+    pub fn registrar(&self) -> Result<Registrar> {
+        let cfg = ModelConfig {
+            sd: self.sd.clone(),
+            controlnet: self.controlnet.clone(),
+            precision: self.diffusion.dtype,
+            dinov2: self.dinov2.clone(),
+            generation_hint: "pass --sd SD_DIR --controlnet CN_DIR with diffusers-layout folders (e.g. from \
+                              `gpcr models fetch`), or `gpcr models init-tiny DIR` for a tiny random model"
+                .into(),
+            dinov2_hint: "pass --dinov2 DIR, a folder with config.json and model.safetensors as \
+                          facebook/dinov2-small ships"
+                .into(),
+        };
+        Ok(Registrar::new(LoadedModels::load(&cfg)?, defaults()))
+    }
+
+    pub fn apply(&self, o: &mut RequestOptions) {
+        o.generation = self.generation;
+        o.width = self.gen_width;
+        o.height = self.gen_height;
+        self.diffusion.apply(o);
+    }
+}
+
+/// Write a run's generated PNGs (condition, source, target, canvas) into `dir`.
+pub fn write_images(dir: &Path, images: &std::collections::BTreeMap<gpcr::engine::ImageName, std::sync::Arc<Vec<u8>>>) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, &e))?;
+    for (name, png) in images {
+        let path = dir.join(format!("{name}.png"));
+        std::fs::write(&path, png.as_slice()).map_err(|e| Error::io(&path, &e))?;
+    }
+    Ok(())
+}
+
+/// Denoising progress on stderr (generation takes minutes on a CPU).
 struct StepsOnStderr;
-impl Progress for StepsOnStderr {
+impl gpcr::generate::Progress for StepsOnStderr {
     fn on_step(&self, step: usize, total: usize) {
         eprintln!("gpcr: denoising step {step}/{total}");
     }
 }
 
-/// What generation did for one registration.
-pub struct GenerationOutcome {
-    pub views: Option<GeneratedViews>,
-    pub models: FeatureModels,
-    pub report: serde_json::Value,
-}
-
-/// The models the flags name, loaded once (for every pair of an eval).
-pub struct LoadedModels {
-    pub models: FeatureModels,
-    caps: Capabilities,
-    load_s: f64,
-}
-
-impl GenerationFlags {
-    /// Load the generator and DINOv2 when their folders are given.
-    pub fn load(&self) -> Result<LoadedModels> {
-        self.diffusion.params(self.gen_width, self.gen_height).validate(8)?;
-        let t0 = Instant::now();
-        let device = generate::default_device();
-        let generator = match (&self.sd, &self.controlnet) {
-            (Some(sd), Some(cn)) => Some(Arc::new(Generator::load(sd, cn, &device, self.diffusion.dtype)?)),
-            _ => None,
-        };
-        let dinov2 = match &self.dinov2 {
-            Some(dir) => Some(Arc::new(Dinov2::load(dir, &device)?)),
-            None => None,
-        };
-        let models = FeatureModels { sd: generator, dinov2 };
-        let caps = Capabilities {
-            geometric_registration: true,
-            colour_registration: true,
-            generation: models.sd.is_some(),
-            generation_reason: models.sd.is_none().then(|| generate::not_configured().message),
-            image_features: Capabilities::feature_names(&models),
-            models: vec![],
-        };
-        Ok(LoadedModels { models, caps, load_s: t0.elapsed().as_secs_f64() })
+/// One request through the use case, as the server's worker does it: plan, generate when the
+/// plan says so, run; the generated images are written to `images` when given.
+pub fn register_request(
+    registrar: &Registrar,
+    request: gpcr::engine::Request,
+    images: Option<&Path>,
+) -> Result<(gpcr::engine::Plan, gpcr::engine::Outcome)> {
+    let plan = registrar.plan(request)?;
+    let generated = if plan.generation.run {
+        Some(registrar.generate(&[&plan], &StepsOnStderr).remove(0)?)
+    } else {
+        None
+    };
+    let outcome = registrar.run(&plan, generated, &gpcr::register::pipeline::Quiet)?;
+    if let (Some(dir), true) = (images, outcome.generation.ran) {
+        write_images(dir, &outcome.images)?;
     }
-
-    /// Decide like the server does and generate the pair when the fusion will use it.
-    pub fn run(
-        &self,
-        loaded: &LoadedModels,
-        [source, target]: [&PointCloud; 2],
-        fusion: &FusionOptions,
-        colour_views: bool,
-        seed: u64,
-        images: Option<&Path>,
-    ) -> Result<GenerationOutcome> {
-        let params = self.diffusion.params(self.gen_width, self.gen_height);
-        let models = loaded.models.clone();
-        let wanted = decide(self.generation, fusion, &loaded.caps, colour_views)?;
-        let (Some(g), true) = (&models.sd, wanted) else {
-            let why = loaded.caps.generation_reason.clone();
-            let report = serde_json::json!({"ran": false, "reason": why.unwrap_or_else(|| "not needed: both views carry colour".into())});
-            return Ok(GenerationOutcome { views: None, models, report });
-        };
-        let c = conditions(source, target, &params)?;
-        let t1 = Instant::now();
-        let out = g.generate(&params, &[c.request(seed)], &StepsOnStderr)?.remove(0);
-        let gen_s = t1.elapsed().as_secs_f64();
-        if let Some(dir) = images {
-            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, &e))?;
-            for (name, img) in [
-                ("condition", &out.condition),
-                ("source", &out.source),
-                ("target", &out.target),
-                ("canvas", &out.canvas),
-            ] {
-                save_png(img, &dir.join(format!("{name}.png")))?;
-            }
-        }
-        let views = c.views(&out);
-        let report = serde_json::json!({
-            "ran": true,
-            "seed": seed,
-            "params": params,
-            "source_camera": views.source.camera_description,
-            "target_camera": views.target.camera_description,
-            "images": images.map(|d| d.display().to_string()),
-            "seconds": {"load": loaded.load_s, "generate": gen_s},
-        });
-        Ok(GenerationOutcome { views: Some(views), models, report })
-    }
-}
-
-/// Whether both clouds can be seen with colour through a camera (uploaded images or per-point
-/// colours): the `auto` image source then uses colour, not generated images.
-pub fn colour_views(clouds: [(&PointCloud, bool); 2]) -> bool {
-    clouds.iter().all(|(c, image)| c.camera.is_some() && (*image || c.colors.is_some()))
-}
-
-fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
-    img.save(path).map_err(|e| Error::io(path, &std::io::Error::other(e.to_string())))
+    Ok((plan, outcome))
 }

@@ -2,15 +2,14 @@
 
 use super::args::{CloudFlags, RegistrationFlags};
 use super::fusion_args::FusionFlags;
-use super::generation_args::{GenerationFlags, colour_views};
+use super::generation_args::{GenerationFlags, register_request};
 use clap::{Args, ValueEnum};
 use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::{LoadReport, read_cloud, write_ply};
+use gpcr::engine::{CloudInput, Plan, Request, RequestOptions};
 use gpcr::error::Result;
 use gpcr::features::lift::{View, colorize};
-use gpcr::features::register::register_fused;
-use gpcr::features::{FusionInputs, GeneratedView, ImageSource};
-use gpcr::register::pipeline::Quiet;
+use gpcr::features::{GeneratedView, GeneratedViews};
 use gpcr::register::result::RegistrationResult;
 use gpcr::register::{Transform, aligned_cloud};
 use std::path::PathBuf;
@@ -57,62 +56,51 @@ pub struct RegisterArgs {
 }
 
 pub fn run(a: RegisterArgs) -> Result<i32> {
-    let params = a.reg.params()?;
     let (source, src_report) = read_cloud(&a.source, &a.clouds.read_options(true, a.reg.max_points)?)?;
     let (target, tgt_report) = read_cloud(&a.target, &a.clouds.read_options(false, a.reg.max_points)?)?;
-    let fusion = a.fusion.options()?;
+    let mut options = RequestOptions::default();
+    a.reg.apply(&mut options)?;
+    a.fusion.apply(&mut options)?;
+    a.generation.apply(&mut options);
     // --source-color/--target-color images are the views' uploaded colour for image features too.
     let image = |p: &Option<PathBuf>| p.as_deref().map(gpcr::eval::read_rgb).transpose();
-    let inputs = if matches!(fusion.image_source, ImageSource::Auto | ImageSource::Color) {
-        FusionInputs {
-            source_image: image(&a.clouds.source_color)?,
-            target_image: image(&a.clouds.target_color)?,
-            ..Default::default()
-        }
-    } else {
-        FusionInputs::default()
+    let request = Request {
+        source: CloudInput { name: a.source.display().to_string(), cloud: source, load: src_report },
+        target: CloudInput { name: a.target.display().to_string(), cloud: target, load: tgt_report },
+        source_image: image(&a.clouds.source_color)?,
+        target_image: image(&a.clouds.target_color)?,
+        options,
     };
-    let colour =
-        colour_views([(&source, inputs.source_image.is_some()), (&target, inputs.target_image.is_some())]);
-    let loaded = a.generation.load()?;
-    let generated = a.generation.run(
-        &loaded,
-        [&source, &target],
-        &fusion,
-        colour,
-        params.seed,
-        a.generation.write_images.as_deref(),
-    )?;
-    let mut inputs = inputs;
-    inputs.generated = generated.views;
-    inputs.models = generated.models;
-    let result = register_fused(&source, &target, &inputs, &params, &fusion, &Quiet)?;
+    let registrar = a.generation.registrar()?;
+    let (plan, outcome) = register_request(&registrar, request, a.generation.write_images.as_deref())?;
+    let result = &outcome.result;
     if let Some(path) = &a.write_aligned {
         let t = Transform::from_fn(|i, j| result.transform[i][j]);
-        let mut merged = aligned_cloud(&source, &target, &t);
+        let (source, target) = (&plan.source.cloud, &plan.target.cloud);
+        let mut merged = aligned_cloud(source, target, &t);
         if a.aligned_colors == AlignedColors::Image {
-            merged.colors = Some(image_colors(&source, &target, &inputs, result.voxel.voxel));
+            merged.colors = Some(image_colors(&plan, outcome.generated.as_ref(), result.voxel.voxel));
         }
         write_ply(path, &merged)?;
     }
     match a.format {
         OutputFormat::Json => {
             let doc = serde_json::json!({
-                "source": {"file": a.source.display().to_string(), "load": src_report},
-                "target": {"file": a.target.display().to_string(), "load": tgt_report},
+                "source": {"file": a.source.display().to_string(), "load": plan.source.load},
+                "target": {"file": a.target.display().to_string(), "load": plan.target.load},
                 "result": result,
-                "generation": generated.report,
+                "generation": outcome.generation,
             });
             println!("{}", serde_json::to_string_pretty(&doc).unwrap_or_default());
         }
-        OutputFormat::Text => print_summary(&a, &src_report, &tgt_report, &result),
+        OutputFormat::Text => print_summary(&a, &plan.source.load, &plan.target.load, result),
     }
     Ok(if result.success { 0 } else { EXIT_UNTRUSTED })
 }
 
 /// Each cloud's colours from its view's image (uploaded, its own per-point colours, or the
 /// generated one: the XYZ-RGB output), grey where a cloud has no image.
-fn image_colors(source: &PointCloud, target: &PointCloud, inputs: &FusionInputs, voxel: f32) -> Vec<[u8; 3]> {
+fn image_colors(plan: &Plan, generated: Option<&GeneratedViews>, voxel: f32) -> Vec<[u8; 3]> {
     let one = |c: &PointCloud, img: Option<&image::RgbImage>, generated: Option<&GeneratedView>| {
         let view = View::new(c, img).or_else(|| {
             generated.map(|g| View::generated(g.image.clone(), g.depth.clone(), g.camera, g.pose))
@@ -122,9 +110,8 @@ fn image_colors(source: &PointCloud, target: &PointCloud, inputs: &FusionInputs,
             None => c.colors.clone().unwrap_or_else(|| vec![[128; 3]; c.len()]),
         }
     };
-    let g = inputs.generated.as_ref();
-    let mut out = one(source, inputs.source_image.as_ref(), g.map(|g| &g.source));
-    out.extend(one(target, inputs.target_image.as_ref(), g.map(|g| &g.target)));
+    let mut out = one(&plan.source.cloud, plan.source_image.as_ref(), generated.map(|g| &g.source));
+    out.extend(one(&plan.target.cloud, plan.target_image.as_ref(), generated.map(|g| &g.target)));
     out
 }
 
@@ -151,9 +138,17 @@ fn print_summary(a: &RegisterArgs, s: &LoadReport, t: &LoadReport, r: &Registrat
     );
     println!("voxel   {} ({}), seed {}, estimator {}", r.voxel.voxel, r.voxel.source, r.seed, r.estimator);
     if let Some(f) = &r.fusion {
+        let names = |v: &[String]| if v.is_empty() { "none".to_string() } else { v.join(",") };
+        let backends: Vec<String> = f.backends.iter().map(|b| b.to_string()).collect();
+        let strategies: Vec<String> = f.strategy.iter().map(|s| s.to_string()).collect();
+        let origin = |o: Option<_>| o.map_or("none".to_string(), |o: gpcr::register::result::ImageOrigin| o.to_string());
         println!(
-            "images  {} (source {}, target {}), features {:?}, fusion {}",
-            f.image_source, f.source_view, f.target_view, f.backends, f.strategy
+            "images  {} (source {}, target {}), features {}, fusion {}",
+            f.image_source,
+            origin(f.source_view),
+            origin(f.target_view),
+            names(&backends),
+            names(&strategies)
         );
         println!("winner  {} set: {}", f.winner, f.why);
     }

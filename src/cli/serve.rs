@@ -1,7 +1,7 @@
 //! `gpcr serve`: the HTTP inference server on the embedded default configuration.
 
 use clap::Args;
-use gpcr::config::{FlagOverrides, Settings};
+use gpcr::config::{FlagOverrides, LogFormat, Settings};
 use gpcr::error::{Error, ErrorCode, Result};
 use std::path::PathBuf;
 
@@ -22,10 +22,11 @@ pub fn run(a: ServeArgs) -> Result<i32> {
     let settings =
         Settings::load(a.config.as_deref(), std::env::vars(), &FlagOverrides { bind: a.bind.clone() })?;
     if a.print_config {
-        println!("{}", toml::to_string_pretty(&settings).unwrap_or_default());
+        // The bearer token is a secret: shown masked.
+        println!("{}", toml::to_string_pretty(&settings.printable()).unwrap_or_default());
         return Ok(0);
     }
-    init_logging(&settings.server.log_format);
+    init_logging(settings.server.log_format);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("gpcr-http")
@@ -35,9 +36,10 @@ pub fn run(a: ServeArgs) -> Result<i32> {
     Ok(0)
 }
 
-fn init_logging(format: &str) {
+fn init_logging(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_env("GPCR_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=info"));
     let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    let _ = if format == "json" { builder.json().try_init() } else { builder.try_init() };
+    // A second initialisation (tests) keeps the first subscriber.
+    let _ = if format == LogFormat::Json { builder.json().try_init() } else { builder.try_init() };
 }

@@ -4,7 +4,7 @@
 
 use crate::camera::Intrinsics;
 use crate::cloud::PointCloud;
-use crate::cloud::io::{ReadOptions, read_cloud};
+use crate::cloud::io::{LoadReport, ReadOptions, read_cloud};
 use crate::error::{Error, ErrorCode, Result};
 use crate::register::Transform;
 use serde::Serialize;
@@ -19,7 +19,7 @@ pub struct PairEntry {
 
 impl PairEntry {
     /// Both clouds, read with the pair's camera (intrinsics and depth scale) when it has one.
-    pub fn clouds(&self, max_points: usize) -> Result<(PointCloud, PointCloud)> {
+    pub fn clouds(&self, max_points: usize) -> Result<[(PointCloud, LoadReport); 2]> {
         let camera = read_camera(&self.dir)?;
         let opts = ReadOptions {
             intrinsics: camera.map(|c| c.0),
@@ -27,9 +27,9 @@ impl PairEntry {
             max_points,
             ..Default::default()
         };
-        let (source, _) = read_cloud(&self.dir.join("source.ply"), &opts)?;
-        let (target, _) = read_cloud(&self.dir.join("target.ply"), &opts)?;
-        Ok((source, target))
+        let source = read_cloud(&self.dir.join("source.ply"), &opts)?;
+        let target = read_cloud(&self.dir.join("target.ply"), &opts)?;
+        Ok([source, target])
     }
 
     /// The colour image next to a cloud (`source.color.jpg` or `.png`, `role` = source or

@@ -1,5 +1,7 @@
-//! The HTTP server (axum). It validates uploads and enqueues jobs; the engine does the work.
-//! Nothing here touches tensors or geometry internals.
+//! gpcr-server, the HTTP layer (axum): it reads uploads, asks the engine to plan and queue
+//! them, and shows jobs, batches and models as its own response types, described by the
+//! OpenAPI document. It depends on the engine and the geometry layer's plain types only: the
+//! model layer is not among its dependencies, so nothing here can touch a tensor.
 
 pub mod app;
 pub mod api_error;
@@ -14,10 +16,9 @@ pub mod views;
 // The layers below under their usual names.
 use gpcr_engine::{self as engine, config};
 use gpcr_geometry::{camera, cloud, error, register};
-use gpcr_models::{features, generate};
 
 use crate::config::Settings;
-use crate::engine::{Engine, EngineConfig, ModelConfig};
+use crate::engine::{Engine, EngineConfig, ModelConfig, RequestDefaults};
 use crate::error::{Error, Result};
 use state::AppState;
 use std::sync::Arc;
@@ -34,12 +35,8 @@ pub fn build_state(settings: Settings) -> Result<AppState> {
             batch_window: Duration::from_millis(settings.queue.batch_window_ms),
             result_ttl: Duration::from_secs(settings.results.ttl_s),
             memory_budget_bytes: (settings.results.memory_budget_mib * 1024 * 1024) as usize,
-            models: ModelConfig {
-                sd: settings.models.sd.clone(),
-                controlnet: settings.models.controlnet.clone(),
-                dtype: settings.models.dtype.clone(),
-                dinov2: settings.models.dinov2.clone(),
-            },
+            models: model_config(&settings),
+            defaults: RequestDefaults::from_settings(&settings),
         },
         metrics.clone(),
     )?;
@@ -49,8 +46,25 @@ pub fn build_state(settings: Settings) -> Result<AppState> {
         engine,
         metrics,
         ready: Arc::new(AtomicBool::new(false)),
-        batches: Default::default(),
     })
+}
+
+/// The model folders of the settings (empty = not configured), and how a server operator
+/// turns a missing model on.
+fn model_config(s: &Settings) -> ModelConfig {
+    let dir = |d: &str| (!d.is_empty()).then(|| std::path::PathBuf::from(d));
+    ModelConfig {
+        sd: dir(&s.models.sd),
+        controlnet: dir(&s.models.controlnet),
+        precision: s.models.dtype,
+        dinov2: dir(&s.models.dinov2),
+        generation_hint: "set models.sd and models.controlnet (GPCR_MODELS__SD, GPCR_MODELS__CONTROLNET) to \
+                          diffusers-layout folders of Stable Diffusion 1.5 and a depth ControlNet"
+            .into(),
+        dinov2_hint: "set models.dinov2 (GPCR_MODELS__DINOV2) to a folder with config.json and \
+                      model.safetensors, as facebook/dinov2-small ships"
+            .into(),
+    }
 }
 
 /// Run until SIGTERM or Ctrl-C: readiness goes false, new jobs get 503, running jobs get the

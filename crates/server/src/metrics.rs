@@ -2,7 +2,7 @@
 //! batches, diffusion steps, models. Units in the names, `_total` on counters.
 
 use crate::engine::Telemetry;
-use crate::engine::job::JobStatus;
+use crate::engine::job::{JobStage, JobStatus};
 use axum::extract::{MatchedPath, Request, State};
 use axum::middleware::Next;
 use axum::response::Response;
@@ -123,11 +123,11 @@ impl Default for Metrics {
 
 impl Telemetry for Metrics {
     fn job_finished(&self, status: JobStatus) {
-        self.jobs.with_label_values(&[status.as_str()]).inc();
+        self.jobs.with_label_values(&[status.to_string()]).inc();
     }
-    fn stage_seconds(&self, stage: &str, seconds: f64) {
-        if stage != "queued" && !stage.is_empty() {
-            self.stage_duration.with_label_values(&[stage]).observe(seconds);
+    fn stage_seconds(&self, stage: JobStage, seconds: f64) {
+        if stage != JobStage::Queued {
+            self.stage_duration.with_label_values(&[stage.to_string()]).observe(seconds);
         }
     }
     fn batch_formed(&self, pairs: usize) {

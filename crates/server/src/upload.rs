@@ -3,9 +3,8 @@
 
 use super::options::RequestOptions;
 use super::state::AppState;
-use crate::camera::Intrinsics;
 use crate::cloud::io::{ReadOptions, parse_cloud};
-use crate::engine::job::{CloudInput, JobInput};
+use crate::engine::{CloudInput, Plan, Request};
 use crate::error::{Error, ErrorCode, Result};
 use axum::extract::Multipart;
 use std::collections::BTreeMap;
@@ -46,7 +45,27 @@ fn multipart_error(e: axum::extract::multipart::MultipartError) -> Error {
     if status == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
         return Error::new(ErrorCode::PayloadTooLarge, format!("request body too large: {}", e.body_text()));
     }
+    // The body-timeout layer ends a slow upload by failing the body stream; multipart then
+    // reports a read failure. Say what happened: the upload took too long.
+    if timed_out(&e) {
+        return Error::new(
+            ErrorCode::RequestTimeout,
+            "the upload did not arrive within server.upload_timeout_s; send it faster or raise the setting",
+        );
+    }
     Error::new(ErrorCode::InvalidArgument, format!("malformed multipart body: {}", e.body_text()))
+}
+
+/// Whether the body-timeout layer's error is somewhere in the chain.
+fn timed_out(e: &(dyn std::error::Error + 'static)) -> bool {
+    let mut cur = Some(e);
+    while let Some(err) = cur {
+        if err.is::<tower_http::timeout::TimeoutError>() {
+            return true;
+        }
+        cur = err.source();
+    }
+    false
 }
 
 /// Parse one cloud part on a blocking thread, holding one of the parse permits.
@@ -67,31 +86,17 @@ async fn parse_part(state: &AppState, part_name: &str, part: Part, opts: ReadOpt
     }
 }
 
-/// Intrinsics for one side: its own, else the shared ones.
-fn side_intrinsics(o: &RequestOptions, source: bool) -> Option<Intrinsics> {
-    let own = if source { o.source_intrinsics } else { o.target_intrinsics };
-    own.or(o.intrinsics).map(|k| k.to_intrinsics())
-}
-
-/// Build one job from the parts named `source{suffix}`, `target{suffix}` (and their optional
-/// `*_color{suffix}` colour images) with `options`.
+/// Plan one job from the parts named `source{suffix}`, `target{suffix}` (and their optional
+/// `*_color{suffix}` colour images) with `options`: the clouds parsed, the images decoded, and
+/// the engine's plan (every check and decision) made before anything is queued.
 pub async fn job_from_parts(
     state: &AppState,
     parts: &mut BTreeMap<String, Part>,
     suffix: &str,
     options: &RequestOptions,
-) -> Result<JobInput> {
-    let s = &state.settings;
-    let params = options.registration(s)?;
-    let generation = options.generation(s)?;
-    let images = options.images()?;
+) -> Result<Plan> {
     let depth_scale = options.depth_scale()?;
-    for k in [options.intrinsics, options.source_intrinsics, options.target_intrinsics].into_iter().flatten()
-    {
-        k.to_intrinsics()
-            .validate("options.intrinsics")
-            .map_err(|e| Error { code: ErrorCode::ValidationFailed, ..e })?;
-    }
+    let (source_k, target_k) = (options.intrinsics(true)?, options.intrinsics(false)?);
     let mut take = |name: String| {
         parts.remove(&name).ok_or_else(|| {
             Error::new(
@@ -103,7 +108,6 @@ pub async fn job_from_parts(
     };
     let source = take(format!("source{suffix}"))?;
     let target = take(format!("target{suffix}"))?;
-    let fusion = options.fusion()?;
     let source_color = parts.remove(&format!("source_color{suffix}")).map(|p| p.bytes);
     let target_color = parts.remove(&format!("target_color{suffix}")).map(|p| p.bytes);
     let decode = |name: String, bytes: &Option<Vec<u8>>| -> Result<Option<image::RgbImage>> {
@@ -120,35 +124,22 @@ pub async fn job_from_parts(
             })
             .transpose()
     };
-    let colour = crate::features::FusionInputs {
-        source_image: decode(format!("source_color{suffix}"), &source_color)?,
-        target_image: decode(format!("target_color{suffix}"), &target_color)?,
-        ..Default::default()
-    };
-    let read = |is_source: bool, color: Option<Vec<u8>>| ReadOptions {
-        intrinsics: side_intrinsics(options, is_source),
+    let source_image = decode(format!("source_color{suffix}"), &source_color)?;
+    let target_image = decode(format!("target_color{suffix}"), &target_color)?;
+    let read = |intrinsics, color: Option<Vec<u8>>| ReadOptions {
+        intrinsics,
         depth_scale,
         depth_trunc: None,
         color_image: color,
-        max_points: s.limits.max_points,
+        max_points: state.settings.limits.max_points,
     };
     let (sname, tname) = (format!("source{suffix}"), format!("target{suffix}"));
     let (src, tgt) = tokio::join!(
-        parse_part(state, &sname, source, read(true, source_color)),
-        parse_part(state, &tname, target, read(false, target_color)),
+        parse_part(state, &sname, source, read(source_k, source_color)),
+        parse_part(state, &tname, target, read(target_k, target_color)),
     );
-    let (source, target) = (src?, tgt?);
-    let mut generation = generation;
-    let colour_views = [(&source, &colour.source_image), (&target, &colour.target_image)]
-        .iter()
-        .all(|(c, img)| c.cloud.camera.is_some() && (img.is_some() || c.cloud.colors.is_some()));
-    generation.enabled = crate::engine::generation::decide(
-        options.generation,
-        &fusion,
-        state.engine.capabilities(),
-        colour_views,
-    )?;
-    Ok(JobInput { source, target, params, generation, fusion, colour, images })
+    let request = Request { source: src?, target: tgt?, source_image, target_image, options: options.choices() };
+    state.engine.plan(request)
 }
 
 /// The shared `options` part, if any.

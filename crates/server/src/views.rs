@@ -1,8 +1,10 @@
-//! What clients see of jobs and batches (JSON, described in the OpenAPI document).
+//! What clients see of jobs, batches and models: the server's own response types (JSON,
+//! described in the OpenAPI document), built from copies of the engine's records.
 
 use crate::api_error::ErrorDetail;
 use crate::cloud::io::LoadReport;
-use crate::engine::job::{GenerationReport, JobRecord, JobStatus, Progress};
+use crate::engine::job::{GenerationReport, JobRecord, JobStage, JobStatus, Progress};
+use crate::engine::{Capabilities, ModelInfo};
 use crate::register::result::RegistrationResult;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -16,13 +18,133 @@ pub struct CloudView {
     pub load: LoadReport,
 }
 
-/// What generation did for a job (the engine's report), and whether this server can generate.
+/// A job's status.
+#[derive(Serialize, ToSchema, Clone, Copy, PartialEq, Eq, Debug)]
+#[serde(rename_all = "snake_case")]
+pub enum StatusView {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Canceled,
+}
+
+impl From<JobStatus> for StatusView {
+    fn from(s: JobStatus) -> StatusView {
+        match s {
+            JobStatus::Queued => StatusView::Queued,
+            JobStatus::Running => StatusView::Running,
+            JobStatus::Succeeded => StatusView::Succeeded,
+            JobStatus::Failed => StatusView::Failed,
+            JobStatus::Canceled => StatusView::Canceled,
+        }
+    }
+}
+
+impl StatusView {
+    pub fn is_terminal(self) -> bool {
+        matches!(self, StatusView::Succeeded | StatusView::Failed | StatusView::Canceled)
+    }
+}
+
+/// Where a job is. `step`/`total` count pipeline stages, or denoising steps while generating.
+#[derive(Serialize, ToSchema)]
+pub struct ProgressView {
+    /// queued, generating, downsampling, normals, features, matching, estimating, refining,
+    /// rendering, done, succeeded, failed or canceled.
+    #[schema(value_type = String)]
+    pub stage: JobStage,
+    pub step: usize,
+    pub total: usize,
+    pub percent: f64,
+    /// Jobs ahead of this one while queued (0 = next).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub queue_position: Option<usize>,
+}
+
+impl ProgressView {
+    fn of(p: &Progress, queue_position: Option<usize>) -> ProgressView {
+        ProgressView { stage: p.stage, step: p.step, total: p.total, percent: p.percent, queue_position }
+    }
+}
+
+/// What generation did for a job, and whether this server can generate.
 #[derive(Serialize, ToSchema)]
 pub struct GenerationView {
     /// Whether this server can generate at all.
     pub available: bool,
-    #[serde(flatten)]
-    pub job: GenerationReport,
+    /// Whether the job's plan generates.
+    pub requested: bool,
+    pub ran: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    /// Seed of the initial noise (the registration seed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// Pairs denoised together in this job's lockstep batch.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub batch_size: Option<usize>,
+    /// Seconds the batch's generation took (all its pairs together).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seconds: Option<f64>,
+}
+
+impl GenerationView {
+    fn of(available: bool, g: &GenerationReport) -> GenerationView {
+        GenerationView {
+            available,
+            requested: g.requested,
+            ran: g.ran,
+            reason: g.reason.clone(),
+            seed: g.seed,
+            batch_size: g.batch_size,
+            seconds: g.seconds,
+        }
+    }
+}
+
+/// One model as `/v1/models` shows it.
+#[derive(Serialize, ToSchema)]
+pub struct ModelView {
+    pub name: String,
+    pub kind: String,
+    pub loaded: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub path: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+}
+
+/// What the loaded models allow.
+#[derive(Serialize, ToSchema)]
+pub struct CapabilitiesView {
+    pub generation: bool,
+    /// Why generation is off, when it is.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub generation_reason: Option<String>,
+    /// Image-feature backends this server can run ("color", "keypoints", and "sd" / "dinov2"
+    /// when their weights are loaded).
+    #[schema(value_type = Vec<String>)]
+    pub image_features: Vec<crate::engine::choices::ImageBackend>,
+    pub models: Vec<ModelView>,
+}
+
+impl CapabilitiesView {
+    pub fn of(c: &Capabilities) -> CapabilitiesView {
+        let model = |m: &ModelInfo| ModelView {
+            name: m.name.to_string(),
+            kind: m.kind.to_string(),
+            loaded: m.loaded,
+            path: m.path.clone(),
+            reason: m.reason.clone(),
+        };
+        CapabilitiesView {
+            generation: c.generation,
+            generation_reason: c.generation_reason.clone(),
+            image_features: c.image_features.clone(),
+            models: c.models.iter().map(model).collect(),
+        }
+    }
 }
 
 #[derive(Serialize, ToSchema)]
@@ -39,7 +161,7 @@ pub struct Links {
 #[derive(Serialize, ToSchema)]
 pub struct JobView {
     pub id: String,
-    pub status: JobStatus,
+    pub status: StatusView,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub batch_id: Option<String>,
     /// RFC 3339 UTC times.
@@ -48,7 +170,7 @@ pub struct JobView {
     pub started_at: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub finished_at: Option<String>,
-    pub progress: Progress,
+    pub progress: ProgressView,
     /// Seconds spent waiting and running so far.
     pub queued_seconds: f64,
     pub running_seconds: f64,
@@ -111,8 +233,8 @@ fn seconds_between(a: SystemTime, b: Option<SystemTime>) -> f64 {
     b.unwrap_or_else(SystemTime::now).duration_since(a).map(|d| d.as_secs_f64()).unwrap_or(0.0)
 }
 
-/// Build the view of a job record. `queue_position` comes from the engine; `available` says
-/// whether generation can run on this server.
+/// The view of a copy of a job record. `queue_position` comes from the engine; `available`
+/// says whether generation can run on this server.
 pub fn job_view(
     r: &JobRecord,
     queue_position: Option<usize>,
@@ -121,56 +243,45 @@ pub fn job_view(
     generation_reason: Option<&str>,
 ) -> JobView {
     let base = format!("/v1/registrations/{}", r.id);
-    let mut progress = r.progress.clone();
-    if r.status == JobStatus::Queued {
-        progress.queue_position = Some(queue_position.unwrap_or(0));
-    }
+    let queued = r.status == JobStatus::Queued;
     let output = r.output.as_ref();
     let mut images = BTreeMap::new();
     if let Some(o) = output {
         for name in o.images.keys() {
-            images.insert(name.clone(), format!("{base}/images/{name}.png"));
+            images.insert(name.to_string(), format!("{base}/images/{name}.png"));
         }
     }
-    let requested = r.input.as_ref().map(|i| i.generation.enabled).or(output.map(|o| o.generation.requested));
     let result = output.map(|o| {
         let mut res = o.result.clone();
         res.correspondences.truncate(correspondences);
         res
     });
+    let generation = match output {
+        Some(o) => GenerationView::of(generation_available, &o.generation),
+        None => GenerationView {
+            available: generation_available,
+            requested: r.input.as_ref().is_some_and(|i| i.generation.run),
+            ran: false,
+            reason: (!generation_available).then(|| generation_reason.unwrap_or("").to_string()),
+            seed: None,
+            batch_size: None,
+            seconds: None,
+        },
+    };
     let queued_until = r.started.or(r.finished);
     JobView {
         id: r.id.clone(),
-        status: r.status,
+        status: r.status.into(),
         batch_id: r.batch.clone(),
         created_at: rfc3339(r.created),
         started_at: r.started.map(rfc3339),
         finished_at: r.finished.map(rfc3339),
-        progress,
+        progress: ProgressView::of(&r.progress, queued.then(|| queue_position.unwrap_or(0))),
         queued_seconds: seconds_between(r.created, queued_until),
         running_seconds: r.started.map_or(0.0, |s| seconds_between(s, r.finished)),
-        generation: GenerationView {
-            available: generation_available,
-            job: match output {
-                Some(o) => o.generation.clone(),
-                None => GenerationReport {
-                    requested: requested.unwrap_or(false),
-                    ran: false,
-                    reason: (!generation_available).then(|| generation_reason.unwrap_or("").to_string()),
-                    seed: None,
-                    batch_size: None,
-                    seconds: None,
-                },
-            },
-        },
-        source: r
-            .input
-            .as_ref()
-            .map(|i| CloudView { name: i.source.name.clone(), load: i.source.load.clone() }),
-        target: r
-            .input
-            .as_ref()
-            .map(|i| CloudView { name: i.target.name.clone(), load: i.target.load.clone() }),
+        generation,
+        source: r.input.as_ref().map(|i| CloudView { name: i.source.name.clone(), load: i.source.load.clone() }),
+        target: r.input.as_ref().map(|i| CloudView { name: i.target.name.clone(), load: i.target.load.clone() }),
         result,
         error: r.error.as_ref().map(|e| ErrorDetail {
             code: e.code.as_str().to_string(),

@@ -16,8 +16,8 @@ fn batch_view(state: &AppState, id: &str, jobs: Vec<String>) -> Result<BatchView
     let mut counts = BTreeMap::new();
     let mut expired = 0;
     for j in &jobs {
-        match state.engine.store.read(j, |r| r.status) {
-            Ok(s) => *counts.entry(s.as_str().to_string()).or_insert(0) += 1,
+        match state.engine.job(j) {
+            Ok(r) => *counts.entry(r.status.to_string()).or_insert(0) += 1,
             Err(_) => expired += 1,
         }
     }
@@ -103,9 +103,8 @@ pub async fn submit(State(state): State<AppState>, req: Request) -> ApiResult<Re
                 .with("part", extra.clone()),
         ));
     }
-    let batch_id = uuid::Uuid::new_v4().to_string();
-    let jobs = state.engine.submit(inputs, Some(batch_id.clone()))?;
-    state.batches.lock().unwrap_or_else(|p| p.into_inner()).insert(batch_id.clone(), jobs.clone());
+    let (jobs, batch_id) = state.engine.submit(inputs, true)?;
+    let batch_id = batch_id.ok_or_else(|| Error::internal("a batch submission got no batch id"))?;
     let view = batch_view(&state, &batch_id, jobs)?;
     let mut resp = (StatusCode::ACCEPTED, Json(view)).into_response();
     if let Ok(v) = HeaderValue::from_str(&format!("/v1/batches/{batch_id}")) {
@@ -122,11 +121,6 @@ pub async fn submit(State(state): State<AppState>, req: Request) -> ApiResult<Re
         (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),(status = 200, body = BatchView), (status = 404, body = ErrorBody), (status = 410, body = ErrorBody))
 )]
 pub async fn get(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<BatchView>> {
-    let jobs = state.batches.lock().unwrap_or_else(|p| p.into_inner()).get(&id);
-    let Some(jobs) = jobs else {
-        return Err(ApiError(
-            Error::new(ErrorCode::NotFound, format!("no batch with id {id}")).with("id", id),
-        ));
-    };
+    let jobs = state.engine.batch(&id)?;
     Ok(Json(batch_view(&state, &id, jobs)?))
 }

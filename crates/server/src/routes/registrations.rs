@@ -1,6 +1,7 @@
 //! `/v1/registrations`: submit one pair, poll, wait, stream progress, cancel, fetch images.
 
 use super::read_upload;
+use crate::engine::ImageName;
 use crate::engine::job::JobStatus;
 use crate::error::{Error, ErrorCode};
 use crate::register::{Transform, aligned_cloud};
@@ -39,7 +40,8 @@ pub fn view_of(state: &AppState, id: &str, correspondences: Option<usize>) -> Re
     let n = correspondences.unwrap_or(state.settings.results.default_correspondences);
     let caps = state.engine.capabilities();
     let pos = state.engine.queue_position(id);
-    state.engine.store.read(id, |r| job_view(r, pos, n, caps.generation, caps.generation_reason.as_deref()))
+    let record = state.engine.job(id)?;
+    Ok(job_view(&record, pos, n, caps.generation, caps.generation_reason.as_deref()))
 }
 
 fn with_location(status: StatusCode, view: JobView) -> Response {
@@ -53,15 +55,15 @@ fn with_location(status: StatusCode, view: JobView) -> Response {
 
 /// Wait until the job ends or `secs` pass; true when it ended.
 pub async fn wait_for(state: &AppState, id: &str, secs: f64) -> Result<bool, Error> {
-    let mut rx = state.engine.store.subscribe(id)?;
+    let mut rx = state.engine.subscribe(id)?;
     let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(secs.max(0.0));
     loop {
-        if state.engine.store.read(id, |r| r.status.is_terminal())? {
+        if state.engine.job(id)?.status.is_terminal() {
             return Ok(true);
         }
         match tokio::time::timeout_at(deadline, rx.changed()).await {
             Ok(Ok(())) => continue,
-            Ok(Err(_)) => return Ok(state.engine.store.read(id, |r| r.status.is_terminal()).unwrap_or(true)),
+            Ok(Err(_)) => return Ok(state.engine.job(id).map(|r| r.status.is_terminal()).unwrap_or(true)),
             Err(_) => return Ok(false),
         }
     }
@@ -102,7 +104,7 @@ pub async fn submit(
     let wait = wait_seconds(&state, q.wait)?;
     let mut parts = read_upload(&state, req).await?;
     let options = options_part(&mut parts, "options")?.unwrap_or_default();
-    let input = job_from_parts(&state, &mut parts, "", &options).await?;
+    let plan = job_from_parts(&state, &mut parts, "", &options).await?;
     if let Some(extra) = parts.keys().next() {
         return Err(ApiError(
             Error::new(
@@ -114,7 +116,7 @@ pub async fn submit(
             .with("part", extra.clone()),
         ));
     }
-    let id = state.engine.submit(vec![input], None)?.remove(0);
+    let id = state.engine.submit(vec![plan], false)?.0.remove(0);
     let finished = match wait {
         Some(secs) => wait_for(&state, &id, secs).await?,
         None => false,
@@ -174,7 +176,7 @@ pub async fn events(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
-    let rx = state.engine.store.subscribe(&id)?;
+    let rx = state.engine.subscribe(&id)?;
     let stream = futures_util::stream::unfold(
         (state, id, rx, false, true),
         |(state, id, mut rx, ended, first)| async move {
@@ -214,14 +216,15 @@ pub async fn image(
     Path((id, file)): Path<(String, String)>,
 ) -> ApiResult<Response> {
     let name = file.strip_suffix(".png").unwrap_or(&file).to_string();
-    let (status, output) = state.engine.store.read(&id, |r| (r.status, r.output.clone()))?;
-    let Some(output) = output else {
-        return Err(not_finished(&id, status));
+    let record = state.engine.job(&id)?;
+    let Some(output) = record.output else {
+        return Err(not_finished(&id, record.status));
     };
-    match output.images.get(&name) {
+    let png = name.parse::<ImageName>().ok().and_then(|n| output.images.get(&n));
+    match png {
         Some(png) => Ok(([(header::CONTENT_TYPE, "image/png")], png.as_ref().clone()).into_response()),
         None => {
-            let have: Vec<&String> = output.images.keys().collect();
+            let have: Vec<String> = output.images.keys().map(|k| k.to_string()).collect();
             let why = if ["condition", "source", "target", "canvas"].contains(&name.as_str())
                 && !output.generation.ran
             {
@@ -244,9 +247,9 @@ fn not_finished(id: &str, status: JobStatus) -> ApiError {
     ApiError(
         Error::new(
             ErrorCode::NotReady,
-            format!("job {id} is {}: images and clouds exist once it succeeded", status.as_str()),
+            format!("job {id} is {status}: images and clouds exist once it succeeded"),
         )
-        .with("status", status.as_str()),
+        .with("status", status.to_string()),
     )
 }
 
@@ -263,10 +266,9 @@ fn not_finished(id: &str, status: JobStatus) -> ApiError {
     )
 )]
 pub async fn aligned_ply(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
-    let (status, input, output) =
-        state.engine.store.read(&id, |r| (r.status, r.input.clone(), r.output.clone()))?;
-    let (Some(input), Some(output)) = (input, output) else {
-        return Err(not_finished(&id, status));
+    let record = state.engine.job(&id)?;
+    let (Some(input), Some(output)) = (record.input, record.output) else {
+        return Err(not_finished(&id, record.status));
     };
     let bytes = tokio::task::spawn_blocking(move || {
         let t = Transform::from_fn(|i, j| output.result.transform[i][j]);

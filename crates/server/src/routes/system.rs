@@ -1,6 +1,6 @@
 //! Health, readiness, models, metrics and the OpenAPI document.
 
-use crate::engine::Capabilities;
+use crate::views::CapabilitiesView;
 use crate::api_error::ErrorBody;
 use crate::state::AppState;
 use axum::Json;
@@ -26,7 +26,7 @@ pub struct Readiness {
     pub queue_depth: usize,
     pub queue_capacity: usize,
     pub running_jobs: u64,
-    pub capabilities: Capabilities,
+    pub capabilities: CapabilitiesView,
 }
 
 /// Liveness: answers while the process runs (no authentication).
@@ -49,16 +49,16 @@ pub async fn readyz(State(state): State<AppState>) -> Response {
         queue_depth: state.engine.queue_depth(),
         queue_capacity: state.engine.queue_capacity(),
         running_jobs: state.engine.running_jobs(),
-        capabilities: state.engine.capabilities().clone(),
+        capabilities: CapabilitiesView::of(state.engine.capabilities()),
     };
     let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
     (status, Json(body)).into_response()
 }
 
 /// The models this server holds and what they allow.
-#[utoipa::path(get, path = "/v1/models", tag = "system", responses((status = 200, body = Capabilities), (status = 401, body = ErrorBody)))]
-pub async fn models(State(state): State<AppState>) -> Json<Capabilities> {
-    Json(state.engine.capabilities().clone())
+#[utoipa::path(get, path = "/v1/models", tag = "system", responses((status = 200, body = CapabilitiesView), (status = 401, body = ErrorBody)))]
+pub async fn models(State(state): State<AppState>) -> Json<CapabilitiesView> {
+    Json(CapabilitiesView::of(state.engine.capabilities()))
 }
 
 /// Prometheus metrics (text exposition format).
@@ -68,9 +68,9 @@ pub async fn metrics(State(state): State<AppState>) -> Response {
     let m = &state.metrics;
     m.queue_depth.set(state.engine.queue_depth() as i64);
     m.jobs_running.set(state.engine.running_jobs() as i64);
-    m.results_memory.set(state.engine.store.bytes() as i64);
+    m.results_memory.set(state.engine.results_bytes() as i64);
     for model in &state.engine.capabilities().models {
-        m.models_loaded.with_label_values(&[&model.name]).set(i64::from(model.loaded));
+        m.models_loaded.with_label_values(&[model.name]).set(i64::from(model.loaded));
     }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], m.render()).into_response()
 }

@@ -1,34 +1,45 @@
-//! Diagnostics, not a test: how many correspondences of each match set are right under the
-//! ground truth, per pair of a benchmark suite. Run by hand:
-//! `GPCR_DIAG_PAIRS=/tmp/pairs/7s-gap200 cargo test --release --test fusion_diag -- --ignored --nocapture`
-//! (`GPCR_DIAG_OPTIONS` takes a JSON object of fusion options).
+//! Diagnostics of the fusion on a benchmark suite with ground truth (colour views): how many
+//! correspondences of each match set are right, and how often the true match ranks first in
+//! each descriptor space. Run by hand:
+//! `GPCR_DIAG_PAIRS=/tmp/pairs/7s-gap200 cargo bench --bench fusion_diag`
+//! (`GPCR_DIAG_OPTIONS` takes a JSON object of fusion options, `GPCR_DIAG_W` the concat weight).
 
 use gpcr::eval::{list_pairs, read_matrix};
-use gpcr::features::register::{dense_sets, keypoint_set, resolve_views};
-use gpcr::features::{FusionInputs, FusionOptions, ImageBackend};
+use gpcr::features::lift::View;
+use gpcr::features::sets::{dense_sets, keypoint_set};
+use gpcr::features::{FusionOptions, ImageBackend};
 use gpcr::register::params::RegistrationParams;
 use gpcr::register::pipeline::{Quiet, geometric_matches, prepare};
 use gpcr::register::transform_point;
 
-#[test]
-#[ignore]
-fn match_set_precision() {
-    let Ok(dir) = std::env::var("GPCR_DIAG_PAIRS") else { return };
+fn main() {
+    let Ok(dir) = std::env::var("GPCR_DIAG_PAIRS") else {
+        eprintln!("set GPCR_DIAG_PAIRS to a folder made by ../shared/bench/rgbd_pairs.py");
+        return;
+    };
+    match_set_precision(&dir);
+    descriptor_ranks(&dir);
+}
+
+/// Both views in colour, through each cloud's camera.
+fn colour_views(pair: &gpcr::eval::PairEntry, s: &gpcr::cloud::PointCloud, t: &gpcr::cloud::PointCloud) -> (View, View) {
+    let img = |r: &str| pair.color_image(r).unwrap();
+    let (is, it) = (img("source"), img("target"));
+    (View::new(s, is.as_ref()).expect("a colour view"), View::new(t, it.as_ref()).expect("a colour view"))
+}
+
+fn match_set_precision(dir: &str) {
     let o: FusionOptions = std::env::var("GPCR_DIAG_OPTIONS")
         .map(|s| serde_json::from_str(&s).expect("options JSON"))
         .unwrap_or_default();
     let p = RegistrationParams::default();
     let mut totals = std::collections::BTreeMap::<String, (usize, usize)>::new();
-    for pair in list_pairs(std::path::Path::new(&dir)).unwrap() {
-        let (s, t) = pair.clouds(usize::MAX).unwrap();
-        let img = |r: &str| pair.color_image(r).unwrap();
-        let inputs =
-            FusionInputs { source_image: img("source"), target_image: img("target"), ..Default::default() };
+    for pair in list_pairs(std::path::Path::new(dir)).unwrap() {
+        let [(s, _), (t, _)] = pair.clouds(usize::MAX).unwrap();
         let gt = read_matrix(&pair.dir.join("gt.txt")).unwrap();
         let mut pp = prepare(&s, &t, &p, &Quiet).unwrap();
         let geo = geometric_matches(&mut pp, &p);
-        let mut report = Default::default();
-        let (vs, vt) = resolve_views(&s, &t, &inputs, &o, &mut report).unwrap().unwrap();
+        let (vs, vt) = colour_views(&pair, &s, &t);
         let mut sets = vec![(geo, serde_json::Value::Null)];
         for &b in &o.image_features {
             if b == ImageBackend::Keypoints {
@@ -67,13 +78,10 @@ fn match_set_precision() {
 
 /// For source points in the ground-truth overlap: how often the true target point is the
 /// nearest (or among the 10 nearest) in each descriptor space.
-#[test]
-#[ignore]
-fn descriptor_ranks() {
+fn descriptor_ranks(dir: &str) {
     use gpcr::features::fuse::concat;
-    use gpcr::features::register::lifted_image_features;
+    use gpcr::features::sets::lifted_image_features;
     use gpcr::register::matching::Features;
-    let Ok(dir) = std::env::var("GPCR_DIAG_PAIRS") else { return };
     let o: FusionOptions = std::env::var("GPCR_DIAG_OPTIONS")
         .map(|s| serde_json::from_str(&s).expect("options JSON"))
         .unwrap_or_default();
@@ -90,15 +98,11 @@ fn descriptor_ranks() {
         }
         (h1, h10)
     };
-    for pair in list_pairs(std::path::Path::new(&dir)).unwrap() {
-        let (s, t) = pair.clouds(usize::MAX).unwrap();
-        let img = |r: &str| pair.color_image(r).unwrap();
-        let inputs =
-            FusionInputs { source_image: img("source"), target_image: img("target"), ..Default::default() };
+    for pair in list_pairs(std::path::Path::new(dir)).unwrap() {
+        let [(s, _), (t, _)] = pair.clouds(usize::MAX).unwrap();
         let gt = read_matrix(&pair.dir.join("gt.txt")).unwrap();
         let pp = prepare(&s, &t, &p, &Quiet).unwrap();
-        let mut report = Default::default();
-        let (vs, vt) = resolve_views(&s, &t, &inputs, &o, &mut report).unwrap().unwrap();
+        let (vs, vt) = colour_views(&pair, &s, &t);
         let v = pp.voxel.voxel;
         let truth: Vec<(usize, usize)> = pp
             .source

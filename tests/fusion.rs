@@ -199,7 +199,8 @@ fn cli_register_takes_fusion_flags_and_reports_them() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("dinov2") && err.contains("weights"), "{err}");
     let bad = gpcr().args(["register", "a.ply", "b.ply", "--fusion", "sum"]).output().unwrap();
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("concat, noisy_and, none"));
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("\"sum\"") && err.contains("concat") && err.contains("noisy_and"), "{err}");
 }
 
 #[test]

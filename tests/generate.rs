@@ -295,9 +295,9 @@ fn register_with_the_generator_uses_generated_views_and_stays_right() {
     let g = &doc["generation"];
     assert_eq!(g["ran"], true, "{g}");
     assert_eq!(g["seed"], 5);
-    assert!(g["source_camera"].as_str().unwrap().contains("virtual"), "{g}");
     let f = &doc["result"]["fusion"];
-    assert!(f["image_source"].as_str().unwrap().starts_with("generated"), "{f}");
+    assert_eq!(f["image_source"], "generated", "{f}");
+    assert!(f["why"].as_str().unwrap().contains("virtual"), "{f}");
     let labels: Vec<String> = f["sets"].as_array().unwrap().iter().map(|s| s["label"].to_string()).collect();
     assert!(labels.len() >= 3, "geometry plus fused sets from the generated views: {labels:?}");
     let rows: [[f64; 4]; 4] = serde_json::from_value(doc["result"]["transform"].clone()).unwrap();

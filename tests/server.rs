@@ -454,3 +454,27 @@ async fn configured_generator_batches_pairs_in_lockstep_and_serves_the_images() 
     assert_eq!((s, c.as_str()), (503, "model_unavailable"), "{body}");
     srv.stop().await;
 }
+
+/// An upload slower than `server.upload_timeout_s` is 408 `request_timeout`, as the error table
+/// says (it was 400 `invalid_argument`, "malformed multipart body: failed to read stream").
+/// Needs no data: the upload never completes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_upload_is_a_request_timeout() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let srv = TestServer::start(&[("GPCR_SERVER__UPLOAD_TIMEOUT_S", "1")]).await;
+    let addr = srv.base.trim_start_matches("http://").to_string();
+    let mut sock = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let head = format!(
+        "POST /v1/registrations HTTP/1.1\r\nHost: {addr}\r\nContent-Type: multipart/form-data; boundary=XX\r\n\
+         Content-Length: 100000\r\n\r\n--XX\r\nContent-Disposition: form-data; name=\"source\"; filename=\"a.ply\"\r\n\r\nply\n"
+    );
+    sock.write_all(head.as_bytes()).await.unwrap();
+    // ...and nothing more: the server must give up after a second and say why.
+    let mut buf = Vec::new();
+    let read = tokio::time::timeout(Duration::from_secs(20), sock.read_to_end(&mut buf)).await;
+    assert!(read.is_ok(), "the server answered within 20 s");
+    let text = String::from_utf8_lossy(&buf);
+    assert!(text.starts_with("HTTP/1.1 408"), "{text}");
+    assert!(text.contains("\"request_timeout\"") && text.contains("upload_timeout_s"), "{text}");
+    srv.stop().await;
+}

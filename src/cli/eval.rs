@@ -94,6 +94,12 @@ pub fn run(a: EvalArgs) -> Result<i32> {
         pairs.truncate(n);
     }
     let registrar = a.generation.registrar()?;
+    // Bad choices are refused once, before any pair is read.
+    let mut options = RequestOptions::default();
+    a.reg.apply(&mut options)?;
+    a.fusion.apply(&mut options)?;
+    a.generation.apply(&mut options);
+    registrar.check(&options)?;
     let mut out = std::fs::File::create(&a.out).map_err(|e| Error::io(&a.out, &e))?;
     let bar = ProgressBar::with_draw_target(Some(pairs.len() as u64), ProgressDrawTarget::stderr());
     bar.set_style(

@@ -56,12 +56,15 @@ pub struct RegisterArgs {
 }
 
 pub fn run(a: RegisterArgs) -> Result<i32> {
-    let (source, src_report) = read_cloud(&a.source, &a.clouds.read_options(true, a.reg.max_points)?)?;
-    let (target, tgt_report) = read_cloud(&a.target, &a.clouds.read_options(false, a.reg.max_points)?)?;
     let mut options = RequestOptions::default();
     a.reg.apply(&mut options)?;
     a.fusion.apply(&mut options)?;
     a.generation.apply(&mut options);
+    let registrar = a.generation.registrar()?;
+    // Bad choices are refused before the clouds are read.
+    registrar.check(&options)?;
+    let (source, src_report) = read_cloud(&a.source, &a.clouds.read_options(true, a.reg.max_points)?)?;
+    let (target, tgt_report) = read_cloud(&a.target, &a.clouds.read_options(false, a.reg.max_points)?)?;
     // --source-color/--target-color images are the views' uploaded colour for image features too.
     let image = |p: &Option<PathBuf>| p.as_deref().map(gpcr::eval::read_rgb).transpose();
     let request = Request {
@@ -71,7 +74,6 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
         target_image: image(&a.clouds.target_color)?,
         options,
     };
-    let registrar = a.generation.registrar()?;
     let (plan, outcome) = register_request(&registrar, request, a.generation.write_images.as_deref())?;
     let result = &outcome.result;
     if let Some(path) = &a.write_aligned {

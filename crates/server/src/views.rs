@@ -20,6 +20,7 @@ pub struct CloudView {
 
 /// A job's status.
 #[derive(Serialize, ToSchema, Clone, Copy, PartialEq, Eq, Debug)]
+#[schema(as = JobStatus)]
 #[serde(rename_all = "snake_case")]
 pub enum StatusView {
     Queued,
@@ -49,6 +50,7 @@ impl StatusView {
 
 /// Where a job is. `step`/`total` count pipeline stages, or denoising steps while generating.
 #[derive(Serialize, ToSchema)]
+#[schema(as = Progress)]
 pub struct ProgressView {
     /// queued, generating, downsampling, normals, features, matching, estimating, refining,
     /// rendering, done, succeeded, failed or canceled.
@@ -105,6 +107,7 @@ impl GenerationView {
 
 /// One model as `/v1/models` shows it.
 #[derive(Serialize, ToSchema)]
+#[schema(as = ModelInfo)]
 pub struct ModelView {
     pub name: String,
     pub kind: String,
@@ -117,6 +120,7 @@ pub struct ModelView {
 
 /// What the loaded models allow.
 #[derive(Serialize, ToSchema)]
+#[schema(as = Capabilities)]
 pub struct CapabilitiesView {
     pub generation: bool,
     /// Why generation is off, when it is.

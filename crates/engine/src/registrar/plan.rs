@@ -5,7 +5,7 @@ use crate::error::{Error, ErrorCode, Result};
 use crate::features::{FusionOptions, ImageBackend, ImageSource};
 use crate::generate::{GenerationParams, SamplerKind};
 use crate::register::params::RegistrationParams;
-use crate::request::{CloudInput, ImageName, Request};
+use crate::request::{CloudInput, ImageName, Request, RequestOptions};
 
 /// A registration, decided: what `run` executes.
 #[derive(Debug, Clone)]
@@ -93,9 +93,7 @@ impl Registrar {
     /// Check and decide everything about `r`. Asking for what these models cannot do is
     /// `model_unavailable`; inconsistent or out-of-range choices are `validation_failed`.
     pub fn plan(&self, r: Request) -> Result<Plan> {
-        let params = r.options.registration(&self.defaults)?;
-        let fusion = r.options.fusion()?;
-        let gen_params = r.options.generation_params(&self.defaults)?;
+        let (params, fusion, gen_params) = self.check(&r.options)?;
         let caps = self.capabilities();
         for b in &fusion.image_features {
             if !caps.image_features.contains(b) {
@@ -134,6 +132,13 @@ impl Registrar {
         }
         plan.generation.run = self.decide_generation(r.options.generation, &plan.fusion, colour)?;
         Ok(plan)
+    }
+
+    /// The choices checked without the clouds: the registration parameters, the fusion options
+    /// and the generator's settings, each against its ranges. Callers that read large files
+    /// first (the CLI) check here before reading.
+    pub fn check(&self, o: &RequestOptions) -> Result<(RegistrationParams, FusionOptions, GenerationParams)> {
+        Ok((o.registration(&self.defaults)?, o.fusion()?, o.generation_params(&self.defaults)?))
     }
 
     /// Whether to generate: as asked, else when the fusion will use generated images (image

@@ -233,7 +233,7 @@ mod tests {
             assert_eq!(s.parse::<FusionStrategy>().unwrap().to_string(), s);
         }
         let e = "bogus".parse::<FusionStrategy>().unwrap_err();
-        assert!(e.contains("concat, noisy_and, none"), "{e}");
+        assert!(e.contains("\"bogus\"") && e.contains("concat") && e.contains("noisy_and"), "{e}");
     }
 
     #[test]

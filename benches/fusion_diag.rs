@@ -22,7 +22,11 @@ fn main() {
 }
 
 /// Both views in colour, through each cloud's camera.
-fn colour_views(pair: &gpcr::eval::PairEntry, s: &gpcr::cloud::PointCloud, t: &gpcr::cloud::PointCloud) -> (View, View) {
+fn colour_views(
+    pair: &gpcr::eval::PairEntry,
+    s: &gpcr::cloud::PointCloud,
+    t: &gpcr::cloud::PointCloud,
+) -> (View, View) {
     let img = |r: &str| pair.color_image(r).unwrap();
     let (is, it) = (img("source"), img("target"));
     (View::new(s, is.as_ref()).expect("a colour view"), View::new(t, it.as_ref()).expect("a colour view"))

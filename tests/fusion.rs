@@ -81,9 +81,16 @@ fn every_combination_registers_an_overlapping_pair_and_reports_its_choice() {
         assert!(r.success && re < 3.0 && te < 0.08, "{label}: {re:.2} deg {te:.3} m");
         let f = r.fusion.as_ref().expect("fusion report");
         assert_eq!(f.image_source, ImageSourceUsed::Color);
-        assert_eq!((f.source_view, f.target_view), (Some(ImageOrigin::UploadedImage), Some(ImageOrigin::UploadedImage)));
+        assert_eq!(
+            (f.source_view, f.target_view),
+            (Some(ImageOrigin::UploadedImage), Some(ImageOrigin::UploadedImage))
+        );
         assert_eq!(f.sets[0].label, MatchSetLabel::Geometry);
-        assert!(f.sets.iter().any(|x| x.label.to_string() == label && x.matches > 0), "{label}: {:?}", f.sets);
+        assert!(
+            f.sets.iter().any(|x| x.label.to_string() == label && x.matches > 0),
+            "{label}: {:?}",
+            f.sets
+        );
         assert_eq!(f.winner, r.match_set);
         assert!(!f.why.is_empty());
         let doc = serde_json::to_value(&r).unwrap();
@@ -107,7 +114,10 @@ fn per_point_colours_are_an_image_source_too() {
     let o = RequestOptions { image_source: Some(ImageSource::Auto), ..Default::default() };
     let r = register_fused(&registrar(false), &s, &t, (None, None), o).unwrap();
     let f = r.fusion.as_ref().unwrap();
-    assert_eq!((f.source_view, f.target_view), (Some(ImageOrigin::PointColors), Some(ImageOrigin::PointColors)));
+    assert_eq!(
+        (f.source_view, f.target_view),
+        (Some(ImageOrigin::PointColors), Some(ImageOrigin::PointColors))
+    );
     assert_eq!(f.backends, vec![ImageBackend::Color]);
     let (re, te) = pose_errors(&as_matrix(&r.transform), &frame_gt(300, 340));
     assert!(re < 3.0 && te < 0.1, "{re:.2} deg {te:.3} m");
@@ -125,7 +135,10 @@ fn without_colour_auto_is_exactly_geometry() {
     let f = fused.fusion.unwrap();
     assert_eq!(f.image_source, ImageSourceUsed::None);
     assert!(f.why.contains("no colour for both views"), "{}", f.why);
-    assert_eq!((f.winner, serde_json::to_value(&f).unwrap()["strategy"].clone()), (MatchSetLabel::Geometry, "none".into()));
+    assert_eq!(
+        (f.winner, serde_json::to_value(&f).unwrap()["strategy"].clone()),
+        (MatchSetLabel::Geometry, "none".into())
+    );
     // Asking for colour explicitly is refused at planning, saying what is missing.
     let o = RequestOptions { image_source: Some(ImageSource::Color), ..Default::default() };
     let e = register_fused(&reg, &s, &t, (None, None), o).unwrap_err();
@@ -278,11 +291,16 @@ fn two_dense_backends_keep_apart_and_the_winner_reports_its_own_correspondences(
         ..Default::default()
     };
     let p = RegistrationParams::default();
-    let r = register_fused(&registrar(true), &frame_cloud(100), &frame_cloud(150), images(100, 150), o).unwrap();
+    let r =
+        register_fused(&registrar(true), &frame_cloud(100), &frame_cloud(150), images(100, 150), o).unwrap();
     let f = r.fusion.as_ref().unwrap();
     let labels: Vec<String> = f.sets.iter().map(|s| s.label.to_string()).collect();
     assert_eq!(labels, ["geometry", "color+noisy_and", "color+concat", "dinov2+noisy_and", "dinov2+concat"]);
-    assert!(labels.contains(&r.match_set.to_string()) && f.winner == r.match_set, "{} {labels:?}", r.match_set);
+    assert!(
+        labels.contains(&r.match_set.to_string()) && f.winner == r.match_set,
+        "{} {labels:?}",
+        r.match_set
+    );
     // Inliers are decided on voxel centroids and reported as each voxel's original point, which
     // lies within a voxel diagonal of it on either side.
     let (v, inlier_dist) = (r.voxel.voxel, (p.inlier_factor * r.voxel.voxel as f64) as f32);

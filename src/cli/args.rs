@@ -57,7 +57,8 @@ pub fn named_values(flag: &str, pairs: &[String]) -> Result<serde_json::Map<Stri
         let Some((name, value)) = text.split_once('=') else {
             return Err(Error::invalid_argument(flag, text, "expected NAME=VALUE"));
         };
-        let value = serde_json::from_str(value).unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
+        let value =
+            serde_json::from_str(value).unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
         out.insert(name.to_string(), value);
     }
     Ok(out)

@@ -108,7 +108,10 @@ impl GenerationFlags {
 }
 
 /// Write a run's generated PNGs (condition, source, target, canvas) into `dir`.
-pub fn write_images(dir: &Path, images: &std::collections::BTreeMap<gpcr::engine::ImageName, std::sync::Arc<Vec<u8>>>) -> Result<()> {
+pub fn write_images(
+    dir: &Path,
+    images: &std::collections::BTreeMap<gpcr::engine::ImageName, std::sync::Arc<Vec<u8>>>,
+) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, &e))?;
     for (name, png) in images {
         let path = dir.join(format!("{name}.png"));

@@ -143,7 +143,9 @@ fn print_summary(a: &RegisterArgs, s: &LoadReport, t: &LoadReport, r: &Registrat
         let names = |v: &[String]| if v.is_empty() { "none".to_string() } else { v.join(",") };
         let backends: Vec<String> = f.backends.iter().map(|b| b.to_string()).collect();
         let strategies: Vec<String> = f.strategy.iter().map(|s| s.to_string()).collect();
-        let origin = |o: Option<_>| o.map_or("none".to_string(), |o: gpcr::register::result::ImageOrigin| o.to_string());
+        let origin = |o: Option<_>| {
+            o.map_or("none".to_string(), |o: gpcr::register::result::ImageOrigin| o.to_string())
+        };
         println!(
             "images  {} (source {}, target {}), features {}, fusion {}",
             f.image_source,

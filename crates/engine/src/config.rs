@@ -334,15 +334,17 @@ mod tests {
         let e = Settings::load(None, env(&[("GPCR_MODELS__SD", "/no/such/dir")]), &FlagOverrides::default())
             .unwrap_err();
         assert!(e.message.contains("models.sd"), "{}", e.message);
-        let e = Settings::load(None, env(&[("GPCR_REGISTRATION__REFINE", "gicpp")]), &FlagOverrides::default())
-            .unwrap_err();
+        let e =
+            Settings::load(None, env(&[("GPCR_REGISTRATION__REFINE", "gicpp")]), &FlagOverrides::default())
+                .unwrap_err();
         assert!(e.message.contains("refine") && e.message.contains("point_to_plane"), "{}", e.message);
     }
 
     #[test]
     fn printed_settings_mask_the_token() {
-        let s = Settings::load(None, env(&[("GPCR_SERVER__AUTH_TOKEN", "s3cret")]), &FlagOverrides::default())
-            .unwrap();
+        let s =
+            Settings::load(None, env(&[("GPCR_SERVER__AUTH_TOKEN", "s3cret")]), &FlagOverrides::default())
+                .unwrap();
         assert_eq!(s.server.auth_token, "s3cret");
         let shown = toml::to_string(&s.printable()).unwrap();
         assert!(!shown.contains("s3cret") && shown.contains("***"), "{shown}");

@@ -120,10 +120,11 @@ impl LoadedModels {
                 Some(why)
             }
         };
-        let image_features = [ImageBackend::Color, ImageBackend::Keypoints, ImageBackend::Sd, ImageBackend::Dinov2]
-            .into_iter()
-            .filter(|b| available(*b, &features))
-            .collect();
+        let image_features =
+            [ImageBackend::Color, ImageBackend::Keypoints, ImageBackend::Sd, ImageBackend::Dinov2]
+                .into_iter()
+                .filter(|b| available(*b, &features))
+                .collect();
         let capabilities = Capabilities {
             generation: features.sd.is_some(),
             generation_reason,

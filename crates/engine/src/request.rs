@@ -149,7 +149,8 @@ impl RequestOptions {
             ..Default::default()
         };
         let p: RegistrationParams = with_overrides(&base, &self.params, "params", "registration parameter")?;
-        crate::register::pipeline::validate(&p).map_err(|e| Error { code: ErrorCode::ValidationFailed, ..e })?;
+        crate::register::pipeline::validate(&p)
+            .map_err(|e| Error { code: ErrorCode::ValidationFailed, ..e })?;
         Ok(p)
     }
 
@@ -173,8 +174,12 @@ impl RequestOptions {
 
     /// The fusion options: defaults (colour + noisy-AND), the named overrides, then these.
     pub fn fusion(&self) -> Result<FusionOptions> {
-        let mut o: FusionOptions =
-            with_overrides(&FusionOptions::default(), &self.fusion_options, "fusion_options", "fusion option")?;
+        let mut o: FusionOptions = with_overrides(
+            &FusionOptions::default(),
+            &self.fusion_options,
+            "fusion_options",
+            "fusion option",
+        )?;
         if let Some(v) = self.image_source {
             o.image_source = v;
         }
@@ -252,7 +257,8 @@ mod tests {
         let e = RequestOptions { params, ..Default::default() }.registration(&defaults()).unwrap_err();
         assert_eq!(e.code, ErrorCode::ValidationFailed);
         assert!(e.message.contains("params.nope"), "{}", e.message);
-        let e = RequestOptions { voxel: Some(-1.0), ..Default::default() }.registration(&defaults()).unwrap_err();
+        let e =
+            RequestOptions { voxel: Some(-1.0), ..Default::default() }.registration(&defaults()).unwrap_err();
         assert!(e.message.contains("voxel"), "{}", e.message);
         // The generator's own range, refused at submission instead of when the job runs.
         let e = RequestOptions { guidance: Some(150.0), ..Default::default() }

@@ -164,7 +164,10 @@ impl Engine {
     /// `GET /v1/batches/{id}`. A refused submission leaves nothing behind and touches no other job.
     pub fn submit(&self, plans: Vec<Plan>, as_batch: bool) -> Result<(Vec<JobId>, Option<BatchId>)> {
         if !self.accepting() {
-            return Err(Error::new(ErrorCode::ShuttingDown, "the server is shutting down and takes no new jobs"));
+            return Err(Error::new(
+                ErrorCode::ShuttingDown,
+                "the server is shutting down and takes no new jobs",
+            ));
         }
         let now = SystemTime::now();
         let batch = as_batch.then(|| uuid::Uuid::new_v4().to_string());
@@ -198,7 +201,10 @@ impl Engine {
                 Err(match e {
                     PushError::Full { len } => Error::new(
                         ErrorCode::QueueFull,
-                        format!("the job queue is full ({len} of {} waiting); retry later", self.queue.capacity),
+                        format!(
+                            "the job queue is full ({len} of {} waiting); retry later",
+                            self.queue.capacity
+                        ),
                     )
                     .with("retry_after_s", self.retry_after_secs())
                     .with("queue_depth", len),

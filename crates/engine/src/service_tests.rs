@@ -18,7 +18,12 @@ fn cloud(n: usize) -> CloudInput {
             pts.extend([[a, b, 0.0], [a, 0.0, b], [0.0, a, b]]);
         }
     }
-    let load = LoadReport { format: Format::Xyz, has_normals: false, has_colors: false, sanitize: Default::default() };
+    let load = LoadReport {
+        format: Format::Xyz,
+        has_normals: false,
+        has_colors: false,
+        sanitize: Default::default(),
+    };
     CloudInput { name: "x".into(), cloud: PointCloud::from_points(pts), load }
 }
 
@@ -69,7 +74,10 @@ fn jobs_run_and_report_generation_off() {
     assert_eq!(wait_terminal(&e, &id), JobStatus::Succeeded);
     let out = e.job(&id).unwrap().output.unwrap();
     assert!(out.images.contains_key(&ImageName::Preview));
-    assert!(!out.generation.ran && out.generation.reason.as_deref().unwrap_or("").contains("no diffusion weights"));
+    assert!(
+        !out.generation.ran
+            && out.generation.reason.as_deref().unwrap_or("").contains("no diffusion weights")
+    );
     assert!(!e.capabilities().generation);
 }
 
@@ -107,7 +115,12 @@ fn a_refused_submission_leaves_finished_jobs_alone() {
 }
 
 /// Panics on clouds with exactly 5x5x3 points, runs normally otherwise.
-fn panicky(r: &Registrar, plan: &Plan, g: Option<crate::registrar::Generated>, obs: &dyn crate::register::pipeline::Observer) -> Result<Outcome> {
+fn panicky(
+    r: &Registrar,
+    plan: &Plan,
+    g: Option<crate::registrar::Generated>,
+    obs: &dyn crate::register::pipeline::Observer,
+) -> Result<Outcome> {
     if plan.source.cloud.len() == 75 {
         panic!("injected failure");
     }
@@ -116,7 +129,8 @@ fn panicky(r: &Registrar, plan: &Plan, g: Option<crate::registrar::Generated>, o
 
 #[test]
 fn a_panicking_job_fails_alone() {
-    let e = Engine::start_with_runner(config(8, ModelConfig::default()), Arc::new(NoTelemetry), panicky).unwrap();
+    let e =
+        Engine::start_with_runner(config(8, ModelConfig::default()), Arc::new(NoTelemetry), panicky).unwrap();
     let mut empty = e.plan(request(5, options())).unwrap();
     empty.source.cloud.points.clear();
     let plans = vec![e.plan(request(5, options())).unwrap(), empty, e.plan(request(30, options())).unwrap()];
@@ -130,7 +144,11 @@ fn a_panicking_job_fails_alone() {
 
 fn generating_engine() -> Arc<Engine> {
     let tiny = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/generate/tiny"));
-    let models = ModelConfig { sd: Some(tiny.join("sd")), controlnet: Some(tiny.join("controlnet")), ..Default::default() };
+    let models = ModelConfig {
+        sd: Some(tiny.join("sd")),
+        controlnet: Some(tiny.join("controlnet")),
+        ..Default::default()
+    };
     Engine::start(config(8, models), Arc::new(NoTelemetry)).unwrap()
 }
 

@@ -285,7 +285,10 @@ mod tests {
         let s = JobStore::new(Duration::from_secs(10), 1 << 30);
         let t0 = SystemTime::UNIX_EPOCH + Duration::from_secs(1000);
         s.insert_all(vec![record("done", JobStatus::Succeeded, Some(t0))], None);
-        s.insert_all(vec![record("x", JobStatus::Queued, None), record("y", JobStatus::Queued, None)], Some("b".into()));
+        s.insert_all(
+            vec![record("x", JobStatus::Queued, None), record("y", JobStatus::Queued, None)],
+            Some("b".into()),
+        );
         assert_eq!(s.batch("b").unwrap(), vec!["x", "y"]);
         s.withdraw(&["x".into(), "y".into()], Some("b"));
         assert_eq!(s.read("x", |_| ()).unwrap_err().code, ErrorCode::NotFound);

@@ -1,10 +1,10 @@
 //! The router and its tower layers: request ids, tracing, metrics, auth, CORS, body limits,
 //! upload timeouts, panic catching, and JSON errors for unknown routes and methods.
 
-use crate::api_error::ApiError;
 use super::metrics;
 use super::routes::{batches, registrations, system};
 use super::state::AppState;
+use crate::api_error::ApiError;
 use crate::error::{Error, ErrorCode};
 use axum::Router;
 use axum::extract::{DefaultBodyLimit, Request, State};

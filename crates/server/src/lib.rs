@@ -3,8 +3,8 @@
 //! OpenAPI document. It depends on the engine and the geometry layer's plain types only: the
 //! model layer is not among its dependencies, so nothing here can touch a tensor.
 
-pub mod app;
 pub mod api_error;
+pub mod app;
 pub mod metrics;
 pub mod openapi;
 pub mod options;

@@ -62,7 +62,9 @@ pub struct RequestOptions {
 }
 
 /// A strategy or a list of them.
-fn one_or_many<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<Option<Vec<FusionStrategy>>, D::Error> {
+fn one_or_many<'de, D: Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<Option<Vec<FusionStrategy>>, D::Error> {
     #[derive(Deserialize)]
     #[serde(untagged)]
     enum OneOrMany {

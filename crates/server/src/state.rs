@@ -3,8 +3,8 @@
 use super::metrics::Metrics;
 use crate::config::Settings;
 use crate::engine::Engine;
-use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 use tokio::sync::Semaphore;
 
 #[derive(Clone)]

@@ -138,7 +138,8 @@ pub async fn job_from_parts(
         parse_part(state, &sname, source, read(source_k, source_color)),
         parse_part(state, &tname, target, read(target_k, target_color)),
     );
-    let request = Request { source: src?, target: tgt?, source_image, target_image, options: options.choices() };
+    let request =
+        Request { source: src?, target: tgt?, source_image, target_image, options: options.choices() };
     state.engine.plan(request)
 }
 

@@ -284,8 +284,14 @@ pub fn job_view(
         queued_seconds: seconds_between(r.created, queued_until),
         running_seconds: r.started.map_or(0.0, |s| seconds_between(s, r.finished)),
         generation,
-        source: r.input.as_ref().map(|i| CloudView { name: i.source.name.clone(), load: i.source.load.clone() }),
-        target: r.input.as_ref().map(|i| CloudView { name: i.target.name.clone(), load: i.target.load.clone() }),
+        source: r
+            .input
+            .as_ref()
+            .map(|i| CloudView { name: i.source.name.clone(), load: i.source.load.clone() }),
+        target: r
+            .input
+            .as_ref()
+            .map(|i| CloudView { name: i.target.name.clone(), load: i.target.load.clone() }),
         result,
         error: r.error.as_ref().map(|e| ErrorDetail {
             code: e.code.as_str().to_string(),

@@ -68,7 +68,11 @@ impl Plan {
                 + c.colors.as_ref().map_or(0, |c| c.len() * 3)
         };
         let image = |i: &Option<image::RgbImage>| i.as_ref().map_or(0, |i| i.as_raw().len());
-        cloud(&self.source) + cloud(&self.target) + image(&self.source_image) + image(&self.target_image) + 1024
+        cloud(&self.source)
+            + cloud(&self.target)
+            + image(&self.source_image)
+            + image(&self.target_image)
+            + 1024
     }
 
     /// Whether both views can be seen in colour through a camera (uploaded images or per-point
@@ -103,7 +107,10 @@ impl Registrar {
                 };
                 return Err(Error::new(
                     ErrorCode::ModelUnavailable,
-                    format!("image_features asks for \"{b}\", but {}", why.unwrap_or("its model is not loaded")),
+                    format!(
+                        "image_features asks for \"{b}\", but {}",
+                        why.unwrap_or("its model is not loaded")
+                    ),
                 )
                 .with("image_features", b.to_string()));
             }
@@ -119,7 +126,8 @@ impl Registrar {
             images: r.options.images,
         };
         let colour = plan.colour_views();
-        if plan.fusion.image_source == ImageSource::Color && !plan.fusion.image_features.is_empty() && !colour {
+        if plan.fusion.image_source == ImageSource::Color && !plan.fusion.image_features.is_empty() && !colour
+        {
             return Err(Error::new(
                 ErrorCode::ValidationFailed,
                 format!(
@@ -148,7 +156,10 @@ impl Registrar {
         let unavailable = |what: &str| {
             Error::new(
                 ErrorCode::ModelUnavailable,
-                format!("{what}, but {}", caps.generation_reason.as_deref().unwrap_or("the generator is not loaded")),
+                format!(
+                    "{what}, but {}",
+                    caps.generation_reason.as_deref().unwrap_or("the generator is not loaded")
+                ),
             )
         };
         let generated = fusion.image_source == ImageSource::Generated;

@@ -6,13 +6,13 @@ use crate::error::{Error, ErrorCode, Result};
 use crate::features::lift::View;
 use crate::features::sets::{dense_sets, keypoint_set};
 use crate::features::{GeneratedView, GeneratedViews, ImageBackend, ImageSource};
-use crate::generation::{PairConditions, conditions};
 use crate::generate::Progress;
+use crate::generation::{PairConditions, conditions};
 use crate::job::GenerationReport;
 use crate::preview::{encode_png, render_preview};
+use crate::register::Transform;
 use crate::register::pipeline::{Observer, Stage, finish, geometric_matches, prepare};
 use crate::register::result::{FusionChoice, FusionSet, ImageOrigin, ImageSourceUsed, RegistrationResult};
-use crate::register::Transform;
 use crate::request::ImageName;
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -82,7 +82,11 @@ impl Registrar {
             rendered.iter().enumerate().filter_map(|(i, c)| c.as_ref().ok().map(|c| (i, c))).collect();
         let requests: Vec<_> = ready.iter().map(|(i, c)| c.request(plans[*i].params.seed)).collect();
         let t0 = Instant::now();
-        let pairs = if requests.is_empty() { Ok(Vec::new()) } else { generator.generate(params, &requests, progress) };
+        let pairs = if requests.is_empty() {
+            Ok(Vec::new())
+        } else {
+            generator.generate(params, &requests, progress)
+        };
         let seconds = t0.elapsed().as_secs_f64();
         let mut out: Vec<Option<Result<Generated>>> =
             rendered.iter().map(|c| c.as_ref().err().map(|e| Err(e.clone()))).collect();
@@ -96,13 +100,21 @@ impl Registrar {
                         (ImageName::Canvas, encode_png(&pair.canvas)),
                     ];
                     let views = c.views(&pair);
-                    let g = Generated { views, images, seed: plans[*i].params.seed, batch_size: ready.len(), seconds };
+                    let g = Generated {
+                        views,
+                        images,
+                        seed: plans[*i].params.seed,
+                        batch_size: ready.len(),
+                        seconds,
+                    };
                     out[*i] = Some(Ok(g));
                 }
             }
             Err(e) => ready.iter().for_each(|(i, _)| out[*i] = Some(Err(e.clone()))),
         }
-        out.into_iter().map(|g| g.unwrap_or_else(|| Err(Error::internal("a generated pair went missing")))).collect()
+        out.into_iter()
+            .map(|g| g.unwrap_or_else(|| Err(Error::internal("a generated pair went missing"))))
+            .collect()
     }
 
     /// Register the plan's pair: `generated` is its share of a generation when the plan asked
@@ -141,7 +153,11 @@ impl Registrar {
         let geometry = geometric_matches(&mut pair, p);
         let t0 = Instant::now();
         let views = self.views(plan, views_generated.as_ref())?;
-        let mut sets_report = vec![FusionSet { label: geometry.label, matches: geometry.matches.len(), stats: serde_json::Value::Null }];
+        let mut sets_report = vec![FusionSet {
+            label: geometry.label,
+            matches: geometry.matches.len(),
+            stats: serde_json::Value::Null,
+        }];
         let mut backends = Vec::new();
         let mut sets = vec![geometry];
         if let Some((vs, vt)) = &views.pair {
@@ -191,7 +207,8 @@ impl Registrar {
             return Ok(Views::none("images: none (asked for no image features)", (None, None)));
         }
         if o.image_source == ImageSource::Generated {
-            let g = generated.ok_or_else(|| Error::internal("image source \"generated\" without generated images"))?;
+            let g = generated
+                .ok_or_else(|| Error::internal("image source \"generated\" without generated images"))?;
             return Ok(generated_views(g, "generated"));
         }
         let (source, target) = (&plan.source.cloud, &plan.target.cloud);
@@ -214,7 +231,10 @@ impl Registrar {
             )),
             _ => match generated {
                 Some(g) => Ok(generated_views(g, "generated (auto: no colour for both views)")),
-                None => Ok(Views::none("images: none (auto: no colour for both views, no generated images)", origins)),
+                None => Ok(Views::none(
+                    "images: none (auto: no colour for both views, no generated images)",
+                    origins,
+                )),
             },
         }
     }

@@ -6,8 +6,8 @@ use super::params::{Method, RegistrationParams};
 use super::quality::pose_difference;
 use super::refine::{IcpParams, RefineMethod, RefineTarget, refine};
 use super::result::{Candidate, Estimator, matrix_rows};
-use super::sets::MatchSetLabel;
 use super::robust::{self, Estimate, Failure, KcoreParams, RansacParams};
+use super::sets::MatchSetLabel;
 use super::visibility::VisibilityCheck;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -42,9 +42,10 @@ pub fn propose(sx: &[[f32; 3]], tx: &[[f32; 3]], voxel: f64, p: &RegistrationPar
         let out = robust::estimate_ransac_top(sx, tx, &rp, p.ransac_hypotheses);
         let seconds = t0.elapsed().as_secs_f64();
         match out {
-            Ok(list) => {
-                list.into_iter().map(|e| Proposal { estimator: Estimator::Ransac, outcome: Ok(e), seconds }).collect()
-            }
+            Ok(list) => list
+                .into_iter()
+                .map(|e| Proposal { estimator: Estimator::Ransac, outcome: Ok(e), seconds })
+                .collect(),
             Err(f) => vec![Proposal { estimator: Estimator::Ransac, outcome: Err(f), seconds }],
         }
     };

@@ -370,41 +370,44 @@ pub fn finish(
     let mut timings = pair.timings.clone();
     timings.total = pair.started.elapsed().as_secs_f64();
 
-    Ok((RegistrationResult {
-        success: verdict.success,
-        reason: verdict.reason,
-        transform: matrix_rows(&t),
-        estimator: verdict.estimator,
-        match_set: sets.get(chosen_set).map_or(MatchSetLabel::Geometry, |s| s.label),
-        inliers: verdict.inlier_indices.len(),
-        inlier_ratio: if matches.is_empty() {
-            0.0
-        } else {
-            verdict.inlier_indices.len() as f64 / matches.len() as f64
+    Ok((
+        RegistrationResult {
+            success: verdict.success,
+            reason: verdict.reason,
+            transform: matrix_rows(&t),
+            estimator: verdict.estimator,
+            match_set: sets.get(chosen_set).map_or(MatchSetLabel::Geometry, |s| s.label),
+            inliers: verdict.inlier_indices.len(),
+            inlier_ratio: if matches.is_empty() {
+                0.0
+            } else {
+                verdict.inlier_indices.len() as f64 / matches.len() as f64
+            },
+            putative_correspondences: matches.len(),
+            fitness: verdict.fitness,
+            inlier_rmse: verdict.inlier_rmse,
+            visibility: verdict.visibility,
+            correspondences: support,
+            candidates,
+            voxel: pair.voxel,
+            seed: p.seed,
+            threads: rayon::current_num_threads(),
+            source: CloudSummary {
+                points: source.len(),
+                downsampled: src.down.cloud.len(),
+                refine_points: src_fine,
+            },
+            target: CloudSummary {
+                points: target.len(),
+                downsampled: tgt.down.cloud.len(),
+                refine_points: tgt_fine,
+            },
+            timings,
+            params: p.clone(),
+            fusion: None,
         },
-        putative_correspondences: matches.len(),
-        fitness: verdict.fitness,
-        inlier_rmse: verdict.inlier_rmse,
-        visibility: verdict.visibility,
-        correspondences: support,
-        candidates,
-        voxel: pair.voxel,
-        seed: p.seed,
-        threads: rayon::current_num_threads(),
-        source: CloudSummary {
-            points: source.len(),
-            downsampled: src.down.cloud.len(),
-            refine_points: src_fine,
-        },
-        target: CloudSummary {
-            points: target.len(),
-            downsampled: tgt.down.cloud.len(),
-            refine_points: tgt_fine,
-        },
-        timings,
-        params: p.clone(),
-        fusion: None,
-    }, fallback))
+        fallback,
+    ))
 }
 
 /// Every set's correspondences as positions (pairs repeated across sets kept once): the common

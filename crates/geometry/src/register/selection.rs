@@ -6,11 +6,11 @@
 //! the correspondences of every set, so a small keypoint set and a large FPFH set are judged on
 //! the same evidence) gives way to geometry.
 
+use super::Transform;
 use super::params::RegistrationParams;
 use super::quality::{inliers_under, pose_difference};
 use super::result::Candidate;
 use super::sets::MatchSetLabel;
-use super::Transform;
 
 /// How candidates are ranked: by the free-space score when the check ran, else by fitness
 /// (then estimator inliers).
@@ -52,13 +52,7 @@ pub struct Fallback {
 /// A geometry estimate that the free-space check itself rejects (ratio below the verdict's
 /// `min_visibility_ratio`) is no reference to fall back to, since the verdict would refuse it
 /// anyway: the fused estimate stands (measured on the 7-Scenes gap-100 suite).
-pub fn fallback(
-    c: &[Candidate],
-    pool: &Pool,
-    voxel: f64,
-    p: &RegistrationParams,
-    enabled: bool,
-) -> Fallback {
+pub fn fallback(c: &[Candidate], pool: &Pool, voxel: f64, p: &RegistrationParams, enabled: bool) -> Fallback {
     let stand = |why: String| Fallback { allowed: vec![true; c.len()], applied: false, why };
     let Some(top) = best(c, |i| c[i].ok) else {
         return stand("no estimator produced a pose".into());
@@ -115,7 +109,8 @@ mod tests {
     use crate::register::sets::FusionStrategy;
     use crate::register::visibility::Visibility;
 
-    const NOISY_AND: MatchSetLabel = MatchSetLabel::Fused { strategy: FusionStrategy::NoisyAnd, backend: None };
+    const NOISY_AND: MatchSetLabel =
+        MatchSetLabel::Fused { strategy: FusionStrategy::NoisyAnd, backend: None };
     const CONCAT: MatchSetLabel = MatchSetLabel::Fused { strategy: FusionStrategy::Concat, backend: None };
 
     fn candidate(set: MatchSetLabel, shift: f64, score: f64, ratio: f64) -> Candidate {

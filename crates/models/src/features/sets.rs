@@ -119,7 +119,10 @@ pub fn dense_sets(
             FusionStrategy::Concat => {
                 let (cs, ct) = (concat(gs, &is, o.fusion_weight), concat(gt, &it, o.fusion_weight));
                 let matches = select_matches(&nearest_table(&cs, &ct), &p.matching);
-                MatchSet { label: MatchSetLabel::Fused { strategy: f, backend: several.then_some(b) }, matches }
+                MatchSet {
+                    label: MatchSetLabel::Fused { strategy: f, backend: several.then_some(b) },
+                    matches,
+                }
             }
             FusionStrategy::NoisyAnd => {
                 // FPFH is non-negative: centred on the pair's mean, its cosine similarities
@@ -160,4 +163,3 @@ pub fn centred(a: &Features, b: &Features) -> (Features, Features) {
     };
     (sub(a), sub(b))
 }
-

@@ -1,8 +1,8 @@
 //! `/v1/batches`: many pairs in one upload, admitted all or nothing.
 
 use super::read_upload;
-use crate::error::{Error, ErrorCode};
 use crate::api_error::{ApiError, ApiResult, ErrorBody};
+use crate::error::{Error, ErrorCode};
 use crate::state::AppState;
 use crate::upload::{job_from_parts, options_part};
 use crate::views::{BatchLinks, BatchView};

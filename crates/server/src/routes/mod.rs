@@ -4,9 +4,9 @@ pub mod batches;
 pub mod registrations;
 pub mod system;
 
-use crate::api_error::ApiError;
 use super::state::AppState;
 use super::upload::{Part, collect_parts};
+use crate::api_error::ApiError;
 use crate::error::{Error, ErrorCode};
 use axum::extract::{FromRequest, Multipart, Request};
 use axum::http::{HeaderMap, header};

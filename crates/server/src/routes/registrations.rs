@@ -1,11 +1,11 @@
 //! `/v1/registrations`: submit one pair, poll, wait, stream progress, cancel, fetch images.
 
 use super::read_upload;
+use crate::api_error::{ApiError, ApiResult, ErrorBody};
 use crate::engine::ImageName;
 use crate::engine::job::JobStatus;
 use crate::error::{Error, ErrorCode};
 use crate::register::{Transform, aligned_cloud};
-use crate::api_error::{ApiError, ApiResult, ErrorBody};
 use crate::state::AppState;
 use crate::upload::{job_from_parts, options_part};
 use crate::views::{JobView, job_view};

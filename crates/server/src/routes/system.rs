@@ -1,8 +1,8 @@
 //! Health, readiness, models, metrics and the OpenAPI document.
 
-use crate::views::CapabilitiesView;
 use crate::api_error::ErrorBody;
 use crate::state::AppState;
+use crate::views::CapabilitiesView;
 use axum::Json;
 use axum::extract::State;
 use axum::http::{StatusCode, header};

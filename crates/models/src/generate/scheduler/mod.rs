@@ -21,7 +21,13 @@ pub enum SamplerKind {
     #[serde(rename = "ddim")]
     Ddim,
     /// DPM-Solver++ (2M): similar quality in fewer steps (10-20).
-    #[serde(rename = "dpm-solver++", alias = "dpm", alias = "dpm++", alias = "dpmpp", alias = "dpm-solver-pp")]
+    #[serde(
+        rename = "dpm-solver++",
+        alias = "dpm",
+        alias = "dpm++",
+        alias = "dpmpp",
+        alias = "dpm-solver-pp"
+    )]
     DpmSolverPp,
 }
 

@@ -321,32 +321,3 @@ mod tests {
         assert!((metres.voxel - 0.05).abs() < 1e-6, "{metres:?}");
     }
 }
-#[cfg(test)]
-mod timing {
-    #[test]
-    #[ignore]
-    /// `cargo test --release --lib time_downsample -- --ignored --nocapture`
-    fn time_downsample() {
-        let opts = crate::cloud::io::ReadOptions {
-            intrinsics: Some(crate::camera::Intrinsics {
-                fx: 585.0,
-                fy: 585.0,
-                cx: 320.0,
-                cy: 240.0,
-                width: 0,
-                height: 0,
-            }),
-            ..Default::default()
-        };
-        let (c, _) = crate::cloud::io::read_cloud(
-            std::path::Path::new("../shared/data/7scenes-redkitchen/frames/frame-000000.depth.png"),
-            &opts,
-        )
-        .unwrap();
-        for _ in 0..3 {
-            let t = std::time::Instant::now();
-            let d = super::downsample(&c, 0.025);
-            eprintln!("downsample of {} points: {:?}, {} voxels", c.len(), t.elapsed(), d.cloud.len());
-        }
-    }
-}

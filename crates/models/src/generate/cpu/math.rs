@@ -352,25 +352,3 @@ mod tests {
         }
     }
 }
-
-#[cfg(test)]
-mod timing {
-    #[test]
-    #[ignore]
-    fn exp_timing() {
-        let mut row: Vec<f32> = (0..8192).map(|i| (i as f32 * 0.001).sin()).collect();
-        let t = std::time::Instant::now();
-        let mut acc = 0.0;
-        for _ in 0..1000 {
-            acc += super::softmax_unnormalised(&mut row);
-        }
-        eprintln!("softmax: {:.3} ns/elem ({acc})", t.elapsed().as_secs_f64() * 1e9 / 8192e3);
-        let t = std::time::Instant::now();
-        for _ in 0..1000 {
-            for v in row.iter_mut() {
-                *v = super::exp1::<super::Plain>(*v * 1e-3);
-            }
-        }
-        eprintln!("exp1 plain loop: {:.3} ns/elem", t.elapsed().as_secs_f64() * 1e9 / 8192e3);
-    }
-}

@@ -14,7 +14,6 @@ use std::sync::Arc;
 
 /// A backend that turns a view into a dense feature map.
 pub trait DenseBackend: Sync {
-    fn name(&self) -> &'static str;
     /// `voxel` is the registration's voxel size (metres), for backends with metric windows.
     fn feature_map(&self, view: &View, voxel: f32) -> Result<FeatureMap>;
 }
@@ -22,9 +21,6 @@ pub trait DenseBackend: Sync {
 pub struct ColorBackend(pub ColorParams);
 
 impl DenseBackend for ColorBackend {
-    fn name(&self) -> &'static str {
-        "color"
-    }
     fn feature_map(&self, view: &View, voxel: f32) -> Result<FeatureMap> {
         Ok(color::feature_map(view, voxel, &self.0))
     }
@@ -44,9 +40,6 @@ fn unet_size(w: u32, h: u32, multiple: u32) -> (u32, u32) {
 }
 
 impl DenseBackend for SdBackend {
-    fn name(&self) -> &'static str {
-        "sd"
-    }
     fn feature_map(&self, view: &View, _voxel: f32) -> Result<FeatureMap> {
         let (w, h) = view.image.dimensions();
         let (uw, uh) = unet_size(w, h, self.generator.latent_cell() * 4);

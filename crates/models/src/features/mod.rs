@@ -169,17 +169,6 @@ impl FusionOptions {
     }
 }
 
-/// What a registration has besides the clouds: the caller's colour images for each view
-/// (decoded, on or resizable to the camera's grid), the generated pair when the generator ran,
-/// and the loaded models of the learned backends.
-#[derive(Debug, Clone, Default)]
-pub struct FusionInputs {
-    pub source_image: Option<image::RgbImage>,
-    pub target_image: Option<image::RgbImage>,
-    pub generated: Option<GeneratedViews>,
-    pub models: FeatureModels,
-}
-
 /// One generated view: the image, on the pixel grid of the depth it was generated from.
 #[derive(Debug, Clone)]
 pub struct GeneratedView {

@@ -37,7 +37,8 @@ pub mod features;
 pub mod fetch;
 pub mod nn;
 pub mod noise;
-pub mod npy;
+/// Latents in and out as `.npy` files: the geometry layer's one NPY reader and writer.
+pub use crate::cloud::io::npy;
 pub mod params;
 pub mod profile;
 pub mod resnet;

@@ -6,7 +6,7 @@
 
 mod common;
 mod depth;
-mod npy;
+pub mod npy;
 mod pcd;
 mod ply;
 mod write;

@@ -100,7 +100,19 @@ fn parse_dict(s: &str) -> std::result::Result<Vec<(String, Val)>, usize> {
     }
 }
 
-pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<PointCloud> {
+/// What an NPY header says: the element type and byte order, the layout, the shape, and where
+/// the data begins.
+struct Header {
+    ty: Scalar,
+    big: bool,
+    fortran: bool,
+    shape: Vec<u64>,
+    data_start: usize,
+    /// Where the header text starts, for error offsets.
+    start: usize,
+}
+
+fn header(file: &str, bytes: &[u8]) -> Result<Header> {
     if !bytes.starts_with(MAGIC) {
         return Err(at_offset(file, 0, "not an NPY file").expected_found("\\x93NUMPY", "other bytes"));
     }
@@ -146,6 +158,65 @@ pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<Point
     };
     let Some(Val::Bool(fortran)) = get("fortran_order") else { return Err(missing("fortran_order")) };
     let Some(Val::Tuple(shape)) = get("shape") else { return Err(missing("shape")) };
+    Ok(Header { ty, big, fortran: *fortran, shape: shape.clone(), data_start, start })
+}
+
+/// A C-order float array of any shape, as f32 (the generator's latents). At most
+/// `max_values` values; Fortran order is refused.
+pub fn read_array(file: &str, bytes: &[u8], max_values: usize) -> Result<(Vec<usize>, Vec<f32>)> {
+    let h = header(file, bytes)?;
+    if h.fortran {
+        return Err(at_offset(file, h.start, "Fortran-order arrays are not supported")
+            .expected_found("'fortran_order': False", "True"));
+    }
+    let n = h.shape.iter().try_fold(1u64, |a, &d| a.checked_mul(d)).filter(|&n| n as usize <= max_values);
+    let Some(n) = n.map(|n| n as usize) else {
+        return Err(at_offset(file, h.start, format!("shape {:?} holds more than {max_values} values", h.shape)));
+    };
+    let size = h.ty.size();
+    let data = bytes.get(h.data_start..).unwrap_or_default();
+    if data.len() != n * size {
+        return Err(at_offset(file, bytes.len(), "the data does not match the shape")
+            .expected_found(format!("{} bytes", n * size), format!("{} bytes", data.len())));
+    }
+    let values = data.chunks_exact(size).map(|c| h.ty.read(c, h.big).unwrap_or(f64::NAN) as f32).collect();
+    Ok((h.shape.iter().map(|&d| d as usize).collect(), values))
+}
+
+/// A little-endian f32 C-order array as NPY bytes (version 1, header padded to 64 bytes).
+pub fn encode_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let tuple = if dims.len() == 1 { format!("{},", dims[0]) } else { dims.join(", ") };
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({tuple}), }}");
+    // Magic (6) + version (2) + length (2) + header + newline, padded to a multiple of 64.
+    let total = 10 + header.len() + 1;
+    header.push_str(&" ".repeat(total.next_multiple_of(64) - total));
+    header.push('\n');
+    let mut bytes = Vec::with_capacity(10 + header.len() + data.len() * 4);
+    bytes.extend_from_slice(b"\x93NUMPY\x01\x00");
+    bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    for v in data {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    bytes
+}
+
+/// Read an array file (see [`read_array`]); a bad file is an invalid argument naming it.
+pub fn read_f32(path: &std::path::Path) -> Result<(Vec<usize>, Vec<f32>)> {
+    let bytes = std::fs::read(path).map_err(|e| crate::error::Error::io(path, &e))?;
+    read_array(&path.display().to_string(), &bytes, 1 << 28)
+        .map_err(|e| crate::error::Error { code: crate::error::ErrorCode::InvalidArgument, ..e })
+}
+
+/// Write an array file (see [`encode_f32`]).
+pub fn write_f32(path: &std::path::Path, shape: &[usize], data: &[f32]) -> Result<()> {
+    std::fs::write(path, encode_f32(shape, data)).map_err(|e| crate::error::Error::io(path, &e))
+}
+
+pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<PointCloud> {
+    let h = header(file, bytes)?;
+    let (ty, big, fortran, shape, data_start, start) = (h.ty, h.big, &h.fortran, h.shape, h.data_start, h.start);
     let (rows, cols) = match shape[..] {
         [n, c @ (3 | 6)] => (n, c as usize),
         _ => {
@@ -256,6 +327,16 @@ pub(super) mod tests {
         assert!(e.message.contains("1 of 2 rows complete"), "{}", e.message);
         let e = parse("a.npy", &npy("<f4", false, (11, 3), &[0.0; 33]), 10).unwrap_err();
         assert_eq!(e.code, ErrorCode::PayloadTooLarge);
+    }
+
+    #[test]
+    fn arrays_of_any_shape_round_trip() {
+        let data: Vec<f32> = (0..24).map(|i| i as f32 * 0.5).collect();
+        let bytes = encode_f32(&[1, 2, 3, 4], &data);
+        assert_eq!((bytes.len() - 24 * 4) % 64, 0, "header padded to 64");
+        assert_eq!(read_array("x.npy", &bytes, 100).unwrap(), (vec![1, 2, 3, 4], data));
+        assert!(read_array("x.npy", &bytes, 10).is_err(), "over the value limit");
+        assert!(read_array("x.npy", &bytes[..bytes.len() - 4], 100).is_err(), "truncated");
     }
 
     #[test]

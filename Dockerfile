@@ -12,7 +12,8 @@ ARG RUST_VERSION=1.95.0
 FROM rust:${RUST_VERSION}-bookworm AS build-cpu
 WORKDIR /src
 COPY . .
-RUN cargo build --release --locked && strip target/release/gpcr
+# The workspace (crates/ + the top package); only the binary is built.
+RUN cargo build --release --locked -p gpcr && strip target/release/gpcr
 
 FROM nvidia/cuda:12.4.1-devel-ubuntu22.04 AS build-cuda
 ARG RUST_VERSION
@@ -22,7 +23,7 @@ RUN apt-get update && apt-get install -y --no-install-recommends curl ca-certifi
 ENV PATH=/root/.cargo/bin:$PATH
 WORKDIR /src
 COPY . .
-RUN cargo build --release --locked --features cuda && strip target/release/gpcr
+RUN cargo build --release --locked -p gpcr --features cuda && strip target/release/gpcr
 
 FROM build-${VARIANT} AS build
 

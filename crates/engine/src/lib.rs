@@ -5,15 +5,15 @@
 //! request's defaults. No HTTP here and no API description: the server has its own views.
 
 pub mod config;
-pub mod generation;
+mod generation;
 pub mod job;
 pub mod models;
-pub mod preview;
-pub mod queue;
+mod preview;
+mod queue;
 pub mod registrar;
 pub mod request;
 pub mod service;
-pub mod store;
+mod store;
 mod worker;
 
 pub use models::{Capabilities, LoadedModels, ModelConfig, ModelInfo};

@@ -52,7 +52,8 @@ pub struct Capabilities {
 /// The models, loaded, with what they allow.
 #[derive(Clone)]
 pub struct LoadedModels {
-    pub features: FeatureModels,
+    /// The models themselves stay inside the engine: the layers above see what they allow.
+    pub(crate) features: FeatureModels,
     pub capabilities: Capabilities,
     /// Seconds the loading took.
     pub load_seconds: f64,

@@ -46,6 +46,7 @@ impl<K: PartialEq + Clone> JobQueue<K> {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
+    #[cfg(test)]
     pub fn push(&self, id: JobId, key: Option<K>) -> Result<(), PushError> {
         self.push_all(vec![(id, key)])
     }
@@ -79,10 +80,6 @@ impl<K: PartialEq + Clone> JobQueue<K> {
 
     pub fn len(&self) -> usize {
         self.lock().items.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
     }
 
     /// Refuse new jobs and hand back the ones still waiting.

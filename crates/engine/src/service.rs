@@ -274,7 +274,9 @@ impl Engine {
         let threads: Vec<JoinHandle<()>> =
             std::mem::take(&mut *self.threads.lock().unwrap_or_else(|p| p.into_inner()));
         for t in threads {
-            let _ = t.join();
+            if t.join().is_err() {
+                tracing::error!("an engine thread panicked before shutdown");
+            }
         }
     }
 }

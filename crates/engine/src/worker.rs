@@ -120,10 +120,13 @@ fn run_one(ctx: &WorkerContext, id: &str, pre: Option<Result<Generated>>) {
         Some(Ok(g)) => Some(g),
         None => None,
     };
-    let _ = ctx.store.update(id, |r| {
-        r.status = JobStatus::Running;
-        r.started.get_or_insert_with(SystemTime::now);
-    });
+    // A job evicted meanwhile has nobody left to tell: the update's "not found" is ignored.
+    ctx.store
+        .update(id, |r| {
+            r.status = JobStatus::Running;
+            r.started.get_or_insert_with(SystemTime::now);
+        })
+        .ok();
     ctx.running.fetch_add(1, Ordering::AcqRel);
     let t0 = Instant::now();
     let obs = JobObserver {
@@ -145,12 +148,14 @@ fn run_one(ctx: &WorkerContext, id: &str, pre: Option<Result<Generated>>) {
     match outcome {
         Ok(out) => {
             let output = JobOutput { result: out.result, images: out.images, generation: out.generation };
-            let _ = ctx.store.update(id, |r| {
-                r.finished = Some(SystemTime::now());
-                r.status = JobStatus::Succeeded;
-                r.output = Some(Arc::new(output));
-                r.progress.stage = JobStage::Succeeded;
-            });
+            ctx.store
+                .update(id, |r| {
+                    r.finished = Some(SystemTime::now());
+                    r.status = JobStatus::Succeeded;
+                    r.output = Some(Arc::new(output));
+                    r.progress.stage = JobStage::Succeeded;
+                })
+                .ok();
             ctx.telemetry.job_finished(JobStatus::Succeeded);
         }
         Err(e) => fail(ctx, id, e, "running"),

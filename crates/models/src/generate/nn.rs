@@ -90,9 +90,8 @@ pub fn linear(vb: VarBuilder, d_in: usize, d_out: usize, bias: bool) -> Result<L
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (d_in, d_out) = self.weight_t.dims2()?;
+        let (_, d_out) = self.weight_t.dims2()?;
         profile::flops(Op::Linear, 2 * (x.elem_count() * d_out) as u64);
-        let _ = d_in;
         profile::time(Op::Linear, || self.run(x))
     }
 }
@@ -223,7 +222,7 @@ impl CustomOp1 for GroupNormOp {
         };
         let src = &data[start..end];
         let dims = layout.shape().dims();
-        let (b, c) = (dims[0], dims[1]);
+        let c = dims[1];
         let spatial: usize = dims[2..].iter().product();
         if !c.is_multiple_of(self.groups) || self.weight.len() != c {
             candle_core::bail!(
@@ -248,7 +247,6 @@ impl CustomOp1 for GroupNormOp {
                 super::cpu::math::affine(s, d, scale, shift, self.silu);
             }
         });
-        let _ = b;
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
 }

@@ -158,9 +158,10 @@ impl ClipText {
         let vb =
             if vb.contains_tensor("embeddings.token_embedding.weight") { vb } else { vb.pp("text_model") };
         let emb = vb.pp("embeddings");
-        // Older transformers saved `position_ids` (always 0..n) as a buffer: accept and ignore it.
+        // Older transformers saved `position_ids` (always 0..n) as a buffer: accept and ignore
+        // it (reading it marks it as used for the strict key check).
         if emb.contains_tensor("position_ids") {
-            let _ = emb.get_unchecked_dtype("position_ids", DType::I64);
+            emb.get_unchecked_dtype("position_ids", DType::I64).ok();
         }
         let layers = (0..c.num_hidden_layers)
             .map(|i| {

@@ -1,9 +1,10 @@
 //! Parity with diffusers 0.43 / transformers 5 (PyTorch 2.15, f32, CPU) on the tiny random
 //! SD-shaped model of tests/fixtures/generate (made once by make.py; torch is never needed here).
 //!
-//! Tolerance: relative L2 error (||ours - ref|| / ||ref||) below 1e-3 for everything, as the issue
-//! asks; measured values are ~1e-6 (f32 rounding: different summation orders in matmul, conv and
-//! softmax; f32 exp/sin in the timestep embedding). Token ids must match exactly.
+//! Tolerance: relative L2 error (||ours - ref|| / ||ref||) below 1e-3 for everything (loose
+//! enough for f32 on any CPU); measured values are ~1e-6 (f32 rounding: different summation
+//! orders in matmul, conv and softmax; f32 exp/sin in the timestep embedding). Token ids must
+//! match exactly.
 
 mod common;
 

@@ -272,8 +272,8 @@ fn register_with_the_generator_uses_generated_views_and_stays_right() {
     // A real 3DMatch pair (no camera, no colour): auto image source means generated images,
     // rendered through virtual cameras. Random tiny weights give meaningless images, so the
     // fused sets must not pull the estimate away from ground truth (the fallback rule).
-    let data = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data/3dmatch-fragment-pairs/geotransformer-demo");
+    require_test_data!();
+    let data = common::shared_data().join("3dmatch-fragment-pairs/geotransformer-demo");
     let dir = tempfile::tempdir().unwrap();
     let images = dir.path().join("images");
     let out = Command::new(env!("CARGO_BIN_EXE_gpcr"))
@@ -314,8 +314,8 @@ fn register_with_the_generator_uses_generated_views_and_stays_right() {
 
 #[test]
 fn register_refuses_generated_images_without_weights() {
-    let data = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data/3dmatch-fragment-pairs/geotransformer-demo");
+    require_test_data!();
+    let data = common::shared_data().join("3dmatch-fragment-pairs/geotransformer-demo");
     let out = Command::new(env!("CARGO_BIN_EXE_gpcr"))
         .arg("register")
         .arg(data.join("src.npy"))

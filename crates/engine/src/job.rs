@@ -27,9 +27,6 @@ pub enum JobStatus {
 gpcr_geometry::choice_names!(JobStatus => "job status");
 
 impl JobStatus {
-    pub const ALL: [JobStatus; 5] =
-        [JobStatus::Queued, JobStatus::Running, JobStatus::Succeeded, JobStatus::Failed, JobStatus::Canceled];
-
     pub fn is_terminal(self) -> bool {
         matches!(self, JobStatus::Succeeded | JobStatus::Failed | JobStatus::Canceled)
     }
@@ -67,18 +64,6 @@ impl From<Stage> for JobStage {
             Stage::Estimating => JobStage::Estimating,
             Stage::Refining => JobStage::Refining,
             Stage::Rendering => JobStage::Rendering,
-        }
-    }
-}
-
-impl From<JobStatus> for JobStage {
-    fn from(s: JobStatus) -> JobStage {
-        match s {
-            JobStatus::Queued => JobStage::Queued,
-            JobStatus::Running => JobStage::Done,
-            JobStatus::Succeeded => JobStage::Succeeded,
-            JobStatus::Failed => JobStage::Failed,
-            JobStatus::Canceled => JobStage::Canceled,
         }
     }
 }

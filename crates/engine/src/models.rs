@@ -135,11 +135,6 @@ impl LoadedModels {
         };
         Ok(LoadedModels { features, capabilities, load_seconds: t0.elapsed().as_secs_f64() })
     }
-
-    /// No models at all: geometric and colour registration only.
-    pub fn none() -> LoadedModels {
-        LoadedModels::load(&ModelConfig::default()).expect("loading no models cannot fail")
-    }
 }
 
 fn not_loaded(name: &'static str, kind: &'static str, why: &str) -> ModelInfo {

@@ -29,8 +29,4 @@ impl Registrar {
     pub fn capabilities(&self) -> &Capabilities {
         &self.models.capabilities
     }
-
-    pub fn defaults(&self) -> &RequestDefaults {
-        &self.defaults
-    }
 }

@@ -219,6 +219,11 @@ impl Engine {
         self.store.get(id)
     }
 
+    /// A job's status alone, for loops that only wait for it to end.
+    pub fn status(&self, id: &str) -> Result<JobStatus> {
+        self.store.read(id, |r| r.status)
+    }
+
     /// A batch's jobs in submission order.
     pub fn batch(&self, id: &str) -> Result<Vec<JobId>> {
         self.store.batch(id)

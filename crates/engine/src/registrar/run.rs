@@ -78,9 +78,11 @@ impl Registrar {
         let params = &first.generation.params;
         let rendered: Vec<Result<PairConditions>> =
             plans.iter().map(|p| conditions(&p.source.cloud, &p.target.cloud, params)).collect();
-        let ready: Vec<(usize, &PairConditions)> =
-            rendered.iter().enumerate().filter_map(|(i, c)| c.as_ref().ok().map(|c| (i, c))).collect();
-        let requests: Vec<_> = ready.iter().map(|(i, c)| c.request(plans[*i].params.seed)).collect();
+        let requests: Vec<_> = rendered
+            .iter()
+            .zip(plans)
+            .filter_map(|(c, p)| c.as_ref().ok().map(|c| c.request(p.params.seed)))
+            .collect();
         let t0 = Instant::now();
         let pairs = if requests.is_empty() {
             Ok(Vec::new())
@@ -88,32 +90,26 @@ impl Registrar {
             generator.generate(params, &requests, progress)
         };
         let seconds = t0.elapsed().as_secs_f64();
-        let mut out: Vec<Option<Result<Generated>>> =
-            rendered.iter().map(|c| c.as_ref().err().map(|e| Err(e.clone()))).collect();
-        match pairs {
-            Ok(pairs) => {
-                for ((i, c), pair) in ready.iter().zip(pairs) {
-                    let images = vec![
-                        (ImageName::Condition, encode_png(&pair.condition)),
-                        (ImageName::Source, encode_png(&pair.source)),
-                        (ImageName::Target, encode_png(&pair.target)),
-                        (ImageName::Canvas, encode_png(&pair.canvas)),
-                    ];
-                    let views = c.views(&pair);
-                    let g = Generated {
-                        views,
-                        images,
-                        seed: plans[*i].params.seed,
-                        batch_size: ready.len(),
-                        seconds,
-                    };
-                    out[*i] = Some(Ok(g));
-                }
-            }
-            Err(e) => ready.iter().for_each(|(i, _)| out[*i] = Some(Err(e.clone()))),
-        }
-        out.into_iter()
-            .map(|g| g.unwrap_or_else(|| Err(Error::internal("a generated pair went missing"))))
+        // Hand each rendered plan its pair, in order; a failed render keeps its own error.
+        let mut pairs = pairs.map(Vec::into_iter);
+        rendered
+            .iter()
+            .zip(plans)
+            .map(|(c, plan)| {
+                let c = c.as_ref().map_err(Clone::clone)?;
+                let pair = match &mut pairs {
+                    Ok(it) => it.next().ok_or_else(|| Error::internal("a generated pair went missing"))?,
+                    Err(e) => return Err(e.clone()),
+                };
+                let images = vec![
+                    (ImageName::Condition, encode_png(&pair.condition)),
+                    (ImageName::Source, encode_png(&pair.source)),
+                    (ImageName::Target, encode_png(&pair.target)),
+                    (ImageName::Canvas, encode_png(&pair.canvas)),
+                ];
+                let views = c.views(&pair);
+                Ok(Generated { views, images, seed: plan.params.seed, batch_size: requests.len(), seconds })
+            })
             .collect()
     }
 

@@ -657,7 +657,6 @@ pub fn upsample(grid: &PatchGrid, width: u32, height: u32, stride: u32) -> Featu
 pub struct Dinov2Backend(pub Arc<Dinov2>);
 
 impl DenseBackend for Dinov2Backend {
-
     fn feature_map(&self, view: &View, _voxel: f32) -> Result<FeatureMap> {
         let (w, h) = (view.camera.width, view.camera.height);
         if w == 0 || h == 0 {

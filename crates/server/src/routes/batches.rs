@@ -16,8 +16,8 @@ fn batch_view(state: &AppState, id: &str, jobs: Vec<String>) -> Result<BatchView
     let mut counts = BTreeMap::new();
     let mut expired = 0;
     for j in &jobs {
-        match state.engine.job(j) {
-            Ok(r) => *counts.entry(r.status.to_string()).or_insert(0) += 1,
+        match state.engine.status(j) {
+            Ok(s) => *counts.entry(s.to_string()).or_insert(0) += 1,
             Err(_) => expired += 1,
         }
     }

@@ -58,12 +58,12 @@ pub async fn wait_for(state: &AppState, id: &str, secs: f64) -> Result<bool, Err
     let mut rx = state.engine.subscribe(id)?;
     let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(secs.max(0.0));
     loop {
-        if state.engine.job(id)?.status.is_terminal() {
+        if state.engine.status(id)?.is_terminal() {
             return Ok(true);
         }
         match tokio::time::timeout_at(deadline, rx.changed()).await {
             Ok(Ok(())) => continue,
-            Ok(Err(_)) => return Ok(state.engine.job(id).map(|r| r.status.is_terminal()).unwrap_or(true)),
+            Ok(Err(_)) => return Ok(state.engine.status(id).map(|s| s.is_terminal()).unwrap_or(true)),
             Err(_) => return Ok(false),
         }
     }

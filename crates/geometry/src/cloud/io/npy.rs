@@ -171,7 +171,11 @@ pub fn read_array(file: &str, bytes: &[u8], max_values: usize) -> Result<(Vec<us
     }
     let n = h.shape.iter().try_fold(1u64, |a, &d| a.checked_mul(d)).filter(|&n| n as usize <= max_values);
     let Some(n) = n.map(|n| n as usize) else {
-        return Err(at_offset(file, h.start, format!("shape {:?} holds more than {max_values} values", h.shape)));
+        return Err(at_offset(
+            file,
+            h.start,
+            format!("shape {:?} holds more than {max_values} values", h.shape),
+        ));
     };
     let size = h.ty.size();
     let data = bytes.get(h.data_start..).unwrap_or_default();
@@ -216,7 +220,8 @@ pub fn write_f32(path: &std::path::Path, shape: &[usize], data: &[f32]) -> Resul
 
 pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<PointCloud> {
     let h = header(file, bytes)?;
-    let (ty, big, fortran, shape, data_start, start) = (h.ty, h.big, &h.fortran, h.shape, h.data_start, h.start);
+    let (ty, big, fortran, shape, data_start, start) =
+        (h.ty, h.big, &h.fortran, h.shape, h.data_start, h.start);
     let (rows, cols) = match shape[..] {
         [n, c @ (3 | 6)] => (n, c as usize),
         _ => {

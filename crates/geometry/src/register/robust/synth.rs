@@ -101,4 +101,3 @@ pub(crate) fn line_scene(n: usize) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
 pub(crate) fn with_threads<T: Send>(k: usize, f: impl FnOnce() -> T + Send) -> T {
     rayon::ThreadPoolBuilder::new().num_threads(k).build().unwrap().install(f)
 }
-

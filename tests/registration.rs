@@ -17,7 +17,7 @@ fn kinect_frames_fifty_apart_match_ground_truth() {
     let (re, te) = pose_errors(&as_matrix(&r.transform), &frame_gt(100, 150));
     assert!(r.success, "verdict: {:?}", r.reason);
     assert!(re < 3.0 && te < 0.08, "rotation error {re:.2} deg, translation error {te:.3} m");
-    assert_eq!(r.voxel.source, "auto");
+    assert_eq!(r.voxel.source, gpcr::cloud::voxel::VoxelSource::Auto);
     assert!((r.voxel.voxel - 0.05).abs() < 1e-6, "auto voxel {}", r.voxel.voxel);
     assert!(r.visibility.is_some(), "depth frames carry a camera: the free-space check ran");
     assert!(r.inliers >= 6 && !r.correspondences.is_empty());

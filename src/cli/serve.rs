@@ -1,7 +1,7 @@
 //! `gpcr serve`: the HTTP inference server on the embedded default configuration.
 
 use clap::Args;
-use gpcr::config::{FlagOverrides, LogFormat, Settings};
+use gpcr::config::{FlagOverrides, LogFormat, Role, Settings};
 use gpcr::error::{Error, ErrorCode, Result};
 use std::path::PathBuf;
 
@@ -13,6 +13,10 @@ pub struct ServeArgs {
     /// Address and port to listen on (overrides the configuration).
     #[arg(long)]
     pub bind: Option<String>,
+    /// What this replica does: all (accept and run), api (accept and answer, no models) or
+    /// worker (run jobs from the shared queue); api and worker need store.backend = "redis".
+    #[arg(long)]
+    pub role: Option<Role>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
@@ -20,7 +24,7 @@ pub struct ServeArgs {
 
 pub fn run(a: ServeArgs) -> Result<i32> {
     let settings =
-        Settings::load(a.config.as_deref(), std::env::vars(), &FlagOverrides { bind: a.bind.clone() })?;
+        Settings::load(a.config.as_deref(), std::env::vars(), &FlagOverrides { bind: a.bind.clone(), role: a.role })?;
     if a.print_config {
         // The bearer token is a secret: shown masked.
         println!("{}", toml::to_string_pretty(&settings.printable()).unwrap_or_default());

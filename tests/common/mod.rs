@@ -111,3 +111,29 @@ pub fn npy_matrix(path: &std::path::Path) -> Transform {
     assert_eq!(v.len(), 16, "{}: not a 4x4 matrix", path.display());
     Transform::from_row_slice(&v)
 }
+
+/// Whether a program the tests start (redis-server, chromium) is installed. Like
+/// [`have_test_data`]: a loud SKIPPED line when it is not, a failure under
+/// `GPCR_REQUIRE_TEST_DATA=1` (`.ci/run` installs them first).
+pub fn have_program(program: &str) -> bool {
+    use std::io::Write;
+    let test = std::thread::current().name().unwrap_or("a test").to_string();
+    let found = std::process::Command::new(program)
+        .arg("--version")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok();
+    if found {
+        return true;
+    }
+    let required = std::env::var("GPCR_REQUIRE_TEST_DATA").is_ok_and(|v| v == "1");
+    assert!(!required, "{test}: {program} is not installed and GPCR_REQUIRE_TEST_DATA=1 forbids skipping (.ci/run installs it)");
+    let _ = writeln!(std::io::stderr(), "SKIPPED {test}: {program} is not installed (apt-get install it to run this test)");
+    false
+}
+
+/// A free loopback port (bound, then released for the process that will listen on it).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}

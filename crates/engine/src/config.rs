@@ -27,6 +27,42 @@ pub struct Settings {
     pub registration: RegistrationDefaults,
     pub models: ModelSettings,
     pub generation: GenerationDefaults,
+    pub store: StoreSettings,
+}
+
+/// Where jobs live: this process's memory, or a Redis shared by every replica.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum StoreBackend {
+    Memory,
+    Redis,
+}
+
+/// What a replica does: accept and answer (`api`), run jobs (`worker`), or both (`all`).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    All,
+    Api,
+    Worker,
+}
+
+gpcr_geometry::choice_names!(StoreBackend => "store backend", Role => "role");
+
+impl Role {
+    pub fn runs_jobs(self) -> bool {
+        self != Role::Api
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StoreSettings {
+    pub backend: StoreBackend,
+    pub url: String,
+    pub key_prefix: String,
+    pub visibility_timeout_s: u64,
+    pub max_attempts: u32,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -41,6 +77,8 @@ pub struct ServerSettings {
     pub auth_token: String,
     pub log_format: LogFormat,
     pub shutdown_grace_s: u64,
+    pub role: Role,
+    pub replica: String,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -110,6 +148,8 @@ pub struct GenerationDefaults {
 pub struct FlagOverrides {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bind: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub role: Option<Role>,
 }
 
 fn config_error(message: String) -> Error {
@@ -142,6 +182,9 @@ impl Settings {
         if let Some(b) = &flags.bind {
             fig = fig.merge(Serialized::default("server.bind", b));
         }
+        if let Some(r) = flags.role {
+            fig = fig.merge(Serialized::default("server.role", r));
+        }
         let s: Settings = fig.extract().map_err(|e| {
             let where_ = file.map(|p| format!(" (config file {})", p.display())).unwrap_or_default();
             config_error(format!("invalid configuration{where_}: {e}"))
@@ -156,7 +199,30 @@ impl Settings {
         if !s.server.auth_token.is_empty() {
             s.server.auth_token = "***".into();
         }
+        // A password in the store URL is as secret as the token.
+        if let Some(at) = s.store.url.rfind('@')
+            && let Some(scheme) = s.store.url.find("://")
+            && at > scheme
+        {
+            s.store.url = format!("{}***{}", &s.store.url[..scheme + 3], &s.store.url[at..]);
+        }
         s
+    }
+
+    /// This replica's name in metrics and in its workers' claims: `server.replica`, else the
+    /// host name and the port.
+    pub fn replica_name(&self) -> String {
+        if !self.server.replica.is_empty() {
+            return self.server.replica.clone();
+        }
+        let host = std::fs::read_to_string("/etc/hostname")
+            .ok()
+            .map(|h| h.trim().to_string())
+            .filter(|h| !h.is_empty())
+            .or_else(|| std::env::var("HOSTNAME").ok())
+            .unwrap_or_else(|| "gpcr".into());
+        let port = self.server.bind.rsplit(':').next().unwrap_or("0");
+        format!("{host}:{port}")
     }
 
     /// The embedded defaults.
@@ -189,6 +255,8 @@ impl Settings {
             ("generation.steps", self.generation.steps as f64),
             ("generation.width", self.generation.width as f64),
             ("generation.height", self.generation.height as f64),
+            ("store.visibility_timeout_s", self.store.visibility_timeout_s as f64),
+            ("store.max_attempts", self.store.max_attempts as f64),
         ];
         for (name, v) in positive {
             if v <= 0.0 {
@@ -197,6 +265,28 @@ impl Settings {
                     env_name(name)
                 )));
             }
+        }
+        if self.store.backend == StoreBackend::Memory && self.server.role != Role::All {
+            return Err(config_error(format!(
+                "server.role = \"{}\" needs a shared job store: set store.backend = \"redis\" and store.url (GPCR_STORE__BACKEND, GPCR_STORE__URL), or use role \"all\"",
+                self.server.role
+            )));
+        }
+        if self.store.backend == StoreBackend::Redis
+            && !(self.store.url.starts_with("redis://")
+                || self.store.url.starts_with("rediss://")
+                || self.store.url.starts_with("unix://"))
+        {
+            return Err(config_error(format!(
+                "store.url = {:?}: use redis://host:6379/0 (rediss:// for TLS; a password as redis://:secret@host)",
+                self.printable().store.url
+            )));
+        }
+        if self.store.key_prefix.is_empty() || self.store.key_prefix.contains(char::is_whitespace) {
+            return Err(config_error(format!(
+                "store.key_prefix = {:?}: use a non-empty name without spaces, e.g. \"gpcr\"",
+                self.store.key_prefix
+            )));
         }
         if !(self.registration.voxel.is_finite() && self.registration.voxel >= 0.0) {
             return Err(config_error(format!(
@@ -301,7 +391,7 @@ mod tests {
             "[queue]\ncapacity = 5\nbatch_window_ms = 7\n[server]\nbind = \"127.0.0.1:9000\"\n",
         )
         .unwrap();
-        let flags = FlagOverrides { bind: Some("127.0.0.1:9100".into()) };
+        let flags = FlagOverrides { bind: Some("127.0.0.1:9100".into()), ..Default::default() };
         let s = Settings::load(
             Some(&f),
             env(&[("GPCR_QUEUE__CAPACITY", "9"), ("GPCR_SERVER__CORS_ORIGINS", "[\"*\"]")]),
@@ -329,7 +419,8 @@ mod tests {
         let e = Settings::load(Some(&f), Vec::new(), &FlagOverrides::default()).unwrap_err();
         assert!(e.message.contains("capacty"), "{}", e.message);
         let e =
-            Settings::load(None, Vec::new(), &FlagOverrides { bind: Some("nowhere".into()) }).unwrap_err();
+            Settings::load(None, Vec::new(), &FlagOverrides { bind: Some("nowhere".into()), ..Default::default() })
+                .unwrap_err();
         assert!(e.message.contains("server.bind"), "{}", e.message);
         let e = Settings::load(None, env(&[("GPCR_MODELS__SD", "/no/such/dir")]), &FlagOverrides::default())
             .unwrap_err();
@@ -338,6 +429,15 @@ mod tests {
             Settings::load(None, env(&[("GPCR_REGISTRATION__REFINE", "gicpp")]), &FlagOverrides::default())
                 .unwrap_err();
         assert!(e.message.contains("refine") && e.message.contains("point_to_plane"), "{}", e.message);
+        let e = Settings::load(None, env(&[("GPCR_SERVER__ROLE", "api")]), &FlagOverrides::default()).unwrap_err();
+        assert!(e.message.contains("store.backend"), "{}", e.message);
+        let e = Settings::load(
+            None,
+            env(&[("GPCR_STORE__BACKEND", "redis"), ("GPCR_STORE__URL", "http://:pw@x")]),
+            &FlagOverrides::default(),
+        )
+        .unwrap_err();
+        assert!(e.message.contains("store.url") && !e.message.contains("pw"), "{}", e.message);
     }
 
     #[test]
@@ -348,5 +448,9 @@ mod tests {
         assert_eq!(s.server.auth_token, "s3cret");
         let shown = toml::to_string(&s.printable()).unwrap();
         assert!(!shown.contains("s3cret") && shown.contains("***"), "{shown}");
+        let s = Settings::load(None, env(&[("GPCR_STORE__URL", "redis://:hunter2@db:6379/0")]), &FlagOverrides::default())
+            .unwrap();
+        let shown = toml::to_string(&s.printable()).unwrap();
+        assert!(!shown.contains("hunter2") && shown.contains("redis://***@db:6379/0"), "{shown}");
     }
 }

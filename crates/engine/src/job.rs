@@ -69,7 +69,7 @@ impl From<Stage> for JobStage {
 }
 
 /// Where a job is. `step`/`total` count pipeline stages, or denoising steps while generating.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Progress {
     pub stage: JobStage,
     pub step: usize,
@@ -84,7 +84,7 @@ impl Progress {
 }
 
 /// What generation did for a job, always reported (off, and why, when it did not run).
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct GenerationReport {
     /// Whether the plan generates.
     pub requested: bool,
@@ -102,18 +102,56 @@ pub struct GenerationReport {
     pub seconds: Option<f64>,
 }
 
-/// A finished job's products.
-#[derive(Debug, Clone)]
+/// A finished job's products. The images' bytes are fetched on their own
+/// ([`crate::Engine::image`]): a job view names them only.
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct JobOutput {
     pub result: RegistrationResult,
-    /// PNG-encoded images by name.
-    pub images: BTreeMap<ImageName, Arc<Vec<u8>>>,
+    /// The PNG images made, by name.
+    pub images: Vec<ImageName>,
     pub generation: GenerationReport,
 }
 
 impl JobOutput {
     pub fn approx_bytes(&self) -> usize {
-        self.images.values().map(|i| i.len()).sum::<usize>() + 4096 + self.result.correspondences.len() * 40
+        4096 + self.result.correspondences.len() * 40
+    }
+}
+
+/// What a job view says about its inputs, kept apart from the clouds themselves.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct JobSummary {
+    pub source: CloudLabel,
+    pub target: CloudLabel,
+    /// Whether the plan generates images.
+    pub generates: bool,
+}
+
+/// A cloud's name and what reading it found.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CloudLabel {
+    pub name: String,
+    pub load: crate::cloud::io::LoadReport,
+}
+
+impl JobSummary {
+    #[cfg(test)]
+    pub fn empty() -> JobSummary {
+        let label = || CloudLabel {
+            name: String::new(),
+            load: crate::cloud::io::LoadReport {
+                format: crate::cloud::io::Format::Xyz,
+                has_normals: false,
+                has_colors: false,
+                sanitize: Default::default(),
+            },
+        };
+        JobSummary { source: label(), target: label(), generates: false }
+    }
+
+    pub fn of(plan: &Plan) -> JobSummary {
+        let label = |c: &crate::request::CloudInput| CloudLabel { name: c.name.clone(), load: c.load.clone() };
+        JobSummary { source: label(&plan.source), target: label(&plan.target), generates: plan.generation.run }
     }
 }
 
@@ -128,10 +166,16 @@ pub struct JobRecord {
     pub created: SystemTime,
     pub started: Option<SystemTime>,
     pub finished: Option<SystemTime>,
-    pub input: Option<Arc<Plan>>,
+    pub summary: JobSummary,
     pub output: Option<Arc<JobOutput>>,
     pub error: Option<Error>,
-    pub cancel: Arc<AtomicBool>,
+    /// Workers that took the job (more than one when a worker was lost and another took over).
+    pub attempts: u32,
     /// Incremented on every change, so waiters can tell news from old state.
     pub version: u64,
+    /// The plan, held by the in-memory store only (the Redis store keeps the request apart).
+    pub(crate) input: Option<Arc<Plan>>,
+    /// The images' bytes, held by the in-memory store only.
+    pub(crate) image_data: BTreeMap<ImageName, Arc<Vec<u8>>>,
+    pub(crate) cancel: Arc<AtomicBool>,
 }

@@ -13,13 +13,14 @@ mod queue;
 pub mod registrar;
 pub mod request;
 pub mod service;
+mod shared_store;
 mod store;
 mod worker;
 
 pub use models::{Capabilities, LoadedModels, ModelConfig, ModelInfo};
 pub use registrar::{Outcome, Plan, Registrar};
 pub use request::{CloudInput, ImageName, Request, RequestDefaults, RequestOptions};
-pub use service::{Engine, EngineConfig, NoTelemetry, Telemetry};
+pub use service::{Engine, EngineConfig, NoTelemetry, StoreConfig, Telemetry};
 
 /// The choices a request names, for the layers above that must not reach the model layer
 /// itself (the server never touches tensors): the plain enums only.

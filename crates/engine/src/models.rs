@@ -27,17 +27,18 @@ pub struct ModelConfig {
 }
 
 /// One model as `/v1/models` shows it.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ModelInfo {
-    pub name: &'static str,
-    pub kind: &'static str,
+    pub name: String,
+    pub kind: String,
     pub loaded: bool,
     pub path: Option<String>,
     pub reason: Option<String>,
 }
 
-/// What the loaded models allow.
-#[derive(Debug, Clone, PartialEq)]
+/// What the loaded models allow (worker replicas advertise it to api replicas through the
+/// shared store, hence serde).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Capabilities {
     pub generation: bool,
     /// Why generation is off, when it is.
@@ -71,8 +72,8 @@ impl LoadedModels {
         let device = default_device();
         let mut features = FeatureModels::default();
         let mut models = vec![ModelInfo {
-            name: "fpfh-kcore-ransac-gicp",
-            kind: "geometric registration",
+            name: "fpfh-kcore-ransac-gicp".into(),
+            kind: "geometric registration".into(),
             loaded: true,
             path: None,
             reason: None,
@@ -83,8 +84,8 @@ impl LoadedModels {
                 tracing::info!(sd = %sd.display(), controlnet = %cn.display(), "diffusion models loaded");
                 features.sd = Some(Arc::new(g));
                 models.push(ModelInfo {
-                    name: "match-controlnet",
-                    kind: GENERATOR_KIND,
+                    name: "match-controlnet".into(),
+                    kind: GENERATOR_KIND.into(),
                     loaded: true,
                     path: Some(format!("{} + {}", sd.display(), cn.display())),
                     reason: None,
@@ -107,8 +108,8 @@ impl LoadedModels {
             Some(dir) => {
                 features.dinov2 = Some(Arc::new(Dinov2::load(dir, &device)?));
                 models.push(ModelInfo {
-                    name: "dinov2",
-                    kind: DINOV2_KIND,
+                    name: "dinov2".into(),
+                    kind: DINOV2_KIND.into(),
                     loaded: true,
                     path: Some(dir.display().to_string()),
                     reason: None,
@@ -137,6 +138,14 @@ impl LoadedModels {
     }
 }
 
-fn not_loaded(name: &'static str, kind: &'static str, why: &str) -> ModelInfo {
-    ModelInfo { name, kind, loaded: false, path: None, reason: Some(why.to_string()) }
+fn not_loaded(name: &str, kind: &str, why: &str) -> ModelInfo {
+    ModelInfo { name: name.into(), kind: kind.into(), loaded: false, path: None, reason: Some(why.to_string()) }
+}
+
+impl LoadedModels {
+    /// No models, planning with what others advertise: an api replica plans with the
+    /// capabilities its workers reported, and runs nothing itself.
+    pub(crate) fn advertised(capabilities: Capabilities) -> LoadedModels {
+        LoadedModels { features: FeatureModels::default(), capabilities, load_seconds: 0.0 }
+    }
 }

@@ -56,7 +56,7 @@ impl ImageName {
 }
 
 /// A request's choices; `None` or empty takes the default.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct RequestOptions {
     /// Voxel size in the clouds' units; 0 = automatic.
     pub voxel: Option<f32>,

@@ -9,6 +9,15 @@ use crate::registrar::Outcome;
 use crate::request::{CloudInput, ImageName, RequestOptions};
 use std::path::PathBuf;
 
+/// Runs a call of the in-memory engine, which never waits on anything: no runtime needed.
+fn now<F: std::future::Future>(f: F) -> F::Output {
+    let mut f = std::pin::pin!(f);
+    match f.as_mut().poll(&mut std::task::Context::from_waker(std::task::Waker::noop())) {
+        std::task::Poll::Ready(v) => v,
+        std::task::Poll::Pending => panic!("an in-memory engine call waited"),
+    }
+}
+
 fn cloud(n: usize) -> CloudInput {
     // A small corner of three planes: enough to register quickly.
     let mut pts = Vec::new();
@@ -41,7 +50,9 @@ fn config(capacity: usize, models: ModelConfig) -> EngineConfig {
         batch_max_pairs: 4,
         batch_window: Duration::from_millis(200),
         result_ttl: Duration::from_secs(60),
-        memory_budget_bytes: 1 << 30,
+        store: StoreConfig::Memory { budget_bytes: 1 << 30 },
+        role: Role::All,
+        replica: "test".into(),
         models,
         defaults: RequestDefaults::from_settings(&Settings::defaults()),
     }
@@ -53,12 +64,12 @@ fn engine(capacity: usize) -> Arc<Engine> {
 
 fn submit(e: &Engine, n: usize, count: usize) -> Result<Vec<JobId>> {
     let plans = (0..count).map(|_| e.plan(request(n, options()))).collect::<Result<Vec<_>>>()?;
-    Ok(e.submit(plans, false)?.0)
+    Ok(now(e.submit(plans, false))?.0)
 }
 
 fn wait_terminal(e: &Engine, id: &str) -> JobStatus {
     for _ in 0..2000 {
-        let s = e.job(id).unwrap().status;
+        let s = now(e.job(id)).unwrap().status;
         if s.is_terminal() {
             return s;
         }
@@ -72,8 +83,8 @@ fn jobs_run_and_report_generation_off() {
     let e = engine(8);
     let id = submit(&e, 30, 1).unwrap().remove(0);
     assert_eq!(wait_terminal(&e, &id), JobStatus::Succeeded);
-    let out = e.job(&id).unwrap().output.unwrap();
-    assert!(out.images.contains_key(&ImageName::Preview));
+    let out = now(e.job(&id)).unwrap().output.unwrap();
+    assert!(out.images.contains(&ImageName::Preview));
     assert!(
         !out.generation.ran
             && out.generation.reason.as_deref().unwrap_or("").contains("no diffusion weights")
@@ -87,15 +98,15 @@ fn all_or_nothing_and_shutdown_cancels_queued_with_a_reason() {
     let refused = submit(&e, 30, 4).unwrap_err();
     assert_eq!(refused.code, ErrorCode::QueueFull);
     assert!(refused.details.contains_key("retry_after_s"));
-    assert_eq!(e.queue_depth(), 0, "a refused batch leaves nothing behind");
+    assert_eq!(now(e.queue_depth()).unwrap(), 0, "a refused batch leaves nothing behind");
     let plans = (0..3).map(|_| e.plan(request(60, options())).unwrap()).collect();
-    let (ids, batch) = e.submit(plans, true).unwrap();
-    assert_eq!(e.batch(&batch.unwrap()).unwrap(), ids);
+    let (ids, batch) = now(e.submit(plans, true)).unwrap();
+    assert_eq!(now(e.batch(&batch.unwrap())).unwrap(), ids);
     e.shutdown(Duration::from_secs(30));
-    let statuses: Vec<JobStatus> = ids.iter().map(|id| e.job(id).unwrap().status).collect();
+    let statuses: Vec<JobStatus> = ids.iter().map(|id| now(e.job(id)).unwrap().status).collect();
     assert!(statuses.iter().all(|s| s.is_terminal()), "{statuses:?}");
     let canceled: Vec<String> =
-        ids.iter().filter_map(|id| e.job(id).unwrap().error.map(|x| x.message)).collect();
+        ids.iter().filter_map(|id| now(e.job(id)).unwrap().error.map(|x| x.message)).collect();
     assert!(canceled.iter().all(|m| m.contains("shutting down")), "{canceled:?}");
     assert!(statuses.contains(&JobStatus::Canceled), "queued jobs were canceled: {statuses:?}");
     assert_eq!(submit(&e, 10, 1).unwrap_err().code, ErrorCode::ShuttingDown);
@@ -109,7 +120,7 @@ fn a_refused_submission_leaves_finished_jobs_alone() {
     let done = submit(&e, 20, 1).unwrap().remove(0);
     assert_eq!(wait_terminal(&e, &done), JobStatus::Succeeded);
     assert_eq!(submit(&e, 20, 3).unwrap_err().code, ErrorCode::QueueFull);
-    let r = e.job(&done).expect("the finished job is still there");
+    let r = now(e.job(&done)).expect("the finished job is still there");
     assert_eq!(r.status, JobStatus::Succeeded);
     assert!(r.output.is_some());
 }
@@ -134,9 +145,9 @@ fn a_panicking_job_fails_alone() {
     let mut empty = e.plan(request(5, options())).unwrap();
     empty.source.cloud.points.clear();
     let plans = vec![e.plan(request(5, options())).unwrap(), empty, e.plan(request(30, options())).unwrap()];
-    let ids = e.submit(plans, false).unwrap().0;
+    let ids = now(e.submit(plans, false)).unwrap().0;
     assert_eq!(wait_terminal(&e, &ids[0]), JobStatus::Failed);
-    let msg = e.job(&ids[0]).unwrap().error.unwrap().message;
+    let msg = now(e.job(&ids[0])).unwrap().error.unwrap().message;
     assert!(msg.contains("panicked") && msg.contains("injected failure"), "{msg}");
     assert_eq!(wait_terminal(&e, &ids[1]), JobStatus::Failed, "an empty cloud is an error, not a panic");
     assert_eq!(wait_terminal(&e, &ids[2]), JobStatus::Succeeded, "the worker lives on");
@@ -168,10 +179,10 @@ fn generation_job(e: &Engine, steps: usize) -> Plan {
 fn canceling_one_generating_job_leaves_its_batch_mate_running() {
     let e = generating_engine();
     assert!(e.capabilities().generation);
-    let ids = e.submit(vec![generation_job(&e, 150), generation_job(&e, 150)], false).unwrap().0;
+    let ids = now(e.submit(vec![generation_job(&e, 150), generation_job(&e, 150)], false)).unwrap().0;
     // Wait until both are generating, then cancel the first.
     let stage = |id: &str| {
-        let p = e.job(id).unwrap().progress;
+        let p = now(e.job(id)).unwrap().progress;
         (p.stage, p.step)
     };
     let mut seen = false;
@@ -184,31 +195,31 @@ fn canceling_one_generating_job_leaves_its_batch_mate_running() {
         std::thread::sleep(Duration::from_millis(5));
     }
     assert!(seen, "both jobs report denoising steps: {:?} {:?}", stage(&ids[0]), stage(&ids[1]));
-    assert_eq!(e.cancel(&ids[0], "test").unwrap(), JobStatus::Running);
+    assert_eq!(now(e.cancel(&ids[0], "test")).unwrap(), JobStatus::Running);
     assert_eq!(wait_terminal(&e, &ids[0]), JobStatus::Canceled);
     assert_eq!(wait_terminal(&e, &ids[1]), JobStatus::Succeeded, "the batch-mate was not canceled");
-    let out = e.job(&ids[1]).unwrap().output.unwrap();
+    let out = now(e.job(&ids[1])).unwrap().output.unwrap();
     assert!(out.generation.ran && out.generation.batch_size == Some(2));
     for name in ImageName::ALL {
-        assert!(out.images.contains_key(&name), "{name}");
+        assert!(out.images.contains(&name), "{name}");
     }
 }
 
 #[test]
 fn canceling_every_job_of_a_batch_stops_the_denoising() {
     let e = generating_engine();
-    let id = e.submit(vec![generation_job(&e, 999)], false).unwrap().0.remove(0);
+    let id = now(e.submit(vec![generation_job(&e, 999)], false)).unwrap().0.remove(0);
     for _ in 0..2000 {
-        if e.job(&id).unwrap().progress.step > 0 {
+        if now(e.job(&id)).unwrap().progress.step > 0 {
             break;
         }
         std::thread::sleep(Duration::from_millis(5));
     }
     let t0 = Instant::now();
-    e.cancel(&id, "test").unwrap();
+    now(e.cancel(&id, "test")).unwrap();
     assert_eq!(wait_terminal(&e, &id), JobStatus::Canceled);
     assert!(t0.elapsed() < Duration::from_secs(5), "stopped within a step or so: {:?}", t0.elapsed());
-    let msg = e.job(&id).unwrap().error.unwrap().message;
+    let msg = now(e.job(&id)).unwrap().error.unwrap().message;
     assert!(msg.contains("canceled"), "{msg}");
 }
 

@@ -5,8 +5,11 @@
 
 use super::job::{BatchId, JobId, JobRecord, JobStage, JobStatus, Progress};
 use crate::error::{Error, ErrorCode, Result};
+use crate::worker::{Claimed, Ending, JobBook};
 use std::collections::{HashMap, VecDeque};
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::Receiver;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime};
 use tokio::sync::watch;
 
@@ -219,13 +222,86 @@ pub fn mark_canceled(r: &mut JobRecord, reason: &str) {
 }
 
 fn record_bytes(r: &JobRecord) -> usize {
-    r.input.as_ref().map_or(0, |i| i.approx_bytes()) + r.output.as_ref().map_or(0, |o| o.approx_bytes()) + 512
+    r.input.as_ref().map_or(0, |i| i.approx_bytes())
+        + r.output.as_ref().map_or(0, |o| o.approx_bytes())
+        + r.image_data.values().map(|i| i.len()).sum::<usize>()
+        + 512
+}
+
+/// The in-memory store as the worker's job book: batches come from the batcher thread.
+pub struct MemoryBook {
+    pub store: Arc<JobStore>,
+    pub batches: Mutex<Receiver<Vec<JobId>>>,
+    /// Exponential moving average of seconds per job, in microseconds (for Retry-After).
+    pub avg_job_us: Arc<AtomicU64>,
+}
+
+impl JobBook for MemoryBook {
+    fn next_batch(&self) -> Option<Vec<Claimed>> {
+        let ids = self.batches.lock().unwrap_or_else(|p| p.into_inner()).recv().ok()?;
+        Some(
+            ids.into_iter()
+                .filter_map(|id| {
+                    let (plan, cancel) = self.store.read(&id, |r| (r.input.clone(), r.cancel.clone())).ok()?;
+                    let plan = plan.ok_or_else(|| Error::internal(format!("job {id} has no plan")));
+                    Some(Claimed { id, plan, cancel })
+                })
+                .collect(),
+        )
+    }
+
+    fn begin(&self, id: &str) -> bool {
+        self.store
+            .update(id, |r| {
+                let go = r.status == JobStatus::Queued && !r.cancel.load(Ordering::Acquire);
+                if go {
+                    r.status = JobStatus::Running;
+                    r.started = Some(SystemTime::now());
+                    r.attempts = 1;
+                }
+                go
+            })
+            .unwrap_or(false)
+    }
+
+    fn progress(&self, id: &str, progress: Progress) {
+        self.store.set_progress(id, progress);
+    }
+
+    fn end(&self, id: &str, ending: Ending, seconds: f64) -> JobStatus {
+        // Moving average over about ten jobs, for Retry-After.
+        let prev = self.avg_job_us.load(Ordering::Relaxed) as f64;
+        self.avg_job_us.store((0.9 * prev + 0.1 * seconds * 1e6) as u64, Ordering::Relaxed);
+        // A job evicted meanwhile has nobody left to tell: "not found" is ignored.
+        self.store
+            .update(id, |r| {
+                match ending {
+                    Ending::Canceled(why) => mark_canceled(r, &why),
+                    _ if r.status.is_terminal() => {}
+                    Ending::Failed(e) => {
+                        r.finished = Some(SystemTime::now());
+                        r.status = JobStatus::Failed;
+                        r.error = Some(e);
+                        r.progress.stage = JobStage::Failed;
+                    }
+                    Ending::Succeeded(output, images) => {
+                        r.finished = Some(SystemTime::now());
+                        r.status = JobStatus::Succeeded;
+                        r.output = Some(Arc::new(output));
+                        r.image_data = images;
+                        r.progress.stage = JobStage::Succeeded;
+                    }
+                }
+                r.status
+            })
+            .unwrap_or(JobStatus::Failed)
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::sync::Arc;
+    use crate::job::JobSummary;
     use std::sync::atomic::AtomicBool;
 
     fn record(id: &str, status: JobStatus, finished: Option<SystemTime>) -> JobRecord {
@@ -237,11 +313,14 @@ mod tests {
             created: SystemTime::UNIX_EPOCH,
             started: None,
             finished,
-            input: None,
+            summary: JobSummary::empty(),
             output: None,
             error: None,
-            cancel: Arc::new(AtomicBool::new(false)),
+            attempts: 0,
             version: 0,
+            input: None,
+            image_data: Default::default(),
+            cancel: Arc::new(AtomicBool::new(false)),
         }
     }
 

@@ -1,20 +1,23 @@
 //! The worker thread: runs batches of jobs through the registrar, reports progress, isolates
 //! panics. A batch first generates, in lockstep, the image pairs of every job whose plan
-//! generates (the batcher only groups jobs of one batch key), then registers each job in turn.
+//! generates (batches only group jobs of one batch key), then registers each job in turn.
+//! Where the jobs come from and where their progress and products go is the job book's
+//! business ([`JobBook`]: the in-memory store, or the shared Redis store): the running is the
+//! same for both.
 
 use super::Telemetry;
-use super::job::{JobId, JobOutput, JobRecord, JobStage, JobStatus, Progress};
+use super::job::{JobId, JobOutput, JobStage, JobStatus, Progress};
 use super::registrar::{Generated, Outcome, Plan, Registrar};
-use super::store::{JobStore, mark_canceled};
 use crate::error::{Error, ErrorCode, Result};
 use crate::generate::Callbacks;
 use crate::register::pipeline::{Observer, Stage};
+use crate::request::ImageName;
+use std::collections::BTreeMap;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::Receiver;
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::{Instant, SystemTime};
+use std::time::Instant;
 
 /// Progress steps of a registration: the pipeline's stages, rendering included.
 pub const TOTAL_STEPS: usize = Stage::ALL.len();
@@ -26,34 +29,80 @@ pub fn run_plan(r: &Registrar, plan: &Plan, g: Option<Generated>, obs: &dyn Obse
     r.run(plan, g, obs)
 }
 
+/// A job handed to the worker: its plan (or why none could be made) and its cancel flag.
+pub struct Claimed {
+    pub id: JobId,
+    pub plan: Result<Arc<Plan>>,
+    pub cancel: Arc<AtomicBool>,
+}
+
+/// How a job ended.
+pub enum Ending {
+    Succeeded(JobOutput, BTreeMap<ImageName, Arc<Vec<u8>>>),
+    Failed(Error),
+    /// Canceled while running, with where it was.
+    Canceled(String),
+}
+
+/// Where jobs come from and where their news goes.
+pub trait JobBook: Send + Sync {
+    /// The next batch, blocking while there is none; `None` once the book is closed.
+    fn next_batch(&self) -> Option<Vec<Claimed>>;
+    /// The job starts running now; false when it must be skipped (canceled, gone, taken over).
+    fn begin(&self, id: &str) -> bool;
+    fn progress(&self, id: &str, progress: Progress);
+    /// Record how the job ended; returns the status it has now.
+    fn end(&self, id: &str, ending: Ending, seconds: f64) -> JobStatus;
+    /// The job is no longer held by this worker (ended, skipped or failed to plan).
+    fn release(&self, _id: &str) {}
+}
+
 pub struct WorkerContext {
     pub runner: Runner,
     pub registrar: Arc<Registrar>,
-    pub store: Arc<JobStore>,
-    pub batches: Receiver<Vec<JobId>>,
+    pub book: Arc<dyn JobBook>,
     pub idle: Arc<AtomicBool>,
     pub telemetry: Arc<dyn Telemetry>,
-    pub avg_job_us: Arc<AtomicU64>,
     pub running: Arc<AtomicU64>,
 }
 
 pub fn spawn(ctx: WorkerContext) -> std::io::Result<JoinHandle<()>> {
     std::thread::Builder::new().name("gpcr-worker".into()).spawn(move || {
-        while let Ok(batch) = ctx.batches.recv() {
+        while let Some(batch) = ctx.book.next_batch() {
             ctx.idle.store(false, Ordering::Release);
-            let mut generated = generate_batch(&ctx, &batch);
-            for id in batch {
-                let pre = generated.iter().position(|(g, _)| *g == id).map(|i| generated.swap_remove(i).1);
-                run_one(&ctx, &id, pre);
-            }
+            ctx.telemetry.batch_formed(batch.len());
+            run_batch(&ctx, batch);
             ctx.idle.store(true, Ordering::Release);
         }
     })
 }
 
+fn run_batch(ctx: &WorkerContext, batch: Vec<Claimed>) {
+    let mut ready = Vec::with_capacity(batch.len());
+    for c in batch {
+        match c.plan {
+            Ok(plan) => ready.push((c.id, plan, c.cancel)),
+            Err(e) => {
+                // A plan that cannot be made again (a worker without the models the api
+                // replica advertised, a corrupt input) fails its job alone.
+                if ctx.book.begin(&c.id) {
+                    finish(ctx, &c.id, Ending::Failed(e), 0.0);
+                }
+                ctx.book.release(&c.id);
+            }
+        }
+    }
+    let mut generated = generate_batch(ctx, &ready);
+    for (id, plan, cancel) in &ready {
+        let pre = generated.iter().position(|(g, _)| g == id).map(|i| generated.swap_remove(i).1);
+        run_one(ctx, id, plan, cancel, pre);
+        ctx.book.release(id);
+    }
+}
+
 /// Progress and cancellation of one job, as the pipeline sees them.
 struct JobObserver<'a> {
-    store: &'a JobStore,
+    book: &'a dyn JobBook,
     id: &'a str,
     cancel: Arc<AtomicBool>,
     telemetry: &'a dyn Telemetry,
@@ -65,7 +114,7 @@ impl JobObserver<'_> {
         let mut last = self.last.lock().unwrap_or_else(|p| p.into_inner());
         self.telemetry.stage_seconds(last.0, last.1.elapsed().as_secs_f64());
         *last = (stage, Instant::now());
-        self.store.set_progress(self.id, Progress::at(stage, step, TOTAL_STEPS));
+        self.book.progress(self.id, Progress::at(stage, step, TOTAL_STEPS));
     }
 }
 
@@ -79,87 +128,59 @@ impl Observer for JobObserver<'_> {
     }
 }
 
-/// Record a failure (or a cancel surfacing as an error) and count it.
-fn fail(ctx: &WorkerContext, id: &str, e: Error, while_: &str) {
-    let status = ctx
-        .store
-        .update(id, |r| {
-            if e.code == ErrorCode::Canceled {
-                mark_canceled(r, &format!("canceled while {while_}"));
-            } else {
-                r.finished = Some(SystemTime::now());
-                r.status = JobStatus::Failed;
-                r.error = Some(e);
-                r.progress.stage = JobStage::Failed;
-            }
-            r.status
-        })
-        .unwrap_or(JobStatus::Failed);
+/// Record the end and count it.
+fn finish(ctx: &WorkerContext, id: &str, ending: Ending, seconds: f64) {
+    let status = ctx.book.end(id, ending, seconds);
     ctx.telemetry.job_finished(status);
 }
 
-fn run_one(ctx: &WorkerContext, id: &str, pre: Option<Result<Generated>>) {
-    let Ok((input, cancel, status)) = ctx.store.read(id, |r| (r.input.clone(), r.cancel.clone(), r.status))
-    else {
-        return; // evicted meanwhile
-    };
-    // Jobs that generated in this batch are running already; the others must still be queued.
-    let expected = if pre.is_some() { JobStatus::Running } else { JobStatus::Queued };
-    if status != expected {
+/// A failure, or a cancel surfacing as an error.
+fn failed(e: Error, while_: &str) -> Ending {
+    if e.code == ErrorCode::Canceled { Ending::Canceled(format!("canceled while {while_}")) } else { Ending::Failed(e) }
+}
+
+fn run_one(
+    ctx: &WorkerContext,
+    id: &str,
+    plan: &Plan,
+    cancel: &Arc<AtomicBool>,
+    pre: Option<Result<Generated>>,
+) {
+    // Jobs that generated in this batch began already; the others begin now.
+    if pre.is_none() && !ctx.book.begin(id) {
         return; // canceled while waiting in a formed batch
     }
+    let t0 = Instant::now();
     if cancel.load(Ordering::Acquire) {
-        if pre.is_some() {
-            fail(ctx, id, Error::new(ErrorCode::Canceled, "canceled"), "generating");
-        }
-        return;
+        return finish(ctx, id, Ending::Canceled("canceled before it ran".into()), 0.0);
     }
-    let Some(plan) = input else { return };
     let pre = match pre {
-        Some(Err(e)) => return fail(ctx, id, e, "generating"),
+        Some(Err(e)) => return finish(ctx, id, failed(e, "generating"), t0.elapsed().as_secs_f64()),
         Some(Ok(g)) => Some(g),
         None => None,
     };
-    // A job evicted meanwhile has nobody left to tell: the update's "not found" is ignored.
-    ctx.store
-        .update(id, |r| {
-            r.status = JobStatus::Running;
-            r.started.get_or_insert_with(SystemTime::now);
-        })
-        .ok();
     ctx.running.fetch_add(1, Ordering::AcqRel);
-    let t0 = Instant::now();
     let obs = JobObserver {
-        store: &ctx.store,
+        book: ctx.book.as_ref(),
         id,
         cancel: cancel.clone(),
         telemetry: ctx.telemetry.as_ref(),
         last: Mutex::new((JobStage::Queued, Instant::now())),
     };
     // A panic in one job fails that job; the worker and the server live on.
-    let outcome = catch_unwind(AssertUnwindSafe(|| (ctx.runner)(&ctx.registrar, &plan, pre, &obs)))
+    let outcome = catch_unwind(AssertUnwindSafe(|| (ctx.runner)(&ctx.registrar, plan, pre, &obs)))
         .unwrap_or_else(|panic| {
             Err(Error::internal(format!("the registration worker panicked: {}", panic_message(&*panic))))
         });
     obs.enter(JobStage::Done, TOTAL_STEPS);
-    // Moving average over about ten jobs, for Retry-After.
-    let prev = ctx.avg_job_us.load(Ordering::Relaxed) as f64;
-    ctx.avg_job_us.store((0.9 * prev + 0.1 * t0.elapsed().as_micros() as f64) as u64, Ordering::Relaxed);
-    match outcome {
-        Ok(out) => {
-            let output = JobOutput { result: out.result, images: out.images, generation: out.generation };
-            ctx.store
-                .update(id, |r| {
-                    r.finished = Some(SystemTime::now());
-                    r.status = JobStatus::Succeeded;
-                    r.output = Some(Arc::new(output));
-                    r.progress.stage = JobStage::Succeeded;
-                })
-                .ok();
-            ctx.telemetry.job_finished(JobStatus::Succeeded);
-        }
-        Err(e) => fail(ctx, id, e, "running"),
-    }
+    let ending = match outcome {
+        Ok(out) => Ending::Succeeded(
+            JobOutput { result: out.result, images: out.images.keys().copied().collect(), generation: out.generation },
+            out.images,
+        ),
+        Err(e) => failed(e, "running"),
+    };
+    finish(ctx, id, ending, t0.elapsed().as_secs_f64());
     ctx.running.fetch_sub(1, Ordering::AcqRel);
 }
 
@@ -171,26 +192,16 @@ fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".into())
 }
 
-/// Take the batch's jobs whose plans still generate (atomically against cancels and shutdown),
-/// mark them running and generate their pairs in lockstep. A job whose clouds cannot be
-/// rendered fails alone; the run stops early only when every job in it was canceled.
-fn generate_batch(ctx: &WorkerContext, ids: &[JobId]) -> Vec<(JobId, Result<Generated>)> {
-    let take = |r: &mut JobRecord| {
-        let wants = r.status == JobStatus::Queued
-            && !r.cancel.load(Ordering::Acquire)
-            && r.input.as_ref().is_some_and(|i| i.generation.run);
-        wants.then(|| {
-            r.status = JobStatus::Running;
-            r.started = Some(SystemTime::now());
-            (r.input.clone(), r.cancel.clone())
-        })
-    };
-    let jobs: Vec<(JobId, Arc<Plan>, Arc<AtomicBool>)> = ids
+/// Begin the batch's jobs whose plans generate (the book refuses canceled ones) and generate
+/// their pairs in lockstep. A job whose clouds cannot be rendered fails alone; the run stops
+/// early only when every job in it was canceled.
+fn generate_batch(
+    ctx: &WorkerContext,
+    ready: &[(JobId, Arc<Plan>, Arc<AtomicBool>)],
+) -> Vec<(JobId, Result<Generated>)> {
+    let jobs: Vec<&(JobId, Arc<Plan>, Arc<AtomicBool>)> = ready
         .iter()
-        .filter_map(|id| match ctx.store.update(id, take) {
-            Ok(Some((Some(plan), cancel))) => Some((id.clone(), plan, cancel)),
-            _ => None,
-        })
+        .filter(|(id, plan, cancel)| plan.generation.run && !cancel.load(Ordering::Acquire) && ctx.book.begin(id))
         .collect();
     if jobs.is_empty() {
         return Vec::new();
@@ -198,19 +209,19 @@ fn generate_batch(ctx: &WorkerContext, ids: &[JobId]) -> Vec<(JobId, Result<Gene
     let steps = jobs[0].1.generation.params.steps;
     let progress = |step: usize, total: usize| Progress::at(JobStage::Generating, step, total);
     for (id, _, _) in &jobs {
-        ctx.store.set_progress(id, progress(0, steps));
+        ctx.book.progress(id, progress(0, steps));
     }
     ctx.running.fetch_add(jobs.len() as u64, Ordering::AcqRel);
     let t0 = Instant::now();
     let last = Mutex::new(Instant::now());
     let stop = AtomicBool::new(false);
-    let (store, telemetry) = (&*ctx.store, &*ctx.telemetry);
+    let (book, telemetry) = (&*ctx.book, &*ctx.telemetry);
     let on_step = |step: usize, total: usize| {
         let mut l = last.lock().unwrap_or_else(|p| p.into_inner());
         telemetry.diffusion_step(l.elapsed().as_secs_f64());
         *l = Instant::now();
         for (id, _, _) in &jobs {
-            store.set_progress(id, progress(step, total));
+            book.progress(id, progress(step, total));
         }
         if jobs.iter().all(|(_, _, c)| c.load(Ordering::Acquire)) {
             stop.store(true, Ordering::Release);

@@ -22,6 +22,10 @@ macro_rules! error_table {
             pub fn http_status(self) -> u16 { match self { $(ErrorCode::$variant => $status),+ } }
             /// Process exit code the CLI ends with.
             pub fn exit_code(self) -> i32 { match self { $(ErrorCode::$variant => $exit),+ } }
+            /// The code of a snake_case name (jobs read back from a shared store).
+            pub fn parse(name: &str) -> Option<ErrorCode> {
+                match name { $($code => Some(ErrorCode::$variant),)+ _ => None }
+            }
             /// One-line description of the code.
             pub fn description(self) -> &'static str { match self { $(ErrorCode::$variant => $doc),+ } }
         }
@@ -42,6 +46,8 @@ error_table! {
     QueueFull         => ("queue_full", 503, 5, "The job queue is full; retry after the advertised delay."),
     ModelUnavailable  => ("model_unavailable", 503, 5, "A model needed for this request is not configured or failed to load."),
     ShuttingDown      => ("shutting_down", 503, 5, "The server is shutting down and takes no new work."),
+    StoreUnavailable  => ("store_unavailable", 503, 5, "The shared job store (Redis) cannot be reached; retry shortly."),
+    WorkerLost        => ("worker_lost", 500, 7, "The workers that took the job stopped answering, as many times as store.max_attempts allows."),
     Canceled          => ("canceled", 409, 6, "The job was canceled."),
     NotReady          => ("not_ready", 409, 6, "The job has not succeeded (yet), so it has no such product."),
     Io                => ("io_error", 500, 7, "Reading or writing a file failed."),
@@ -111,6 +117,34 @@ impl fmt::Display for Error {
 
 impl std::error::Error for Error {}
 
+/// As `{"code", "message", "details"}`: how a job's error is kept in a shared store.
+impl serde::Serialize for Error {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeStruct;
+        let mut st = s.serialize_struct("Error", 3)?;
+        st.serialize_field("code", self.code.as_str())?;
+        st.serialize_field("message", &self.message)?;
+        st.serialize_field("details", &self.details)?;
+        st.end()
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Error {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(serde::Deserialize)]
+        struct Raw {
+            code: String,
+            message: String,
+            #[serde(default)]
+            details: Map<String, Value>,
+        }
+        let r = Raw::deserialize(d)?;
+        let code = ErrorCode::parse(&r.code)
+            .ok_or_else(|| serde::de::Error::custom(format!("unknown error code {:?}", r.code)))?;
+        Ok(Error { code, message: r.message, details: r.details })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -123,6 +157,16 @@ mod tests {
             assert!(c.as_str().chars().all(|ch| ch.is_ascii_lowercase() || ch == '_'));
             assert!((400..600).contains(&c.http_status()));
         }
+    }
+
+    #[test]
+    fn errors_round_trip_through_serde() {
+        for c in ErrorCode::ALL {
+            assert_eq!(ErrorCode::parse(c.as_str()), Some(*c));
+        }
+        let e = Error::new(ErrorCode::WorkerLost, "gone").with("attempts", 2);
+        let back: Error = serde_json::from_str(&serde_json::to_string(&e).unwrap()).unwrap();
+        assert_eq!((back.code, back.message, back.details), (e.code, e.message, e.details));
     }
 
     #[test]

@@ -17,8 +17,8 @@ pub mod views;
 use gpcr_engine::{self as engine, config};
 use gpcr_geometry::{camera, cloud, error, register};
 
-use crate::config::Settings;
-use crate::engine::{Engine, EngineConfig, ModelConfig, RequestDefaults};
+use crate::config::{Settings, StoreBackend};
+use crate::engine::{Engine, EngineConfig, ModelConfig, RequestDefaults, StoreConfig};
 use crate::error::{Error, Result};
 use state::AppState;
 use std::sync::Arc;
@@ -27,14 +27,28 @@ use std::time::Duration;
 
 /// Build the engine and the application state from settings (also used by tests).
 pub fn build_state(settings: Settings) -> Result<AppState> {
-    let metrics = Arc::new(metrics::Metrics::new());
+    let replica = settings.replica_name();
+    let metrics = Arc::new(metrics::Metrics::new(&replica));
+    let store = match settings.store.backend {
+        StoreBackend::Memory => {
+            StoreConfig::Memory { budget_bytes: (settings.results.memory_budget_mib * 1024 * 1024) as usize }
+        }
+        StoreBackend::Redis => StoreConfig::Shared {
+            url: settings.store.url.clone(),
+            key_prefix: settings.store.key_prefix.clone(),
+            visibility_timeout: Duration::from_secs(settings.store.visibility_timeout_s),
+            max_attempts: settings.store.max_attempts,
+        },
+    };
     let engine = Engine::start(
         EngineConfig {
             queue_capacity: settings.queue.capacity,
             batch_max_pairs: settings.queue.batch_max_pairs,
             batch_window: Duration::from_millis(settings.queue.batch_window_ms),
             result_ttl: Duration::from_secs(settings.results.ttl_s),
-            memory_budget_bytes: (settings.results.memory_budget_mib * 1024 * 1024) as usize,
+            store,
+            role: settings.server.role,
+            replica,
             models: model_config(&settings),
             defaults: RequestDefaults::from_settings(&settings),
         },
@@ -78,7 +92,8 @@ pub async fn serve(settings: Settings) -> Result<()> {
             .with("bind", addr.to_string())
     })?;
     let caps = state.engine.capabilities();
-    tracing::info!(%addr, generation = caps.generation, reason = caps.generation_reason.as_deref().unwrap_or(""), "gpcr serving");
+    let (role, backend) = (state.settings.server.role, state.settings.store.backend);
+    tracing::info!(%addr, %role, store = %backend, generation = caps.generation, reason = caps.generation_reason.as_deref().unwrap_or(""), "gpcr serving");
     serve_with(listener, state, wait_for_signal(), grace).await
 }
 

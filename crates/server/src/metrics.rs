@@ -32,8 +32,11 @@ fn registered<T: prometheus::core::Collector + Clone + 'static>(r: &Registry, m:
 }
 
 impl Metrics {
-    pub fn new() -> Self {
-        let r = Registry::new();
+    /// Every series carries `replica="<name>"`, so the counters of several replicas sum in
+    /// Prometheus (the shared queue depth is the same on each: take its max).
+    pub fn new(replica: &str) -> Self {
+        let labels = std::collections::HashMap::from([("replica".to_string(), replica.to_string())]);
+        let r = Registry::new_custom(None, Some(labels)).unwrap_or_default();
         let secs = vec![0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0];
         Metrics {
             http_requests: registered(
@@ -117,7 +120,7 @@ impl Metrics {
 
 impl Default for Metrics {
     fn default() -> Self {
-        Self::new()
+        Self::new("gpcr")
     }
 }
 

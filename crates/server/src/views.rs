@@ -183,6 +183,9 @@ pub struct JobView {
     pub source: Option<CloudView>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub target: Option<CloudView>,
+    /// Workers that took the job: 0 while it waits, 1 normally, more when a worker was lost
+    /// and another took over (shared store).
+    pub attempts: u32,
     /// The registration, once succeeded (correspondences capped by `?correspondences=N`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub result: Option<RegistrationResult>,
@@ -251,7 +254,7 @@ pub fn job_view(
     let output = r.output.as_ref();
     let mut images = BTreeMap::new();
     if let Some(o) = output {
-        for name in o.images.keys() {
+        for name in &o.images {
             images.insert(name.to_string(), format!("{base}/images/{name}.png"));
         }
     }
@@ -264,7 +267,7 @@ pub fn job_view(
         Some(o) => GenerationView::of(generation_available, &o.generation),
         None => GenerationView {
             available: generation_available,
-            requested: r.input.as_ref().is_some_and(|i| i.generation.run),
+            requested: r.summary.generates,
             ran: false,
             reason: (!generation_available).then(|| generation_reason.unwrap_or("").to_string()),
             seed: None,
@@ -284,14 +287,9 @@ pub fn job_view(
         queued_seconds: seconds_between(r.created, queued_until),
         running_seconds: r.started.map_or(0.0, |s| seconds_between(s, r.finished)),
         generation,
-        source: r
-            .input
-            .as_ref()
-            .map(|i| CloudView { name: i.source.name.clone(), load: i.source.load.clone() }),
-        target: r
-            .input
-            .as_ref()
-            .map(|i| CloudView { name: i.target.name.clone(), load: i.target.load.clone() }),
+        source: Some(CloudView { name: r.summary.source.name.clone(), load: r.summary.source.load.clone() }),
+        target: Some(CloudView { name: r.summary.target.name.clone(), load: r.summary.target.load.clone() }),
+        attempts: r.attempts,
         result,
         error: r.error.as_ref().map(|e| ErrorDetail {
             code: e.code.as_str().to_string(),
@@ -301,7 +299,7 @@ pub fn job_view(
         links: Links {
             self_: base.clone(),
             events: format!("{base}/events"),
-            aligned_ply: (output.is_some() && r.input.is_some()).then(|| format!("{base}/aligned.ply")),
+            aligned_ply: output.is_some().then(|| format!("{base}/aligned.ply")),
             images,
         },
     }

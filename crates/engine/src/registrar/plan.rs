@@ -19,6 +19,9 @@ pub struct Plan {
     pub generation: GenerationPlan,
     /// Images to make besides the result.
     pub images: Vec<ImageName>,
+    /// The request's own choices, kept so a shared store can hand the request to a worker
+    /// that plans it again (the plan is a function of the request and the settings).
+    pub(crate) options: RequestOptions,
 }
 
 /// Whether the plan generates images, and with which settings.
@@ -30,7 +33,7 @@ pub struct GenerationPlan {
 
 /// Plans whose generation settings are equal share a key and can be denoised in lockstep (one
 /// batch shares one prompt encoding, so the prompts are part of it).
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, PartialEq, Eq, Hash, serde::Serialize)]
 pub struct BatchKey {
     steps: usize,
     width: u32,
@@ -123,7 +126,8 @@ impl Registrar {
             params,
             fusion,
             generation: GenerationPlan { run: false, params: gen_params },
-            images: r.options.images,
+            images: r.options.images.clone(),
+            options: r.options.clone(),
         };
         let colour = plan.colour_views();
         if plan.fusion.image_source == ImageSource::Color && !plan.fusion.image_features.is_empty() && !colour

@@ -26,7 +26,7 @@ pub struct PointCloud {
 }
 
 /// What sanitising did to a cloud, reported with every result.
-#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, Serialize, serde::Deserialize, PartialEq, Eq)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct SanitizeReport {
     pub points_in: usize,

@@ -176,15 +176,26 @@ fn dist2(a: [f32; 3], b: [f32; 3]) -> f32 {
 }
 
 /// How a default voxel size was chosen, reported with results.
-#[derive(Debug, Clone, Copy, serde::Serialize)]
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct VoxelChoice {
     pub voxel: f32,
     /// "given" or "auto".
-    pub source: &'static str,
+    pub source: VoxelSource,
     /// The downsampled point count the automatic rule aimed at.
     pub target_points: usize,
 }
+
+/// Where a voxel size came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum VoxelSource {
+    Given,
+    Auto,
+}
+
+crate::choice_names!(VoxelSource => "voxel source");
 
 /// Choose a voxel size from the cloud's extent and density: the "nice" size (1, 2, 2.5 or 5 x
 /// 10^k) whose occupied-voxel count is closest, in ratio, to `target_points`.
@@ -222,7 +233,7 @@ pub fn auto_voxel(cloud: &PointCloud, target_points: usize) -> VoxelChoice {
             best = a - 1;
         }
     }
-    VoxelChoice { voxel: candidates[best] as f32, source: "auto", target_points }
+    VoxelChoice { voxel: candidates[best] as f32, source: VoxelSource::Auto, target_points }
 }
 
 /// The values 1, 2, 2.5, 5 x 10^k between `lo` and `hi`, ascending (at least one).

@@ -19,7 +19,7 @@ pub enum Estimator {
 crate::choice_names!(Estimator => "estimator");
 
 /// One supporting correspondence, by indices into the clouds as given and by coordinates.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct SupportingPair {
     pub source_index: u32,
@@ -31,7 +31,7 @@ pub struct SupportingPair {
 }
 
 /// Seconds spent per stage (file loading excluded).
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct Timings {
     pub downsample: f64,
@@ -44,7 +44,7 @@ pub struct Timings {
 }
 
 /// What one estimator proposed, before and after refinement.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct Candidate {
     pub estimator: Estimator,
@@ -67,7 +67,7 @@ pub struct Candidate {
     pub transform: [[f64; 4]; 4],
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct CloudSummary {
     pub points: usize,
@@ -75,7 +75,7 @@ pub struct CloudSummary {
     pub refine_points: usize,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct RegistrationResult {
     /// True only when the verdict checks passed; false always comes with a `reason`.
@@ -145,7 +145,7 @@ crate::choice_names!(ImageSourceUsed => "image source", ImageOrigin => "image or
 
 /// What image-feature fusion used and chose, reported with its result. Every field is a typed
 /// value; the reasons are in `why`.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct FusionChoice {
     /// The images used: "color", "generated" or "none".
@@ -157,7 +157,7 @@ pub struct FusionChoice {
     pub backends: Vec<ImageBackend>,
     /// The dense fusion strategies that made sets, comma-separated ("noisy_and", "concat", or
     /// "none").
-    #[serde(serialize_with = "joined_strategies")]
+    #[serde(serialize_with = "joined_strategies", deserialize_with = "split_strategies")]
     #[cfg_attr(feature = "schema", schema(value_type = String))]
     pub strategy: Vec<FusionStrategy>,
     /// Every match set that competed, with its size.
@@ -173,6 +173,14 @@ pub struct FusionChoice {
     pub seconds: f64,
 }
 
+fn split_strategies<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<FusionStrategy>, D::Error> {
+    let s = <String as serde::Deserialize>::deserialize(d)?;
+    if s == "none" || s.is_empty() {
+        return Ok(Vec::new());
+    }
+    s.split(',').map(|p| p.parse().map_err(serde::de::Error::custom)).collect()
+}
+
 fn joined_strategies<S: serde::Serializer>(v: &[FusionStrategy], s: S) -> Result<S::Ok, S::Error> {
     if v.is_empty() {
         return s.serialize_str("none");
@@ -180,7 +188,7 @@ fn joined_strategies<S: serde::Serializer>(v: &[FusionStrategy], s: S) -> Result
     s.collect_str(&v.iter().map(|f| f.to_string()).collect::<Vec<_>>().join(","))
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct FusionSet {
     #[cfg_attr(feature = "schema", schema(value_type = String))]

@@ -67,6 +67,30 @@ impl Serialize for MatchSetLabel {
     }
 }
 
+impl std::str::FromStr for MatchSetLabel {
+    type Err = String;
+    /// The inverse of `Display`: "geometry", "keypoints", "noisy_and", "dinov2+concat".
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(match s {
+            "geometry" => MatchSetLabel::Geometry,
+            "keypoints" => MatchSetLabel::Keypoints,
+            _ => match s.split_once('+') {
+                Some((b, strategy)) => {
+                    MatchSetLabel::Fused { strategy: strategy.parse()?, backend: Some(b.parse()?) }
+                }
+                None => MatchSetLabel::Fused { strategy: s.parse()?, backend: None },
+            },
+        })
+    }
+}
+
+impl<'de> Deserialize<'de> for MatchSetLabel {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

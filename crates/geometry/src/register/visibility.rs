@@ -13,7 +13,7 @@ use crate::camera::{DepthImage, Intrinsics, render_depth};
 use serde::Serialize;
 
 /// Counts of one check (both directions added).
-#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, Serialize, serde::Deserialize, PartialEq)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct Visibility {
     pub agree: usize,

@@ -12,12 +12,14 @@ use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use std::collections::BTreeMap;
 
-fn batch_view(state: &AppState, id: &str, jobs: Vec<String>) -> Result<BatchView, Error> {
+async fn batch_view(state: &AppState, id: &str, jobs: Vec<String>) -> Result<BatchView, Error> {
     let mut counts = BTreeMap::new();
     let mut expired = 0;
     for j in &jobs {
-        match state.engine.status(j) {
+        match state.engine.status(j).await {
             Ok(s) => *counts.entry(s.to_string()).or_insert(0) += 1,
+            // A store that cannot be reached is not an expired job.
+            Err(e) if e.code == ErrorCode::StoreUnavailable => return Err(e),
             Err(_) => expired += 1,
         }
     }
@@ -103,9 +105,9 @@ pub async fn submit(State(state): State<AppState>, req: Request) -> ApiResult<Re
                 .with("part", extra.clone()),
         ));
     }
-    let (jobs, batch_id) = state.engine.submit(inputs, true)?;
+    let (jobs, batch_id) = state.engine.submit(inputs, true).await?;
     let batch_id = batch_id.ok_or_else(|| Error::internal("a batch submission got no batch id"))?;
-    let view = batch_view(&state, &batch_id, jobs)?;
+    let view = batch_view(&state, &batch_id, jobs).await?;
     let mut resp = (StatusCode::ACCEPTED, Json(view)).into_response();
     if let Ok(v) = HeaderValue::from_str(&format!("/v1/batches/{batch_id}")) {
         resp.headers_mut().insert(header::LOCATION, v);
@@ -121,6 +123,6 @@ pub async fn submit(State(state): State<AppState>, req: Request) -> ApiResult<Re
         (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),(status = 200, body = BatchView), (status = 404, body = ErrorBody), (status = 410, body = ErrorBody))
 )]
 pub async fn get(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<BatchView>> {
-    let jobs = state.engine.batch(&id)?;
-    Ok(Json(batch_view(&state, &id, jobs)?))
+    let jobs = state.engine.batch(&id).await?;
+    Ok(Json(batch_view(&state, &id, jobs).await?))
 }

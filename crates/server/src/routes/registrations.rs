@@ -36,11 +36,11 @@ pub struct ViewQuery {
     pub correspondences: Option<usize>,
 }
 
-pub fn view_of(state: &AppState, id: &str, correspondences: Option<usize>) -> Result<JobView, Error> {
+pub async fn view_of(state: &AppState, id: &str, correspondences: Option<usize>) -> Result<JobView, Error> {
     let n = correspondences.unwrap_or(state.settings.results.default_correspondences);
     let caps = state.engine.capabilities();
-    let pos = state.engine.queue_position(id);
-    let record = state.engine.job(id)?;
+    let record = state.engine.job(id).await?;
+    let pos = if record.status == JobStatus::Queued { state.engine.queue_position(id).await? } else { None };
     Ok(job_view(&record, pos, n, caps.generation, caps.generation_reason.as_deref()))
 }
 
@@ -55,15 +55,15 @@ fn with_location(status: StatusCode, view: JobView) -> Response {
 
 /// Wait until the job ends or `secs` pass; true when it ended.
 pub async fn wait_for(state: &AppState, id: &str, secs: f64) -> Result<bool, Error> {
-    let mut rx = state.engine.subscribe(id)?;
+    let mut rx = state.engine.subscribe(id).await?;
     let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(secs.max(0.0));
     loop {
-        if state.engine.status(id)?.is_terminal() {
+        if state.engine.status(id).await?.is_terminal() {
             return Ok(true);
         }
         match tokio::time::timeout_at(deadline, rx.changed()).await {
             Ok(Ok(())) => continue,
-            Ok(Err(_)) => return Ok(state.engine.status(id).map(|s| s.is_terminal()).unwrap_or(true)),
+            Ok(Err(_)) => return Ok(state.engine.status(id).await.map(|s| s.is_terminal()).unwrap_or(true)),
             Err(_) => return Ok(false),
         }
     }
@@ -116,12 +116,12 @@ pub async fn submit(
             .with("part", extra.clone()),
         ));
     }
-    let id = state.engine.submit(vec![plan], false)?.0.remove(0);
+    let id = state.engine.submit(vec![plan], false).await?.0.remove(0);
     let finished = match wait {
         Some(secs) => wait_for(&state, &id, secs).await?,
         None => false,
     };
-    let view = view_of(&state, &id, q.correspondences)?;
+    let view = view_of(&state, &id, q.correspondences).await?;
     Ok(with_location(if finished { StatusCode::OK } else { StatusCode::ACCEPTED }, view))
 }
 
@@ -142,7 +142,7 @@ pub async fn get(
     Path(id): Path<String>,
     Query(q): Query<ViewQuery>,
 ) -> ApiResult<Json<JobView>> {
-    Ok(Json(view_of(&state, &id, q.correspondences)?))
+    Ok(Json(view_of(&state, &id, q.correspondences).await?))
 }
 
 /// Cancel: a queued job is removed, a running one stops at its next step.
@@ -157,8 +157,8 @@ pub async fn get(
     )
 )]
 pub async fn cancel(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
-    state.engine.cancel(&id, "canceled by the client")?;
-    Ok(Json(view_of(&state, &id, None)?))
+    state.engine.cancel(&id, "canceled by the client").await?;
+    Ok(Json(view_of(&state, &id, None).await?))
 }
 
 /// Server-Sent Events: a `progress` event on every change, then `done` with the final view.
@@ -176,7 +176,7 @@ pub async fn events(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
-    let rx = state.engine.subscribe(&id)?;
+    let rx = state.engine.subscribe(&id).await?;
     let stream = futures_util::stream::unfold(
         (state, id, rx, false, true),
         |(state, id, mut rx, ended, first)| async move {
@@ -188,7 +188,7 @@ pub async fn events(
                 return None;
             }
             rx.borrow_and_update();
-            let view = view_of(&state, &id, Some(0)).ok()?;
+            let view = view_of(&state, &id, Some(0)).await.ok()?;
             let done = view.status.is_terminal();
             let data = serde_json::to_string(&view).unwrap_or_default();
             let event = Event::default().event(if done { "done" } else { "progress" }).data(data);
@@ -216,15 +216,18 @@ pub async fn image(
     Path((id, file)): Path<(String, String)>,
 ) -> ApiResult<Response> {
     let name = file.strip_suffix(".png").unwrap_or(&file).to_string();
-    let record = state.engine.job(&id)?;
+    let record = state.engine.job(&id).await?;
     let Some(output) = record.output else {
         return Err(not_finished(&id, record.status));
     };
-    let png = name.parse::<ImageName>().ok().and_then(|n| output.images.get(&n));
+    let png = match name.parse::<ImageName>() {
+        Ok(n) if output.images.contains(&n) => state.engine.image(&id, n).await?,
+        _ => None,
+    };
     match png {
         Some(png) => Ok(([(header::CONTENT_TYPE, "image/png")], png.as_ref().clone()).into_response()),
         None => {
-            let have: Vec<String> = output.images.keys().map(|k| k.to_string()).collect();
+            let have: Vec<String> = output.images.iter().map(|k| k.to_string()).collect();
             let why = if ["condition", "source", "target", "canvas"].contains(&name.as_str())
                 && !output.generation.ran
             {
@@ -266,13 +269,14 @@ fn not_finished(id: &str, status: JobStatus) -> ApiError {
     )
 )]
 pub async fn aligned_ply(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
-    let record = state.engine.job(&id)?;
-    let (Some(input), Some(output)) = (record.input, record.output) else {
+    let record = state.engine.job(&id).await?;
+    let Some(output) = record.output else {
         return Err(not_finished(&id, record.status));
     };
+    let (source, target) = state.engine.clouds(&id).await?;
     let bytes = tokio::task::spawn_blocking(move || {
         let t = Transform::from_fn(|i, j| output.result.transform[i][j]);
-        crate::cloud::io::encode_ply(&aligned_cloud(&input.source.cloud, &input.target.cloud, &t))
+        crate::cloud::io::encode_ply(&aligned_cloud(&source, &target, &t))
     })
     .await
     .map_err(|e| ApiError(Error::internal(e.to_string())))?;

@@ -42,14 +42,21 @@ pub async fn healthz() -> Json<Health> {
     responses((status = 200, body = Readiness), (status = 503, description = "Starting or shutting down", body = Readiness))
 )]
 pub async fn readyz(State(state): State<AppState>) -> Response {
-    let ready = state.ready.load(Ordering::Acquire) && state.engine.accepting();
+    let started = state.ready.load(Ordering::Acquire) && state.engine.accepting();
+    let store = state.engine.store_ready().await;
+    let ready = started && store.is_ok();
+    let reason = match (&store, started) {
+        (Err(e), _) => Some(e.message.clone()),
+        (Ok(()), false) => Some("shutting down or not started".to_string()),
+        (Ok(()), true) => None,
+    };
     let body = Readiness {
         ready,
-        reason: (!ready).then(|| "shutting down or not started".to_string()),
-        queue_depth: state.engine.queue_depth(),
+        reason,
+        queue_depth: state.engine.queue_depth().await.unwrap_or(0),
         queue_capacity: state.engine.queue_capacity(),
         running_jobs: state.engine.running_jobs(),
-        capabilities: CapabilitiesView::of(state.engine.capabilities()),
+        capabilities: CapabilitiesView::of(&state.engine.capabilities()),
     };
     let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
     (status, Json(body)).into_response()
@@ -58,7 +65,7 @@ pub async fn readyz(State(state): State<AppState>) -> Response {
 /// The models this server holds and what they allow.
 #[utoipa::path(get, path = "/v1/models", tag = "system", responses((status = 200, body = CapabilitiesView), (status = 401, body = ErrorBody)))]
 pub async fn models(State(state): State<AppState>) -> Json<CapabilitiesView> {
-    Json(CapabilitiesView::of(state.engine.capabilities()))
+    Json(CapabilitiesView::of(&state.engine.capabilities()))
 }
 
 /// Prometheus metrics (text exposition format).
@@ -66,11 +73,17 @@ pub async fn models(State(state): State<AppState>) -> Json<CapabilitiesView> {
         (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),(status = 200, content_type = "text/plain", body = String)))]
 pub async fn metrics(State(state): State<AppState>) -> Response {
     let m = &state.metrics;
-    m.queue_depth.set(state.engine.queue_depth() as i64);
+    // Shared gauges (queue depth, store memory) are left as they were when the store does
+    // not answer; this replica's own counters are always current.
+    if let Ok(depth) = state.engine.queue_depth().await {
+        m.queue_depth.set(depth as i64);
+    }
     m.jobs_running.set(state.engine.running_jobs() as i64);
-    m.results_memory.set(state.engine.results_bytes() as i64);
+    if let Ok(bytes) = state.engine.results_bytes().await {
+        m.results_memory.set(bytes as i64);
+    }
     for model in &state.engine.capabilities().models {
-        m.models_loaded.with_label_values(&[model.name]).set(i64::from(model.loaded));
+        m.models_loaded.with_label_values(&[model.name.as_str()]).set(i64::from(model.loaded));
     }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], m.render()).into_response()
 }

@@ -22,7 +22,7 @@ use serde::Serialize;
 use std::path::Path;
 
 /// The file formats gpcr reads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum Format {
@@ -61,7 +61,7 @@ impl Default for ReadOptions {
 }
 
 /// What reading a file found, reported with results.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct LoadReport {
     pub format: Format,

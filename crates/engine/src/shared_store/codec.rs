@@ -1,0 +1,223 @@
+//! How a request is kept in the shared store: a JSON header (options, names, load reports,
+//! cameras, sizes) followed by the raw little-endian arrays, so a 300k-point pair is a few MB
+//! copied, not parsed text. A worker decodes it and plans the job again from it: the plan is a
+//! pure function of the request and the settings, so every replica decides alike.
+
+use crate::camera::Intrinsics;
+use crate::cloud::PointCloud;
+use crate::cloud::io::LoadReport;
+use crate::error::{Error, Result};
+use crate::registrar::Plan;
+use crate::request::{CloudInput, Request, RequestOptions};
+use serde::{Deserialize, Serialize};
+
+const MAGIC: &[u8; 8] = b"GPCRREQ1";
+
+#[derive(Serialize, Deserialize)]
+struct CloudHeader {
+    name: String,
+    load: LoadReport,
+    camera: Option<Intrinsics>,
+    points: usize,
+    normals: bool,
+    colors: bool,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Header {
+    options: RequestOptions,
+    source: CloudHeader,
+    target: CloudHeader,
+    /// Width and height of each colour image, when given.
+    source_image: Option<(u32, u32)>,
+    target_image: Option<(u32, u32)>,
+}
+
+fn header_of(c: &CloudInput) -> CloudHeader {
+    CloudHeader {
+        name: c.name.clone(),
+        load: c.load.clone(),
+        camera: c.cloud.camera,
+        points: c.cloud.points.len(),
+        normals: c.cloud.normals.is_some(),
+        colors: c.cloud.colors.is_some(),
+    }
+}
+
+fn put_vec3(out: &mut Vec<u8>, v: &[[f32; 3]]) {
+    out.reserve(v.len() * 12);
+    for p in v {
+        for x in p {
+            out.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+}
+
+/// The request a plan was made from, as bytes.
+pub fn encode(plan: &Plan) -> Vec<u8> {
+    encode_parts(
+        [&plan.source, &plan.target],
+        [&plan.source_image, &plan.target_image],
+        &plan.options,
+    )
+}
+
+fn encode_parts(
+    clouds: [&CloudInput; 2],
+    images: [&Option<image::RgbImage>; 2],
+    options: &RequestOptions,
+) -> Vec<u8> {
+    let header = Header {
+        options: options.clone(),
+        source: header_of(clouds[0]),
+        target: header_of(clouds[1]),
+        source_image: images[0].as_ref().map(|i| i.dimensions()),
+        target_image: images[1].as_ref().map(|i| i.dimensions()),
+    };
+    let json = serde_json::to_vec(&header).unwrap_or_default();
+    let points = clouds[0].cloud.points.len() + clouds[1].cloud.points.len();
+    let mut out = Vec::with_capacity(16 + json.len() + 27 * points);
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    for c in [&clouds[0].cloud, &clouds[1].cloud] {
+        put_vec3(&mut out, &c.points);
+        if let Some(n) = &c.normals {
+            put_vec3(&mut out, n);
+        }
+        if let Some(col) = &c.colors {
+            out.extend(col.iter().flatten());
+        }
+    }
+    for img in images.into_iter().flatten() {
+        out.extend_from_slice(img.as_raw());
+    }
+    out
+}
+
+/// Reads the arrays after the header, checking every length.
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+fn corrupt(what: &str) -> Error {
+    Error::internal(format!("the stored request is corrupt ({what}); was it written by another gpcr version?"))
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8]> {
+        let end = self.at.checked_add(n).filter(|&e| e <= self.bytes.len()).ok_or_else(|| corrupt(what))?;
+        let s = &self.bytes[self.at..end];
+        self.at = end;
+        Ok(s)
+    }
+
+    fn vec3(&mut self, n: usize, what: &str) -> Result<Vec<[f32; 3]>> {
+        let raw = self.take(n.checked_mul(12).ok_or_else(|| corrupt(what))?, what)?;
+        Ok(raw
+            .chunks_exact(12)
+            .map(|c| {
+                let f = |i: usize| f32::from_le_bytes([c[i], c[i + 1], c[i + 2], c[i + 3]]);
+                [f(0), f(4), f(8)]
+            })
+            .collect())
+    }
+
+    fn cloud(&mut self, h: &CloudHeader) -> Result<PointCloud> {
+        let points = self.vec3(h.points, "points")?;
+        let normals = if h.normals { Some(self.vec3(h.points, "normals")?) } else { None };
+        let colors = if h.colors {
+            let raw = self.take(h.points.checked_mul(3).ok_or_else(|| corrupt("colours"))?, "colours")?;
+            Some(raw.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+        } else {
+            None
+        };
+        Ok(PointCloud { points, normals, colors, camera: h.camera })
+    }
+
+    fn image(&mut self, size: Option<(u32, u32)>) -> Result<Option<image::RgbImage>> {
+        let Some((w, h)) = size else { return Ok(None) };
+        let raw = self.take(w as usize * h as usize * 3, "colour image")?;
+        image::RgbImage::from_raw(w, h, raw.to_vec()).map(Some).ok_or_else(|| corrupt("colour image"))
+    }
+}
+
+/// The request back from its bytes.
+pub fn decode(bytes: &[u8]) -> Result<Request> {
+    if bytes.len() < 16 || &bytes[..8] != MAGIC {
+        return Err(corrupt("no header"));
+    }
+    let len = u64::from_le_bytes(bytes[8..16].try_into().map_err(|_| corrupt("header length"))?) as usize;
+    let mut r = Reader { bytes, at: 16 };
+    let header: Header = serde_json::from_slice(r.take(len, "header")?).map_err(|e| corrupt(&e.to_string()))?;
+    let source = CloudInput { name: header.source.name.clone(), load: header.source.load.clone(), cloud: r.cloud(&header.source)? };
+    let target = CloudInput { name: header.target.name.clone(), load: header.target.load.clone(), cloud: r.cloud(&header.target)? };
+    let source_image = r.image(header.source_image)?;
+    let target_image = r.image(header.target_image)?;
+    if r.at != bytes.len() {
+        return Err(corrupt("trailing bytes"));
+    }
+    Ok(Request { source, target, source_image, target_image, options: header.options })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cloud::SanitizeReport;
+    use crate::cloud::io::Format;
+
+    fn input(name: &str, n: usize, colour: bool) -> CloudInput {
+        let points: Vec<[f32; 3]> = (0..n).map(|i| [i as f32, -(i as f32) * 0.5, 1e-3 * i as f32]).collect();
+        CloudInput {
+            name: name.into(),
+            load: LoadReport { format: Format::Ply, has_normals: true, has_colors: colour, sanitize: SanitizeReport::default() },
+            cloud: PointCloud {
+                normals: Some(points.iter().map(|p| [p[1], p[0], 1.0]).collect()),
+                colors: colour.then(|| (0..n).map(|i| [i as u8, 7, 200]).collect()),
+                camera: Some(Intrinsics { fx: 525.0, fy: 525.0, cx: 319.5, cy: 239.5, width: 640, height: 480 }),
+                points,
+            },
+        }
+    }
+
+    fn bytes_of(r: &Request) -> Vec<u8> {
+        encode_parts([&r.source, &r.target], [&r.source_image, &r.target_image], &r.options)
+    }
+
+    #[test]
+    fn a_request_survives_the_round_trip_bit_for_bit() {
+        let options = RequestOptions { voxel: Some(0.05), seed: Some(7), steps: Some(3), ..Default::default() };
+        let r = Request {
+            source: input("a.ply", 1000, true),
+            target: input("b.ply", 17, false),
+            source_image: Some(image::RgbImage::from_fn(5, 3, |x, y| image::Rgb([x as u8, y as u8, 9]))),
+            target_image: None,
+            options,
+        };
+        let back = decode(&bytes_of(&r)).unwrap();
+        assert_eq!(back.source.cloud.points, r.source.cloud.points);
+        assert_eq!(back.source.cloud.normals, r.source.cloud.normals);
+        assert_eq!(back.source.cloud.colors, r.source.cloud.colors);
+        assert_eq!(back.target.cloud.colors, None);
+        assert_eq!(back.source.cloud.camera, r.source.cloud.camera);
+        assert_eq!(back.source_image, r.source_image);
+        assert_eq!((back.source.name.as_str(), back.target.name.as_str()), ("a.ply", "b.ply"));
+        assert_eq!((back.options.voxel, back.options.seed, back.options.steps), (Some(0.05), Some(7), Some(3)));
+    }
+
+    #[test]
+    fn truncated_bytes_are_an_error_not_a_panic() {
+        let r = Request {
+            source: input("a.ply", 10, true),
+            target: input("b.ply", 10, true),
+            source_image: None,
+            target_image: None,
+            options: RequestOptions::default(),
+        };
+        let bytes = bytes_of(&r);
+        for cut in [0, 5, 16, 40, bytes.len() - 1] {
+            assert!(decode(&bytes[..cut]).is_err(), "cut at {cut}");
+        }
+    }
+}

@@ -162,7 +162,12 @@ async fn registers_a_real_pair_and_serves_its_products() {
     assert!(line.ends_with(" 1"), "{line}");
     assert!(text.contains("route=\"/v1/registrations/{id}\""), "{text}");
     assert!(!text.contains(view["id"].as_str().unwrap()), "ids never become labels");
-    assert!(text.contains("gpcr_jobs_total{outcome=\"succeeded\"} 1"), "{text}");
+    // Every series names its replica, so several replicas' counters sum in Prometheus.
+    assert!(
+        text.lines()
+            .any(|l| l.starts_with("gpcr_jobs_total{outcome=\"succeeded\",replica=\"") && l.ends_with(" 1")),
+        "{text}"
+    );
     for l in text.lines().filter(|l| !l.starts_with('#') && !l.is_empty()) {
         let value = l.rsplit(' ').next().unwrap();
         assert!(value.parse::<f64>().is_ok(), "unparsable sample: {l}");
@@ -437,7 +442,7 @@ async fn configured_generator_batches_pairs_in_lockstep_and_serves_the_images() 
             .unwrap_or_else(|| panic!("{name} missing from /metrics"))
     };
     assert!(value("gpcr_diffusion_step_duration_seconds_count") >= 3.0);
-    assert!(value("gpcr_models_loaded{model=\"match-controlnet\"}") == 1.0);
+    assert!(value("gpcr_models_loaded{model=\"match-controlnet\",replica=") == 1.0);
     // Generation the server cannot run is refused at submission.
     let (s, c, body) = error_code(
         http.post(srv.url("/v1/registrations"))

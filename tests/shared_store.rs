@@ -150,7 +150,13 @@ async fn view(http: &reqwest::Client, g: &Gpcr, id: &str) -> (u16, Value) {
 }
 
 /// Poll until `pred` holds for the job's view (at most `secs`).
-async fn wait_view(http: &reqwest::Client, g: &Gpcr, id: &str, secs: u64, pred: impl Fn(&Value) -> bool) -> Value {
+async fn wait_view(
+    http: &reqwest::Client,
+    g: &Gpcr,
+    id: &str,
+    secs: u64,
+    pred: impl Fn(&Value) -> bool,
+) -> Value {
     let deadline = Instant::now() + Duration::from_secs(secs);
     let mut last = Value::Null;
     while Instant::now() < deadline {
@@ -258,7 +264,8 @@ async fn the_queue_is_global_and_cancels_cross_replicas() {
     let (s2, j2) = submit(&http, &b, pair_form(300, 330, KINECT)).await;
     assert_eq!((s1, s2), (202, 202), "{j1} {j2}");
     assert_eq!(j2["progress"]["queue_position"], 1, "{j2}");
-    let resp = http.post(a.url("/v1/registrations")).multipart(pair_form(0, 20, KINECT)).send().await.unwrap();
+    let resp =
+        http.post(a.url("/v1/registrations")).multipart(pair_form(0, 20, KINECT)).send().await.unwrap();
     assert_eq!(resp.status().as_u16(), 503);
     assert!(resp.headers().contains_key("retry-after"));
     let body: Value = resp.json().await.unwrap();
@@ -308,7 +315,10 @@ async fn a_killed_worker_loses_nothing_and_restarts_keep_everything() {
     let (_, j2) = submit(&http, &b, pair_form(300, 330, opts)).await;
     let ids = [j1["id"].as_str().unwrap().to_string(), j2["id"].as_str().unwrap().to_string()];
     for id in &ids {
-        wait_view(&http, &a, id, 60, |v| v["progress"]["stage"] == "generating" && v["progress"]["step"].as_u64() > Some(0)).await;
+        wait_view(&http, &a, id, 60, |v| {
+            v["progress"]["stage"] == "generating" && v["progress"]["step"].as_u64() > Some(0)
+        })
+        .await;
     }
     w1.kill9();
     let w2 = Gpcr::start("worker", &redis, &gen_env);
@@ -346,7 +356,12 @@ async fn redis_down_is_store_unavailable_and_service_resumes_by_itself() {
     let mut redis = Redis::start();
     let all = Gpcr::start("all", &redis, &[]);
     let http = reqwest::Client::new();
-    let resp = http.post(all.url("/v1/registrations?wait=60")).multipart(pair_form(100, 150, KINECT)).send().await.unwrap();
+    let resp = http
+        .post(all.url("/v1/registrations?wait=60"))
+        .multipart(pair_form(100, 150, KINECT))
+        .send()
+        .await
+        .unwrap();
     let done: Value = resp.json().await.unwrap();
     assert_registered(&done, 100, 150);
     let id = done["id"].as_str().unwrap().to_string();
@@ -358,7 +373,8 @@ async fn redis_down_is_store_unavailable_and_service_resumes_by_itself() {
     assert_eq!(resp.status().as_u16(), 503);
     let body: Value = resp.json().await.unwrap();
     assert!(body["reason"].as_str().unwrap_or("").contains("cannot be reached"), "{body}");
-    let resp = http.post(all.url("/v1/registrations")).multipart(pair_form(0, 20, KINECT)).send().await.unwrap();
+    let resp =
+        http.post(all.url("/v1/registrations")).multipart(pair_form(0, 20, KINECT)).send().await.unwrap();
     assert_eq!(resp.status().as_u16(), 503);
     let body: Value = resp.json().await.unwrap();
     assert_eq!(body["error"]["code"], "store_unavailable", "{body}");
@@ -372,7 +388,12 @@ async fn redis_down_is_store_unavailable_and_service_resumes_by_itself() {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     assert_eq!(view(&http, &all, &id).await.1["status"], "succeeded", "the job came back with Redis's AOF");
-    let resp = http.post(all.url("/v1/registrations?wait=60")).multipart(pair_form(0, 20, KINECT)).send().await.unwrap();
+    let resp = http
+        .post(all.url("/v1/registrations?wait=60"))
+        .multipart(pair_form(0, 20, KINECT))
+        .send()
+        .await
+        .unwrap();
     let v: Value = resp.json().await.unwrap();
     assert_registered(&v, 0, 20);
 }

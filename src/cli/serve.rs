@@ -23,8 +23,11 @@ pub struct ServeArgs {
 }
 
 pub fn run(a: ServeArgs) -> Result<i32> {
-    let settings =
-        Settings::load(a.config.as_deref(), std::env::vars(), &FlagOverrides { bind: a.bind.clone(), role: a.role })?;
+    let settings = Settings::load(
+        a.config.as_deref(),
+        std::env::vars(),
+        &FlagOverrides { bind: a.bind.clone(), role: a.role },
+    )?;
     if a.print_config {
         // The bearer token is a secret: shown masked.
         println!("{}", toml::to_string_pretty(&settings.printable()).unwrap_or_default());

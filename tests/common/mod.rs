@@ -128,8 +128,14 @@ pub fn have_program(program: &str) -> bool {
         return true;
     }
     let required = std::env::var("GPCR_REQUIRE_TEST_DATA").is_ok_and(|v| v == "1");
-    assert!(!required, "{test}: {program} is not installed and GPCR_REQUIRE_TEST_DATA=1 forbids skipping (.ci/run installs it)");
-    let _ = writeln!(std::io::stderr(), "SKIPPED {test}: {program} is not installed (apt-get install it to run this test)");
+    assert!(
+        !required,
+        "{test}: {program} is not installed and GPCR_REQUIRE_TEST_DATA=1 forbids skipping (.ci/run installs it)"
+    );
+    let _ = writeln!(
+        std::io::stderr(),
+        "SKIPPED {test}: {program} is not installed (apt-get install it to run this test)"
+    );
     false
 }
 

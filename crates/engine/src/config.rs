@@ -418,9 +418,12 @@ mod tests {
         std::fs::write(&f, "[queue]\ncapacty = 5\n").unwrap();
         let e = Settings::load(Some(&f), Vec::new(), &FlagOverrides::default()).unwrap_err();
         assert!(e.message.contains("capacty"), "{}", e.message);
-        let e =
-            Settings::load(None, Vec::new(), &FlagOverrides { bind: Some("nowhere".into()), ..Default::default() })
-                .unwrap_err();
+        let e = Settings::load(
+            None,
+            Vec::new(),
+            &FlagOverrides { bind: Some("nowhere".into()), ..Default::default() },
+        )
+        .unwrap_err();
         assert!(e.message.contains("server.bind"), "{}", e.message);
         let e = Settings::load(None, env(&[("GPCR_MODELS__SD", "/no/such/dir")]), &FlagOverrides::default())
             .unwrap_err();
@@ -429,7 +432,8 @@ mod tests {
             Settings::load(None, env(&[("GPCR_REGISTRATION__REFINE", "gicpp")]), &FlagOverrides::default())
                 .unwrap_err();
         assert!(e.message.contains("refine") && e.message.contains("point_to_plane"), "{}", e.message);
-        let e = Settings::load(None, env(&[("GPCR_SERVER__ROLE", "api")]), &FlagOverrides::default()).unwrap_err();
+        let e = Settings::load(None, env(&[("GPCR_SERVER__ROLE", "api")]), &FlagOverrides::default())
+            .unwrap_err();
         assert!(e.message.contains("store.backend"), "{}", e.message);
         let e = Settings::load(
             None,
@@ -448,8 +452,12 @@ mod tests {
         assert_eq!(s.server.auth_token, "s3cret");
         let shown = toml::to_string(&s.printable()).unwrap();
         assert!(!shown.contains("s3cret") && shown.contains("***"), "{shown}");
-        let s = Settings::load(None, env(&[("GPCR_STORE__URL", "redis://:hunter2@db:6379/0")]), &FlagOverrides::default())
-            .unwrap();
+        let s = Settings::load(
+            None,
+            env(&[("GPCR_STORE__URL", "redis://:hunter2@db:6379/0")]),
+            &FlagOverrides::default(),
+        )
+        .unwrap();
         let shown = toml::to_string(&s.printable()).unwrap();
         assert!(!shown.contains("hunter2") && shown.contains("redis://***@db:6379/0"), "{shown}");
     }

@@ -150,8 +150,13 @@ impl JobSummary {
     }
 
     pub fn of(plan: &Plan) -> JobSummary {
-        let label = |c: &crate::request::CloudInput| CloudLabel { name: c.name.clone(), load: c.load.clone() };
-        JobSummary { source: label(&plan.source), target: label(&plan.target), generates: plan.generation.run }
+        let label =
+            |c: &crate::request::CloudInput| CloudLabel { name: c.name.clone(), load: c.load.clone() };
+        JobSummary {
+            source: label(&plan.source),
+            target: label(&plan.target),
+            generates: plan.generation.run,
+        }
     }
 }
 

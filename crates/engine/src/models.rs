@@ -139,7 +139,13 @@ impl LoadedModels {
 }
 
 fn not_loaded(name: &str, kind: &str, why: &str) -> ModelInfo {
-    ModelInfo { name: name.into(), kind: kind.into(), loaded: false, path: None, reason: Some(why.to_string()) }
+    ModelInfo {
+        name: name.into(),
+        kind: kind.into(),
+        loaded: false,
+        path: None,
+        reason: Some(why.to_string()),
+    }
 }
 
 impl LoadedModels {

@@ -5,6 +5,7 @@
 //! [`crate::worker`] loop; geometry runs on the rayon pool, never on the async runtime's threads.
 //! The server submits plans, reads copies of job records, cancels and shuts down; nothing else.
 
+use crate::cloud::PointCloud;
 use crate::config::Role;
 use crate::error::{Error, ErrorCode, Result};
 use crate::job::{BatchId, JobId, JobRecord, JobStage, JobStatus, JobSummary};
@@ -16,7 +17,6 @@ use crate::shared_store::worker::SharedBook;
 use crate::shared_store::{SharedStore, SharedStoreConfig, codec, queued_progress};
 use crate::store::{JobStore, MemoryBook, mark_canceled};
 use crate::worker;
-use crate::cloud::PointCloud;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
@@ -80,9 +80,12 @@ fn spawn_failed(what: &str, e: std::io::Error) -> Error {
 
 /// The queue's refusal, with when to come back.
 fn queue_full(depth: usize, capacity: usize, retry_after: u64) -> Error {
-    Error::new(ErrorCode::QueueFull, format!("the job queue is full ({depth} of {capacity} waiting); retry later"))
-        .with("retry_after_s", retry_after)
-        .with("queue_depth", depth)
+    Error::new(
+        ErrorCode::QueueFull,
+        format!("the job queue is full ({depth} of {capacity} waiting); retry later"),
+    )
+    .with("retry_after_s", retry_after)
+    .with("queue_depth", depth)
 }
 
 /// Seconds a refused client should wait: the queue ahead at the recent pace of the workers.
@@ -210,7 +213,11 @@ impl Engine {
                     .map_err(|e| spawn_failed("evictor", e))?;
             }
             Jobs::Shared { .. } if !cfg.role.runs_jobs() => {
-                tokio::spawn(learn_capabilities(Arc::downgrade(&engine), cfg.defaults.clone(), cfg.models.clone()));
+                tokio::spawn(learn_capabilities(
+                    Arc::downgrade(&engine),
+                    cfg.defaults.clone(),
+                    cfg.models.clone(),
+                ));
             }
             Jobs::Shared { .. } => {}
         }
@@ -281,7 +288,10 @@ impl Engine {
     /// `GET /v1/batches/{id}`. A refused submission leaves nothing behind and touches no other job.
     pub async fn submit(&self, plans: Vec<Plan>, as_batch: bool) -> Result<(Vec<JobId>, Option<BatchId>)> {
         if !self.accepting() {
-            return Err(Error::new(ErrorCode::ShuttingDown, "the server is shutting down and takes no new jobs"));
+            return Err(Error::new(
+                ErrorCode::ShuttingDown,
+                "the server is shutting down and takes no new jobs",
+            ));
         }
         let batch = as_batch.then(|| uuid::Uuid::new_v4().to_string());
         let ids: Vec<JobId> = plans.iter().map(|_| uuid::Uuid::new_v4().to_string()).collect();
@@ -317,8 +327,12 @@ impl Engine {
                     Err(e) => {
                         store.withdraw(&ids, batch.as_deref());
                         Err(match e {
-                            PushError::Full { len } => queue_full(len, queue.capacity, self.retry_after_secs().await),
-                            PushError::Closed => Error::new(ErrorCode::ShuttingDown, "the server is shutting down"),
+                            PushError::Full { len } => {
+                                queue_full(len, queue.capacity, self.retry_after_secs().await)
+                            }
+                            PushError::Closed => {
+                                Error::new(ErrorCode::ShuttingDown, "the server is shutting down")
+                            }
                         })
                     }
                 }
@@ -331,7 +345,8 @@ impl Engine {
                         ids.into_iter()
                             .zip(plans)
                             .map(|(id, plan)| {
-                                let key = plan.batch_key().map(|k| serde_json::to_string(&k).unwrap_or_default());
+                                let key =
+                                    plan.batch_key().map(|k| serde_json::to_string(&k).unwrap_or_default());
                                 (id, key, JobSummary::of(&plan), codec::encode(&plan))
                             })
                             .collect::<Vec<_>>()
@@ -468,7 +483,10 @@ impl Engine {
                 store.cancel_where(|r| r.status == JobStatus::Queued, "server shutting down");
                 wait_running();
                 // Anything still running (or formed into a batch but not started) is asked to stop.
-                store.cancel_where(|r| !r.status.is_terminal(), "server shutting down before the job finished");
+                store.cancel_where(
+                    |r| !r.status.is_terminal(),
+                    "server shutting down before the job finished",
+                );
             }
             Jobs::Shared { book: Some(book), .. } => {
                 book.close(false);
@@ -490,7 +508,9 @@ impl Engine {
 /// An api replica's capabilities before any worker advertised its own: geometry and colour,
 /// and generation off with the reason.
 fn no_worker_yet(models: &ModelConfig) -> Result<Capabilities> {
-    let mut caps = LoadedModels::load(&ModelConfig { sd: None, controlnet: None, dinov2: None, ..models.clone() })?.capabilities;
+    let mut caps =
+        LoadedModels::load(&ModelConfig { sd: None, controlnet: None, dinov2: None, ..models.clone() })?
+            .capabilities;
     let why = "no worker replica with these models has registered with the job store yet".to_string();
     caps.generation_reason = Some(why.clone());
     caps.dinov2_reason = Some(why);

@@ -242,7 +242,8 @@ impl JobBook for MemoryBook {
         Some(
             ids.into_iter()
                 .filter_map(|id| {
-                    let (plan, cancel) = self.store.read(&id, |r| (r.input.clone(), r.cancel.clone())).ok()?;
+                    let (plan, cancel) =
+                        self.store.read(&id, |r| (r.input.clone(), r.cancel.clone())).ok()?;
                     let plan = plan.ok_or_else(|| Error::internal(format!("job {id} has no plan")));
                     Some(Claimed { id, plan, cancel })
                 })

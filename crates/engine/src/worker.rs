@@ -136,7 +136,11 @@ fn finish(ctx: &WorkerContext, id: &str, ending: Ending, seconds: f64) {
 
 /// A failure, or a cancel surfacing as an error.
 fn failed(e: Error, while_: &str) -> Ending {
-    if e.code == ErrorCode::Canceled { Ending::Canceled(format!("canceled while {while_}")) } else { Ending::Failed(e) }
+    if e.code == ErrorCode::Canceled {
+        Ending::Canceled(format!("canceled while {while_}"))
+    } else {
+        Ending::Failed(e)
+    }
 }
 
 fn run_one(
@@ -175,7 +179,11 @@ fn run_one(
     obs.enter(JobStage::Done, TOTAL_STEPS);
     let ending = match outcome {
         Ok(out) => Ending::Succeeded(
-            JobOutput { result: out.result, images: out.images.keys().copied().collect(), generation: out.generation },
+            JobOutput {
+                result: out.result,
+                images: out.images.keys().copied().collect(),
+                generation: out.generation,
+            },
             out.images,
         ),
         Err(e) => failed(e, "running"),
@@ -201,7 +209,9 @@ fn generate_batch(
 ) -> Vec<(JobId, Result<Generated>)> {
     let jobs: Vec<&(JobId, Arc<Plan>, Arc<AtomicBool>)> = ready
         .iter()
-        .filter(|(id, plan, cancel)| plan.generation.run && !cancel.load(Ordering::Acquire) && ctx.book.begin(id))
+        .filter(|(id, plan, cancel)| {
+            plan.generation.run && !cancel.load(Ordering::Acquire) && ctx.book.begin(id)
+        })
         .collect();
     if jobs.is_empty() {
         return Vec::new();

@@ -43,13 +43,11 @@ impl IntoResponse for ApiError {
         let status = StatusCode::from_u16(e.code.http_status()).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
         let retry = e.details.get("retry_after_s").and_then(|v| v.as_u64());
         let mut resp = (status, axum::Json(e.to_json())).into_response();
-        if let Some(secs) =
-            retry.or(match e.code {
-                ErrorCode::QueueFull | ErrorCode::ShuttingDown => Some(5),
-                ErrorCode::StoreUnavailable => Some(2),
-                _ => None,
-            })
-            && let Ok(v) = HeaderValue::from_str(&secs.to_string())
+        if let Some(secs) = retry.or(match e.code {
+            ErrorCode::QueueFull | ErrorCode::ShuttingDown => Some(5),
+            ErrorCode::StoreUnavailable => Some(2),
+            _ => None,
+        }) && let Ok(v) = HeaderValue::from_str(&secs.to_string())
         {
             resp.headers_mut().insert(header::RETRY_AFTER, v);
         }

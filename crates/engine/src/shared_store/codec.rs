@@ -55,11 +55,7 @@ fn put_vec3(out: &mut Vec<u8>, v: &[[f32; 3]]) {
 
 /// The request a plan was made from, as bytes.
 pub fn encode(plan: &Plan) -> Vec<u8> {
-    encode_parts(
-        [&plan.source, &plan.target],
-        [&plan.source_image, &plan.target_image],
-        &plan.options,
-    )
+    encode_parts([&plan.source, &plan.target], [&plan.source_image, &plan.target_image], &plan.options)
 }
 
 fn encode_parts(
@@ -102,7 +98,9 @@ struct Reader<'a> {
 }
 
 fn corrupt(what: &str) -> Error {
-    Error::internal(format!("the stored request is corrupt ({what}); was it written by another gpcr version?"))
+    Error::internal(format!(
+        "the stored request is corrupt ({what}); was it written by another gpcr version?"
+    ))
 }
 
 impl<'a> Reader<'a> {
@@ -150,9 +148,18 @@ pub fn decode(bytes: &[u8]) -> Result<Request> {
     }
     let len = u64::from_le_bytes(bytes[8..16].try_into().map_err(|_| corrupt("header length"))?) as usize;
     let mut r = Reader { bytes, at: 16 };
-    let header: Header = serde_json::from_slice(r.take(len, "header")?).map_err(|e| corrupt(&e.to_string()))?;
-    let source = CloudInput { name: header.source.name.clone(), load: header.source.load.clone(), cloud: r.cloud(&header.source)? };
-    let target = CloudInput { name: header.target.name.clone(), load: header.target.load.clone(), cloud: r.cloud(&header.target)? };
+    let header: Header =
+        serde_json::from_slice(r.take(len, "header")?).map_err(|e| corrupt(&e.to_string()))?;
+    let source = CloudInput {
+        name: header.source.name.clone(),
+        load: header.source.load.clone(),
+        cloud: r.cloud(&header.source)?,
+    };
+    let target = CloudInput {
+        name: header.target.name.clone(),
+        load: header.target.load.clone(),
+        cloud: r.cloud(&header.target)?,
+    };
     let source_image = r.image(header.source_image)?;
     let target_image = r.image(header.target_image)?;
     if r.at != bytes.len() {
@@ -171,11 +178,23 @@ mod tests {
         let points: Vec<[f32; 3]> = (0..n).map(|i| [i as f32, -(i as f32) * 0.5, 1e-3 * i as f32]).collect();
         CloudInput {
             name: name.into(),
-            load: LoadReport { format: Format::Ply, has_normals: true, has_colors: colour, sanitize: SanitizeReport::default() },
+            load: LoadReport {
+                format: Format::Ply,
+                has_normals: true,
+                has_colors: colour,
+                sanitize: SanitizeReport::default(),
+            },
             cloud: PointCloud {
                 normals: Some(points.iter().map(|p| [p[1], p[0], 1.0]).collect()),
                 colors: colour.then(|| (0..n).map(|i| [i as u8, 7, 200]).collect()),
-                camera: Some(Intrinsics { fx: 525.0, fy: 525.0, cx: 319.5, cy: 239.5, width: 640, height: 480 }),
+                camera: Some(Intrinsics {
+                    fx: 525.0,
+                    fy: 525.0,
+                    cx: 319.5,
+                    cy: 239.5,
+                    width: 640,
+                    height: 480,
+                }),
                 points,
             },
         }
@@ -187,7 +206,8 @@ mod tests {
 
     #[test]
     fn a_request_survives_the_round_trip_bit_for_bit() {
-        let options = RequestOptions { voxel: Some(0.05), seed: Some(7), steps: Some(3), ..Default::default() };
+        let options =
+            RequestOptions { voxel: Some(0.05), seed: Some(7), steps: Some(3), ..Default::default() };
         let r = Request {
             source: input("a.ply", 1000, true),
             target: input("b.ply", 17, false),
@@ -203,7 +223,10 @@ mod tests {
         assert_eq!(back.source.cloud.camera, r.source.cloud.camera);
         assert_eq!(back.source_image, r.source_image);
         assert_eq!((back.source.name.as_str(), back.target.name.as_str()), ("a.ply", "b.ply"));
-        assert_eq!((back.options.voxel, back.options.seed, back.options.steps), (Some(0.05), Some(7), Some(3)));
+        assert_eq!(
+            (back.options.voxel, back.options.seed, back.options.steps),
+            (Some(0.05), Some(7), Some(3))
+        );
     }
 
     #[test]

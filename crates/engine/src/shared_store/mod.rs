@@ -69,8 +69,10 @@ fn ms_to_time(ms: u64) -> SystemTime {
 }
 
 /// The fields of a job hash a view needs (never the input or the images).
-const VIEW_FIELDS: [&str; 11] =
-    ["status", "progress", "created", "started", "finished", "error", "batch", "attempts", "summary", "output", "worker"];
+const VIEW_FIELDS: [&str; 11] = [
+    "status", "progress", "created", "started", "finished", "error", "batch", "attempts", "summary",
+    "output", "worker",
+];
 
 impl SharedStore {
     /// Connect lazily: a Redis that is down at start is not an error (the replica starts, says
@@ -78,9 +80,12 @@ impl SharedStore {
     pub fn connect(cfg: SharedStoreConfig) -> Result<Arc<SharedStore>> {
         let shown_url = mask_password(&cfg.url);
         let bad_url = |e: redis::RedisError| {
-            Error::new(ErrorCode::InvalidArgument, format!("store.url = {shown_url:?} is not a Redis URL: {e}"))
-                .with("field", "store.url")
-                .with("value", shown_url.clone())
+            Error::new(
+                ErrorCode::InvalidArgument,
+                format!("store.url = {shown_url:?} is not a Redis URL: {e}"),
+            )
+            .with("field", "store.url")
+            .with("value", shown_url.clone())
         };
         let client = redis::Client::open(cfg.url.as_str()).map_err(bad_url)?;
         let manager_config = || {
@@ -90,23 +95,27 @@ impl SharedStore {
                 .set_number_of_retries(1)
                 .set_max_delay(Duration::from_millis(500))
         };
-        let conn = ConnectionManager::new_lazy_with_config(client.clone(), manager_config()).map_err(bad_url)?;
+        let conn =
+            ConnectionManager::new_lazy_with_config(client.clone(), manager_config()).map_err(bad_url)?;
         let watchers: Arc<Mutex<HashMap<JobId, watch::Sender<u64>>>> = Arc::default();
         // Notifications: a RESP3 connection whose pushes go straight to the local watchers; the
         // manager subscribes again by itself after a reconnect.
         let info = redis::IntoConnectionInfo::into_connection_info(cfg.url.as_str()).map_err(bad_url)?;
-        let resp3 = info.clone().set_redis_settings(info.redis_settings().clone().set_protocol(redis::ProtocolVersion::RESP3));
+        let resp3 = info
+            .clone()
+            .set_redis_settings(info.redis_settings().clone().set_protocol(redis::ProtocolVersion::RESP3));
         let push_client = redis::Client::open(resp3).map_err(bad_url)?;
         let sink = watchers.clone();
-        let push_config = manager_config().set_automatic_resubscription().set_push_sender(move |push: redis::PushInfo| {
-            if push.kind == redis::PushKind::Message
-                && let Some(redis::Value::BulkString(id)) = push.data.get(1)
-                && let Ok(id) = std::str::from_utf8(id)
-            {
-                notify(&sink, Some(id));
-            }
-            Ok::<(), std::convert::Infallible>(())
-        });
+        let push_config =
+            manager_config().set_automatic_resubscription().set_push_sender(move |push: redis::PushInfo| {
+                if push.kind == redis::PushKind::Message
+                    && let Some(redis::Value::BulkString(id)) = push.data.get(1)
+                    && let Ok(id) = std::str::from_utf8(id)
+                {
+                    notify(&sink, Some(id));
+                }
+                Ok::<(), std::convert::Infallible>(())
+            });
         let push_conn = ConnectionManager::new_lazy_with_config(push_client, push_config).map_err(bad_url)?;
         let store = Arc::new(SharedStore {
             conn,
@@ -131,8 +140,11 @@ impl SharedStore {
 
     fn unavailable(&self, e: redis::RedisError) -> Error {
         self.reachable.store(false, Ordering::Release);
-        Error::new(ErrorCode::StoreUnavailable, format!("the job store at {} cannot be reached: {e}", self.shown_url))
-            .with("store", self.shown_url.clone())
+        Error::new(
+            ErrorCode::StoreUnavailable,
+            format!("the job store at {} cannot be reached: {e}", self.shown_url),
+        )
+        .with("store", self.shown_url.clone())
     }
 
     fn conn(&self) -> ConnectionManager {
@@ -194,7 +206,8 @@ impl SharedStore {
 
     fn missing(&self, id: &str, gone: bool) -> Error {
         if gone {
-            Error::new(ErrorCode::Expired, format!("job {id} finished and its result was evicted")).with("id", id)
+            Error::new(ErrorCode::Expired, format!("job {id} finished and its result was evicted"))
+                .with("id", id)
         } else {
             Error::new(ErrorCode::NotFound, format!("no job with id {id}")).with("id", id)
         }
@@ -208,7 +221,8 @@ impl SharedStore {
     pub async fn get(&self, id: &str) -> Result<JobRecord> {
         let mut cmd = redis::cmd("HMGET");
         cmd.arg(self.key(&["job", id])).arg(&VIEW_FIELDS[..]);
-        let values: Vec<Option<Vec<u8>>> = cmd.query_async(&mut self.conn()).await.map_err(|e| self.unavailable(e))?;
+        let values: Vec<Option<Vec<u8>>> =
+            cmd.query_async(&mut self.conn()).await.map_err(|e| self.unavailable(e))?;
         let field = |name: &str| -> Option<&[u8]> {
             VIEW_FIELDS.iter().position(|f| *f == name).and_then(|i| values.get(i)?.as_deref())
         };
@@ -220,7 +234,8 @@ impl SharedStore {
         let status: JobStatus = text("status")
             .and_then(|s| s.parse().ok())
             .ok_or_else(|| Error::internal(format!("job {id}: stored status is unreadable")))?;
-        let required = |name: &str| field(name).ok_or_else(|| Error::internal(format!("job {id}: no stored {name}")));
+        let required =
+            |name: &str| field(name).ok_or_else(|| Error::internal(format!("job {id}: no stored {name}")));
         let output: Option<JobOutput> = field("output").map(|b| stored(id, "output", b)).transpose()?;
         Ok(JobRecord {
             id: id.to_string(),
@@ -303,7 +318,11 @@ impl SharedStore {
 
     /// Bytes Redis holds (its `used_memory`), for the results-memory gauge.
     pub async fn used_memory(&self) -> Result<usize> {
-        let info: String = redis::cmd("INFO").arg("memory").query_async(&mut self.conn()).await.map_err(|e| self.unavailable(e))?;
+        let info: String = redis::cmd("INFO")
+            .arg("memory")
+            .query_async(&mut self.conn())
+            .await
+            .map_err(|e| self.unavailable(e))?;
         Ok(info
             .lines()
             .find_map(|l| l.strip_prefix("used_memory:"))
@@ -316,7 +335,12 @@ impl SharedStore {
         let answer: String = self
             .run(
                 Op::Cancel,
-                vec![arg(id), arg(self.cfg.result_ttl.as_secs().max(1)), arg(TOMBSTONE_TTL.as_secs()), arg(json(&err))],
+                vec![
+                    arg(id),
+                    arg(self.cfg.result_ttl.as_secs().max(1)),
+                    arg(TOMBSTONE_TTL.as_secs()),
+                    arg(json(&err)),
+                ],
             )
             .await?;
         match answer.as_str() {
@@ -357,7 +381,8 @@ struct Advert {
 
 /// A JSON field of a job hash.
 fn stored<T: serde::de::DeserializeOwned>(id: &str, name: &str, bytes: &[u8]) -> Result<T> {
-    serde_json::from_slice(bytes).map_err(|e| Error::internal(format!("job {id}: stored field {name} is unreadable: {e}")))
+    serde_json::from_slice(bytes)
+        .map_err(|e| Error::internal(format!("job {id}: stored field {name} is unreadable: {e}")))
 }
 
 fn json<T: serde::Serialize>(v: &T) -> String {
@@ -418,7 +443,6 @@ async fn keep_watching(store: std::sync::Weak<SharedStore>, mut push: Connection
 pub fn queued_progress() -> Progress {
     Progress::at(JobStage::Queued, 0, crate::worker::TOTAL_STEPS)
 }
-
 
 #[cfg(test)]
 mod tests {

@@ -15,8 +15,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use tokio::runtime::Handle;
 
-use super::scripts::Op;
 use super::TOMBSTONE_TTL;
+use super::scripts::Op;
 
 /// A job this worker holds: its cancel flag (set by a cancel, a lost claim or the shutdown).
 struct Held {
@@ -84,7 +84,9 @@ impl SharedBook {
         args.extend(ids.iter().map(arg));
         match self.handle.block_on(self.store.run::<usize>(Op::HandBack, args)) {
             Ok(n) => tracing::info!(jobs = n, "handed back the jobs this worker held"),
-            Err(e) => tracing::warn!(error = %e, "could not hand back jobs; they return after the visibility timeout"),
+            Err(e) => {
+                tracing::warn!(error = %e, "could not hand back jobs; they return after the visibility timeout")
+            }
         }
         for h in self.held().values() {
             h.cancel.store(true, Ordering::Release);
@@ -127,7 +129,8 @@ impl SharedBook {
         let mut slot = self.waiter.lock().unwrap_or_else(|p| p.into_inner());
         let r: Result<()> = self.handle.block_on(async {
             if slot.is_none() {
-                let client = redis::Client::open(self.store.cfg.url.as_str()).map_err(|e| self.store.unavailable(e))?;
+                let client = redis::Client::open(self.store.cfg.url.as_str())
+                    .map_err(|e| self.store.unavailable(e))?;
                 *slot = Some(
                     client
                         .get_multiplexed_async_connection_with_config(
@@ -289,6 +292,7 @@ async fn advertise(b: &SharedBook, caps: &Capabilities) -> Result<()> {
     let seen_ms = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default().as_millis() as u64;
     let advert = json(&Advert { seen_ms, capabilities: caps.clone() });
     let mut conn = b.store.conn();
-    let _: () = conn.hset(b.store.key(&["workers"]), &b.worker, advert).await.map_err(|e| b.store.unavailable(e))?;
+    let _: () =
+        conn.hset(b.store.key(&["workers"]), &b.worker, advert).await.map_err(|e| b.store.unavailable(e))?;
     Ok(())
 }

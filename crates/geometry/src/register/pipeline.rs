@@ -126,7 +126,9 @@ pub fn validate(p: &RegistrationParams) -> Result<()> {
 /// The voxel size a registration of these two clouds uses.
 pub fn choose_voxel(source: &PointCloud, target: &PointCloud, p: &RegistrationParams) -> VoxelChoice {
     match p.voxel {
-        Some(v) => VoxelChoice { voxel: v, source: crate::cloud::voxel::VoxelSource::Given, target_points: 0 },
+        Some(v) => {
+            VoxelChoice { voxel: v, source: crate::cloud::voxel::VoxelSource::Given, target_points: 0 }
+        }
         None => {
             // The denser cloud decides, so both get at least the target resolution.
             let (a, b) = rayon::join(

@@ -288,7 +288,7 @@ impl JobBook for MemoryBook {
                     Ending::Succeeded(output, images) => {
                         r.finished = Some(SystemTime::now());
                         r.status = JobStatus::Succeeded;
-                        r.output = Some(Arc::new(output));
+                        r.output = Some(Arc::new(*output));
                         r.image_data = images;
                         r.progress.stage = JobStage::Succeeded;
                     }

@@ -38,7 +38,7 @@ pub struct Claimed {
 
 /// How a job ended.
 pub enum Ending {
-    Succeeded(JobOutput, BTreeMap<ImageName, Arc<Vec<u8>>>),
+    Succeeded(Box<JobOutput>, BTreeMap<ImageName, Arc<Vec<u8>>>),
     Failed(Error),
     /// Canceled while running, with where it was.
     Canceled(String),
@@ -179,11 +179,11 @@ fn run_one(
     obs.enter(JobStage::Done, TOTAL_STEPS);
     let ending = match outcome {
         Ok(out) => Ending::Succeeded(
-            JobOutput {
+            Box::new(JobOutput {
                 result: out.result,
                 images: out.images.keys().copied().collect(),
                 generation: out.generation,
-            },
+            }),
             out.images,
         ),
         Err(e) => failed(e, "running"),

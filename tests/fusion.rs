@@ -50,7 +50,12 @@ fn register_fused(
     (source_image, target_image): Images,
     options: RequestOptions,
 ) -> gpcr::Result<RegistrationResult> {
-    let input = |c: &PointCloud| CloudInput { name: "frame".into(), cloud: c.clone(), load: load_report(c) };
+    let input = |c: &PointCloud| CloudInput {
+        name: "frame".into(),
+        cloud: c.clone(),
+        load: load_report(c),
+        upload: None,
+    };
     let plan = r.plan(Request { source: input(s), target: input(t), source_image, target_image, options })?;
     Ok(r.run(&plan, None, &Quiet)?.result)
 }

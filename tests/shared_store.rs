@@ -244,6 +244,27 @@ async fn an_api_replica_answers_for_what_a_worker_ran() {
     let (status, body) = view(&http, &other, &id).await;
     assert_eq!((status, body["error"]["code"].as_str()), (404, Some("not_found")), "{body}");
 
+    // A batch accepted by the api replica, read from the worker replica.
+    let mut form = Form::new().text("options", KINECT);
+    for (k, (s, t)) in [(300usize, 330usize), (0, 20)].into_iter().enumerate() {
+        form = form
+            .part(format!("source_{k}"), Part::bytes(depth(s)).file_name(format!("{s}.png")))
+            .part(format!("target_{k}"), Part::bytes(depth(t)).file_name(format!("{t}.png")));
+    }
+    let batch: Value =
+        http.post(api.url("/v1/batches")).multipart(form).send().await.unwrap().json().await.unwrap();
+    let url = worker.url(batch["links"]["self"].as_str().unwrap());
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let b: Value = http.get(&url).send().await.unwrap().json().await.unwrap();
+        if b["done"] == true {
+            assert_eq!(b["counts"]["succeeded"], 2, "{b}");
+            break;
+        }
+        assert!(Instant::now() < deadline, "the batch did not finish: {b}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+
     // Metrics: counters carry the replica; the queue depth is the shared one.
     let text = http.get(api.url("/metrics")).send().await.unwrap().text().await.unwrap();
     assert!(text.contains("replica=\"api-"), "{text}");
@@ -396,4 +417,49 @@ async fn redis_down_is_store_unavailable_and_service_resumes_by_itself() {
         .unwrap();
     let v: Value = resp.json().await.unwrap();
     assert_registered(&v, 0, 20);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stopping_worker_hands_back_what_it_holds() {
+    if skip_without_redis() {
+        return;
+    }
+    let redis = Redis::start();
+    let gen_env = tiny_generator();
+    let mut env = env_of(&gen_env);
+    env.push(("GPCR_SERVER__SHUTDOWN_GRACE_S", "0"));
+    let api = Gpcr::start("api", &redis, &[]);
+    let w1 = Gpcr::start("worker", &redis, &env);
+    let http = reqwest::Client::new();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while http.get(api.url("/v1/models")).send().await.unwrap().json::<Value>().await.unwrap()["generation"]
+        != true
+    {
+        assert!(Instant::now() < deadline, "the api replica never saw the worker's generator");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let opts = r#"{"intrinsics": [585, 585, 320, 240], "depth_scale": 1000, "generation": true, "steps": 400, "guidance": 1.0}"#;
+    let (_, j) = submit(&http, &api, pair_form(100, 150, opts)).await;
+    let id = j["id"].as_str().unwrap().to_string();
+    wait_view(&http, &api, &id, 60, |v| v["progress"]["step"].as_u64() > Some(0)).await;
+    // SIGTERM with no grace: the worker gives the job back before it exits.
+    let mut w1 = w1;
+    signal(&w1.child, "TERM");
+    let exited = tokio::task::spawn_blocking(move || {
+        let w = &mut w1;
+        w.child.wait()
+    })
+    .await
+    .unwrap();
+    assert!(exited.is_ok(), "the worker exits on SIGTERM");
+    let v = view(&http, &api, &id).await.1;
+    assert_eq!(
+        (v["status"].as_str(), v["attempts"].as_u64()),
+        (Some("queued"), Some(0)),
+        "handed back, not counted: {v}"
+    );
+    let _w2 = Gpcr::start("worker", &redis, &env_of(&gen_env));
+    let v = wait_view(&http, &api, &id, 120, finished).await;
+    assert_registered(&v, 100, 150);
+    assert_eq!(v["attempts"], 1, "{v}");
 }

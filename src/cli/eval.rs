@@ -52,6 +52,7 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs, registrar: &Registrar) -> Result<Out
         name: pair.dir.join(name).display().to_string(),
         cloud,
         load,
+        upload: None,
     };
     let request = Request {
         source: input("source.ply", source),

@@ -68,8 +68,18 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
     // --source-color/--target-color images are the views' uploaded colour for image features too.
     let image = |p: &Option<PathBuf>| p.as_deref().map(gpcr::eval::read_rgb).transpose();
     let request = Request {
-        source: CloudInput { name: a.source.display().to_string(), cloud: source, load: src_report },
-        target: CloudInput { name: a.target.display().to_string(), cloud: target, load: tgt_report },
+        source: CloudInput {
+            name: a.source.display().to_string(),
+            cloud: source,
+            load: src_report,
+            upload: None,
+        },
+        target: CloudInput {
+            name: a.target.display().to_string(),
+            cloud: target,
+            load: tgt_report,
+            upload: None,
+        },
         source_image: image(&a.clouds.source_color)?,
         target_image: image(&a.clouds.target_color)?,
         options,

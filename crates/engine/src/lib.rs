@@ -19,7 +19,7 @@ mod worker;
 
 pub use models::{Capabilities, LoadedModels, ModelConfig, ModelInfo};
 pub use registrar::{Outcome, Plan, Registrar};
-pub use request::{CloudInput, ImageName, Request, RequestDefaults, RequestOptions};
+pub use request::{CloudInput, ImageName, Request, RequestDefaults, RequestOptions, Upload};
 pub use service::{Engine, EngineConfig, NoTelemetry, StoreConfig, Telemetry};
 
 /// The choices a request names, for the layers above that must not reach the model layer

@@ -13,6 +13,7 @@ use crate::register::params::{Method, RegistrationParams};
 use crate::register::refine::RefineMethod;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
+use std::sync::Arc;
 
 /// One cloud as read or uploaded.
 #[derive(Debug, Clone)]
@@ -21,6 +22,18 @@ pub struct CloudInput {
     pub name: String,
     pub cloud: PointCloud,
     pub load: LoadReport,
+    /// The bytes it was parsed from, when uploaded: the shared store keeps these instead of
+    /// the parsed arrays (a depth PNG is several times smaller than its points) and a worker
+    /// parses them again, exactly as the upload was.
+    pub upload: Option<Arc<Upload>>,
+}
+
+/// An uploaded cloud file and how it was read.
+#[derive(Debug, Clone)]
+pub struct Upload {
+    pub file_name: String,
+    pub bytes: Vec<u8>,
+    pub read: crate::cloud::io::ReadOptions,
 }
 
 /// The pair to register.

@@ -33,7 +33,7 @@ fn cloud(n: usize) -> CloudInput {
         has_colors: false,
         sanitize: Default::default(),
     };
-    CloudInput { name: "x".into(), cloud: PointCloud::from_points(pts), load }
+    CloudInput { name: "x".into(), cloud: PointCloud::from_points(pts), load, upload: None }
 }
 
 fn request(n: usize, options: RequestOptions) -> Request {

@@ -4,10 +4,11 @@
 use super::options::RequestOptions;
 use super::state::AppState;
 use crate::cloud::io::{ReadOptions, parse_cloud};
-use crate::engine::{CloudInput, Plan, Request};
+use crate::engine::{CloudInput, Plan, Request, Upload};
 use crate::error::{Error, ErrorCode, Result};
 use axum::extract::Multipart;
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 /// One multipart part: its bytes and the file name the client gave, if any.
 pub struct Part {
@@ -73,12 +74,19 @@ async fn parse_part(state: &AppState, part_name: &str, part: Part, opts: ReadOpt
     let _permit = state.parse_slots.acquire().await.map_err(|_| Error::internal("parse slots closed"))?;
     let shown = part.file_name.clone().unwrap_or_else(|| part_name.to_string());
     let pname = part_name.to_string();
-    let parsed =
-        tokio::task::spawn_blocking(move || parse_cloud(&shown, &part.bytes, &opts).map(|c| (c, shown)))
-            .await
-            .map_err(|e| Error::internal(format!("parsing task failed: {e}")))?;
+    let parsed = tokio::task::spawn_blocking(move || {
+        parse_cloud(&shown, &part.bytes, &opts)
+            .map(|c| (c, Upload { file_name: shown, bytes: part.bytes, read: opts }))
+    })
+    .await
+    .map_err(|e| Error::internal(format!("parsing task failed: {e}")))?;
     match parsed {
-        Ok(((cloud, load), shown)) => Ok(CloudInput { name: format!("{pname} ({shown})"), cloud, load }),
+        Ok(((cloud, load), upload)) => Ok(CloudInput {
+            name: format!("{pname} ({})", upload.file_name),
+            cloud,
+            load,
+            upload: Some(Arc::new(upload)),
+        }),
         Err(mut e) => {
             e.message = format!("part {pname}: {}", e.message);
             Err(e.with("part", pname))

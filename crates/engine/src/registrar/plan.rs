@@ -65,8 +65,13 @@ impl Plan {
     /// Rough bytes held, for the job store's memory budget.
     pub fn approx_bytes(&self) -> usize {
         let cloud = |c: &CloudInput| {
+            let upload = c
+                .upload
+                .as_ref()
+                .map_or(0, |u| u.bytes.len() + u.read.color_image.as_ref().map_or(0, Vec::len));
             let c = &c.cloud;
-            c.points.len() * 12
+            upload
+                + c.points.len() * 12
                 + c.normals.as_ref().map_or(0, |n| n.len() * 12)
                 + c.colors.as_ref().map_or(0, |c| c.len() * 3)
         };

@@ -1,11 +1,13 @@
 //! How a request is kept in the shared store: a JSON header (options, names, load reports,
-//! cameras, sizes) followed by the raw little-endian arrays, so a 300k-point pair is a few MB
-//! copied, not parsed text. A worker decodes it and plans the job again from it: the plan is a
-//! pure function of the request and the settings, so every replica decides alike.
+//! cameras, sizes) followed by raw bytes. An uploaded cloud is kept as the file that was
+//! uploaded and how it was read (a Kinect depth PNG is ~0.5 MB against ~3 MB of points), and a
+//! worker parses it again exactly as the upload was; a cloud without its file (the CLI, tests)
+//! is kept as little-endian arrays. The worker then plans the job again: the plan is a pure
+//! function of the request and the settings, so every replica decides alike.
 
 use crate::camera::Intrinsics;
 use crate::cloud::PointCloud;
-use crate::cloud::io::LoadReport;
+use crate::cloud::io::{LoadReport, ReadOptions};
 use crate::error::{Error, Result};
 use crate::registrar::Plan;
 use crate::request::{CloudInput, Request, RequestOptions};
@@ -21,6 +23,20 @@ struct CloudHeader {
     points: usize,
     normals: bool,
     colors: bool,
+    /// Kept as its uploaded file instead of the arrays.
+    upload: Option<UploadHeader>,
+}
+
+/// An uploaded file and its reading options; the file and the colour image follow as bytes.
+#[derive(Serialize, Deserialize)]
+struct UploadHeader {
+    file_name: String,
+    bytes: usize,
+    intrinsics: Option<Intrinsics>,
+    depth_scale: f64,
+    depth_trunc: Option<f64>,
+    max_points: usize,
+    color_bytes: Option<usize>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -28,9 +44,16 @@ struct Header {
     options: RequestOptions,
     source: CloudHeader,
     target: CloudHeader,
-    /// Width and height of each colour image, when given.
-    source_image: Option<(u32, u32)>,
-    target_image: Option<(u32, u32)>,
+    /// Each colour image: its size when kept raw, or taken from its cloud's upload.
+    source_image: Option<ImageHeader>,
+    target_image: Option<ImageHeader>,
+}
+
+#[derive(Serialize, Deserialize)]
+enum ImageHeader {
+    Raw(u32, u32),
+    /// The same bytes as the cloud upload's colour image, decoded again.
+    FromUpload,
 }
 
 fn header_of(c: &CloudInput) -> CloudHeader {
@@ -41,7 +64,23 @@ fn header_of(c: &CloudInput) -> CloudHeader {
         points: c.cloud.points.len(),
         normals: c.cloud.normals.is_some(),
         colors: c.cloud.colors.is_some(),
+        upload: c.upload.as_ref().map(|u| UploadHeader {
+            file_name: u.file_name.clone(),
+            bytes: u.bytes.len(),
+            intrinsics: u.read.intrinsics,
+            depth_scale: u.read.depth_scale,
+            depth_trunc: u.read.depth_trunc,
+            max_points: u.read.max_points,
+            color_bytes: u.read.color_image.as_ref().map(Vec::len),
+        }),
     }
+}
+
+/// Whether a decoded colour image can be made again from its cloud's upload.
+fn image_header(c: &CloudInput, image: &Option<image::RgbImage>) -> Option<ImageHeader> {
+    let image = image.as_ref()?;
+    let from_upload = c.upload.as_ref().is_some_and(|u| u.read.color_image.is_some());
+    Some(if from_upload { ImageHeader::FromUpload } else { ImageHeader::Raw(image.width(), image.height()) })
 }
 
 fn put_vec3(out: &mut Vec<u8>, v: &[[f32; 3]]) {
@@ -67,8 +106,8 @@ fn encode_parts(
         options: options.clone(),
         source: header_of(clouds[0]),
         target: header_of(clouds[1]),
-        source_image: images[0].as_ref().map(|i| i.dimensions()),
-        target_image: images[1].as_ref().map(|i| i.dimensions()),
+        source_image: image_header(clouds[0], images[0]),
+        target_image: image_header(clouds[1], images[1]),
     };
     let json = serde_json::to_vec(&header).unwrap_or_default();
     let points = clouds[0].cloud.points.len() + clouds[1].cloud.points.len();
@@ -76,7 +115,15 @@ fn encode_parts(
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&(json.len() as u64).to_le_bytes());
     out.extend_from_slice(&json);
-    for c in [&clouds[0].cloud, &clouds[1].cloud] {
+    for c in clouds {
+        if let Some(u) = &c.upload {
+            out.extend_from_slice(&u.bytes);
+            if let Some(colour) = &u.read.color_image {
+                out.extend_from_slice(colour);
+            }
+            continue;
+        }
+        let c = &c.cloud;
         put_vec3(&mut out, &c.points);
         if let Some(n) = &c.normals {
             put_vec3(&mut out, n);
@@ -85,8 +132,12 @@ fn encode_parts(
             out.extend(col.iter().flatten());
         }
     }
-    for img in images.into_iter().flatten() {
-        out.extend_from_slice(img.as_raw());
+    for (c, img) in clouds.into_iter().zip(images) {
+        if let Some(ImageHeader::Raw(..)) = image_header(c, img)
+            && let Some(img) = img
+        {
+            out.extend_from_slice(img.as_raw());
+        }
     }
     out
 }
@@ -122,6 +173,29 @@ impl<'a> Reader<'a> {
             .collect())
     }
 
+    /// The cloud, parsed again from its upload or read from its arrays; the upload's colour
+    /// image bytes, when it had one.
+    fn cloud_input(&mut self, h: &CloudHeader) -> Result<(CloudInput, Option<Vec<u8>>)> {
+        let Some(u) = &h.upload else {
+            let cloud = self.cloud(h)?;
+            return Ok((
+                CloudInput { name: h.name.clone(), load: h.load.clone(), cloud, upload: None },
+                None,
+            ));
+        };
+        let bytes = self.take(u.bytes, "upload")?.to_vec();
+        let colour = u.color_bytes.map(|n| self.take(n, "colour upload").map(<[u8]>::to_vec)).transpose()?;
+        let read = ReadOptions {
+            intrinsics: u.intrinsics,
+            depth_scale: u.depth_scale,
+            depth_trunc: u.depth_trunc,
+            color_image: colour.clone(),
+            max_points: u.max_points,
+        };
+        let (cloud, load) = crate::cloud::io::parse_cloud(&u.file_name, &bytes, &read)?;
+        Ok((CloudInput { name: h.name.clone(), load, cloud, upload: None }, colour))
+    }
+
     fn cloud(&mut self, h: &CloudHeader) -> Result<PointCloud> {
         let points = self.vec3(h.points, "points")?;
         let normals = if h.normals { Some(self.vec3(h.points, "normals")?) } else { None };
@@ -134,10 +208,25 @@ impl<'a> Reader<'a> {
         Ok(PointCloud { points, normals, colors, camera: h.camera })
     }
 
-    fn image(&mut self, size: Option<(u32, u32)>) -> Result<Option<image::RgbImage>> {
-        let Some((w, h)) = size else { return Ok(None) };
-        let raw = self.take(w as usize * h as usize * 3, "colour image")?;
-        image::RgbImage::from_raw(w, h, raw.to_vec()).map(Some).ok_or_else(|| corrupt("colour image"))
+    fn image(
+        &mut self,
+        h: &Option<ImageHeader>,
+        upload_colour: Option<&[u8]>,
+    ) -> Result<Option<image::RgbImage>> {
+        match h {
+            None => Ok(None),
+            Some(ImageHeader::FromUpload) => {
+                let bytes = upload_colour.ok_or_else(|| corrupt("colour image of the upload"))?;
+                let img = image::load_from_memory(bytes).map_err(|e| corrupt(&e.to_string()))?;
+                Ok(Some(img.to_rgb8()))
+            }
+            Some(ImageHeader::Raw(w, h)) => {
+                let raw = self.take(*w as usize * *h as usize * 3, "colour image")?;
+                image::RgbImage::from_raw(*w, *h, raw.to_vec())
+                    .map(Some)
+                    .ok_or_else(|| corrupt("colour image"))
+            }
+        }
     }
 }
 
@@ -150,18 +239,10 @@ pub fn decode(bytes: &[u8]) -> Result<Request> {
     let mut r = Reader { bytes, at: 16 };
     let header: Header =
         serde_json::from_slice(r.take(len, "header")?).map_err(|e| corrupt(&e.to_string()))?;
-    let source = CloudInput {
-        name: header.source.name.clone(),
-        load: header.source.load.clone(),
-        cloud: r.cloud(&header.source)?,
-    };
-    let target = CloudInput {
-        name: header.target.name.clone(),
-        load: header.target.load.clone(),
-        cloud: r.cloud(&header.target)?,
-    };
-    let source_image = r.image(header.source_image)?;
-    let target_image = r.image(header.target_image)?;
+    let (source, source_colour) = r.cloud_input(&header.source)?;
+    let (target, target_colour) = r.cloud_input(&header.target)?;
+    let source_image = r.image(&header.source_image, source_colour.as_deref())?;
+    let target_image = r.image(&header.target_image, target_colour.as_deref())?;
     if r.at != bytes.len() {
         return Err(corrupt("trailing bytes"));
     }
@@ -197,6 +278,7 @@ mod tests {
                 }),
                 points,
             },
+            upload: None,
         }
     }
 
@@ -227,6 +309,32 @@ mod tests {
             (back.options.voxel, back.options.seed, back.options.steps),
             (Some(0.05), Some(7), Some(3))
         );
+    }
+
+    #[test]
+    fn an_uploaded_file_is_kept_as_uploaded_and_parsed_again_alike() {
+        let xyz = b"0 0 1\n1 0 1\n0 1 2\n".to_vec();
+        let read = ReadOptions { max_points: 10, ..Default::default() };
+        let (cloud, load) = crate::cloud::io::parse_cloud("a.xyz", &xyz, &read).unwrap();
+        let upload = Some(std::sync::Arc::new(crate::request::Upload {
+            file_name: "a.xyz".into(),
+            bytes: xyz.clone(),
+            read,
+        }));
+        let uploaded = CloudInput { name: "source (a.xyz)".into(), cloud, load, upload };
+        let r = Request {
+            source: uploaded.clone(),
+            target: input("b.ply", 5, false),
+            source_image: None,
+            target_image: None,
+            options: RequestOptions::default(),
+        };
+        let bytes = bytes_of(&r);
+        assert!(bytes.windows(xyz.len()).any(|w| w == xyz.as_slice()), "the file itself is kept");
+        let back = decode(&bytes).unwrap();
+        assert_eq!(back.source.cloud.points, uploaded.cloud.points);
+        assert_eq!(back.source.name, "source (a.xyz)");
+        assert_eq!(back.target.cloud.points, r.target.cloud.points);
     }
 
     #[test]

@@ -139,6 +139,14 @@ impl SharedStore {
     }
 
     fn unavailable(&self, e: redis::RedisError) -> Error {
+        // A full Redis answers: it is not unreachable, and the operator's knob is maxmemory.
+        if e.code() == Some("OOM") {
+            return Error::new(
+                ErrorCode::StoreUnavailable,
+                format!("the job store at {} is full (Redis maxmemory): {e}", self.shown_url),
+            )
+            .with("store", self.shown_url.clone());
+        }
         self.reachable.store(false, Ordering::Release);
         Error::new(
             ErrorCode::StoreUnavailable,

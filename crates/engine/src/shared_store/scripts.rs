@@ -110,7 +110,8 @@ return out
 "#;
 
 /// ARGV: prefix, worker, visibility ms, ids... Extends the deadline of each job this worker
-/// still holds; answers per id 'ok', 'cancel' (asked to stop) or 'lost' (no longer its job).
+/// still holds; answers per id 'ok', 'cancel' (asked to stop), 'done' (ended: its result is in)
+/// or 'lost' (no longer its job).
 const HEARTBEAT: &str = r#"
 local w, vis = ARGV[2], tonumber(ARGV[3])
 local t = now()
@@ -118,7 +119,10 @@ local res = {}
 for i = 4, #ARGV do
   local id = ARGV[i]
   local job = p .. ':job:' .. id
-  if redis.call('HGET', job, 'worker') ~= w or redis.call('HGET', job, 'status') ~= 'running' then
+  local st = redis.call('HGET', job, 'status')
+  if terminal(st) then
+    table.insert(res, 'done')
+  elseif redis.call('HGET', job, 'worker') ~= w or st ~= 'running' then
     table.insert(res, 'lost')
   else
     redis.call('ZADD', p .. ':inflight', 'XX', t + vis, id)

@@ -154,9 +154,19 @@ impl SharedBook {
         }
     }
 
-    fn plan_of(&self, id: &str) -> Result<Arc<crate::registrar::Plan>> {
-        let request = self.handle.block_on(self.store.input(id))?;
-        Ok(Arc::new(self.registrar.plan(request)?))
+    /// The job's plan, made again from its stored request. `None` when the store cannot be
+    /// read for a while: the job is not failed for that, its claim lapses and it runs later.
+    fn plan_of(&self, id: &str) -> Option<Result<Arc<crate::registrar::Plan>>> {
+        for attempt in 0..5u64 {
+            match self.handle.block_on(self.store.input(id)) {
+                Ok(request) => return Some(self.registrar.plan(request).map(Arc::new)),
+                Err(e) if e.code == ErrorCode::StoreUnavailable => {
+                    std::thread::sleep(Duration::from_millis(200 * (attempt + 1)));
+                }
+                Err(e) => return Some(Err(e)),
+            }
+        }
+        None
     }
 }
 
@@ -165,9 +175,13 @@ impl JobBook for SharedBook {
         let ids = self.claim()?;
         let mut out = Vec::with_capacity(ids.len());
         for id in ids {
+            let Some(plan) = self.plan_of(&id) else {
+                tracing::warn!(job = %id, "cannot read the job's input; it returns to the queue after the visibility timeout");
+                continue;
+            };
             let cancel = Arc::new(AtomicBool::new(false));
             self.held().insert(id.clone(), Held { cancel: cancel.clone() });
-            out.push(Claimed { plan: self.plan_of(&id), id, cancel });
+            out.push(Claimed { plan, id, cancel });
         }
         Some(out)
     }
@@ -257,7 +271,8 @@ async fn beat(b: &SharedBook) -> Result<()> {
         let answers: Vec<String> = store.run(Op::Heartbeat, args).await?;
         let held = b.held();
         for (id, answer) in ids.iter().zip(answers) {
-            if answer != "ok"
+            // "done": ended between the result and the release; nothing to do.
+            if (answer == "cancel" || answer == "lost")
                 && let Some(h) = held.get(id)
             {
                 if answer == "lost" {

@@ -178,21 +178,27 @@ pub async fn events(
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
     let rx = state.engine.subscribe(&id).await?;
     let stream = futures_util::stream::unfold(
-        (state, id, rx, false, true),
-        |(state, id, mut rx, ended, first)| async move {
+        (state, id, rx, false, String::new()),
+        |(state, id, mut rx, ended, last)| async move {
             if ended {
                 return None;
             }
-            if !first && rx.changed().await.is_err() {
-                // The job was evicted: nothing more will happen.
-                return None;
+            loop {
+                if !last.is_empty() && rx.changed().await.is_err() {
+                    // The job was evicted: nothing more will happen.
+                    return None;
+                }
+                rx.borrow_and_update();
+                let view = view_of(&state, &id, Some(0)).await.ok()?;
+                let done = view.status.is_terminal();
+                let data = serde_json::to_string(&view).unwrap_or_default();
+                // A wake-up without news (the shared store's periodic tick) sends nothing.
+                if data == last {
+                    continue;
+                }
+                let event = Event::default().event(if done { "done" } else { "progress" }).data(data.clone());
+                return Some((Ok(event), (state, id, rx, done, data)));
             }
-            rx.borrow_and_update();
-            let view = view_of(&state, &id, Some(0)).await.ok()?;
-            let done = view.status.is_terminal();
-            let data = serde_json::to_string(&view).unwrap_or_default();
-            let event = Event::default().event(if done { "done" } else { "progress" }).data(data);
-            Some((Ok(event), (state, id, rx, done, false)))
         },
     );
     Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))

@@ -61,24 +61,13 @@ impl TestServer {
     }
 }
 
-fn png(i: usize) -> Vec<u8> {
-    std::fs::read(frame_path(i, "depth.png")).unwrap()
-}
-
-fn pair_form(src: usize, tgt: usize, options: &str) -> Form {
-    Form::new()
-        .part("source", Part::bytes(png(src)).file_name(format!("frame-{src}.depth.png")))
-        .part("target", Part::bytes(png(tgt)).file_name(format!("frame-{tgt}.depth.png")))
-        .text("options", options.to_string())
-}
-
 /// Two depth-frame pairs as one batch upload (`source_K`/`target_K` parts) with Kinect options.
 fn batch_form(pairs: [(usize, usize); 2]) -> Form {
     let mut form = Form::new().text("options", KINECT);
     for (k, (s, t)) in pairs.into_iter().enumerate() {
         form = form
-            .part(format!("source_{k}"), Part::bytes(png(s)).file_name(format!("{s}.png")))
-            .part(format!("target_{k}"), Part::bytes(png(t)).file_name(format!("{t}.png")));
+            .part(format!("source_{k}"), Part::bytes(depth_png(s)).file_name(format!("{s}.png")))
+            .part(format!("target_{k}"), Part::bytes(depth_png(t)).file_name(format!("{t}.png")));
     }
     form
 }
@@ -185,7 +174,7 @@ async fn every_error_code_is_reachable() {
     // Garbage bytes named .ply: invalid_point_cloud naming the part.
     let form = Form::new()
         .part("source", Part::bytes(b"\x00\x01garbage".to_vec()).file_name("a.ply"))
-        .part("target", Part::bytes(png(0)).file_name("b.png"));
+        .part("target", Part::bytes(depth_png(0)).file_name("b.png"));
     let (s, c, body) = error_code(post(form).await.unwrap()).await;
     assert_eq!((s, c.as_str()), (400, "invalid_point_cloud"), "{body}");
     assert_eq!(body["error"]["details"]["part"], "source");
@@ -194,20 +183,20 @@ async fn every_error_code_is_reachable() {
     let ply = b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\nproperty float y\nproperty float z\nend_header\n\x00\x00\x80\x3f".to_vec();
     let form = Form::new()
         .part("source", Part::bytes(ply).file_name("short.ply"))
-        .part("target", Part::bytes(png(0)).file_name("b.png"));
+        .part("target", Part::bytes(depth_png(0)).file_name("b.png"));
     let (s, c, body) = error_code(post(form).await.unwrap()).await;
     assert_eq!((s, c.as_str()), (400, "invalid_point_cloud"), "{body}");
     assert!(body["error"]["message"].as_str().unwrap().contains("short.ply"), "{body}");
 
     // A depth PNG without intrinsics, an unknown format, a JPEG.
     let form = Form::new()
-        .part("source", Part::bytes(png(0)).file_name("a.png"))
-        .part("target", Part::bytes(png(1)).file_name("b.png"));
+        .part("source", Part::bytes(depth_png(0)).file_name("a.png"))
+        .part("target", Part::bytes(depth_png(1)).file_name("b.png"));
     let (s, _, body) = error_code(post(form).await.unwrap()).await;
     assert!(s == 400 || s == 422, "{body}");
     let form = Form::new()
         .part("source", Part::bytes(b"hello".to_vec()).file_name("a.weird"))
-        .part("target", Part::bytes(png(1)).file_name("b.png"));
+        .part("target", Part::bytes(depth_png(1)).file_name("b.png"));
     let (s, c, _) = error_code(post(form).await.unwrap()).await;
     assert_eq!((s, c.as_str()), (415, "unsupported_format"));
 
@@ -217,7 +206,7 @@ async fn every_error_code_is_reachable() {
     for _ in 0..10 {
         let form = Form::new()
             .part("source", Part::bytes(vec![7u8; 10 * 1024 * 1024]).file_name("a.ply"))
-            .part("target", Part::bytes(png(1)).file_name("b.png"));
+            .part("target", Part::bytes(depth_png(1)).file_name("b.png"));
         if let Ok(resp) = post(form).await {
             answered = Some(error_code(resp).await);
             break;
@@ -227,7 +216,8 @@ async fn every_error_code_is_reachable() {
     assert_eq!((s, c.as_str()), (413, "payload_too_large"));
 
     // Missing part, bad options JSON, unknown option, wrong content type, unknown route/method.
-    let form = Form::new().part("source", Part::bytes(png(0)).file_name("a.png")).text("options", KINECT);
+    let form =
+        Form::new().part("source", Part::bytes(depth_png(0)).file_name("a.png")).text("options", KINECT);
     let (s, c, body) = error_code(post(form).await.unwrap()).await;
     assert_eq!((s, c.as_str()), (422, "validation_failed"));
     assert_eq!(body["error"]["details"]["part"], "target");

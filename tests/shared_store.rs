@@ -128,17 +128,6 @@ impl Drop for Gpcr {
 
 const KINECT: &str = r#"{"intrinsics": [585, 585, 320, 240], "depth_scale": 1000}"#;
 
-fn depth(i: usize) -> Vec<u8> {
-    std::fs::read(frame_path(i, "depth.png")).unwrap()
-}
-
-fn pair_form(src: usize, tgt: usize, options: &str) -> Form {
-    Form::new()
-        .part("source", Part::bytes(depth(src)).file_name(format!("frame-{src}.depth.png")))
-        .part("target", Part::bytes(depth(tgt)).file_name(format!("frame-{tgt}.depth.png")))
-        .text("options", options.to_string())
-}
-
 async fn submit(http: &reqwest::Client, g: &Gpcr, form: Form) -> (u16, Value) {
     let resp = http.post(g.url("/v1/registrations")).multipart(form).send().await.unwrap();
     (resp.status().as_u16(), resp.json().await.unwrap())
@@ -248,8 +237,8 @@ async fn an_api_replica_answers_for_what_a_worker_ran() {
     let mut form = Form::new().text("options", KINECT);
     for (k, (s, t)) in [(300usize, 330usize), (0, 20)].into_iter().enumerate() {
         form = form
-            .part(format!("source_{k}"), Part::bytes(depth(s)).file_name(format!("{s}.png")))
-            .part(format!("target_{k}"), Part::bytes(depth(t)).file_name(format!("{t}.png")));
+            .part(format!("source_{k}"), Part::bytes(depth_png(s)).file_name(format!("{s}.png")))
+            .part(format!("target_{k}"), Part::bytes(depth_png(t)).file_name(format!("{t}.png")));
     }
     let batch: Value =
         http.post(api.url("/v1/batches")).multipart(form).send().await.unwrap().json().await.unwrap();
@@ -377,14 +366,7 @@ async fn redis_down_is_store_unavailable_and_service_resumes_by_itself() {
     let mut redis = Redis::start();
     let all = Gpcr::start("all", &redis, &[]);
     let http = reqwest::Client::new();
-    let resp = http
-        .post(all.url("/v1/registrations?wait=60"))
-        .multipart(pair_form(100, 150, KINECT))
-        .send()
-        .await
-        .unwrap();
-    let done: Value = resp.json().await.unwrap();
-    assert_registered(&done, 100, 150);
+    let done = register_waiting(&http, &all, 100, 150).await;
     let id = done["id"].as_str().unwrap().to_string();
     // Let the AOF reach the disk (appendfsync everysec), then take Redis away.
     tokio::time::sleep(Duration::from_millis(1500)).await;
@@ -409,14 +391,20 @@ async fn redis_down_is_store_unavailable_and_service_resumes_by_itself() {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     assert_eq!(view(&http, &all, &id).await.1["status"], "succeeded", "the job came back with Redis's AOF");
+    register_waiting(&http, &all, 0, 20).await;
+}
+
+/// Submit a pair with `?wait=` and check the result against ground truth.
+async fn register_waiting(http: &reqwest::Client, g: &Gpcr, src: usize, tgt: usize) -> Value {
     let resp = http
-        .post(all.url("/v1/registrations?wait=60"))
-        .multipart(pair_form(0, 20, KINECT))
+        .post(g.url("/v1/registrations?wait=60"))
+        .multipart(pair_form(src, tgt, KINECT))
         .send()
         .await
         .unwrap();
     let v: Value = resp.json().await.unwrap();
-    assert_registered(&v, 0, 20);
+    assert_registered(&v, src, tgt);
+    v
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

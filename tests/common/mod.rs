@@ -143,3 +143,17 @@ pub fn have_program(program: &str) -> bool {
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
+
+/// A real 7-Scenes depth frame's PNG bytes.
+pub fn depth_png(i: usize) -> Vec<u8> {
+    std::fs::read(frame_path(i, "depth.png")).unwrap()
+}
+
+/// An upload of two real depth frames with an `options` part.
+pub fn pair_form(src: usize, tgt: usize, options: &str) -> reqwest::multipart::Form {
+    use reqwest::multipart::{Form, Part};
+    Form::new()
+        .part("source", Part::bytes(depth_png(src)).file_name(format!("frame-{src}.depth.png")))
+        .part("target", Part::bytes(depth_png(tgt)).file_name(format!("frame-{tgt}.depth.png")))
+        .text("options", options.to_string())
+}

@@ -32,6 +32,9 @@ enum Command {
     Generate(Box<cli::generate::GenerateArgs>),
     /// Tiny random models, model checks and downloads.
     Models(cli::models::ModelsArgs),
+    /// Write a synthetic pair (two depth frames of a procedural room, optionally coloured, with
+    /// intrinsics and ground truth) to try gpcr with.
+    Sample(cli::sample::SampleArgs),
     /// Benchmarks (`bench generation`: one CFG step of SD 1.5 + ControlNet vs PyTorch).
     Bench(cli::bench_generation::BenchArgs),
 }
@@ -51,6 +54,7 @@ fn main() {
         Command::Healthcheck { url } => cli::healthcheck::run(&url),
         Command::Generate(a) => cli::generate::run(*a),
         Command::Models(a) => cli::models::run(a),
+        Command::Sample(a) => cli::sample::run(a),
         Command::Bench(a) => cli::bench_generation::run(a),
     };
     match outcome {

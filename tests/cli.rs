@@ -197,3 +197,47 @@ fn eval_generates_images_per_pair_with_the_generator() {
         assert_eq!((canvas.width(), canvas.height()), (32, 48));
     }
 }
+
+/// `gpcr sample`: a seeded synthetic pair that `gpcr register` aligns to its own ground truth.
+#[test]
+fn sample_writes_a_pair_that_registers_to_its_ground_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = gpcr().args(["sample", "--seed", "1", "--color"]).arg(dir.path()).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for f in [
+        "source.depth.png",
+        "target.depth.png",
+        "source.color.png",
+        "target.color.png",
+        "intrinsics.txt",
+        "gt.txt",
+        "sample.json",
+    ] {
+        assert!(dir.path().join(f).is_file(), "sample wrote no {f}");
+    }
+    // Deterministic: the same seed writes the same bytes.
+    let again = tempfile::tempdir().unwrap();
+    assert!(gpcr().args(["sample", "--seed", "1"]).arg(again.path()).output().unwrap().status.success());
+    let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
+    assert_eq!(read(dir.path(), "source.depth.png"), read(again.path(), "source.depth.png"));
+    assert_eq!(read(dir.path(), "gt.txt"), read(again.path(), "gt.txt"));
+    assert!(!again.path().join("source.color.png").exists(), "colour only when asked");
+    let info: serde_json::Value = serde_json::from_slice(&read(dir.path(), "sample.json")).unwrap();
+    let gt: [[f64; 4]; 4] = serde_json::from_value(info["transform"].clone()).unwrap();
+    let d = dir.path();
+    let out = gpcr()
+        .args(["register", "--format", "json", "--intrinsics", "585,585,320,240", "--depth-scale", "1000"])
+        .arg(d.join("source.depth.png"))
+        .arg(d.join("target.depth.png"))
+        .arg("--source-color")
+        .arg(d.join("source.color.png"))
+        .arg("--target-color")
+        .arg(d.join("target.color.png"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows: [[f64; 4]; 4] = serde_json::from_value(doc["result"]["transform"].clone()).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&rows), &as_matrix(&gt));
+    assert!(re < 2.0 && te < 0.05, "sample pair registered {re} deg {te} m from its ground truth");
+}

@@ -9,4 +9,5 @@ pub mod generation_args;
 pub mod healthcheck;
 pub mod models;
 pub mod register;
+pub mod sample;
 pub mod serve;

@@ -41,6 +41,8 @@ pub struct ServerSettings {
     pub auth_token: String,
     pub log_format: LogFormat,
     pub shutdown_grace_s: u64,
+    /// Serve the browser page at `/` and its assets under `/ui/`.
+    pub ui: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

@@ -2,7 +2,7 @@
 //! upload timeouts, panic catching, and JSON errors for unknown routes and methods.
 
 use super::metrics;
-use super::routes::{batches, registrations, system};
+use super::routes::{batches, registrations, system, ui};
 use super::state::AppState;
 use crate::api_error::ApiError;
 use crate::error::{Error, ErrorCode};
@@ -35,8 +35,10 @@ pub fn router(state: AppState) -> Router {
         .route("/metrics", get(system::metrics))
         .route("/openapi.json", get(system::openapi))
         .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
+    let page = if s.server.ui { ui::routes() } else { Router::new() };
     Router::new()
         .route("/healthz", get(system::healthz))
+        .merge(page)
         .merge(api)
         .fallback(unknown_route)
         .method_not_allowed_fallback(wrong_method)

@@ -15,7 +15,7 @@ pub mod views;
 
 // The layers below under their usual names.
 use gpcr_engine::{self as engine, config};
-use gpcr_geometry::{camera, cloud, error, register};
+use gpcr_geometry::{camera, cloud, error, register, synth};
 
 use crate::config::Settings;
 use crate::engine::{Engine, EngineConfig, ModelConfig, RequestDefaults};

@@ -3,6 +3,7 @@
 pub mod batches;
 pub mod registrations;
 pub mod system;
+pub mod ui;
 
 use super::state::AppState;
 use super::upload::{Part, collect_parts};

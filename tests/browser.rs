@@ -288,6 +288,29 @@ async fn real_pair(c: &Client, base: &str) -> Step<()> {
             "the 3D view lacks a cloud: {src} source and {tgt} target pixels (want >= {min} each)"
         ));
     }
+    // The whole page, on a laptop and a phone screen (for a look; not compared).
+    if let Ok(png) = c.screenshot().await {
+        let _ = std::fs::write(artifacts().join("page-laptop.png"), png);
+    }
+    if c.set_window_size(390, 844).await.is_ok() {
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        if let Ok(png) = c.screenshot().await {
+            let _ = std::fs::write(artifacts().join("page-phone.png"), png);
+        }
+        // Nothing wider than the phone's screen (no sideways scrolling).
+        let wide = eval(
+            c,
+            "const w = document.documentElement.clientWidth; \
+             return [...document.querySelectorAll('body *')].filter(e => e.getBoundingClientRect().right > w + 1) \
+             .slice(0, 5).map(e => e.tagName + '#' + e.id + '.' + e.className);",
+        )
+        .await?;
+        if wide != json!([]) {
+            return Err(format!("on a phone-sized window these stick out sideways: {wide}"));
+        }
+        c.set_window_size(1280, 1000).await.map_err(err("window size"))?;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
     // Numbers for the closing note.
     let perf = eval(c, "return window.gpcrPerf;").await?;
     let fps = c
@@ -308,19 +331,24 @@ async fn real_pair(c: &Client, base: &str) -> Step<()> {
                   files: page.map(r => [new URL(r.name).pathname, r.transferSize]) };",
     )
     .await?;
+    let ms = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
     println!(
-        "browser numbers: result arrival -> first 3D frame {:.0} ms for a {}-point pair ({} shown; aligned.ply {} bytes fetched in {:.0} ms, parsed in {:.0} ms); \
-         orbiting {:.1} FPS ({} frames in {:.2} s, headless SwiftShader); page transfer {} bytes (document {} + assets {}), API during the session {} bytes; \
-         submit -> first frame {waited:.1} s",
-        perf["resultToFirstFrameMs"].as_f64().unwrap_or(f64::NAN),
-        perf["points"],
+        "browser numbers: result arrival -> first 3D frame {:.0} ms ({} points preview), -> full frame {:.0} ms \
+         ({} of the pair's {} points shown; aligned.ply {} bytes fetched in {:.0} ms, parsed in {:.0} ms); \
+         orbiting {:.1} FPS ({} frames in {:.2} s, {} points per frame while moving, headless SwiftShader); \
+         page transfer {} bytes (document {} + assets {}), API during the session {} bytes; submit -> full frame {waited:.1} s",
+        ms(&perf["resultToFirstFrameMs"]),
+        perf["previewPoints"],
+        ms(&perf["resultToFullFrameMs"]),
         perf["shown"],
+        perf["points"],
         perf["plyBytes"],
-        perf["fetchMs"].as_f64().unwrap_or(f64::NAN),
-        perf["parseMs"].as_f64().unwrap_or(f64::NAN),
-        fps["fps"].as_f64().unwrap_or(f64::NAN),
+        ms(&perf["fetchMs"]),
+        ms(&perf["parseMs"]),
+        ms(&fps["fps"]),
         fps["frames"],
-        fps["seconds"].as_f64().unwrap_or(f64::NAN),
+        ms(&fps["seconds"]),
+        fps["pointsPerFrame"],
         sizes["page"],
         sizes["document"],
         sizes["assets"],
@@ -332,7 +360,7 @@ async fn real_pair(c: &Client, base: &str) -> Step<()> {
     Ok(())
 }
 
-/// A broken file's error names it; the jobs list survives a reload.
+/// A broken file's error names it; two pairs go as a batch; the jobs list survives a reload.
 async fn broken_file_and_reload(c: &Client, dir: &Path) -> Step<()> {
     let broken = dir.join("broken.ply");
     std::fs::write(&broken, "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 oops 1\n").unwrap();
@@ -349,6 +377,31 @@ async fn broken_file_and_reload(c: &Client, dir: &Path) -> Step<()> {
     println!("browser: broken file message: {}", msg.replace('\n', " "));
     if !msg.contains("broken.ply") {
         return Err(format!("the error does not name broken.ply: {msg}"));
+    }
+    // Two pairs at once go through /v1/batches; both jobs get their progress card.
+    upload(c, "#pair0-source", &frame_path(100, "depth.png")).await?;
+    click(c, "#add-pair").await?;
+    upload(c, "#pair1-source", &frame_path(150, "depth.png")).await?;
+    upload(c, "#pair1-target", &frame_path(200, "depth.png")).await?;
+    let cards =
+        eval(c, "return document.querySelectorAll('.job-progress').length;").await?.as_u64().unwrap_or(0);
+    click(c, "#submit").await?;
+    let want = cards + 2;
+    wait_js(
+        c,
+        "both jobs of the batch",
+        &format!(
+            "document.querySelectorAll('.job-progress').length === {want} && \
+             [...document.querySelectorAll('.job-progress')].slice(0, 2).every(e => e.dataset.status === 'succeeded') && \
+             document.querySelector('#result-panel').dataset.ready === '1' && \
+             document.querySelector('#result-panel').dataset.job === sessionStorage.getItem('gpcr.current')"
+        ),
+        180,
+    )
+    .await?;
+    let batch_rows = eval(c, "return [...document.querySelectorAll('#jobs tbody tr')].filter(r => r.textContent.includes('(batch)')).length;").await?;
+    if batch_rows != json!(2) {
+        return Err(format!("the jobs list shows {batch_rows} batch jobs, not 2"));
     }
     let before = eval(c, "return document.querySelectorAll('#jobs tbody tr[data-job]').length;").await?;
     c.refresh().await.map_err(err("reload"))?;
@@ -397,12 +450,17 @@ async fn with_token(c: &Client, base: &str, token: &str) -> Step<()> {
     .await?;
     let metrics = eval(c, "return document.querySelector('#metrics').textContent;").await?;
     let verdict = eval(c, "return document.querySelector('#verdict').textContent;").await?;
-    println!(
-        "browser: sample pair behind a token: {verdict}; {}",
-        metrics.as_str().unwrap_or("").replace('\n', " ")
-    );
+    println!("browser: sample pair behind a token: {verdict}");
     if !metrics.as_str().unwrap_or("").contains("vs ground truth") {
         return Err(format!("no ground-truth comparison for the sample pair: {metrics}"));
+    }
+    let text = eval(c, "return document.querySelector('#transform').textContent;").await?;
+    let rows = transform_of(text.as_str().unwrap_or(""))?;
+    let (re, te) = pose_errors(&as_matrix(&rows), &gpcr::synth::sample_pair(1, false).transform);
+    if re > 5.0 || te > 0.15 || !verdict.as_str().unwrap_or("").contains("Trusted") {
+        return Err(format!(
+            "the sample pair came out {re:.2} deg / {te:.3} m from its ground truth: {verdict}"
+        ));
     }
     let asked = eval(c, "return document.querySelector('#token-dialog').open;").await?;
     if asked == json!(true) {

@@ -410,8 +410,10 @@
     }
     if (TERMINAL.has(last.status) && store.getItem(KEY.current) === id) {
       try {
+        // The clouds and the full view (with correspondences) at the same time.
+        const ply = last.links.aligned_ply ? fetchPly(last.links.aligned_ply) : null;
         const full = last.status === "succeeded" ? await apiJson(`/v1/registrations/${id}?correspondences=${corrCount()}`) : last;
-        await showResult(full, jobs().find((j) => j.id === id));
+        await showResult(full, jobs().find((j) => j.id === id), ply);
       } catch (err) { showError(err, "result"); }
     }
   }
@@ -466,11 +468,19 @@
     return { deg, m };
   }
 
-  async function showResult(v, entry) {
+  function fetchPly(url) {
+    const t0 = performance.now();
+    const p = api(url).then((r) => r.arrayBuffer()).then((buf) => ({ buf, t0, t1: performance.now() }));
+    p.catch(() => {}); // reported where it is awaited
+    return p;
+  }
+
+  async function showResult(v, entry, ply) {
     state.current = v;
     for (const u of state.objectUrls) URL.revokeObjectURL(u);
     state.objectUrls = [];
     const panel = $("#result-panel");
+    panel.dataset.ready = "";
     panel.hidden = false;
     panel.dataset.job = v.id;
     panel.dataset.status = v.status;
@@ -534,8 +544,7 @@
     $("#corr-count").max = String(corr.length);
     $("#corr-count").value = String(Math.min(50, corr.length));
     $("#corr-count-out").textContent = $("#corr-count").value;
-    await showImages(v);
-    await showClouds(v, r);
+    await Promise.all([showImages(v), showClouds(v, r, ply)]);
     panel.dataset.ready = "1";
   }
 
@@ -559,7 +568,7 @@
     }
   }
 
-  async function showClouds(v, r) {
+  async function showClouds(v, r, plyPromise) {
     const note = $("#viewer-note");
     if (!state.viewer) {
       try {
@@ -569,10 +578,8 @@
     }
     if (!v.links.aligned_ply) { note.textContent = "No clouds for this job."; return; }
     const perf = window.gpcrPerf;
-    const t0 = performance.now();
     note.textContent = "Loading the clouds…";
-    const buf = await (await api(v.links.aligned_ply)).arrayBuffer();
-    const t1 = performance.now();
+    const { buf, t0, t1 } = await (plyPromise || fetchPly(v.links.aligned_ply));
     const ply = window.GpcrViewer.parsePly(buf);
     const split = window.GpcrViewer.splitAligned(ply);
     const t2 = performance.now();
@@ -583,6 +590,7 @@
     const viewer = state.viewer;
     const ns = split.source.length / 3, nt = split.target.length / 3;
     const firstFrame = new Promise((resolve) => { viewer.onFirstFrame = resolve; });
+    const fullFrame = new Promise((resolve) => { viewer.onFullFrame = resolve; });
     viewer.setPair(split.source, split.target, r.transform, r.correspondences || []);
     viewer.setLines(+$("#corr-count").value);
     setAfter(true);
@@ -590,12 +598,16 @@
     note.textContent = shown < ns + nt
       ? `Showing ${shown.toLocaleString()} of ${(ns + nt).toLocaleString()} points (thinned for display to at most ${viewer.maxPoints.toLocaleString()} per cloud); aligned.ply has them all.`
       : `Showing all ${shown.toLocaleString()} points.`;
-    const ts = await firstFrame;
+    await firstFrame;
     const tf = performance.now();
+    const previewPoints = viewer.lastDrawn;
+    await fullFrame;
+    const tfull = performance.now();
+    const from = perf.resultAt !== undefined ? perf.resultAt : t0;
     Object.assign(perf, {
-      points: ns + nt, shown, plyBytes: buf.byteLength,
-      fetchMs: t1 - t0, parseMs: t2 - t1, firstFrameAt: tf, firstFrameTs: ts,
-      resultToFirstFrameMs: perf.resultAt !== undefined ? tf - perf.resultAt : tf - t0,
+      points: ns + nt, shown, previewPoints, plyBytes: buf.byteLength,
+      fetchMs: t1 - t0, parseMs: t2 - t1, firstFrameAt: tf,
+      resultToFirstFrameMs: tf - from, resultToFullFrameMs: tfull - from,
       job: v.id,
     });
     $("#viewer").dataset.frames = String(viewer.framesDrawn);

@@ -86,14 +86,21 @@ void main() { gl_FragColor = vec4(u_color, 1.0); }`;
   }
 
   /// Keep at most `max` of the `n` points of `xyz` (evenly spread over the file order, which
-  /// for depth frames is the image order, so the thinning is uniform over the picture).
+  /// for depth frames is the image order, so the thinning is uniform over the picture), in a
+  /// seeded random order: any prefix is then a uniform sample, which is what the view draws
+  /// while it moves.
   function thin(xyz, max) {
-    const n = xyz.length / 3;
-    if (n <= max) return xyz;
-    const out = new Float32Array(max * 3), step = n / max;
-    for (let j = 0; j < max; j++) {
+    const n = xyz.length / 3, m = Math.min(n, max), step = n / m;
+    const out = new Float32Array(m * 3);
+    for (let j = 0; j < m; j++) {
       const i = Math.floor(j * step) * 3;
       out[j * 3] = xyz[i]; out[j * 3 + 1] = xyz[i + 1]; out[j * 3 + 2] = xyz[i + 2];
+    }
+    let seed = 12345;
+    for (let j = m - 1; j > 0; j--) {
+      seed = (Math.imul(seed, 1103515245) + 12345) >>> 0;
+      const k = seed % (j + 1);
+      for (let c = 0; c < 3; c++) { const t = out[j * 3 + c]; out[j * 3 + c] = out[k * 3 + c]; out[k * 3 + c] = t; }
     }
     return out;
   }
@@ -153,6 +160,13 @@ void main() { gl_FragColor = vec4(u_color, 1.0); }`;
       this.cam = { yaw: 0, pitch: 0, dist: 3, target: [0, 0, 1], pan: [0, 0, 0], home: null };
       this.pending = false;
       this.onFirstFrame = null;
+      this.onFullFrame = null;
+      // While the view moves it draws a prefix of each cloud sized to keep frames under
+      // ~33 ms (adapted from the animation-frame intervals), then everything once it rests.
+      this.moving = false;
+      this.motionCount = 40000;
+      this.lastFrame = 0;
+      this.restTimer = 0;
       this.framesDrawn = 0;
       this.bindInput();
       new ResizeObserver(() => this.request()).observe(canvas);
@@ -182,7 +196,9 @@ void main() { gl_FragColor = vec4(u_color, 1.0); }`;
       this.count.corr = c.length;
       this.model.before = M.fromRows(M.rigidInverseRows(T));
       this.frame(t.length ? t : s);
-      this.request();
+      // First a quick frame of a uniform subset, the whole clouds 200 ms later.
+      this.motionCount = Math.min(40000, this.motionCount);
+      this.moved();
     }
 
     /// Aim the camera at the cloud's centre from the sensor side (camera frame: y down, z ahead).
@@ -213,7 +229,42 @@ void main() { gl_FragColor = vec4(u_color, 1.0); }`;
     request() {
       if (this.pending) return;
       this.pending = true;
-      requestAnimationFrame(() => { this.pending = false; this.draw(); });
+      requestAnimationFrame((ts) => {
+        this.pending = false;
+        // At rest once a frame comes with no move since the last one and 200 ms after the
+        // last move (decided here, not in a timer, so that slow frames do not count as rest).
+        if (this.moving && !this.movedSinceDraw && performance.now() - this.lastMoved > 200) {
+          this.moving = false;
+          this.lastFrame = 0;
+        }
+        this.movedSinceDraw = false;
+        this.adapt(ts);
+        this.draw();
+      });
+    }
+
+    /// The view is moving: draw the motion prefix until 200 ms without a move.
+    moved() {
+      this.moving = true;
+      this.lastMoved = performance.now();
+      this.movedSinceDraw = true;
+      clearTimeout(this.restTimer);
+      this.restTimer = setTimeout(() => this.request(), 220);
+      this.request();
+    }
+
+    /// Adapt the motion prefix to the interval between consecutive frames while moving.
+    /// Shrinks at once (to 20 000 at least) when a frame took over 40 ms, grows by 10% after three frames under
+    /// 20 ms in a row (the draw waits for the GPU while moving, so the intervals are honest).
+    adapt(ts) {
+      if (this.moving && this.lastFrame) {
+        const dt = ts - this.lastFrame;
+        const most = Math.max(this.count.src, this.count.tgt);
+        this.fast = dt < 20 ? (this.fast || 0) + 1 : 0;
+        if (dt > 40) this.motionCount = Math.max(20000, Math.floor(this.motionCount * 0.7));
+        else if (this.fast >= 3) { this.motionCount = Math.min(most, Math.ceil(this.motionCount * 1.1)); this.fast = 0; }
+      }
+      this.lastFrame = this.moving ? ts : 0;
     }
 
     eye() {
@@ -244,8 +295,12 @@ void main() { gl_FragColor = vec4(u_color, 1.0); }`;
       gl.uniform1f(P("u_size"), Math.max(1.5, 2 * dpr));
       const posLoc = gl.getAttribLocation(this.points, "a_pos");
       gl.enableVertexAttribArray(posLoc);
-      const drawCloud = (buf, count, color, m) => {
+      const limit = this.moving ? this.motionCount : Infinity;
+      this.lastDrawn = 0;
+      const drawCloud = (buf, all, color, m) => {
+        const count = Math.min(all, limit);
         if (!count) return;
+        this.lastDrawn += count;
         gl.bindBuffer(gl.ARRAY_BUFFER, buf);
         gl.vertexAttribPointer(posLoc, 3, gl.FLOAT, false, 0, 0);
         gl.uniformMatrix4fv(P("u_model"), false, m);
@@ -265,14 +320,23 @@ void main() { gl_FragColor = vec4(u_color, 1.0); }`;
         gl.enableVertexAttribArray(lp); gl.enableVertexAttribArray(ls);
         gl.bindBuffer(gl.ARRAY_BUFFER, this.buf.corr); gl.vertexAttribPointer(lp, 3, gl.FLOAT, false, 0, 0);
         gl.bindBuffer(gl.ARRAY_BUFFER, this.buf.side); gl.vertexAttribPointer(ls, 1, gl.FLOAT, false, 0, 0);
+        // On top of the points: after a good alignment the lines are short.
+        gl.disable(gl.DEPTH_TEST);
         gl.drawArrays(gl.LINES, 0, nLines * 2);
         gl.disableVertexAttribArray(ls);
       }
+      // While moving, wait for the GPU so frame intervals measure the real cost.
+      if (this.moving) gl.finish();
       this.framesDrawn++;
-      if (this.onFirstFrame && this.count.src + this.count.tgt > 0) {
-        // The frame is on screen at the next animation frame.
+      // A frame is on screen at the next animation frame.
+      if (this.onFirstFrame && this.lastDrawn > 0) {
         const cb = this.onFirstFrame;
         this.onFirstFrame = null;
+        requestAnimationFrame((ts) => cb(ts));
+      }
+      if (this.onFullFrame && !this.moving && this.lastDrawn > 0) {
+        const cb = this.onFullFrame;
+        this.onFullFrame = null;
         requestAnimationFrame((ts) => cb(ts));
       }
     }
@@ -280,10 +344,10 @@ void main() { gl_FragColor = vec4(u_color, 1.0); }`;
     orbit(dx, dy) {
       this.cam.yaw += dx;
       this.cam.pitch = Math.max(-1.5, Math.min(1.5, this.cam.pitch + dy));
-      this.request();
+      this.moved();
     }
 
-    zoom(f) { this.cam.dist = Math.max(0.05, Math.min(500, this.cam.dist * f)); this.request(); }
+    zoom(f) { this.cam.dist = Math.max(0.05, Math.min(500, this.cam.dist * f)); this.moved(); }
 
     pan(dx, dy) {
       // Move the orbit centre in the view plane, scaled by the distance.
@@ -291,7 +355,7 @@ void main() { gl_FragColor = vec4(u_color, 1.0); }`;
       const fwd = norm(sub(at, eye)), right = norm(cross(fwd, [0, -1, 0])), up = cross(right, fwd);
       const s = this.cam.dist;
       for (let k = 0; k < 3; k++) this.cam.pan[k] += (-dx * right[k] + dy * up[k]) * s;
-      this.request();
+      this.moved();
     }
 
     bindInput() {
@@ -340,19 +404,22 @@ void main() { gl_FragColor = vec4(u_color, 1.0); }`;
       });
     }
 
-    /// Orbit continuously for `ms` milliseconds, drawing every animation frame; frames per
-    /// second from the requestAnimationFrame timestamps (for the browser test's numbers).
+    /// Orbit continuously for `ms` milliseconds as a dragging user would (one orbit step per
+    /// animation frame, the motion prefix adapting); frames per second from the
+    /// requestAnimationFrame timestamps, and the points drawn per frame (for the browser test).
     benchOrbit(ms) {
       return new Promise((resolve) => {
-        const stamps = [];
+        const stamps = [], drawn = [];
         const tick = (ts) => {
           stamps.push(ts);
-          this.cam.yaw += 0.02;
-          this.draw();
+          this.orbit(0.02, 0);
+          drawn.push(this.lastDrawn || 0);
           if (ts - stamps[0] < ms) requestAnimationFrame(tick);
           else {
             const span = (stamps[stamps.length - 1] - stamps[0]) / 1000;
-            resolve({ frames: stamps.length - 1, seconds: span, fps: (stamps.length - 1) / span });
+            const mean = drawn.reduce((a, b) => a + b, 0) / Math.max(1, drawn.length);
+            resolve({ frames: stamps.length - 1, seconds: span, fps: (stamps.length - 1) / span,
+                      pointsPerFrame: Math.round(mean), pointsAtRest: this.count.src + this.count.tgt });
           }
         };
         requestAnimationFrame(tick);

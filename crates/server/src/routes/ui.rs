@@ -86,35 +86,58 @@ fn sample() -> Arc<SamplePair> {
     PAIR.get_or_init(|| Arc::new(sample_pair(SAMPLE_SEED, true))).clone()
 }
 
-async fn sample_file(Path(file): Path<String>) -> ApiResult<Response> {
-    let name = file.clone();
-    let body = tokio::task::spawn_blocking(move || {
-        let pair = sample();
-        let view = |s: &str| if s.starts_with("source") { View::Source } else { View::Target };
-        match name.as_str() {
-            "source.depth.png" | "target.depth.png" => Some(("image/png", pair.depth_png(view(&name)))),
-            "source.color.png" | "target.color.png" => pair.color_png(view(&name)).map(|p| ("image/png", p)),
-            "sample.json" => {
-                Some(("application/json", serde_json::to_vec_pretty(&pair.info()).unwrap_or_default()))
+/// The files of the sample pair, as `/ui/sample/{file}` names them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SampleFile {
+    Depth(View),
+    Color(View),
+    Info,
+    Truth,
+}
+
+impl SampleFile {
+    const NAMES: &'static str =
+        "source.depth.png, target.depth.png, source.color.png, target.color.png, sample.json, gt.txt";
+
+    fn parse(name: &str) -> Option<SampleFile> {
+        Some(match name {
+            "source.depth.png" => SampleFile::Depth(View::Source),
+            "target.depth.png" => SampleFile::Depth(View::Target),
+            "source.color.png" => SampleFile::Color(View::Source),
+            "target.color.png" => SampleFile::Color(View::Target),
+            "sample.json" => SampleFile::Info,
+            "gt.txt" => SampleFile::Truth,
+            _ => return None,
+        })
+    }
+
+    /// Content type and bytes.
+    fn render(self, pair: &SamplePair) -> (&'static str, Vec<u8>) {
+        match self {
+            SampleFile::Depth(view) => ("image/png", pair.depth_png(view)),
+            // The page's sample is rendered in colour, so the image is there.
+            SampleFile::Color(view) => ("image/png", pair.color_png(view).unwrap_or_default()),
+            SampleFile::Info => {
+                ("application/json", serde_json::to_vec_pretty(&pair.info()).unwrap_or_default())
             }
-            "gt.txt" => Some(("text/plain; charset=utf-8", pair.transform_text().into_bytes())),
-            _ => None,
+            SampleFile::Truth => ("text/plain; charset=utf-8", pair.transform_text().into_bytes()),
         }
-    })
-    .await
-    .map_err(|e| ApiError(Error::internal(e.to_string())))?;
-    let (content_type, bytes) = body.ok_or_else(|| {
+    }
+}
+
+async fn sample_file(Path(file): Path<String>) -> ApiResult<Response> {
+    let which = SampleFile::parse(&file).ok_or_else(|| {
         ApiError(
             Error::new(
                 ErrorCode::NotFound,
-                format!(
-                    "the sample pair has no file {file:?}: source.depth.png, target.depth.png, \
-                     source.color.png, target.color.png, sample.json, gt.txt"
-                ),
+                format!("the sample pair has no file {file:?}: {}", SampleFile::NAMES),
             )
             .with("path", format!("/ui/sample/{file}")),
         )
     })?;
+    let (content_type, bytes) = tokio::task::spawn_blocking(move || which.render(&sample()))
+        .await
+        .map_err(|e| ApiError(Error::internal(e.to_string())))?;
     Ok(([(header::CONTENT_TYPE, content_type), (header::CACHE_CONTROL, "max-age=3600")], bytes)
         .into_response())
 }

@@ -79,6 +79,8 @@ pub struct ServerSettings {
     pub shutdown_grace_s: u64,
     pub role: Role,
     pub replica: String,
+    /// Serve the browser page at `/` and its assets under `/ui/`.
+    pub ui: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

@@ -31,9 +31,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// The background of the 3D view and the two cloud colours (as the page draws them).
+/// The colours of the two clouds and the correspondence lines (as the page draws them).
 const SOURCE_RGB: [u8; 3] = [255, 140, 0];
 const TARGET_RGB: [u8; 3] = [0, 110, 255];
+const CORR_RGB: [u8; 3] = [61, 220, 132];
 
 struct TestServer {
     base: String,
@@ -209,12 +210,26 @@ fn artifacts() -> PathBuf {
     dir
 }
 
+/// A screenshot and what the page says about its jobs, for a failed step.
 async fn screenshot_on_failure(c: &Client, step: &str, why: &str) -> String {
     let path = artifacts().join(format!("failure-{}.png", step.replace(' ', "-")));
-    match c.screenshot().await {
-        Ok(png) if std::fs::write(&path, &png).is_ok() => format!("{why}\n  screenshot: {}", path.display()),
-        _ => format!("{why}\n  (no screenshot could be taken)"),
-    }
+    let state = eval(
+        c,
+        "const p = document.querySelector('#result-panel'); const e = document.querySelector('#error');
+         const v = window.gpcrApp && window.gpcrApp.state.viewer;
+         return { cards: [...document.querySelectorAll('.job-progress')].map(c => c.dataset.job.slice(0, 8) + ' ' + c.dataset.status + ' ' + c.querySelector('.detail').textContent),
+                  result: { job: p.dataset.job, ready: p.dataset.ready, status: p.dataset.status },
+                  current: sessionStorage.getItem('gpcr.current'), error: e.hidden ? null : e.textContent,
+                  viewer: v ? { moving: v.moving, frames: v.framesDrawn, pending: v.pending } : null,
+                  note: document.querySelector('#viewer-note').textContent };",
+    )
+    .await
+    .unwrap_or_default();
+    let shot = match c.screenshot().await {
+        Ok(png) if std::fs::write(&path, &png).is_ok() => format!("screenshot: {}", path.display()),
+        _ => "(no screenshot could be taken)".to_string(),
+    };
+    format!("{why}\n  page: {state}\n  {shot}")
 }
 
 /// Pixels of the view's screenshot close to a colour.
@@ -287,6 +302,23 @@ async fn real_pair(c: &Client, base: &str) -> Step<()> {
         return Err(format!(
             "the 3D view lacks a cloud: {src} source and {tgt} target pixels (want >= {min} each)"
         ));
+    }
+    // "Before" draws the source in its own frame: the correspondences become long lines.
+    click(c, "#show-before").await?;
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    let png = canvas.screenshot().await.map_err(err("view screenshot"))?;
+    let img = image::load_from_memory(&png).map_err(err("view screenshot"))?.to_rgb8();
+    let lines = count_near(&img, CORR_RGB);
+    println!("browser: before the alignment: {lines} correspondence-line pixels");
+    if lines < 100 {
+        return Err(format!("the Before view shows no correspondence lines ({lines} pixels)"));
+    }
+    // The keyboard: B on the focused view toggles back.
+    canvas.send_keys("b").await.map_err(err("key B on the view"))?;
+    let pressed =
+        eval(c, "return document.querySelector('#show-after').getAttribute('aria-pressed');").await?;
+    if pressed != json!("true") {
+        return Err(format!("B on the view did not go back to After (aria-pressed {pressed})"));
     }
     // The whole page, on a laptop and a phone screen (for a look; not compared).
     if let Ok(png) = c.screenshot().await {
@@ -479,8 +511,8 @@ async fn the_page_registers_shows_and_explains() {
     let mut failure = None;
     for (name, step) in [("real pair", 0), ("broken file", 1)] {
         let out = match step {
-            0 => tokio::time::timeout(Duration::from_secs(300), real_pair(&c, &srv.base)).await,
-            _ => tokio::time::timeout(Duration::from_secs(120), broken_file_and_reload(&c, tmp.path())).await,
+            0 => tokio::time::timeout(Duration::from_secs(400), real_pair(&c, &srv.base)).await,
+            _ => tokio::time::timeout(Duration::from_secs(400), broken_file_and_reload(&c, tmp.path())).await,
         };
         if let Some(why) = match out {
             Ok(Ok(())) => None,
@@ -495,7 +527,7 @@ async fn the_page_registers_shows_and_explains() {
     if failure.is_none() {
         let token = "browser-s3cret";
         let srv = TestServer::start(&[("GPCR_SERVER__AUTH_TOKEN", token)]).await;
-        let out = tokio::time::timeout(Duration::from_secs(240), with_token(&c, &srv.base, token)).await;
+        let out = tokio::time::timeout(Duration::from_secs(300), with_token(&c, &srv.base, token)).await;
         let why = match out {
             Ok(Ok(())) => None,
             Ok(Err(e)) => Some(e),

@@ -601,8 +601,9 @@
     await firstFrame;
     const tf = performance.now();
     const previewPoints = viewer.lastDrawn;
-    await fullFrame;
-    const tfull = performance.now();
+    // The page never waits on the view for long (the full frame comes 200 ms after the last move).
+    const full = await Promise.race([fullFrame.then(() => true), new Promise((r) => setTimeout(() => r(false), 5000))]);
+    const tfull = full ? performance.now() : NaN;
     const from = perf.resultAt !== undefined ? perf.resultAt : t0;
     Object.assign(perf, {
       points: ns + nt, shown, previewPoints, plyBytes: buf.byteLength,

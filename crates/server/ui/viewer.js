@@ -240,7 +240,16 @@ void main() { gl_FragColor = vec4(u_color, 1.0); }`;
         this.movedSinceDraw = false;
         this.adapt(ts);
         this.draw();
+        // Still moving: come back for the resting frame (a timer that fired while this frame
+        // was pending must not leave the view on its subset).
+        if (this.moving) this.armRest();
       });
+    }
+
+    armRest() {
+      clearTimeout(this.restTimer);
+      const wait = Math.max(20, 220 - (performance.now() - this.lastMoved));
+      this.restTimer = setTimeout(() => this.request(), wait);
     }
 
     /// The view is moving: draw the motion prefix until 200 ms without a move.
@@ -248,8 +257,7 @@ void main() { gl_FragColor = vec4(u_color, 1.0); }`;
       this.moving = true;
       this.lastMoved = performance.now();
       this.movedSinceDraw = true;
-      clearTimeout(this.restTimer);
-      this.restTimer = setTimeout(() => this.request(), 220);
+      this.armRest();
       this.request();
     }
 

@@ -24,6 +24,8 @@ pub struct BenchArgs {
 pub enum BenchWhat {
     /// One CFG step of SD 1.5 UNet + ControlNet on a coupled canvas (view on top of view).
     Generation(GenerationBench),
+    /// Seconds per image of the learned image features (ALIKE, XFeat) vs PyTorch / onnxruntime.
+    Features(super::bench_features::FeaturesBench),
 }
 
 #[derive(Args, Debug)]
@@ -97,8 +99,10 @@ fn parse<T: serde::de::DeserializeOwned>(v: serde_json::Value) -> Result<T> {
 }
 
 pub fn run(a: BenchArgs) -> Result<i32> {
-    let BenchWhat::Generation(b) = a.what;
-    generation(b)
+    match a.what {
+        BenchWhat::Generation(b) => generation(b),
+        BenchWhat::Features(b) => super::bench_features::run(b),
+    }
 }
 
 fn generation(b: GenerationBench) -> Result<i32> {

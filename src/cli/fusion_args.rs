@@ -13,7 +13,8 @@ pub struct FusionFlags {
     /// the generator is loaded, else none), color, generated, none.
     #[arg(long)]
     pub image_source: Option<ImageSource>,
-    /// Image features, comma-separated: color, keypoints, dinov2, sd (the last two need weights).
+    /// Image features, comma-separated: color, keypoints, dinov2, sd, alike, xfeat (the last four
+    /// need weights).
     /// Default: color.
     #[arg(long, value_delimiter = ',')]
     pub image_features: Option<Vec<ImageBackend>>,

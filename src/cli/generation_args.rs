@@ -1,6 +1,6 @@
 //! Model and generation flags of `gpcr register` and `gpcr eval`: with `--sd` and `--controlnet`
 //! the clouds are rendered to depth, a Match-ControlNet image pair is generated when the fusion
-//! will use it, and `--dinov2` loads the DINOv2 features. Unset generation settings take
+//! will use it, and `--dinov2`, `--alike`, `--xfeat` load those image features. Unset generation settings take
 //! `config/default.toml`'s `[generation]` defaults, the same as the server's.
 
 use clap::Args;
@@ -33,6 +33,16 @@ pub struct GenerationFlags {
     /// for --image-features dinov2.
     #[arg(long)]
     pub dinov2: Option<PathBuf>,
+    /// ALIKE weights: the authors' folder of alike-{t,s,n,l}.pth (or one file) for
+    /// --image-features alike (see `gpcr models`).
+    #[arg(long)]
+    pub alike: Option<PathBuf>,
+    /// ALIKE size loaded from the --alike folder: t, s, n or l.
+    #[arg(long, default_value = "t")]
+    pub alike_size: gpcr::features::alike::AlikeSize,
+    /// XFeat ONNX file (an export of the authors' weights) for --image-features xfeat.
+    #[arg(long)]
+    pub xfeat: Option<PathBuf>,
     /// Write condition.png, source.png, target.png and canvas.png here (`eval`: one sub-folder
     /// per pair).
     #[arg(long)]
@@ -95,6 +105,12 @@ impl GenerationFlags {
             dinov2_hint: "pass --dinov2 DIR, a folder with config.json and model.safetensors as \
                           facebook/dinov2-small ships"
                 .into(),
+            alike: self.alike.clone(),
+            alike_size: self.alike_size,
+            xfeat: self.xfeat.clone(),
+            alike_hint: "pass --alike DIR, the authors' folder of alike-{t,s,n,l}.pth (see `gpcr models`)"
+                .into(),
+            xfeat_hint: "pass --xfeat FILE, an XFeat ONNX export (see `gpcr models`)".into(),
         };
         Ok(Registrar::new(LoadedModels::load(&cfg)?, defaults()))
     }

@@ -1,6 +1,7 @@
 //! Subcommands of the `gpcr` binary.
 
 pub mod args;
+pub mod bench_features;
 pub mod bench_generation;
 pub mod eval;
 pub mod fusion_args;

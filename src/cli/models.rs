@@ -1,4 +1,5 @@
-//! `gpcr models ...`: make a tiny random model, check a model folder, fetch real weights.
+//! `gpcr models ...`: make a tiny random model, check a model folder, fetch real weights, and
+//! say where every weight file comes from (`gpcr models sources`).
 
 use clap::{Args, Subcommand};
 use gpcr::error::Result;
@@ -30,7 +31,27 @@ pub enum ModelsCommand {
     /// Download SD 1.5 and a depth ControlNet from the Hugging Face Hub (needs the `fetch`
     /// feature and a network).
     Fetch(FetchArgs),
+    /// Where each model's weights come from (nothing is downloaded at run time for the image
+    /// features: fetch the files yourself and pass the flags or settings printed here).
+    Sources,
 }
+
+/// Where each weight file comes from, and the flag / setting that loads it.
+pub const SOURCES: &str = "\
+alike   ALIKE-T/S/N/L (Zhao et al., IEEE TMM 2022), BSD-3-Clause.
+        Files: alike-t.pth, alike-s.pth, alike-n.pth, alike-l.pth (PyTorch state dicts, 0.35-2.6 MB)
+        from the authors' repository github.com/Shiaoming/ALIKE, folder models/ (commit 4e61fc7).
+        Load: --alike DIR [--alike-size t|s|n|l]  |  models.alike = DIR, models.alike_size = \"t\"
+xfeat   XFeat (Potje et al., CVPR 2024), Apache-2.0.
+        File: xfeat_2048_640x360.onnx (2.7 MB), an ONNX export of the authors' weights/xfeat.pt
+        (github.com/verlab/accelerated_features), from github.com/noahzhy/xfeat_lightglue_onnx
+        at commit a6fbc72, path onnx/ (removed from that fork's later commits).
+        Load: --xfeat FILE  |  models.xfeat = FILE
+dinov2  DINOv2 ViT-S/14 (Oquab et al. 2023), Apache-2.0: facebook/dinov2-small on the Hugging
+        Face Hub (config.json + model.safetensors).  Load: --dinov2 DIR  |  models.dinov2 = DIR
+sd      Stable Diffusion 1.5 + a depth ControlNet (diffusers layout): `gpcr models fetch`.
+        Load: --sd DIR --controlnet DIR  |  models.sd, models.controlnet
+";
 
 #[derive(Args, Debug)]
 pub struct FetchArgs {
@@ -63,6 +84,10 @@ pub fn run(a: ModelsArgs) -> Result<i32> {
             Ok(0)
         }
         ModelsCommand::Fetch(f) => fetch(f),
+        ModelsCommand::Sources => {
+            print!("{SOURCES}");
+            Ok(0)
+        }
     }
 }
 

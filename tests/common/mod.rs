@@ -53,6 +53,49 @@ macro_rules! require_test_data {
     };
 }
 
+/// The trained weights the tests read: `GPCR_TEST_MODELS`, default `../shared/models` beside
+/// the clone (`alike/alike-*.pth`, `xfeat/xfeat_2048_640x360.onnx`).
+pub fn shared_models() -> PathBuf {
+    match std::env::var_os("GPCR_TEST_MODELS") {
+        Some(dir) => PathBuf::from(dir),
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/models"),
+    }
+}
+
+/// Whether the trained weights are there; missing, the test says so loudly and returns (see
+/// [`have_test_data`]), or fails with `GPCR_REQUIRE_TEST_DATA=1`.
+pub fn have_test_models() -> bool {
+    use std::io::Write;
+    let test = std::thread::current().name().unwrap_or("a test").to_string();
+    let dir = shared_models();
+    if dir.join("alike").is_dir() && dir.join("xfeat").is_dir() {
+        return true;
+    }
+    let required = std::env::var("GPCR_REQUIRE_TEST_DATA").is_ok_and(|v| v == "1");
+    assert!(
+        !required,
+        "{test}: the trained weights are missing at {} and GPCR_REQUIRE_TEST_DATA=1 forbids skipping \
+         (set GPCR_TEST_MODELS to the folder holding alike/ and xfeat/)",
+        dir.display()
+    );
+    let _ = writeln!(
+        std::io::stderr(),
+        "SKIPPED {test}: no trained weights at {} (set GPCR_TEST_MODELS to ../shared/models's copy to run it)",
+        dir.display()
+    );
+    false
+}
+
+/// Return from the test, loudly, when the trained weights are not there (see [`have_test_models`]).
+#[macro_export]
+macro_rules! require_test_models {
+    () => {
+        if !common::have_test_models() {
+            return;
+        }
+    };
+}
+
 pub fn kinect() -> Intrinsics {
     Intrinsics { fx: 585.0, fy: 585.0, cx: 320.0, cy: 240.0, width: 640, height: 480 }
 }

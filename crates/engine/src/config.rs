@@ -90,6 +90,11 @@ pub struct ModelSettings {
     pub controlnet: String,
     pub dtype: Precision,
     pub dinov2: String,
+    /// ALIKE weights folder (or one `.pth`) and the size loaded from a folder.
+    pub alike: String,
+    pub alike_size: crate::features::alike::AlikeSize,
+    /// XFeat ONNX file.
+    pub xfeat: String,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -225,6 +230,13 @@ impl Settings {
             if !dir.is_empty() && !Path::new(dir).is_dir() {
                 return Err(config_error(format!(
                     "{name} = {dir:?}: no such folder (point it at a diffusers-layout model folder, or leave it empty to serve without generation)"
+                )));
+            }
+        }
+        for (name, path) in [("models.alike", &self.models.alike), ("models.xfeat", &self.models.xfeat)] {
+            if !path.is_empty() && !Path::new(path).exists() {
+                return Err(config_error(format!(
+                    "{name} = {path:?}: no such file or folder (see `gpcr models` for where the weights come from, or leave it empty)"
                 )));
             }
         }

@@ -2,7 +2,9 @@
 //! `gpcr register` / `gpcr eval` once per run), then shared by every registration.
 
 use crate::error::{Error, ErrorCode, Result};
+use crate::features::alike::{Alike, AlikeSize};
 use crate::features::dinov2::Dinov2;
+use crate::features::xfeat::Xfeat;
 use crate::features::{FeatureModels, ImageBackend, backend::available};
 use crate::generate::{Generator, Precision, default_device};
 use std::path::PathBuf;
@@ -24,6 +26,15 @@ pub struct ModelConfig {
     pub generation_hint: String,
     /// How to turn the `dinov2` features on.
     pub dinov2_hint: String,
+    /// ALIKE weights: the authors' `models/` folder (`alike-{t,s,n,l}.pth`) or one file, and
+    /// the size to load from a folder.
+    pub alike: Option<PathBuf>,
+    pub alike_size: AlikeSize,
+    /// XFeat weights: an ONNX export of the authors' network.
+    pub xfeat: Option<PathBuf>,
+    /// How to turn the `alike` / `xfeat` features on.
+    pub alike_hint: String,
+    pub xfeat_hint: String,
 }
 
 /// One model as `/v1/models` shows it.
@@ -34,6 +45,10 @@ pub struct ModelInfo {
     pub loaded: bool,
     pub path: Option<String>,
     pub reason: Option<String>,
+    /// Licence of the weights, when known.
+    pub licence: Option<&'static str>,
+    /// Parameters of the loaded network (tensor elements in its weights).
+    pub parameters: Option<usize>,
 }
 
 /// What the loaded models allow.
@@ -44,6 +59,9 @@ pub struct Capabilities {
     pub generation_reason: Option<String>,
     /// Why the `dinov2` backend is off, when it is.
     pub dinov2_reason: Option<String>,
+    /// Why the `alike` / `xfeat` backends are off, when they are.
+    pub alike_reason: Option<String>,
+    pub xfeat_reason: Option<String>,
     /// Image-feature backends these models can run.
     pub image_features: Vec<ImageBackend>,
     pub models: Vec<ModelInfo>,
@@ -61,6 +79,11 @@ pub struct LoadedModels {
 
 const GENERATOR_KIND: &str = "coupled image generation (SD 1.5 + depth ControlNet)";
 const DINOV2_KIND: &str = "image features (DINOv2 ViT, candle-transformers)";
+const ALIKE_KIND: &str = "image features (ALIKE dense descriptors, trained; Zhao et al. 2022)";
+const XFEAT_KIND: &str = "image features (XFeat descriptors, trained; Potje et al. 2024)";
+/// The licences the authors publish their weights under (copied beside the files).
+const ALIKE_LICENCE: &str = "BSD-3-Clause";
+const XFEAT_LICENCE: &str = "Apache-2.0";
 
 impl LoadedModels {
     /// Load the configured models. No weights configured is a normal state: registration then
@@ -76,6 +99,8 @@ impl LoadedModels {
             loaded: true,
             path: None,
             reason: None,
+            licence: None,
+            parameters: None,
         }];
         let generation_reason = match (&cfg.sd, &cfg.controlnet) {
             (Some(sd), Some(cn)) => {
@@ -88,6 +113,8 @@ impl LoadedModels {
                     loaded: true,
                     path: Some(format!("{} + {}", sd.display(), cn.display())),
                     reason: None,
+                    licence: None,
+                    parameters: None,
                 });
                 None
             }
@@ -112,6 +139,8 @@ impl LoadedModels {
                     loaded: true,
                     path: Some(dir.display().to_string()),
                     reason: None,
+                    licence: None,
+                    parameters: None,
                 });
                 None
             }
@@ -121,15 +150,73 @@ impl LoadedModels {
                 Some(why)
             }
         };
-        let image_features =
-            [ImageBackend::Color, ImageBackend::Keypoints, ImageBackend::Sd, ImageBackend::Dinov2]
-                .into_iter()
-                .filter(|b| available(*b, &features))
-                .collect();
+        let alike_reason = match &cfg.alike {
+            Some(path) => {
+                let m = Alike::load(path, cfg.alike_size)?;
+                tracing::info!(file = %m.path().display(), size = %cfg.alike_size, "ALIKE loaded");
+                models.push(ModelInfo {
+                    name: "alike",
+                    kind: ALIKE_KIND,
+                    loaded: true,
+                    path: Some(m.path().display().to_string()),
+                    reason: None,
+                    licence: Some(ALIKE_LICENCE),
+                    parameters: Some(m.parameters()),
+                });
+                features.alike = Some(Arc::new(m));
+                None
+            }
+            None => {
+                let why = format!("no ALIKE weights configured: {}", cfg.alike_hint);
+                models.push(ModelInfo {
+                    licence: Some(ALIKE_LICENCE),
+                    ..not_loaded("alike", ALIKE_KIND, &why)
+                });
+                Some(why)
+            }
+        };
+        let xfeat_reason = match &cfg.xfeat {
+            Some(file) => {
+                let m = Xfeat::load(file)?;
+                tracing::info!(file = %file.display(), "XFeat loaded");
+                models.push(ModelInfo {
+                    name: "xfeat",
+                    kind: XFEAT_KIND,
+                    loaded: true,
+                    path: Some(file.display().to_string()),
+                    reason: None,
+                    licence: Some(XFEAT_LICENCE),
+                    parameters: Some(m.parameters()),
+                });
+                features.xfeat = Some(Arc::new(m));
+                None
+            }
+            None => {
+                let why = format!("no XFeat weights configured: {}", cfg.xfeat_hint);
+                models.push(ModelInfo {
+                    licence: Some(XFEAT_LICENCE),
+                    ..not_loaded("xfeat", XFEAT_KIND, &why)
+                });
+                Some(why)
+            }
+        };
+        let image_features = [
+            ImageBackend::Color,
+            ImageBackend::Keypoints,
+            ImageBackend::Sd,
+            ImageBackend::Dinov2,
+            ImageBackend::Alike,
+            ImageBackend::Xfeat,
+        ]
+        .into_iter()
+        .filter(|b| available(*b, &features))
+        .collect();
         let capabilities = Capabilities {
             generation: features.sd.is_some(),
             generation_reason,
             dinov2_reason,
+            alike_reason,
+            xfeat_reason,
             image_features,
             models,
         };
@@ -138,5 +225,13 @@ impl LoadedModels {
 }
 
 fn not_loaded(name: &'static str, kind: &'static str, why: &str) -> ModelInfo {
-    ModelInfo { name, kind, loaded: false, path: None, reason: Some(why.to_string()) }
+    ModelInfo {
+        name,
+        kind,
+        loaded: false,
+        path: None,
+        reason: Some(why.to_string()),
+        licence: None,
+        parameters: None,
+    }
 }

@@ -64,6 +64,14 @@ fn model_config(s: &Settings) -> ModelConfig {
         dinov2_hint: "set models.dinov2 (GPCR_MODELS__DINOV2) to a folder with config.json and \
                       model.safetensors, as facebook/dinov2-small ships"
             .into(),
+        alike: dir(&s.models.alike),
+        alike_size: s.models.alike_size,
+        xfeat: dir(&s.models.xfeat),
+        alike_hint: "set models.alike (GPCR_MODELS__ALIKE) to the authors' folder of alike-{t,s,n,l}.pth \
+                     and models.alike_size (see `gpcr models`)"
+            .into(),
+        xfeat_hint: "set models.xfeat (GPCR_MODELS__XFEAT) to an XFeat ONNX export (see `gpcr models`)"
+            .into(),
     }
 }
 

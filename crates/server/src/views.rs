@@ -116,6 +116,12 @@ pub struct ModelView {
     pub path: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
+    /// Licence of the weights (SPDX identifier), when known.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub licence: Option<String>,
+    /// Parameters of the loaded network.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub parameters: Option<usize>,
 }
 
 /// What the loaded models allow.
@@ -126,8 +132,8 @@ pub struct CapabilitiesView {
     /// Why generation is off, when it is.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub generation_reason: Option<String>,
-    /// Image-feature backends this server can run ("color", "keypoints", and "sd" / "dinov2"
-    /// when their weights are loaded).
+    /// Image-feature backends this server can run ("color", "keypoints", and "sd" / "dinov2" /
+    /// "alike" / "xfeat" when their weights are loaded).
     #[schema(value_type = Vec<String>)]
     pub image_features: Vec<crate::engine::choices::ImageBackend>,
     pub models: Vec<ModelView>,
@@ -141,6 +147,8 @@ impl CapabilitiesView {
             loaded: m.loaded,
             path: m.path.clone(),
             reason: m.reason.clone(),
+            licence: m.licence.map(str::to_string),
+            parameters: m.parameters,
         };
         CapabilitiesView {
             generation: c.generation,

@@ -103,6 +103,8 @@ impl Registrar {
             if !caps.image_features.contains(b) {
                 let why = match b {
                     ImageBackend::Dinov2 => caps.dinov2_reason.as_deref(),
+                    ImageBackend::Alike => caps.alike_reason.as_deref(),
+                    ImageBackend::Xfeat => caps.xfeat_reason.as_deref(),
                     _ => caps.generation_reason.as_deref(),
                 };
                 return Err(Error::new(

@@ -19,6 +19,10 @@ pub enum ImageBackend {
     Dinov2,
     /// Stable Diffusion UNet decoder features (needs weights).
     Sd,
+    /// ALIKE dense descriptors, trained (needs the authors' weights).
+    Alike,
+    /// XFeat 1/8-resolution descriptors, trained (needs the ONNX export of the authors' weights).
+    Xfeat,
 }
 
 /// How a dense image feature is combined with FPFH.
@@ -74,7 +78,13 @@ mod tests {
     #[test]
     fn labels_are_unique_and_short_for_one_backend() {
         let mut labels = vec![MatchSetLabel::Geometry.to_string(), MatchSetLabel::Keypoints.to_string()];
-        for b in [ImageBackend::Color, ImageBackend::Dinov2, ImageBackend::Sd] {
+        for b in [
+            ImageBackend::Color,
+            ImageBackend::Dinov2,
+            ImageBackend::Sd,
+            ImageBackend::Alike,
+            ImageBackend::Xfeat,
+        ] {
             for strategy in [FusionStrategy::Concat, FusionStrategy::NoisyAnd] {
                 labels.push(MatchSetLabel::Fused { strategy, backend: Some(b) }.to_string());
             }

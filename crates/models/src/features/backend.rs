@@ -1,7 +1,8 @@
 //! Dense image-feature backends: one feature map per view, lifted onto the points by `lift.rs`.
 //!
 //! `color` is weight-free and always available. `dinov2` (ViT-S/14 patch features through
-//! candle-transformers) and `sd` (the generator's UNet decoder features) need model weights:
+//! candle-transformers), `sd` (the generator's UNet decoder features), `alike` and `xfeat`
+//! (trained local descriptors, `alike.rs` / `xfeat.rs`) need model weights:
 //! without them they refuse with a clear error instead of producing features, so a caller
 //! never mistakes a placeholder for a result.
 
@@ -96,6 +97,8 @@ pub fn weights_missing(b: ImageBackend) -> Error {
     let what = match b {
         ImageBackend::Dinov2 => "DINOv2 ViT-S/14 weights (a folder with model.safetensors and config.json)",
         ImageBackend::Sd => "Stable Diffusion 1.5 UNet weights (the generator's diffusers folder)",
+        ImageBackend::Alike => "ALIKE weights (the authors' alike-{t,s,n,l}.pth folder)",
+        ImageBackend::Xfeat => "XFeat weights (an ONNX export such as xfeat_2048_640x360.onnx)",
         _ => "no weights",
     };
     Error::new(
@@ -111,6 +114,8 @@ pub fn available(b: ImageBackend, models: &FeatureModels) -> bool {
         ImageBackend::Color | ImageBackend::Keypoints => true,
         ImageBackend::Sd => models.sd.is_some(),
         ImageBackend::Dinov2 => models.dinov2.is_some(),
+        ImageBackend::Alike => models.alike.is_some(),
+        ImageBackend::Xfeat => models.xfeat.is_some(),
     }
 }
 
@@ -131,6 +136,14 @@ pub fn dense_backend(
             let m = models.dinov2.clone().ok_or_else(|| weights_missing(b))?;
             Some(Box::new(super::dinov2::Dinov2Backend(m)))
         }
+        ImageBackend::Alike => {
+            let m = models.alike.clone().ok_or_else(|| weights_missing(b))?;
+            Some(Box::new(super::alike::AlikeBackend(m)))
+        }
+        ImageBackend::Xfeat => {
+            let m = models.xfeat.clone().ok_or_else(|| weights_missing(b))?;
+            Some(Box::new(super::xfeat::XfeatBackend(m)))
+        }
         ImageBackend::Keypoints => None,
     })
 }
@@ -141,7 +154,7 @@ mod tests {
 
     #[test]
     fn learned_backends_refuse_without_weights() {
-        for b in [ImageBackend::Dinov2, ImageBackend::Sd] {
+        for b in [ImageBackend::Dinov2, ImageBackend::Sd, ImageBackend::Alike, ImageBackend::Xfeat] {
             let e = weights_missing(b);
             assert!(e.message.contains("weights not configured"), "{}", e.message);
             let (o, m) = (FusionOptions::default(), FeatureModels::default());

@@ -9,17 +9,21 @@
 //! the fallback to geometry. What to run for a request is the engine's plan; this module builds
 //! the sets (`sets.rs`).
 //!
-//! Everything here is weight-free except the `dinov2`/`sd` backends, which need model weights
-//! and say so instead of producing features (`backend.rs`).
+//! Everything here is weight-free except the `dinov2`/`sd`/`alike`/`xfeat` backends, which need
+//! model weights and say so instead of producing features (`backend.rs`).
 
+pub mod alike;
 pub mod backend;
+pub mod cnn;
 pub mod color;
 pub mod dinov2;
 pub mod fuse;
 pub mod keypoints;
 pub mod lift;
+pub mod onnx;
 pub mod pca;
 pub mod sets;
+pub mod xfeat;
 
 use serde::{Deserialize, Serialize};
 
@@ -195,6 +199,10 @@ pub struct FeatureModels {
     pub sd: Option<std::sync::Arc<crate::generate::Generator>>,
     /// DINOv2 ViT (candle-transformers) for the `dinov2` backend.
     pub dinov2: Option<std::sync::Arc<dinov2::Dinov2>>,
+    /// ALIKE (one size) for the `alike` backend.
+    pub alike: Option<std::sync::Arc<alike::Alike>>,
+    /// XFeat for the `xfeat` backend.
+    pub xfeat: Option<std::sync::Arc<xfeat::Xfeat>>,
 }
 
 impl std::fmt::Debug for FeatureModels {
@@ -202,6 +210,8 @@ impl std::fmt::Debug for FeatureModels {
         f.debug_struct("FeatureModels")
             .field("sd", &self.sd.is_some())
             .field("dinov2", &self.dinov2.is_some())
+            .field("alike", &self.alike.as_ref().map(|a| a.size))
+            .field("xfeat", &self.xfeat.is_some())
             .finish()
     }
 }
@@ -215,7 +225,7 @@ mod tests {
         for s in ["auto", "color", "generated", "none"] {
             assert_eq!(s.parse::<ImageSource>().unwrap().to_string(), s);
         }
-        for s in ["color", "keypoints", "dinov2", "sd"] {
+        for s in ["color", "keypoints", "dinov2", "sd", "alike", "xfeat"] {
             assert_eq!(s.parse::<ImageBackend>().unwrap().to_string(), s);
         }
         for s in ["concat", "noisy_and", "none"] {

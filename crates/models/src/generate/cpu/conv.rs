@@ -38,24 +38,7 @@ impl CustomOp3 for Conv2dOp {
         if c_in != c_in_w || bias.len() != c_out {
             candle_core::bail!("conv: input has {c_in} channels, weight {c_in_w}, bias {}", bias.len());
         }
-        let (s, p) = (self.stride, self.padding);
-        if h + 2 * p < kh || wd + 2 * p < kw {
-            candle_core::bail!("conv: {h}x{wd} input too small for a {kh}x{kw} kernel");
-        }
-        let (oh, ow) = ((h + 2 * p - kh) / s + 1, (wd + 2 * p - kw) / s + 1);
-        let npos = oh * ow;
-        let k = c_in * kh * kw;
-        let mut out = vec![0f32; b * c_out * npos];
-        out.par_chunks_mut(npos).enumerate().for_each(|(i, row)| row.fill(bias[i % c_out]));
-        let direct = kh == 1 && kw == 1 && s == 1 && p == 0;
-        let tile = if direct { npos } else { (COL_BUDGET / (4 * k)).clamp(64, npos.max(64)).min(npos) };
-        let g = Geometry { b, c_in, h, w: wd, c_out, kh, kw, ow, npos, k, tile, direct };
-        COL.with_borrow_mut(|col| {
-            if col.len() < k * tile {
-                col.resize(k * tile, 0.0);
-            }
-            self.images(x, w, &mut out, col, &g)
-        });
+        let (out, oh, ow) = self.run(x, (b, c_in, h, wd), w, (c_out, kh, kw), bias)?;
         Ok((CpuStorage::F32(out), Shape::from((b, c_out, oh, ow))))
     }
 }
@@ -87,6 +70,40 @@ struct Geometry {
 }
 
 impl Conv2dOp {
+    /// The convolution on plain slices: `x` is `(b, c_in, h, w)`, `w` `(c_out, c_in, kh, kw)`,
+    /// both contiguous; returns the `(b, c_out, oh, ow)` output and its spatial size.
+    pub fn run(
+        &self,
+        x: &[f32],
+        (b, c_in, h, wd): (usize, usize, usize, usize),
+        w: &[f32],
+        (c_out, kh, kw): (usize, usize, usize),
+        bias: &[f32],
+    ) -> Result<(Vec<f32>, usize, usize)> {
+        let (s, p) = (self.stride, self.padding);
+        if x.len() != b * c_in * h * wd || w.len() != c_out * c_in * kh * kw {
+            candle_core::bail!("conv: input or weight length does not match its shape");
+        }
+        if h + 2 * p < kh || wd + 2 * p < kw {
+            candle_core::bail!("conv: {h}x{wd} input too small for a {kh}x{kw} kernel");
+        }
+        let (oh, ow) = ((h + 2 * p - kh) / s + 1, (wd + 2 * p - kw) / s + 1);
+        let npos = oh * ow;
+        let k = c_in * kh * kw;
+        let mut out = vec![0f32; b * c_out * npos];
+        out.par_chunks_mut(npos).enumerate().for_each(|(i, row)| row.fill(bias[i % c_out]));
+        let direct = kh == 1 && kw == 1 && s == 1 && p == 0;
+        let tile = if direct { npos } else { (COL_BUDGET / (4 * k)).clamp(64, npos.max(64)).min(npos) };
+        let g = Geometry { b, c_in, h, w: wd, c_out, kh, kw, ow, npos, k, tile, direct };
+        COL.with_borrow_mut(|col| {
+            if col.len() < k * tile {
+                col.resize(k * tile, 0.0);
+            }
+            self.images(x, w, &mut out, col, &g)
+        });
+        Ok((out, oh, ow))
+    }
+
     /// Every image of the batch, tile by tile, onto `out` (already holding the bias).
     fn images(&self, x: &[f32], w: &[f32], out: &mut [f32], col: &mut [f32], g: &Geometry) {
         let (s, p) = (self.stride, self.padding);

@@ -1,0 +1,176 @@
+//! `gpcr bench features`: seconds per image of the learned image-feature networks (ALIKE's
+//! full-resolution maps, XFeat's 1/8 maps) on a fixed thread count, against the references of
+//! tools/parity/ (PyTorch for ALIKE, onnxruntime on the ONNX file for XFeat) run in the same
+//! process tree with the same thread count when `--python` is given.
+
+use clap::Args;
+use gpcr::error::{Error, Result};
+use gpcr::features::alike::{Alike, AlikeSize};
+use gpcr::features::xfeat::Xfeat;
+use image::RgbImage;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Args, Debug)]
+pub struct FeaturesBench {
+    /// ALIKE weights folder (alike-{t,s,n,l}.pth).
+    #[arg(long)]
+    pub alike: Option<PathBuf>,
+    /// ALIKE sizes to time, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "t,s,n,l")]
+    pub alike_sizes: Vec<AlikeSize>,
+    /// XFeat ONNX file.
+    #[arg(long)]
+    pub xfeat: Option<PathBuf>,
+    /// Python with torch + onnxruntime (tools/parity/README.md): also time the references.
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// Threads for both sides.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Timed repetitions after two warm-up runs (the best is reported).
+    #[arg(long, default_value_t = 5)]
+    pub repeat: usize,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A deterministic textured image (the networks' cost does not depend on the content).
+fn test_image(w: u32, h: u32) -> RgbImage {
+    let mut s = 0x9e37_79b9_u32;
+    RgbImage::from_fn(w, h, |_, _| {
+        s ^= s << 13;
+        s ^= s >> 17;
+        s ^= s << 5;
+        image::Rgb([s as u8, (s >> 8) as u8, (s >> 16) as u8])
+    })
+}
+
+/// Best wall time of `f` over `repeat` runs after two warm-ups.
+fn time<T>(repeat: usize, mut f: impl FnMut() -> Result<T>) -> Result<f64> {
+    for _ in 0..2 {
+        f()?;
+    }
+    let mut best = f64::INFINITY;
+    for _ in 0..repeat.max(1) {
+        let t0 = Instant::now();
+        f()?;
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    Ok(best)
+}
+
+/// One reference timing (a JSON line from tools/parity/*_reference.py bench).
+fn reference(py: &Path, script: &str, args: &[String]) -> Result<serde_json::Value> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tools/parity").join(script);
+    let out = std::process::Command::new(py)
+        .arg(&path)
+        .arg("bench")
+        .args(args)
+        .output()
+        .map_err(|e| Error::io(py, &e))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        return Err(Error::internal(format!("{} failed: {err}", path.display())));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(text.lines().last().unwrap_or(""))
+        .map_err(|e| Error::internal(format!("{script} printed no JSON ({e}): {text}")))
+}
+
+pub fn run(b: FeaturesBench) -> Result<i32> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(b.threads.max(1))
+        .build()
+        .map_err(|e| Error::internal(format!("thread pool: {e}")))?;
+    let mut rows: Vec<serde_json::Value> = Vec::new();
+    let rep = b.repeat;
+    let common = |extra: &[&str]| -> Vec<String> {
+        let mut v = vec!["--threads".to_string(), b.threads.to_string(), "--repeat".into(), rep.to_string()];
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    if let Some(dir) = &b.alike {
+        for &size in &b.alike_sizes {
+            let m = Alike::load(dir, size)?;
+            let img = test_image(640, 480);
+            let ours = pool.install(|| time(rep, || m.dense(&img, 1)))?;
+            let backend = pool.install(|| time(rep, || m.dense(&img, gpcr::features::alike::CELL_STRIDE)))?;
+            let weights = dir.display().to_string();
+            let r = match &b.python {
+                Some(py) => Some(reference(
+                    py,
+                    "alike_reference.py",
+                    &common(&["--size", &size.to_string(), "--weights", &weights]),
+                )?),
+                None => None,
+            };
+            rows.push(serde_json::json!({
+                "model": format!("alike-{size}"), "input": "640x480", "what": "full-resolution descriptor + score maps",
+                "gpcr_seconds": ours, "gpcr_backend_seconds": backend, "reference": r,
+            }));
+        }
+    }
+    if let Some(file) = &b.xfeat {
+        let m = Xfeat::load(file)?;
+        let img = test_image(640, 480);
+        let ours = pool.install(|| time(rep, || m.dense(&img)))?;
+        rows.push(serde_json::json!({
+            "model": "xfeat", "input": "640x480", "what": "1/8 descriptors, reliability, keypoint logits",
+            "gpcr_seconds": ours, "reference": null,
+        }));
+        // The ONNX file's own input (640 rows x 360 columns), where onnxruntime can run it.
+        let img = test_image(360, 640);
+        let ours = pool.install(|| time(rep, || m.dense(&img)))?;
+        let file_arg = file.display().to_string();
+        let r = match &b.python {
+            Some(py) => Some(reference(py, "xfeat_reference.py", &common(&["--model", &file_arg]))?),
+            None => None,
+        };
+        rows.push(serde_json::json!({
+            "model": "xfeat", "input": "360x640", "what": "the same maps; onnxruntime runs the whole graph (plus NMS and top-k)",
+            "gpcr_seconds": ours, "reference": r,
+        }));
+    }
+    if rows.is_empty() {
+        return Err(Error::invalid_argument("alike/xfeat", "none", "pass --alike DIR and/or --xfeat FILE"));
+    }
+    if b.json {
+        println!("{}", serde_json::json!({"threads": b.threads, "rows": rows}));
+        return Ok(0);
+    }
+    println!("seconds per image, best of {rep} after 2 warm-ups, {} threads", b.threads);
+    println!(
+        "{:<9} {:>8} {:>10} {:>12} {:>7}  reference",
+        "model", "input", "gpcr s", "reference s", "ratio"
+    );
+    for r in &rows {
+        let ours = r["gpcr_seconds"].as_f64().unwrap_or(f64::NAN);
+        let (refs, what) = match r["reference"].as_object() {
+            Some(o) => {
+                (o["seconds"].as_f64().unwrap_or(f64::NAN), o["impl"].as_str().unwrap_or("").to_string())
+            }
+            None if b.python.is_none() => (f64::NAN, "skipped: pass --python PY (torch, onnxruntime)".into()),
+            None => (f64::NAN, "none at this input".into()),
+        };
+        println!(
+            "{:<9} {:>8} {:>10.4} {:>12.4} {:>6.2}x  {what}",
+            r["model"].as_str().unwrap_or(""),
+            r["input"].as_str().unwrap_or(""),
+            ours,
+            refs,
+            ours / refs,
+        );
+        if let Some(s) = r["gpcr_backend_seconds"].as_f64() {
+            println!(
+                "{:<9} {:>8} {:>10.4}  (the backend: head on a {}-pixel grid)",
+                "",
+                "",
+                s,
+                gpcr::features::alike::CELL_STRIDE
+            );
+        }
+    }
+    Ok(0)
+}

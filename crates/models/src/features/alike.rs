@@ -17,7 +17,9 @@ use super::backend::DenseBackend;
 use super::cnn::{self, Axis, Conv, Planes, Weights, unavailable};
 use super::lift::{FeatureMap, View};
 use crate::error::{Error, Result};
+use crate::generate::cpu::SendPtr;
 use image::RgbImage;
+use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -256,37 +258,117 @@ impl Alike {
         let x2 = self.blocks[0].forward(&cnn::pool(&x1, 2, true))?;
         let x3 = self.blocks[1].forward(&cnn::pool(&x2, 4, true))?;
         let x4 = self.blocks[2].forward(&cnn::pool(&x3, 4, true))?;
-
         let ys: Vec<usize> = (0..h).step_by(stride).collect();
         let xs: Vec<usize> = (0..w).step_by(stride).collect();
-        let n = ys.len() * xs.len();
-        // Block 1's output at the grid, then its 1x1 conv there (it is per pixel).
-        let mut g1 = Planes::zeros(x1.c, 1, n);
-        for c in 0..x1.c {
-            let (src, dst) = (x1.plane(c), &mut g1.data[c * n..(c + 1) * n]);
-            for (iy, &y) in ys.iter().enumerate() {
-                for (ix, &xx) in xs.iter().enumerate() {
-                    dst[iy * xs.len() + ix] = src[y * wp + xx];
+        // The coarse levels' aggregation convs run at their own resolution; block 1's runs per
+        // pixel inside the head.
+        let coarse = [
+            self.aggregate[1].forward(&x2, true)?,
+            self.aggregate[2].forward(&x3, true)?,
+            self.aggregate[3].forward(&x4, true)?,
+        ];
+        Ok(self.head(&x1, &coarse, (hp, wp), &ys, &xs))
+    }
+
+    /// Aggregation, head(s), normalisation and sigmoid on the `ys x xs` pixels, one grid row at
+    /// a time so that the concatenated features and the head's output stay in cache (at full
+    /// resolution they would be 2 x 80 MB for ALIKE-T).
+    fn head(
+        &self,
+        x1: &Planes,
+        coarse: &[Planes; 3],
+        (hp, wp): (usize, usize),
+        ys: &[usize],
+        xs: &[usize],
+    ) -> DenseMaps {
+        let (dim, q, nx, n) = (self.config.dim, self.config.dim / 4, xs.len(), ys.len() * xs.len());
+        let axes: Vec<(Axis, Axis)> = coarse
+            .iter()
+            .map(|f| (Axis::align_corners(f.h, hp, ys), Axis::align_corners(f.w, wp, xs)))
+            .collect();
+        let mut descriptors = vec![0f32; dim * n];
+        let mut scores = vec![0f32; n];
+        let (dp, sp) = (SendPtr(descriptors.as_mut_ptr()), SendPtr(scores.as_mut_ptr()));
+        let c1 = x1.c;
+        ys.par_iter().enumerate().for_each_init(
+            || (vec![0f32; c1 * nx], vec![0f32; dim * nx], vec![0f32; dim * nx], vec![0f32; (dim + 1) * nx]),
+            |(g, cat, mid, out), (iy, &y)| {
+                for c in 0..c1 {
+                    let src = &x1.plane(c)[y * wp..(y + 1) * wp];
+                    g[c * nx..(c + 1) * nx].iter_mut().zip(xs).for_each(|(d, &x)| *d = src[x]);
                 }
-            }
-        }
-        let dim = self.config.dim;
-        let q = dim / 4;
-        let mut cat = Planes::zeros(dim, 1, n);
-        cat.data[..q * n].copy_from_slice(&self.aggregate[0].forward(&g1, true)?.data);
-        for (k, xk) in [&x2, &x3, &x4].into_iter().enumerate() {
-            let f = self.aggregate[k + 1].forward(xk, true)?;
-            let (ay, ax) = (Axis::align_corners(f.h, hp, &ys), Axis::align_corners(f.w, wp, &xs));
-            cnn::resample_into(&f, &ay, &ax, &mut cat.data[(k + 1) * q * n..(k + 2) * q * n]);
-        }
-        let cat = match &self.head1 {
-            Some(h1) => h1.forward(&cat, true)?,
-            None => cat,
-        };
-        let mut out = self.head2.forward(&cat, false)?.data;
-        let scores = out.split_off(dim * n).into_iter().map(cnn::sigmoid).collect();
-        cnn::normalise_columns(&mut out, dim, n);
-        Ok(DenseMaps { dim, rows: ys.len(), cols: xs.len(), descriptors: out, scores })
+                matmul(&self.aggregate[0].weight, q, c1, g, nx, &mut cat[..q * nx], true);
+                for (k, (f, (ay, ax))) in coarse.iter().zip(&axes).enumerate() {
+                    let (dst, plane_len) = (&mut cat[(k + 1) * q * nx..(k + 2) * q * nx], f.h * f.w);
+                    let (i0, i1, fy) = (ay.i0[iy], ay.i1[iy], ay.f[iy]);
+                    for c in 0..f.c {
+                        let plane = &f.data[c * plane_len..(c + 1) * plane_len];
+                        let (r0, r1) = (&plane[i0 * f.w..(i0 + 1) * f.w], &plane[i1 * f.w..(i1 + 1) * f.w]);
+                        for (j, d) in dst[c * nx..(c + 1) * nx].iter_mut().enumerate() {
+                            let (a, b, fx) = (ax.i0[j], ax.i1[j], ax.f[j]);
+                            let top = (1.0 - fx) * r0[a] + fx * r0[b];
+                            let bottom = (1.0 - fx) * r1[a] + fx * r1[b];
+                            *d = (1.0 - fy) * top + fy * bottom;
+                        }
+                    }
+                }
+                let feats: &[f32] = match &self.head1 {
+                    Some(h1) => {
+                        matmul(&h1.weight, dim, dim, cat, nx, mid, true);
+                        mid
+                    }
+                    None => cat,
+                };
+                matmul(&self.head2.weight, dim + 1, dim, feats, nx, out, false);
+                cnn::normalise_columns(&mut out[..dim * nx], dim, nx);
+                // SAFETY: row iy owns columns iy*nx..(iy+1)*nx of every channel of both outputs.
+                unsafe {
+                    for c in 0..dim {
+                        let dst = dp.get().add(c * n + iy * nx);
+                        std::ptr::copy_nonoverlapping(out[c * nx..].as_ptr(), dst, nx);
+                    }
+                    for (j, v) in out[dim * nx..].iter().enumerate() {
+                        *sp.get().add(iy * nx + j) = cnn::sigmoid(*v);
+                    }
+                }
+            },
+        );
+        DenseMaps { dim, rows: ys.len(), cols: nx, descriptors, scores }
+    }
+}
+
+/// `out (m x n) = w (m x k) x (k x n)`, channel-major, optionally ReLU'd: one single-threaded
+/// gemm (the callers run one per grid row in parallel), oriented as gemm is fast for few
+/// output channels and many pixels.
+fn matmul(w: &[f32], m: usize, k: usize, x: &[f32], n: usize, out: &mut [f32], relu: bool) {
+    debug_assert!(w.len() == m * k && x.len() >= k * n && out.len() >= m * n);
+    // SAFETY: dst (n x m) column-major is `out` (m rows of n), lhs (n x k) is x read as
+    // column-major, rhs (k x m) is w^T; the lengths are checked above.
+    unsafe {
+        gemm::gemm(
+            n,
+            m,
+            k,
+            out.as_mut_ptr(),
+            n as isize,
+            1,
+            false,
+            x.as_ptr(),
+            n as isize,
+            1,
+            w.as_ptr(),
+            k as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+    if relu {
+        out[..m * n].iter_mut().for_each(|v| *v = v.max(0.0));
     }
 }
 

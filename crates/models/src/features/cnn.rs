@@ -81,8 +81,16 @@ impl Conv {
             return Err(Error::internal(format!("conv: input has {} channels, expected {}", x.c, self.c_in)));
         }
         let op = Conv2dOp { stride: self.stride, padding: self.pad };
+        // Few output channels, many positions: the transposed gemm (see `run_oriented`).
         let (mut data, h, w) = op
-            .run(&x.data, (1, x.c, x.h, x.w), &self.weight, (self.c_out, self.k, self.k), &self.bias)
+            .run_oriented(
+                &x.data,
+                (1, x.c, x.h, x.w),
+                &self.weight,
+                (self.c_out, self.k, self.k),
+                &self.bias,
+                true,
+            )
             .map_err(|e| Error::internal(format!("conv: {e}")))?;
         if relu {
             relu_in_place(&mut data);

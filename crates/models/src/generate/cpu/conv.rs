@@ -67,6 +67,8 @@ struct Geometry {
     tile: usize,
     /// 1x1, stride 1, no padding: the input itself is the im2col matrix.
     direct: bool,
+    /// Transposed gemm roles (see `run_oriented`).
+    tall: bool,
 }
 
 impl Conv2dOp {
@@ -75,10 +77,25 @@ impl Conv2dOp {
     pub fn run(
         &self,
         x: &[f32],
+        xs: (usize, usize, usize, usize),
+        w: &[f32],
+        ws: (usize, usize, usize),
+        bias: &[f32],
+    ) -> Result<(Vec<f32>, usize, usize)> {
+        self.run_oriented(x, xs, w, ws, bias, false)
+    }
+
+    /// [`Conv2dOp::run`] with the gemm's roles chosen: `tall` computes the transposed product
+    /// (positions x outputs), which suits gemm's kernels far better when there are few output
+    /// channels (the 8-64 of the small feature nets) and many positions.
+    pub fn run_oriented(
+        &self,
+        x: &[f32],
         (b, c_in, h, wd): (usize, usize, usize, usize),
         w: &[f32],
         (c_out, kh, kw): (usize, usize, usize),
         bias: &[f32],
+        tall: bool,
     ) -> Result<(Vec<f32>, usize, usize)> {
         let (s, p) = (self.stride, self.padding);
         if x.len() != b * c_in * h * wd || w.len() != c_out * c_in * kh * kw {
@@ -94,7 +111,7 @@ impl Conv2dOp {
         out.par_chunks_mut(npos).enumerate().for_each(|(i, row)| row.fill(bias[i % c_out]));
         let direct = kh == 1 && kw == 1 && s == 1 && p == 0;
         let tile = if direct { npos } else { (COL_BUDGET / (4 * k)).clamp(64, npos.max(64)).min(npos) };
-        let g = Geometry { b, c_in, h, w: wd, c_out, kh, kw, ow, npos, k, tile, direct };
+        let g = Geometry { b, c_in, h, w: wd, c_out, kh, kw, ow, npos, k, tile, direct, tall };
         COL.with_borrow_mut(|col| {
             if col.len() < k * tile {
                 col.resize(k * tile, 0.0);
@@ -107,7 +124,7 @@ impl Conv2dOp {
     /// Every image of the batch, tile by tile, onto `out` (already holding the bias).
     fn images(&self, x: &[f32], w: &[f32], out: &mut [f32], col: &mut [f32], g: &Geometry) {
         let (s, p) = (self.stride, self.padding);
-        let Geometry { b, c_in, h, w: wd, c_out, kh, kw, ow, npos, k, tile, direct } = *g;
+        let Geometry { b, c_in, h, w: wd, c_out, kh, kw, ow, npos, k, tile, direct, tall } = *g;
         for bi in 0..b {
             let xb = &x[bi * c_in * h * wd..(bi + 1) * c_in * h * wd];
             let ob = SendPtr(out[bi * c_out * npos..].as_mut_ptr());
@@ -120,6 +137,35 @@ impl Conv2dOp {
                     im2col(xb, &mut col[..k * tl], (c_in, h, wd), (kh, kw, s, p), (ow, t0, tl));
                     &col[..k * tl]
                 };
+                // SAFETY: as below, with the same memory read through transposed strides:
+                // dst (tl x c_out) column-major, lhs = rhs^T below (tl x k), rhs = w^T (k x c_out).
+                if tall {
+                    unsafe {
+                        gemm::gemm(
+                            tl,
+                            c_out,
+                            k,
+                            ob.0.add(t0),
+                            npos as isize,
+                            1,
+                            true,
+                            rhs.as_ptr(),
+                            tl as isize,
+                            1,
+                            w.as_ptr(),
+                            k as isize,
+                            1,
+                            1.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            gemm_par(),
+                        );
+                    }
+                    t0 += tl;
+                    continue;
+                }
                 // SAFETY: dst rows are `npos` apart inside `out` (c_out rows of this image), tile
                 // columns t0..t0+tl are in range; lhs is (c_out x k) row-major, rhs (k x tl).
                 unsafe {

@@ -90,6 +90,19 @@ fn alike_and_xfeat_register_a_real_pair_within_5_deg_15_cm() {
 }
 
 #[test]
+fn with_alike_loaded_the_default_for_colour_pairs_is_alike_concat() {
+    require_test_data!();
+    require_test_models!();
+    let r = register(&registrar(true), 100, 150, RequestOptions::default()).unwrap();
+    let f = r.fusion.as_ref().unwrap();
+    assert_eq!(f.backends, vec![ImageBackend::Alike]);
+    assert!(f.sets.iter().any(|s| s.label.to_string() == "concat"), "{:?}", f.sets);
+    // Without ALIKE the default stays colour + noisy-AND.
+    let r = register(&registrar(false), 100, 150, RequestOptions::default()).unwrap();
+    assert_eq!(r.fusion.as_ref().unwrap().backends, vec![ImageBackend::Color]);
+}
+
+#[test]
 fn without_weights_alike_and_xfeat_are_model_unavailable_up_front() {
     require_test_data!();
     let reg = registrar(false);

@@ -47,7 +47,8 @@ pub struct RequestOptions {
     /// "color", "generated" or "none".
     #[schema(value_type = Option<String>)]
     pub image_source: Option<ImageSource>,
-    /// Image feature backends: "color", "keypoints" ("dinov2", "sd" need weights).
+    /// Image feature backends: "color", "keypoints" ("dinov2", "sd", "alike", "xfeat" need
+    /// weights).
     #[schema(value_type = Option<Vec<String>>)]
     pub image_features: Option<Vec<ImageBackend>>,
     /// Fusion strategies: "noisy_and" (or "noisy-and"), "concat", "none" (one name or a list).

@@ -2,7 +2,7 @@
 
 use super::Registrar;
 use crate::error::{Error, ErrorCode, Result};
-use crate::features::{FusionOptions, ImageBackend, ImageSource};
+use crate::features::{FusionOptions, FusionStrategy, ImageBackend, ImageSource};
 use crate::generate::{GenerationParams, SamplerKind};
 use crate::register::params::RegistrationParams;
 use crate::request::{CloudInput, ImageName, Request, RequestOptions};
@@ -99,6 +99,7 @@ impl Registrar {
     pub fn plan(&self, r: Request) -> Result<Plan> {
         let (params, fusion, gen_params) = self.check(&r.options)?;
         let caps = self.capabilities();
+        let default_features = r.options.image_features.is_none() && r.options.fusion.is_none();
         for b in &fusion.image_features {
             if !caps.image_features.contains(b) {
                 let why = match b {
@@ -128,6 +129,18 @@ impl Registrar {
             images: r.options.images,
         };
         let colour = plan.colour_views();
+        // The measured default with trained weights (bench/fusion/RESULTS-learned.md): ALIKE
+        // fused by concat beats colour + noisy-AND on the tuned and the fresh 7-Scenes suites,
+        // so with ALIKE loaded, colour for both views and no backend or strategy asked for, it
+        // replaces them.
+        if default_features
+            && colour
+            && matches!(plan.fusion.image_source, ImageSource::Auto | ImageSource::Color)
+            && caps.image_features.contains(&ImageBackend::Alike)
+        {
+            plan.fusion.image_features = vec![ImageBackend::Alike];
+            plan.fusion.fusion = vec![FusionStrategy::Concat];
+        }
         if plan.fusion.image_source == ImageSource::Color && !plan.fusion.image_features.is_empty() && !colour
         {
             return Err(Error::new(

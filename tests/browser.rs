@@ -24,7 +24,6 @@ mod common;
 
 use common::*;
 use fantoccini::{Client, ClientBuilder, Locator};
-use gpcr::config::{FlagOverrides, Settings};
 use gpcr::eval::pose_errors;
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
@@ -35,37 +34,6 @@ use std::time::{Duration, Instant};
 const SOURCE_RGB: [u8; 3] = [255, 140, 0];
 const TARGET_RGB: [u8; 3] = [0, 110, 255];
 const CORR_RGB: [u8; 3] = [61, 220, 132];
-
-struct TestServer {
-    base: String,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    handle: tokio::task::JoinHandle<()>,
-}
-
-impl TestServer {
-    async fn start(env: &[(&str, &str)]) -> TestServer {
-        let env: Vec<(String, String)> = env.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
-        let settings = Settings::load(None, env, &FlagOverrides::default()).unwrap();
-        let state = gpcr::server::build_state(settings).expect("server state");
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let base = format!("http://{}", listener.local_addr().unwrap());
-        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-        let handle = tokio::spawn(async move {
-            let stop = async {
-                let _ = rx.await;
-            };
-            gpcr::server::serve_with(listener, state, stop, Duration::from_secs(5)).await.unwrap();
-        });
-        TestServer { base, stop: Some(tx), handle }
-    }
-
-    async fn stop(mut self) {
-        if let Some(tx) = self.stop.take() {
-            let _ = tx.send(());
-        }
-        let _ = tokio::time::timeout(Duration::from_secs(20), self.handle).await;
-    }
-}
 
 /// A chromedriver child process on a free loopback port, killed on drop.
 struct Driver {

@@ -3,7 +3,6 @@
 mod common;
 
 use common::*;
-use gpcr::config::{FlagOverrides, Settings};
 use gpcr::eval::pose_errors;
 use reqwest::multipart::{Form, Part};
 use serde_json::Value;
@@ -17,47 +16,6 @@ trait JsonValue {
 impl JsonValue for reqwest::RequestBuilder {
     async fn json_value(self) -> Value {
         self.send().await.unwrap().json().await.unwrap()
-    }
-}
-
-struct TestServer {
-    base: String,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    handle: tokio::task::JoinHandle<()>,
-}
-
-impl TestServer {
-    async fn start(env: &[(&str, &str)]) -> TestServer {
-        let env: Vec<(String, String)> = env.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
-        let settings = Settings::load(None, env, &FlagOverrides::default()).unwrap();
-        let state = gpcr::server::build_state(settings).expect("server state");
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let base = format!("http://{}", listener.local_addr().unwrap());
-        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-        let handle = tokio::spawn(async move {
-            gpcr::server::serve_with(
-                listener,
-                state,
-                async {
-                    let _ = rx.await;
-                },
-                Duration::from_secs(5),
-            )
-            .await
-            .unwrap();
-        });
-        TestServer { base, stop: Some(tx), handle }
-    }
-
-    fn url(&self, path: &str) -> String {
-        format!("{}{path}", self.base)
-    }
-
-    async fn stop(mut self) {
-        if let Some(tx) = self.stop.take() {
-            let _ = tx.send(());
-        }
-        let _ = tokio::time::timeout(Duration::from_secs(20), self.handle).await;
     }
 }
 

@@ -1,6 +1,10 @@
 //! Helpers shared by the integration tests: the real data in `../shared/data`.
 #![allow(dead_code)]
 
+mod server;
+#[allow(unused_imports)]
+pub use server::TestServer;
+
 use gpcr::camera::Intrinsics;
 use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::{ReadOptions, read_cloud};

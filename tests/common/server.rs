@@ -1,0 +1,40 @@
+//! The server in this test process on an ephemeral loopback port, stopped gracefully.
+
+use gpcr::config::{FlagOverrides, Settings};
+use std::time::Duration;
+
+pub struct TestServer {
+    pub base: String,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    handle: tokio::task::JoinHandle<()>,
+}
+
+impl TestServer {
+    /// Settings from the embedded defaults and `env` (`GPCR_*` pairs).
+    pub async fn start(env: &[(&str, &str)]) -> TestServer {
+        let env: Vec<(String, String)> = env.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+        let settings = Settings::load(None, env, &FlagOverrides::default()).unwrap();
+        let state = gpcr::server::build_state(settings).expect("server state");
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let base = format!("http://{}", listener.local_addr().unwrap());
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let handle = tokio::spawn(async move {
+            let stop = async {
+                let _ = rx.await;
+            };
+            gpcr::server::serve_with(listener, state, stop, Duration::from_secs(5)).await.unwrap();
+        });
+        TestServer { base, stop: Some(tx), handle }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    pub async fn stop(mut self) {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        let _ = tokio::time::timeout(Duration::from_secs(20), self.handle).await;
+    }
+}

@@ -106,10 +106,12 @@ impl Engine {
         telemetry: Arc<dyn Telemetry>,
         runner: worker::Runner,
     ) -> Result<Arc<Engine>> {
-        let models = if cfg.role.runs_jobs() {
-            LoadedModels::load(&cfg.models)?
-        } else {
-            LoadedModels::advertised(no_worker_yet(&cfg.models)?)
+        // An api replica loads no weights: it plans with what its workers advertise, and with
+        // this until one does.
+        let before_workers = if cfg.role.runs_jobs() { None } else { Some(no_worker_yet(&cfg.models)?) };
+        let models = match &before_workers {
+            None => LoadedModels::load(&cfg.models)?,
+            Some(caps) => LoadedModels::advertised(caps.clone()),
         };
         let registrar = Arc::new(Registrar::new(models, cfg.defaults.clone()));
         let running = Arc::new(AtomicU64::new(0));
@@ -212,14 +214,11 @@ impl Engine {
                     })
                     .map_err(|e| spawn_failed("evictor", e))?;
             }
-            Jobs::Shared { .. } if !cfg.role.runs_jobs() => {
-                tokio::spawn(learn_capabilities(
-                    Arc::downgrade(&engine),
-                    cfg.defaults.clone(),
-                    cfg.models.clone(),
-                ));
+            Jobs::Shared { .. } => {
+                if let Some(caps) = before_workers {
+                    tokio::spawn(learn_capabilities(Arc::downgrade(&engine), cfg.defaults.clone(), caps));
+                }
             }
-            Jobs::Shared { .. } => {}
         }
         Ok(engine)
     }
@@ -508,18 +507,26 @@ impl Engine {
 /// An api replica's capabilities before any worker advertised its own: geometry and colour,
 /// and generation off with the reason.
 fn no_worker_yet(models: &ModelConfig) -> Result<Capabilities> {
-    let mut caps =
-        LoadedModels::load(&ModelConfig { sd: None, controlnet: None, dinov2: None, ..models.clone() })?
-            .capabilities;
+    // Every weight off (none is read), the hints kept for the messages.
+    let none =
+        ModelConfig { sd: None, controlnet: None, dinov2: None, alike: None, xfeat: None, ..models.clone() };
+    let mut caps = LoadedModels::load(&none)?.capabilities;
     let why = "no worker replica with these models has registered with the job store yet".to_string();
-    caps.generation_reason = Some(why.clone());
-    caps.dinov2_reason = Some(why);
+    for reason in
+        [&mut caps.generation_reason, &mut caps.dinov2_reason, &mut caps.alike_reason, &mut caps.xfeat_reason]
+    {
+        *reason = Some(why.clone());
+    }
     Ok(caps)
 }
 
 /// An api replica plans with the capabilities of its most capable live worker, refreshed
 /// every few seconds.
-async fn learn_capabilities(engine: std::sync::Weak<Engine>, defaults: RequestDefaults, models: ModelConfig) {
+async fn learn_capabilities(
+    engine: std::sync::Weak<Engine>,
+    defaults: RequestDefaults,
+    before_workers: Capabilities,
+) {
     loop {
         let Some(e) = engine.upgrade() else { return };
         if let Jobs::Shared { store, .. } = &e.jobs
@@ -528,7 +535,7 @@ async fn learn_capabilities(engine: std::sync::Weak<Engine>, defaults: RequestDe
             let best = workers
                 .into_iter()
                 .max_by_key(|c| (c.generation, c.image_features.len()))
-                .or_else(|| no_worker_yet(&models).ok());
+                .or_else(|| Some(before_workers.clone()));
             if let Some(caps) = best
                 && caps != *e.registrar().capabilities()
             {

@@ -18,11 +18,6 @@ use tokio::runtime::Handle;
 use super::TOMBSTONE_TTL;
 use super::scripts::Op;
 
-/// A job this worker holds: its cancel flag (set by a cancel, a lost claim or the shutdown).
-struct Held {
-    cancel: Arc<AtomicBool>,
-}
-
 pub struct SharedBook {
     store: Arc<SharedStore>,
     handle: Handle,
@@ -31,7 +26,9 @@ pub struct SharedBook {
     registrar: Arc<Registrar>,
     batch_max_pairs: usize,
     batch_window: Duration,
-    held: Mutex<HashMap<JobId, Held>>,
+    /// The jobs this worker holds, each with its cancel flag (set by a cancel, a lost claim or
+    /// the shutdown).
+    held: Mutex<HashMap<JobId, Arc<AtomicBool>>>,
     closed: AtomicBool,
     /// A connection of its own for the blocking wait on the wake list.
     waiter: Mutex<Option<redis::aio::MultiplexedConnection>>,
@@ -66,7 +63,7 @@ impl SharedBook {
         book
     }
 
-    fn held(&self) -> std::sync::MutexGuard<'_, HashMap<JobId, Held>> {
+    fn held(&self) -> std::sync::MutexGuard<'_, HashMap<JobId, Arc<AtomicBool>>> {
         self.held.lock().unwrap_or_else(|p| p.into_inner())
     }
 
@@ -88,8 +85,8 @@ impl SharedBook {
                 tracing::warn!(error = %e, "could not hand back jobs; they return after the visibility timeout")
             }
         }
-        for h in self.held().values() {
-            h.cancel.store(true, Ordering::Release);
+        for cancel in self.held().values() {
+            cancel.store(true, Ordering::Release);
         }
     }
 
@@ -180,7 +177,7 @@ impl JobBook for SharedBook {
                 continue;
             };
             let cancel = Arc::new(AtomicBool::new(false));
-            self.held().insert(id.clone(), Held { cancel: cancel.clone() });
+            self.held().insert(id.clone(), cancel.clone());
             out.push(Claimed { plan, id, cancel });
         }
         Some(out)
@@ -189,7 +186,7 @@ impl JobBook for SharedBook {
     /// Claimed jobs are running already in the store; only a local cancel (from a heartbeat,
     /// a lost claim or the shutdown) stops one before it starts.
     fn begin(&self, id: &str) -> bool {
-        self.held().get(id).is_some_and(|h| !h.cancel.load(Ordering::Acquire))
+        self.held().get(id).is_some_and(|cancel| !cancel.load(Ordering::Acquire))
     }
 
     fn progress(&self, id: &str, progress: Progress) {
@@ -273,12 +270,12 @@ async fn beat(b: &SharedBook) -> Result<()> {
         for (id, answer) in ids.iter().zip(answers) {
             // "done": ended between the result and the release; nothing to do.
             if (answer == "cancel" || answer == "lost")
-                && let Some(h) = held.get(id)
+                && let Some(cancel) = held.get(id)
             {
                 if answer == "lost" {
                     tracing::warn!(job = %id, "this worker's claim on the job lapsed; another worker has it");
                 }
-                h.cancel.store(true, Ordering::Release);
+                cancel.store(true, Ordering::Release);
             }
         }
     }

@@ -237,6 +237,22 @@ pub fn unavailable(path: &Path, message: impl std::fmt::Display) -> Error {
     Error::new(ErrorCode::ModelUnavailable, format!("{shown}: {message}")).with("file", shown)
 }
 
+/// Strict loading's last check, for every model read from a weights file: tensors nothing
+/// asked for mean another architecture, which must not run half-loaded. `message` gets their
+/// count and a few of their names (sorted, so the error is stable).
+pub fn refuse_leftovers(
+    file: &Path,
+    mut left: Vec<String>,
+    message: impl Fn(usize, &str) -> String,
+) -> Result<()> {
+    if left.is_empty() {
+        return Ok(());
+    }
+    left.sort();
+    let some = left.iter().take(5).cloned().collect::<Vec<_>>().join(", ");
+    Err(unavailable(file, message(left.len(), &some)).with("tensor", left[0].clone()))
+}
+
 impl Weights<'_> {
     pub fn take(&mut self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
         let Some((dims, data)) = self.tensors.remove(name) else {
@@ -259,21 +275,10 @@ impl Weights<'_> {
     /// Fail on tensors nothing asked for (another architecture must not half-load); `ignored`
     /// says which are expected and unused.
     pub fn finish(self, ignored: impl Fn(&str) -> bool) -> Result<()> {
-        let mut left: Vec<String> = self.tensors.into_keys().filter(|k| !ignored(k)).collect();
-        if left.is_empty() {
-            return Ok(());
-        }
-        left.sort();
-        let some = left.iter().take(5).cloned().collect::<Vec<_>>().join(", ");
-        Err(unavailable(
-            self.file,
-            format!(
-                "{} tensors are not part of an {} (e.g. {some}): another variant or file",
-                left.len(),
-                self.what
-            ),
-        )
-        .with("tensor", left[0].clone()))
+        let left: Vec<String> = self.tensors.into_keys().filter(|k| !ignored(k)).collect();
+        refuse_leftovers(self.file, left, |n, some| {
+            format!("{n} tensors are not part of an {} (e.g. {some}): another variant or file", self.what)
+        })
     }
 }
 

@@ -27,7 +27,7 @@
 
 use super::backend::DenseBackend;
 use super::lift::{FeatureMap, View};
-use crate::error::{Error, ErrorCode, Result};
+use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use candle_transformers::models::dinov2::DinoVisionTransformer;
@@ -169,10 +169,7 @@ struct HfConfig {
     use_swiglu_ffn: bool,
 }
 
-fn unavailable(path: &Path, message: impl std::fmt::Display) -> Error {
-    let shown = path.display().to_string();
-    Error::new(ErrorCode::ModelUnavailable, format!("{shown}: {message}")).with("file", shown)
-}
+use super::cnn::{refuse_leftovers, unavailable};
 
 fn bad_field(path: &Path, field: &str, value: impl std::fmt::Display, why: &str) -> Error {
     unavailable(path, format!("{field} = {value}: {why}")).with("field", field)
@@ -287,21 +284,13 @@ impl Take<'_> {
     /// Fail on tensors nothing asked for: another architecture (register tokens, SwiGLU...) must
     /// not run as a half-loaded DINOv2.
     fn finish(self, ignored: &[&str]) -> Result<()> {
-        let mut left: Vec<String> =
-            self.tensors.into_keys().filter(|k| !ignored.contains(&k.as_str())).collect();
-        if left.is_empty() {
-            return Ok(());
-        }
-        left.sort();
-        let some = left.iter().take(5).cloned().collect::<Vec<_>>().join(", ");
-        Err(unavailable(
-            self.file,
+        let left: Vec<String> = self.tensors.into_keys().filter(|k| !ignored.contains(&k.as_str())).collect();
+        refuse_leftovers(self.file, left, |n, some| {
             format!(
-                "{} tensors are not part of a plain {} (e.g. {some}): unsupported variant or wrong folder",
-                left.len(),
+                "{n} tensors are not part of a plain {} (e.g. {some}): unsupported variant or wrong folder",
                 self.what
-            ),
-        ))
+            )
+        })
     }
 }
 
@@ -670,6 +659,7 @@ impl DenseBackend for Dinov2Backend {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::error::ErrorCode;
 
     const D: usize = 4;
 

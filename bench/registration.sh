@@ -4,6 +4,9 @@
 #
 #   bench/registration.sh [--suites 50,100,200] [--methods gpcr,gpcr-color,open3d,kiss] [--gpcr-args "..."] [--out DIR]
 #
+# Suites: a number N = 7-Scenes frame pairs N frames apart (stride 25); fN = the same from frame 10
+# on (held-out frames, `rgbd_pairs.py --first 10`); 3dm / 3dlm = the 3DMatch / 3DLoMatch
+# benchmark's fused-fragment pairs of the redkitchen test scene (`fragment_pairs.py`, no camera).
 # Methods: gpcr = geometry only (--image-source none); gpcr-color = gpcr with the pairs' colour
 # images fused (its default, --image-source auto); open3d, kiss = the peers.
 #
@@ -56,7 +59,18 @@ IFS=, read -r -a SUITE_LIST <<< "$SUITES"
 IFS=, read -r -a METHOD_LIST <<< "$METHODS"
 [ ${#SUITE_LIST[@]} -gt 0 ] || die "no suites given"
 [ ${#METHOD_LIST[@]} -gt 0 ] || die "no methods given"
-for g in "${SUITE_LIST[@]}"; do [[ "$g" =~ ^[0-9]+$ ]] || die "suite must be a frame gap number, got '$g'"; done
+for g in "${SUITE_LIST[@]}"; do
+  [[ "$g" =~ ^f?[0-9]+$ || "$g" = 3dm || "$g" = 3dlm ]] || die "suite must be N, fN, 3dm or 3dlm, got '$g'"
+done
+# The folder a suite lives in.
+suite_dir() {
+  case "$1" in
+    3dm) echo "$PAIRS/3dm-frag" ;;
+    3dlm) echo "$PAIRS/3dlm-frag" ;;
+    f*) echo "$PAIRS/7s-first10-gap${1#f}" ;;
+    *) echo "$PAIRS/7s-gap$1" ;;
+  esac
+}
 for m in "${METHOD_LIST[@]}"; do
   case "$m" in gpcr|gpcr-color|open3d|kiss) ;; *) die "unknown method '$m' (gpcr, gpcr-color, open3d, kiss)" ;; esac
 done
@@ -97,16 +111,31 @@ if ! { [ -x "$PY" ] && py_ok; }; then
 fi
 
 # ---------------------------------------------------------------- (b) suites
+FRAGMENT_BENCH="$SHARED/data/3dmatch-fragment-pairs/benchmark"
 for g in "${SUITE_LIST[@]}"; do
-  d="$PAIRS/7s-gap$g"
+  d="$(suite_dir "$g")"
   if [ -f "$d/pairs.tsv" ] && [ "$(tail -n +2 "$d/pairs.tsv" | wc -l)" -gt 0 ] \
      && [ -f "$d/$(tail -n 1 "$d/pairs.tsv" | cut -f1)/target.ply" ]; then
     continue
   fi
   [ -d "$DATA/frames" ] || die "data not found at $DATA"
-  echo "== building suite gap $g into $d" >&2
-  "$PY" "$BENCH/rgbd_pairs.py" --data "$DATA" --gap "$g" --stride 25 --out "$d" >&2 \
-    || die "rgbd_pairs.py failed for gap $g"
+  echo "== building suite $g into $d" >&2
+  case "$g" in
+    3dm|3dlm)
+      name=3DMatch; [ "$g" = 3dlm ] && name=3DLoMatch
+      # The fragments are the same for both suites: reuse the other suite's if it has them.
+      for other in "$PAIRS/3dm-frag" "$PAIRS/3dlm-frag"; do
+        if [ -d "$other/fragments" ] && [ ! -d "$d/fragments" ]; then mkdir -p "$d" && cp -r "$other/fragments" "$d/"; fi
+      done
+      "$PY" "$BENCH/fragment_pairs.py" --data "$DATA" --bench "$FRAGMENT_BENCH/$name/7-scenes-redkitchen" --out "$d" >&2 \
+        || die "fragment_pairs.py failed for $g" ;;
+    f*)
+      "$PY" "$BENCH/rgbd_pairs.py" --data "$DATA" --gap "${g#f}" --stride 25 --first 10 --out "$d" >&2 \
+        || die "rgbd_pairs.py failed for $g" ;;
+    *)
+      "$PY" "$BENCH/rgbd_pairs.py" --data "$DATA" --gap "$g" --stride 25 --out "$d" >&2 \
+        || die "rgbd_pairs.py failed for gap $g" ;;
+  esac
 done
 
 # ---------------------------------------------------------------- (c) gpcr build
@@ -145,7 +174,7 @@ timed() {  # timed NAME cmd...   (stderr -> NAME.log, GNU time -> NAME.time, exi
 
 FAILED=0
 for g in "${SUITE_LIST[@]}"; do
-  d="$PAIRS/7s-gap$g"
+  d="$(suite_dir "$g")"
   for m in "${METHOD_LIST[@]}"; do
     res="$OUT/$m-$g.jsonl"
     rm -f "$res" "$OUT/$m-$g.score.json" "$OUT/$m-$g.score.txt"

@@ -51,7 +51,9 @@ def main():
                   if m in rows and rows[m].get("seconds_median")]
         fastest = min(peer_t) if peer_t else None
         n = next((r["pairs"] for r in rows.values() if "pairs" in r), "?")
-        lines.append(f"### 7s gap {g} ({n} pairs)")
+        title = {"3dm": "3DMatch redkitchen fragments", "3dlm": "3DLoMatch redkitchen fragments"}.get(
+            g, f"7s gap {g[1:]}, held-out frames (from frame 10)" if g.startswith("f") else f"7s gap {g}")
+        lines.append(f"### {title} ({n} pairs)")
         lines.append("")
         lines.append("| method | Rot@5 | Trans@5 | Trans@10 | RR | median s/pair | x fastest peer | peak RSS MB |")
         lines.append("|---|---|---|---|---|---|---|---|")

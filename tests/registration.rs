@@ -3,10 +3,13 @@
 mod common;
 
 use common::*;
+use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::{ReadOptions, read_cloud};
+use gpcr::cloud::voxel::downsample;
 use gpcr::eval::pose_errors;
-use gpcr::register::params::{Method, RegistrationParams};
+use gpcr::register::params::{Method, RegistrationParams, Sensor};
 use gpcr::register::pipeline::{Quiet, register};
+use gpcr::register::visibility::{Viewer, VisibilityCheck};
 
 #[test]
 fn kinect_frames_fifty_apart_match_ground_truth() {
@@ -86,19 +89,69 @@ fn fused_3dmatch_fragments_from_npy() {
     assert!(r.visibility.is_none());
 }
 
-#[test]
-fn lidar_scan_pair_agrees_with_reference() {
-    require_test_data!();
-    // small_gicp's LiDAR pair; its transform is a registration result, not sensor ground truth.
+/// small_gicp's LiDAR pair and its transform (a registration result, not sensor ground truth).
+fn lidar_pair() -> (PointCloud, PointCloud, gpcr::register::Transform) {
     let dir = shared_data().join("lidar-small_gicp");
     let (source, _) = read_cloud(&dir.join("source.ply"), &ReadOptions::default()).unwrap();
     let (target, _) = read_cloud(&dir.join("target.ply"), &ReadOptions::default()).unwrap();
     let reference = gpcr::eval::read_matrix(&dir.join("T_target_source.txt")).unwrap();
+    (source, target, reference)
+}
+
+#[test]
+fn lidar_sweeps_get_a_spherical_free_space_check() {
+    require_test_data!();
+    let (source, target, reference) = lidar_pair();
+    // The check itself, on the sweeps at 10 cm: the reference pose agrees with what the other
+    // sweep saw; the same pose 1.5 m sideways puts surfaces where the other sweep saw through.
+    let (s, t) = (downsample(&source, 0.1).cloud.points, downsample(&target, 0.1).cloud.points);
+    let origin = Viewer::Spherical { origin: [0.0; 3] };
+    let check = VisibilityCheck::new(&s, origin, &t, origin, 0.1);
+    let right = check.check(&reference);
+    let mut slid = reference;
+    slid[(1, 3)] += 1.5;
+    let wrong = check.check(&slid);
+    assert!(right.ratio > 0.8 && right.agree > 1000, "reference pose: {right:?}");
+    assert!(
+        wrong.ratio < right.ratio - 0.2 && wrong.score < right.score,
+        "slid pose: {wrong:?} vs {right:?}"
+    );
+    // And in a registration: the free-space check (and search) run without any camera.
+    let p = RegistrationParams { sensor: Sensor::Spherical, ..Default::default() };
+    let r = register(&source, &target, &p, &Quiet).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&r.transform), &reference);
+    let vis = r.visibility.expect("spherical sweeps get the free-space check");
+    assert!(r.success, "verdict: {:?}", r.reason);
+    assert!(vis.ratio > 0.8, "{vis:?}");
+    assert!(re < 1.5 && te < 0.1, "rotation {re:.2} deg, translation {te:.3} m from the reference");
+}
+
+#[test]
+fn lidar_scan_pair_agrees_with_reference() {
+    require_test_data!();
+    let (source, target, reference) = lidar_pair();
     let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
+    // Without `sensor = spherical` nothing says where the sensor was: no free-space evidence.
+    assert!(r.visibility.is_none());
     let (re, te) = pose_errors(&as_matrix(&r.transform), &reference);
     assert!(
         re < 1.5 && te < 0.1,
         "rotation {re:.2} deg, translation {te:.3} m from the reference; voxel {}",
         r.voxel.voxel
     );
+}
+
+#[test]
+fn a_3dmatch_benchmark_fragment_pair_registers_without_a_camera() {
+    // Fused fragments 19 -> 0 of the 3DMatch benchmark's redkitchen scene (overlap 0.39, 36
+    // degrees apart), a committed 2.5 cm crop of ../shared/bench/fragment_pairs.py's output.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fragments");
+    let (source, _) = read_cloud(&dir.join("source.ply"), &ReadOptions::default()).unwrap();
+    let (target, _) = read_cloud(&dir.join("target.ply"), &ReadOptions::default()).unwrap();
+    let gt = gpcr::eval::read_matrix(&dir.join("gt.txt")).unwrap();
+    let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
+    assert!(r.success, "verdict: {:?}", r.reason);
+    assert!(re < 5.0 && te < 0.15, "rotation error {re:.2} deg, translation error {te:.3} m");
+    assert!(r.visibility.is_none(), "fragments carry no camera");
 }

@@ -93,33 +93,20 @@ pub fn polish(
     voxel: f64,
     p: &RegistrationParams,
 ) -> (Vec<Candidate>, Vec<Option<Transform>>) {
-    let icp = IcpParams {
-        method: if p.refine == RefineMethod::None { RefineMethod::None } else { RefineMethod::PointToPlane },
-        max_correspondence_distance: p.refine_coarse_distance_factor * voxel,
-        max_iterations: p.refine_max_iterations,
-        rotation_epsilon: 1e-3,
-        translation_epsilon: 1e-2 * voxel,
-    };
+    let icp = coarse_icp(voxel, p);
     proposals
         .into_par_iter()
         .map(|prop| match prop.outcome {
             Ok(e) => {
-                let r = refine(source_points, None, target, &e.transform, &icp);
-                let vis = visibility.map(|v| v.check(&r.transform));
+                let (c, t) = polish_pose(&e.transform, source_points, target, visibility, &icp);
                 let c = Candidate {
                     estimator: prop.estimator,
-                    match_set: MatchSetLabel::Geometry,
-                    ok: true,
-                    error: None,
                     inliers: e.inliers.len(),
-                    fitness: r.fitness,
-                    inlier_rmse: r.inlier_rmse,
-                    visibility: vis,
                     seconds: prop.seconds,
                     stats: e.stats,
-                    transform: matrix_rows(&r.transform),
+                    ..c
                 };
-                (c, Some(r.transform))
+                (c, Some(t))
             }
             Err(f) => {
                 let c = Candidate {
@@ -139,4 +126,42 @@ pub fn polish(
             }
         })
         .unzip()
+}
+
+/// The per-candidate refinement: a short point-to-plane pass at the descriptor resolution.
+pub fn coarse_icp(voxel: f64, p: &RegistrationParams) -> IcpParams {
+    IcpParams {
+        method: if p.refine == RefineMethod::None { RefineMethod::None } else { RefineMethod::PointToPlane },
+        max_correspondence_distance: p.refine_coarse_distance_factor * voxel,
+        max_iterations: p.refine_max_iterations,
+        rotation_epsilon: 1e-3,
+        translation_epsilon: 1e-2 * voxel,
+    }
+}
+
+/// Polish one pose and score it: a geometry candidate whose estimator fields (estimator,
+/// inliers, seconds, stats) the caller fills in.
+pub fn polish_pose(
+    pose: &Transform,
+    source_points: &[[f32; 3]],
+    target: &RefineTarget,
+    visibility: Option<&VisibilityCheck>,
+    icp: &IcpParams,
+) -> (Candidate, Transform) {
+    let r = refine(source_points, None, target, pose, icp);
+    let vis = visibility.map(|v| v.check(&r.transform));
+    let c = Candidate {
+        estimator: Estimator::None,
+        match_set: MatchSetLabel::Geometry,
+        ok: true,
+        error: None,
+        inliers: 0,
+        fitness: r.fitness,
+        inlier_rmse: r.inlier_rmse,
+        visibility: vis,
+        seconds: 0.0,
+        stats: serde_json::Value::Null,
+        transform: matrix_rows(&r.transform),
+    };
+    (c, r.transform)
 }

@@ -1,6 +1,7 @@
 //! Geometric registration: descriptors, matching, robust estimation, refinement, verdict.
 
 pub mod fpfh;
+pub mod freespace;
 pub mod hypotheses;
 pub mod matching;
 pub mod params;

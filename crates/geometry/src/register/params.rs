@@ -18,7 +18,19 @@ pub enum Method {
     Auto,
 }
 
-crate::choice_names!(Method => "method");
+/// How the clouds were sensed, which decides what the free-space checks can know of them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum Sensor {
+    /// Pinhole depth cameras: free space is checked when both clouds carry intrinsics.
+    Camera,
+    /// Range sweeps around `viewpoint` (spinning LiDAR, terrestrial scanners): free space is
+    /// checked on a spherical range image, no intrinsics needed.
+    Spherical,
+}
+
+crate::choice_names!(Method => "method", Sensor => "sensor");
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
@@ -58,8 +70,21 @@ pub struct RegistrationParams {
     /// Where the sensor was: normals are flipped to face it. Clouds in their sensor's frame
     /// (depth frames, scans) have it at the origin.
     pub viewpoint: [f32; 3],
-    /// Rank candidates by the free-space check when both clouds have a camera.
+    /// How the clouds were sensed (what the free-space checks can use).
+    pub sensor: Sensor,
+    /// Rank candidates by the free-space check when both clouds have a camera (or with
+    /// `sensor = spherical`).
     pub visibility: bool,
+    /// Search all translations around the leading candidate's rotation for the one the views'
+    /// free space favours (FFT cross-correlation of voxel grids; needs the free-space check).
+    pub free_space_search: bool,
+    /// Half-width of the searched translation window, in voxels.
+    pub free_space_window_voxels: f64,
+    /// The search's translation replaces the candidate's only when its grid score is higher by
+    /// more than this fraction of the candidate's agreeing voxels ...
+    pub free_space_min_gain: f64,
+    /// ... and it keeps at least this fraction of the candidate's agreeing voxels.
+    pub free_space_keep_agreement: f64,
     /// Depth tolerance of the free-space check, as a factor of the voxel size.
     pub visibility_tolerance_factor: f64,
     /// Verdict: with the free-space check, at least this fraction of agreeing points among
@@ -105,7 +130,12 @@ impl Default for RegistrationParams {
             refine_max_points: 6000,
             refine_max_iterations: 30,
             viewpoint: [0.0, 0.0, 0.0],
+            sensor: Sensor::Camera,
             visibility: true,
+            free_space_search: true,
+            free_space_window_voxels: 25.0,
+            free_space_min_gain: 0.1,
+            free_space_keep_agreement: 0.5,
             visibility_tolerance_factor: 1.0,
             min_visibility_ratio: 0.7,
             strong_visibility_ratio: 0.85,

@@ -12,6 +12,9 @@ use serde::Serialize;
 pub enum Estimator {
     Kcore,
     Ransac,
+    /// The free-space translation search: another candidate's rotation with the translation
+    /// that the views' free space favours (`stats.replaces` names that candidate).
+    FreeSpace,
     /// No estimator produced a pose.
     None,
 }

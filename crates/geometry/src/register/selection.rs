@@ -1,5 +1,5 @@
 //! The selection policy: which candidate pose wins, in one place. Candidates are ranked by the
-//! free-space score when both clouds have a camera, else by fitness (then estimator inliers);
+//! free-space score when both clouds have a camera, else by fitness weighted by support;
 //! two poses disagree when they differ by more than the parameters' degrees or voxels. When
 //! image-feature sets compete with geometry, one more rule applies: a fused estimate that ranks
 //! first but disagrees with the best geometry-only estimate and has fewer inliers (counted over
@@ -7,17 +7,25 @@
 //! the same evidence) gives way to geometry.
 
 use super::Transform;
+use super::freespace::SearchOutcome;
 use super::params::RegistrationParams;
 use super::quality::{inliers_under, pose_difference};
 use super::result::Candidate;
 use super::sets::MatchSetLabel;
 
-/// How candidates are ranked: by the free-space score when the check ran, else by fitness
-/// (then estimator inliers).
+/// How candidates are ranked: by the free-space score when the check ran, else by overlap
+/// weighted by support, fitness x sqrt(estimator inliers) (then fitness, then inliers).
+///
+/// Without free space, fitness alone prefers a wrong pose that slides large planes over each
+/// other (floor onto floor, a wall onto a wall at 90 degrees) to a right pose with a little less
+/// overlap but several times the descriptor support; the square root keeps a handful of extra
+/// inliers from outvoting a clearly larger overlap. On the 3DLoMatch redkitchen pairs this
+/// picks the right candidate in 32 of 42 pairs against fitness's 28, and keeps all 122 of
+/// 3DMatch (bench/RESULTS-registration.md).
 pub fn rank_key(c: &Candidate) -> (f64, f64, usize) {
     match &c.visibility {
         Some(v) => (v.score, c.fitness, c.inliers),
-        None => (c.fitness, 0.0, c.inliers),
+        None => (c.fitness * (c.inliers as f64).sqrt(), c.fitness, c.inliers),
     }
 }
 
@@ -33,6 +41,27 @@ pub fn best(c: &[Candidate], admissible: impl Fn(usize) -> bool) -> Option<usize
 pub fn disagree(a: &Transform, b: &Transform, voxel: f64, p: &RegistrationParams) -> (bool, f64, f64) {
     let (deg, dist) = pose_difference(a, b);
     (deg > p.disagreement_degrees || dist > p.disagreement_voxels * voxel, deg, dist)
+}
+
+/// Whether the free-space search's translation replaces the leading candidate's: it moves by
+/// more than a voxel, gains more than `free_space_min_gain` x the candidate's agreeing voxels in
+/// the grid score, and keeps at least `free_space_keep_agreement` of that agreement (a slide
+/// back onto the right element overlaps about as much; a jump into emptier space does not).
+pub fn take_offer(o: &SearchOutcome, voxel: f64, p: &RegistrationParams) -> bool {
+    let here = o.agree_here as f64;
+    o.shift > 1.5 * voxel
+        && o.score_best - o.score_here > p.free_space_min_gain * here
+        && o.agree_best as f64 >= p.free_space_keep_agreement * here
+}
+
+/// After the search took its offer, the searched pose and every candidate that agrees with it
+/// (the same slide, found by another estimator or match set) stop competing.
+pub fn withdraw_slid(finals: &mut [Option<Transform>], slid: &Transform, voxel: f64, p: &RegistrationParams) {
+    for f in finals.iter_mut() {
+        if f.is_some_and(|other| !disagree(slid, &other, voxel, p).0) {
+            *f = None;
+        }
+    }
 }
 
 /// Correspondences as positions: source points, target points.

@@ -7,10 +7,48 @@
 //! (free-space violations) contradict the pose. The check runs both ways. It separates right
 //! from wrong poses much better than overlap counts, which a wrong pose sliding two planes over
 //! each other can score highly.
+//!
+//! Pinhole cameras keep a z-buffer; range sweeps around a known origin (`sensor = spherical`:
+//! LiDAR) keep a spherical range image, and "in front" means a shorter range along the same
+//! bearing.
 
+use super::params::{RegistrationParams, Sensor};
 use super::{Transform, transform_point};
 use crate::camera::{DepthImage, Intrinsics, render_depth};
+use crate::cloud::PointCloud;
 use serde::Serialize;
+
+/// What the free-space checks know of one view's sensor.
+#[derive(Debug, Clone, Copy)]
+pub enum Viewer {
+    Pinhole(Intrinsics),
+    /// A sweep around `origin` (in the cloud's frame).
+    Spherical {
+        origin: [f32; 3],
+    },
+}
+
+impl Viewer {
+    /// Where the sensor was, in its cloud's frame.
+    pub fn origin(&self) -> [f32; 3] {
+        match self {
+            Viewer::Pinhole(_) => [0.0; 3],
+            Viewer::Spherical { origin } => *origin,
+        }
+    }
+}
+
+/// Both clouds' sensors when the free-space checks can use them: cameras on both clouds, or
+/// spherical sweeps by the parameters' word.
+pub fn viewers(source: &PointCloud, target: &PointCloud, p: &RegistrationParams) -> Option<(Viewer, Viewer)> {
+    match p.sensor {
+        Sensor::Camera => Some((Viewer::Pinhole(source.camera?), Viewer::Pinhole(target.camera?))),
+        Sensor::Spherical => {
+            let v = Viewer::Spherical { origin: p.viewpoint };
+            Some((v, v))
+        }
+    }
+}
 
 /// Counts of one check (both directions added).
 #[derive(Debug, Clone, Copy, Default, Serialize, serde::Deserialize, PartialEq)]
@@ -25,12 +63,12 @@ pub struct Visibility {
     pub score: f64,
 }
 
-/// Both clouds' z-buffers, prepared once per registration, scoring any number of poses.
+/// Both clouds' range images, prepared once per registration, scoring any number of poses.
 pub struct VisibilityCheck {
     source_points: Vec<[f32; 3]>,
     target_points: Vec<[f32; 3]>,
-    source_depth: DepthImage,
-    target_depth: DepthImage,
+    source_depth: RangeImage,
+    target_depth: RangeImage,
     /// Depth tolerance (m) within which a point agrees with the surface.
     tolerance: f32,
 }
@@ -40,24 +78,16 @@ pub struct VisibilityCheck {
 const DOWNSCALE: u32 = 4;
 
 impl VisibilityCheck {
-    /// `None` unless both clouds carry a camera.
-    pub fn new(
-        source: &[[f32; 3]],
-        source_camera: Option<&Intrinsics>,
-        target: &[[f32; 3]],
-        target_camera: Option<&Intrinsics>,
-        tolerance: f32,
-    ) -> Option<Self> {
-        let (sc, tc) = (source_camera?, target_camera?);
+    pub fn new(source: &[[f32; 3]], sv: Viewer, target: &[[f32; 3]], tv: Viewer, tolerance: f32) -> Self {
         let (source_depth, target_depth) =
-            rayon::join(|| render_depth(source, sc, DOWNSCALE), || render_depth(target, tc, DOWNSCALE));
-        Some(VisibilityCheck {
+            rayon::join(|| RangeImage::new(source, sv, tolerance), || RangeImage::new(target, tv, tolerance));
+        VisibilityCheck {
             source_points: source.to_vec(),
             target_points: target.to_vec(),
             source_depth,
             target_depth,
             tolerance,
-        })
+        }
     }
 
     /// Check `t` (source -> target) in both directions.
@@ -72,11 +102,108 @@ impl VisibilityCheck {
     }
 }
 
-fn one_way(points: &[[f32; 3]], t: &Transform, depth: &DepthImage, tol: f32) -> (usize, usize, usize) {
+/// One view's nearest surface along each bearing.
+enum RangeImage {
+    Pinhole(DepthImage),
+    Spherical(SphericalImage),
+}
+
+impl RangeImage {
+    fn new(points: &[[f32; 3]], viewer: Viewer, tolerance: f32) -> Self {
+        match viewer {
+            Viewer::Pinhole(k) => RangeImage::Pinhole(render_depth(points, &k, DOWNSCALE)),
+            Viewer::Spherical { origin } => {
+                RangeImage::Spherical(SphericalImage::new(points, origin, tolerance))
+            }
+        }
+    }
+
+    /// A point's depth along its bearing and the depth the view saw there.
+    #[inline]
+    fn lookup(&self, p: [f32; 3]) -> Option<(f32, f32)> {
+        match self {
+            RangeImage::Pinhole(d) => d.pixel_of(p).map(|(u, v, z)| (z, d.at(u, v))),
+            RangeImage::Spherical(s) => s.bin_of(p).map(|(i, r)| (r, s.range[i])),
+        }
+    }
+}
+
+/// A range image over azimuth and elevation around the sensor, keeping the nearest range per
+/// bin. A bin spans about one tolerance at the median range (within 0.1-2 degrees), the
+/// spherical counterpart of the z-buffer's quarter resolution.
+struct SphericalImage {
+    origin: [f32; 3],
+    step: f32,
+    elevation_min: f32,
+    cols: usize,
+    rows: usize,
+    range: Vec<f32>,
+}
+
+impl SphericalImage {
+    fn new(points: &[[f32; 3]], origin: [f32; 3], tolerance: f32) -> Self {
+        let polar = |p: &[f32; 3]| {
+            let d = [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]];
+            let flat = (d[0] * d[0] + d[1] * d[1]).sqrt();
+            (d[1].atan2(d[0]), d[2].atan2(flat), (flat * flat + d[2] * d[2]).sqrt())
+        };
+        let mut ranges: Vec<f32> = points.iter().map(|p| polar(p).2).filter(|r| r.is_finite()).collect();
+        let median = if ranges.is_empty() {
+            1.0
+        } else {
+            let mid = ranges.len() / 2;
+            *ranges.select_nth_unstable_by(mid, f32::total_cmp).1
+        };
+        let step = (tolerance / median.max(1e-3)).clamp(0.1f32.to_radians(), 2f32.to_radians());
+        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+        for p in points {
+            let el = polar(p).1;
+            lo = lo.min(el);
+            hi = hi.max(el);
+        }
+        if !lo.is_finite() {
+            (lo, hi) = (0.0, 0.0);
+        }
+        let cols = (std::f32::consts::TAU / step).ceil() as usize;
+        let rows = ((hi - lo) / step).floor() as usize + 1;
+        let mut img = SphericalImage {
+            origin,
+            step,
+            elevation_min: lo,
+            cols,
+            rows,
+            range: vec![f32::INFINITY; cols * rows],
+        };
+        for p in points {
+            if let Some((i, r)) = img.bin_of(*p) {
+                img.range[i] = img.range[i].min(r);
+            }
+        }
+        img
+    }
+
+    #[inline]
+    fn bin_of(&self, p: [f32; 3]) -> Option<(usize, f32)> {
+        let d = [p[0] - self.origin[0], p[1] - self.origin[1], p[2] - self.origin[2]];
+        let flat = (d[0] * d[0] + d[1] * d[1]).sqrt();
+        let r = (flat * flat + d[2] * d[2]).sqrt();
+        if !(r > 0.0 && r.is_finite()) {
+            return None;
+        }
+        let az = d[1].atan2(d[0]) + std::f32::consts::PI;
+        let row = ((d[2].atan2(flat) - self.elevation_min) / self.step).floor();
+        if !(row >= 0.0 && (row as usize) < self.rows) {
+            return None;
+        }
+        let col = ((az / self.step).floor() as usize).min(self.cols - 1);
+        Some((row as usize * self.cols + col, r))
+    }
+}
+
+fn one_way(points: &[[f32; 3]], t: &Transform, depth: &RangeImage, tol: f32) -> (usize, usize, usize) {
     let (mut agree, mut violate, mut occluded) = (0, 0, 0);
     for p in points {
-        let Some((u, v, z)) = depth.pixel_of(transform_point(t, *p)) else { continue };
-        let seen = depth.at(u, v);
+        let Some((z, seen)) = depth.lookup(transform_point(t, *p)) else { continue };
         if !seen.is_finite() {
             continue;
         }
@@ -116,7 +243,7 @@ mod tests {
     fn right_pose_agrees_and_wrong_pose_violates() {
         let k = Intrinsics { fx: 200.0, fy: 200.0, cx: 160.0, cy: 120.0, width: 320, height: 240 };
         let pts = scene();
-        let check = VisibilityCheck::new(&pts, Some(&k), &pts, Some(&k), 0.05).unwrap();
+        let check = VisibilityCheck::new(&pts, Viewer::Pinhole(k), &pts, Viewer::Pinhole(k), 0.05);
         let right = check.check(&Transform::identity());
         assert!(right.ratio > 0.99 && right.agree > 1000, "{right:?}");
         // Moving the source 0.6 m toward the camera puts the back wall in front of the target's.
@@ -124,6 +251,5 @@ mod tests {
         wrong[(2, 3)] = -0.6;
         let w = check.check(&wrong);
         assert!(w.ratio < 0.3 && w.score < right.score, "{w:?}");
-        assert!(VisibilityCheck::new(&pts, None, &pts, Some(&k), 0.05).is_none());
     }
 }

@@ -1,0 +1,140 @@
+//! What one view says about space: the surfaces it saw (occupied) and the space its rays crossed
+//! on the way (free), as points in the view's own frame, and their voxel grids.
+//!
+//! A ray from the sensor to a surface point is empty up to shortly before the point; sampling it
+//! every 0.7 voxel marks every voxel it crosses. Rays to a voxel-downsampled surface are at most
+//! a voxel apart at the surface and closer nearer the sensor, so together they fill the seen
+//! free space without holes. The same construction serves a pinhole camera and a spherical
+//! sweep: only the sensor's position matters, not how it scanned.
+
+/// Occupied and free-space samples of one view, in its own frame.
+pub struct ViewSpace {
+    pub occupied: Vec<[f32; 3]>,
+    pub free: Vec<[f32; 3]>,
+}
+
+impl ViewSpace {
+    /// Surface points seen from `origin`; free samples stop `margin` before each surface.
+    pub fn new(points: &[[f32; 3]], origin: [f32; 3], voxel: f64, margin: f64) -> Self {
+        let step = (0.7 * voxel) as f32;
+        let margin = margin as f32;
+        let mut free = Vec::new();
+        for p in points {
+            let d = [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]];
+            let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            if !(r.is_finite() && r > margin) {
+                continue;
+            }
+            let u = [d[0] / r, d[1] / r, d[2] / r];
+            let mut s = 0.5 * step;
+            while s < r - margin {
+                free.push([origin[0] + u[0] * s, origin[1] + u[1] * s, origin[2] + u[2] * s]);
+                s += step;
+            }
+        }
+        ViewSpace { occupied: points.to_vec(), free }
+    }
+}
+
+/// An axis-aligned block of voxels: cell `i` spans `origin + i * voxel` onwards.
+#[derive(Debug, Clone, Copy)]
+pub struct Block {
+    pub origin: [f64; 3],
+    pub voxel: f64,
+    pub dims: [usize; 3],
+}
+
+impl Block {
+    /// The block that holds every point, one voxel of slack on each side.
+    pub fn around<'a>(points: impl Iterator<Item = &'a [f64; 3]>, voxel: f64) -> Self {
+        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for p in points {
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        if !lo[0].is_finite() {
+            return Block { origin: [0.0; 3], voxel, dims: [1; 3] };
+        }
+        let origin = [lo[0] - voxel, lo[1] - voxel, lo[2] - voxel];
+        let dims = [0, 1, 2].map(|k| ((hi[k] - origin[k]) / voxel).floor() as usize + 2);
+        Block { origin, voxel, dims }
+    }
+
+    pub fn len(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The cell a point falls in, `None` outside.
+    #[inline]
+    pub fn cell(&self, p: &[f64; 3]) -> Option<usize> {
+        let mut i = [0usize; 3];
+        for k in 0..3 {
+            let f = ((p[k] - self.origin[k]) / self.voxel).floor();
+            if !(f >= 0.0 && f < self.dims[k] as f64) {
+                return None;
+            }
+            i[k] = f as usize;
+        }
+        Some((i[0] * self.dims[1] + i[1]) * self.dims[2] + i[2])
+    }
+}
+
+/// A view voxelised: 1 where occupied, and 1 where free (and not occupied).
+pub struct Grids {
+    pub occupied: Vec<f32>,
+    pub free: Vec<f32>,
+}
+
+impl Grids {
+    /// Voxelise samples already placed in the block's frame.
+    pub fn new(block: &Block, occupied: &[[f64; 3]], free: &[[f64; 3]]) -> Self {
+        let n = block.len();
+        let mut occ = vec![0f32; n];
+        let mut fr = vec![0f32; n];
+        for p in occupied {
+            if let Some(c) = block.cell(p) {
+                occ[c] = 1.0;
+            }
+        }
+        for p in free {
+            if let Some(c) = block.cell(p)
+                && occ[c] == 0.0
+            {
+                fr[c] = 1.0;
+            }
+        }
+        Grids { occupied: occ, free: fr }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rays_fill_the_space_in_front_of_the_surface_only() {
+        // A wall 2 m ahead, seen from the origin (points two voxels apart: one cell each).
+        let wall: Vec<[f32; 3]> = (0..11)
+            .flat_map(|i| (0..11).map(move |j| [-0.5 + i as f32 * 0.1, -0.5 + j as f32 * 0.1, 2.0]))
+            .collect();
+        let v = ViewSpace::new(&wall, [0.0; 3], 0.05, 0.1);
+        assert!(v.free.iter().all(|p| p[2] < 1.95 && p[2] > 0.0), "free space stops before the wall");
+        let as64 = |p: &[f32; 3]| [p[0] as f64, p[1] as f64, p[2] as f64];
+        let (occ, free): (Vec<_>, Vec<_>) =
+            (v.occupied.iter().map(as64).collect(), v.free.iter().map(as64).collect());
+        let block = Block::around(occ.iter().chain(&free), 0.05);
+        let g = Grids::new(&block, &occ, &free);
+        assert_eq!(g.occupied.iter().sum::<f32>(), (11 * 11) as f32, "one cell per wall point");
+        // The voxel halfway to the wall on the optical axis is free.
+        let mid = block.cell(&[0.01, 0.01, 1.0]).unwrap();
+        assert_eq!((g.free[mid], g.occupied[mid]), (1.0, 0.0));
+        // Behind the wall nothing is known.
+        assert!(block.cell(&[0.0, 0.0, 2.5]).is_none());
+    }
+}

@@ -1,0 +1,155 @@
+//! The volumetric free-space translation search.
+//!
+//! On repetitive structure (a row of identical cabinet doors) every local descriptor prefers a
+//! pose slid by one element, and the slide explains the matches as well as the truth. What the
+//! sensors saw of empty space does not repeat: under the slid pose one view's surfaces land in
+//! the space the other saw through. Keeping a candidate's rotation, this scores every
+//! translation in a window at once by 3-D cross-correlation of voxel grids (FFT):
+//!
+//! * agree(t) = source occupied voxels on target occupied voxels,
+//! * violate(t) = source occupied in target free space + source free space on target surfaces,
+//! * score(t) = agree(t) - 2 violate(t) (violations are the stronger evidence, as in the
+//!   per-point free-space check).
+//!
+//! Whether the best translation replaces the candidate's is the selection's decision
+//! ([`crate::register::selection::take_offer`]).
+
+pub mod fft3;
+pub mod grid;
+
+use super::Transform;
+use fft3::{Fft3, Spectrum, fast_len};
+use grid::{Block, Grids, ViewSpace};
+
+/// Both views' occupied and free samples, prepared once per registration.
+pub struct FreeSpaceScene {
+    source: ViewSpace,
+    target: ViewSpace,
+    voxel: f64,
+    /// Half-width of the translation window, in voxels.
+    window: usize,
+    /// Only translations keeping this fraction of the pose's agreeing voxels compete.
+    keep_agreement: f32,
+}
+
+/// What the search found around one pose.
+#[derive(Debug, Clone, Copy)]
+pub struct SearchOutcome {
+    /// The pose's own translation and the best one in the window.
+    pub here: [f64; 3],
+    pub best: [f64; 3],
+    pub score_here: f64,
+    pub score_best: f64,
+    pub agree_here: usize,
+    pub agree_best: usize,
+    /// Distance between the two translations (m).
+    pub shift: f64,
+    /// Grid cells of one correlation.
+    pub cells: usize,
+}
+
+impl FreeSpaceScene {
+    /// Clouds in their sensors' frames, each sensor at `origin`; free space stops `margin`
+    /// before each surface; translations within `window_voxels` voxels of a pose that keep
+    /// `keep_agreement` of its agreeing voxels are searched.
+    pub fn new(
+        source: &[[f32; 3]],
+        target: &[[f32; 3]],
+        origin: [f32; 3],
+        voxel: f64,
+        margin: f64,
+        window_voxels: f64,
+        keep_agreement: f64,
+    ) -> Self {
+        let (s, t) = rayon::join(
+            || ViewSpace::new(source, origin, voxel, margin),
+            || ViewSpace::new(target, origin, voxel, margin),
+        );
+        FreeSpaceScene {
+            source: s,
+            target: t,
+            voxel,
+            window: window_voxels.max(1.0).round() as usize,
+            keep_agreement: keep_agreement as f32,
+        }
+    }
+
+    /// Score every translation within the window around `pose`'s, keeping its rotation.
+    pub fn search(&self, pose: &Transform) -> SearchOutcome {
+        let v = self.voxel;
+        let w = self.window;
+        let rot = pose.fixed_view::<3, 3>(0, 0).into_owned();
+        let t0 = [pose[(0, 3)], pose[(1, 3)], pose[(2, 3)]];
+        let turn = |p: &[f32; 3]| {
+            let q = rot * nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            [q.x, q.y, q.z]
+        };
+        let widen = |p: &[f32; 3]| [p[0] as f64, p[1] as f64, p[2] as f64];
+        let (s_occ, s_free): (Vec<[f64; 3]>, Vec<[f64; 3]>) =
+            (self.source.occupied.iter().map(turn).collect(), self.source.free.iter().map(turn).collect());
+        let (t_occ, t_free): (Vec<[f64; 3]>, Vec<[f64; 3]>) =
+            (self.target.occupied.iter().map(widen).collect(), self.target.free.iter().map(widen).collect());
+        // The source block, padded so that every offset in [0, 2w] stays clear of wrap-around:
+        // source cell i meets target cell i + d with i + d < ns + 2w <= n.
+        let tight = Block::around(s_occ.iter().chain(&s_free), v);
+        let dims = tight.dims.map(|ns| fast_len(ns + 2 * w + 1));
+        let source_block = Block { dims, ..tight };
+        // Target cell j sits where source cell j - w lands under the pose's own translation.
+        let target_block =
+            Block { origin: [0, 1, 2].map(|k| tight.origin[k] + t0[k] - w as f64 * v), voxel: v, dims };
+        let (gs, gt) = rayon::join(
+            || Grids::new(&source_block, &s_occ, &s_free),
+            || Grids::new(&target_block, &t_occ, &t_free),
+        );
+        let fft = Fft3::new(dims);
+        let weighted: Vec<f32> = gt.occupied.iter().zip(&gt.free).map(|(o, f)| o - 2.0 * f).collect();
+        let ((fso, fsf), (fto, ftw)) = rayon::join(
+            || rayon::join(|| fft.forward(gs.occupied.clone()), || fft.forward(gs.free.clone())),
+            || rayon::join(|| fft.forward(gt.occupied.clone()), || fft.forward(weighted)),
+        );
+        // score = corr(So, To - 2 Tf) - 2 corr(Sf, To), with corr(a, b) <-> conj(A) B; and
+        // agree = corr(So, To) on its own, since the best score is sought only among
+        // translations that keep enough of the pose's agreement.
+        let (score, agree) = rayon::join(
+            || {
+                let product = (0..fso.0.len())
+                    .map(|i| fso.0[i].conj() * ftw.0[i] - 2.0 * fsf.0[i].conj() * fto.0[i])
+                    .collect();
+                fft.inverse(Spectrum(product))
+            },
+            || fft.inverse(Spectrum(fso.0.iter().zip(&fto.0).map(|(a, b)| a.conj() * b).collect())),
+        );
+        let [nx, ny, nz] = dims;
+        debug_assert!(nx > 2 * w && ny > 2 * w && nz > 2 * w);
+        let cell = |d: [usize; 3]| (d[0] * ny + d[1]) * nz + d[2];
+        let agree_here = agree[cell([w; 3])].round() as usize;
+        let floor = self.keep_agreement * agree_here as f32;
+        let mut best = [w; 3];
+        for dx in 0..=2 * w {
+            for dy in 0..=2 * w {
+                let row = (dx * ny + dy) * nz;
+                for dz in 0..=2 * w {
+                    if agree[row + dz] + 0.5 >= floor && score[row + dz] > score[cell(best)] {
+                        best = [dx, dy, dz];
+                    }
+                }
+            }
+        }
+        let translation = |d: [usize; 3]| [0, 1, 2].map(|k| t0[k] + (d[k] as f64 - w as f64) * v);
+        let tb = translation(best);
+        let shift = ((tb[0] - t0[0]).powi(2) + (tb[1] - t0[1]).powi(2) + (tb[2] - t0[2]).powi(2)).sqrt();
+        SearchOutcome {
+            here: t0,
+            best: tb,
+            score_here: score[cell([w; 3])].round() as f64,
+            score_best: score[cell(best)].round() as f64,
+            agree_here,
+            agree_best: agree[cell(best)].round() as usize,
+            shift,
+            cells: nx * ny * nz,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -5,7 +5,7 @@ use gpcr::camera::Intrinsics;
 use gpcr::cloud::io::ReadOptions;
 use gpcr::engine::RequestOptions;
 use gpcr::error::{Error, Result};
-use gpcr::register::params::Method;
+use gpcr::register::params::{Method, Sensor};
 use gpcr::register::refine::RefineMethod;
 
 /// Registration choices; unset ones take `config/default.toml`'s `[registration]` defaults,
@@ -27,6 +27,10 @@ pub struct RegistrationFlags {
     /// How many supporting correspondences to report.
     #[arg(long)]
     pub correspondences: Option<usize>,
+    /// How the clouds were sensed: camera (free-space checks from the clouds' intrinsics) or
+    /// spherical (range sweeps such as LiDAR around `viewpoint`, the origin by default).
+    #[arg(long)]
+    pub sensor: Option<Sensor>,
     /// Refuse clouds with more points than this.
     #[arg(long, default_value_t = 5_000_000)]
     pub max_points: usize,
@@ -45,6 +49,9 @@ impl RegistrationFlags {
         o.refine = self.refine;
         o.correspondences = self.correspondences;
         o.params = named_values("set", &self.overrides)?;
+        if let Some(sensor) = self.sensor {
+            o.params.insert("sensor".into(), serde_json::Value::String(sensor.to_string()));
+        }
         Ok(())
     }
 }

@@ -78,7 +78,9 @@ pub struct RegistrationParams {
     /// Search all translations around the leading candidate's rotation for the one the views'
     /// free space favours (FFT cross-correlation of voxel grids; needs the free-space check).
     pub free_space_search: bool,
-    /// Half-width of the searched translation window, in voxels.
+    /// Half-width of the searched translation window, in voxels (16 at 5 cm: 0.8 m, a slide by
+    /// one or two repeated elements such as cabinet doors; farther "better" translations were
+    /// wrong on the 7-Scenes suites).
     pub free_space_window_voxels: f64,
     /// The search's translation replaces the candidate's only when its grid score is higher by
     /// more than this fraction of the candidate's agreeing voxels ...
@@ -133,8 +135,8 @@ impl Default for RegistrationParams {
             sensor: Sensor::Camera,
             visibility: true,
             free_space_search: true,
-            free_space_window_voxels: 25.0,
-            free_space_min_gain: 0.1,
+            free_space_window_voxels: 16.0,
+            free_space_min_gain: 0.3,
             free_space_keep_agreement: 0.5,
             visibility_tolerance_factor: 1.0,
             min_visibility_ratio: 0.7,

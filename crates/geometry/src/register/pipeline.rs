@@ -2,6 +2,7 @@
 //! robust estimation -> refinement -> verdict. Each stage is parallel inside; the two clouds
 //! are processed side by side with `rayon::join`.
 
+use super::final_polish;
 use super::fpfh::compute_fpfh;
 use super::freespace::FreeSpaceScene;
 use super::hypotheses;
@@ -345,23 +346,8 @@ pub fn finish(
                 covariances: fine_tgt.covariances.as_deref(),
                 index: &fine_tgt.index,
             };
-            let mut r = None;
-            let mut pose = *t;
-            for &f in &p.refine_distance_factors {
-                let ip = IcpParams {
-                    method: p.refine,
-                    max_correspondence_distance: f * v,
-                    max_iterations: p.refine_max_iterations,
-                    rotation_epsilon: 1e-4,
-                    translation_epsilon: 1e-3 * v,
-                };
-                let stage = refine(&fine_src.points, fine_src.covariances.as_deref(), &view, &pose, &ip);
-                pose = stage.transform;
-                r = Some(stage);
-            }
-            let r = r.expect("validated: at least one refinement stage");
-            let visibility = visibility.as_ref().map(|vc| vc.check(&r.transform));
-            Polished { transform: r.transform, fitness: r.fitness, inlier_rmse: r.inlier_rmse, visibility }
+            let source = (fine_src.points.as_slice(), fine_src.covariances.as_deref());
+            final_polish::polish(source, &view, visibility.as_ref(), t, v, p)
         };
         let sets_xyz: Vec<quality::SetPositions> =
             set_of.iter().map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice())).collect();

@@ -75,7 +75,9 @@ pub fn judge(
     };
     let c = &candidates[best];
     let (sx, tx) = positions[best];
-    let fin = polish(&finals[best].expect("filtered above"));
+    let start = finals[best].expect("filtered above");
+    let fin = polish(&start);
+    let (moved, moved_deg, moved_dist) = disagree(&start, &fin.transform, voxel, p);
     let t = fin.transform;
     let inliers = inliers_under(&t, sx, tx, inlier_dist);
     let fail = |reason: String| Some(reason);
@@ -96,6 +98,12 @@ pub fn judge(
         ))
     } else if let Some(why) = degenerate(&inliers, sx, voxel) {
         fail(why)
+    } else if moved {
+        // A right pose sits in a basin the refinement stays in; one that the last stages carry
+        // this far was not converged evidence (seen with slid poses on repetitive structure).
+        fail(format!(
+            "the final refinement moved the chosen pose by {moved_deg:.1} deg and {moved_dist:.3} m: no stable basin"
+        ))
     } else if let Some(vis) = fin.visibility.filter(|v| v.ratio < p.min_visibility_ratio) {
         fail(format!(
             "the pose puts {} points in space the other camera saw as empty ({} agree): ratio {:.2} < {:.2}",

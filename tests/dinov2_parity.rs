@@ -1,4 +1,4 @@
-//! Parity of gpcr's DINOv2 (candle-transformers 0.11.1) with transformers 5.27 `Dinov2Model`
+//! Parity of gpcr's DINOv2 (its CPU forward, `features::vit`) with transformers 5.27 `Dinov2Model`
 //! (PyTorch 2.15, f32, CPU) on the tiny random model of tests/fixtures/dinov2 (made once by
 //! make.py; torch is never needed here).
 //!
@@ -73,11 +73,20 @@ fn patch_tokens_match_transformers_last_hidden_state() {
     assert!(e < TOL, "patch tokens: relative L2 error {e:.3e} >= {TOL}");
 }
 
+/// A number `make.py` recorded in the reference's metadata.
+fn reference_metadata(key: &str) -> f64 {
+    let bytes = std::fs::read(fixture("reference.safetensors")).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let m = meta.metadata().as_ref().expect("reference.safetensors has metadata");
+    m.get(key).unwrap_or_else(|| panic!("no {key} in the metadata")).parse().unwrap()
+}
+
 #[test]
-fn an_erf_gelu_checkpoint_loads_and_runs_candles_tanh_gelu() {
-    // What facebook/dinov2-* say (hidden_act "gelu"): accepted, recorded, and run with candle's
-    // tanh GELU, i.e. the same output as the tanh config (5.3e-5 from transformers' erf output
-    // on this fixture, see the reference metadata).
+fn an_erf_gelu_checkpoint_runs_the_erf_gelu() {
+    // What facebook/dinov2-* say (hidden_act "gelu"). The CPU forward computes the exact erf
+    // GELU, so against the tanh reference it must be off by what transformers' own erf model is
+    // (`gelu_erf_vs_tanh_rel_l2`, 5.3e-5): the tanh GELU would give ~4e-7 here, a wrong GELU far
+    // more. Our erf-vs-transformers error (< 1e-6) is what separates the two figures.
     let dir = tempfile::tempdir().unwrap();
     std::fs::copy(fixture("tiny/model.safetensors"), dir.path().join("model.safetensors")).unwrap();
     let mut config: serde_json::Value =
@@ -86,8 +95,12 @@ fn an_erf_gelu_checkpoint_loads_and_runs_candles_tanh_gelu() {
     std::fs::write(dir.path().join("config.json"), config.to_string()).unwrap();
     let erf = Dinov2::load(dir.path(), &Device::Cpu).unwrap();
     assert_eq!(erf.arch().gelu, Gelu::Erf);
-    let img = image();
-    assert_eq!(erf.patch_features(&img).unwrap().data, model().patch_features(&img).unwrap().data);
+    let grid = erf.patch_features(&image()).unwrap();
+    let ours = Tensor::from_vec(grid.data, (37 * 37, 32), &Device::Cpu).unwrap();
+    let e = rel_l2(&ours, &reference("last_hidden_state").i(1..).unwrap());
+    let want = reference_metadata("gelu_erf_vs_tanh_rel_l2");
+    eprintln!("erf GELU vs the tanh reference: {e:.3e} (transformers: {want:.3e})");
+    assert!((e - want).abs() < 0.1 * want, "erf model vs tanh reference {e:.3e}, transformers {want:.3e}");
 }
 
 /// A view of `image` with a pinhole camera on its grid and an empty z-buffer (the backend only

@@ -1,7 +1,8 @@
 //! `gpcr bench features`: seconds per image of the learned image-feature networks (ALIKE's
-//! full-resolution maps, XFeat's 1/8 maps) on a fixed thread count, against the references of
-//! tools/parity/ (PyTorch for ALIKE, onnxruntime on the ONNX file for XFeat) run in the same
-//! process tree with the same thread count when `--python` is given.
+//! full-resolution maps, XFeat's 1/8 maps, DINOv2's 518x518 patch tokens) on a fixed thread
+//! count, against the references of tools/parity/ (PyTorch for ALIKE, onnxruntime on the ONNX
+//! file for XFeat, transformers' `Dinov2Model` for DINOv2) run in the same process tree with the
+//! same thread count when `--python` is given.
 
 use clap::Args;
 use gpcr::error::{Error, Result};
@@ -22,6 +23,10 @@ pub struct FeaturesBench {
     /// XFeat ONNX file.
     #[arg(long)]
     pub xfeat: Option<PathBuf>,
+    /// DINOv2 weights folder (transformers layout; `tools/parity/dinov2_reference.py save DIR`
+    /// makes a random ViT-S/14 with transformers' patch tokens of a fixed input, checked here).
+    #[arg(long)]
+    pub dinov2: Option<PathBuf>,
     /// Python with torch + onnxruntime (tools/parity/README.md): also time the references.
     #[arg(long)]
     pub python: Option<PathBuf>,
@@ -133,8 +138,15 @@ pub fn run(b: FeaturesBench) -> Result<i32> {
             "gpcr_seconds": ours, "reference": r,
         }));
     }
+    if let Some(dir) = &b.dinov2 {
+        rows.extend(dinov2_rows(dir, &b, &pool, &common(&["--weights", &dir.display().to_string()]))?);
+    }
     if rows.is_empty() {
-        return Err(Error::invalid_argument("alike/xfeat", "none", "pass --alike DIR and/or --xfeat FILE"));
+        return Err(Error::invalid_argument(
+            "alike/xfeat/dinov2",
+            "none",
+            "pass --alike DIR, --xfeat FILE and/or --dinov2 DIR",
+        ));
     }
     if b.json {
         println!("{}", serde_json::json!({"threads": b.threads, "rows": rows}));
@@ -162,6 +174,12 @@ pub fn run(b: FeaturesBench) -> Result<i32> {
             refs,
             ours / refs,
         );
+        if let Some(s) = r["candle_blocks_seconds"].as_f64() {
+            println!("{:<9} {:>8} {:>10.4}  (candle-transformers' blocks, the non-CPU path)", "", "", s);
+        }
+        if let Some(e) = r["rel_l2_vs_transformers"].as_f64() {
+            println!("{:<9} {:>8}  patch tokens vs transformers: relative L2 {e:.2e}", "", "");
+        }
         if let Some(s) = r["gpcr_backend_seconds"].as_f64() {
             println!(
                 "{:<9} {:>8} {:>10.4}  (the backend: head on a {}-pixel grid)",
@@ -173,4 +191,55 @@ pub fn run(b: FeaturesBench) -> Result<i32> {
         }
     }
     Ok(0)
+}
+
+/// DINOv2 rows: the CPU forward (and candle-transformers' blocks) on the folder's stored input
+/// when `dinov2_reference.py save` wrote one (its transformers output checked), else on the
+/// bench image; transformers' time on the same weights.
+fn dinov2_rows(
+    dir: &Path,
+    b: &FeaturesBench,
+    pool: &rayon::ThreadPool,
+    args: &[String],
+) -> Result<Vec<serde_json::Value>> {
+    use candle_core::Device;
+    use gpcr::features::dinov2::Dinov2;
+    let m = Dinov2::load(dir, &Device::Cpu)?;
+    let stored = dir.join("patch_tokens.safetensors");
+    let internal = |e: candle_core::Error| Error::internal(format!("{}: {e}", stored.display()));
+    let (pixels, want) = if stored.is_file() {
+        let t = candle_core::safetensors::load(&stored, &Device::Cpu).map_err(internal)?;
+        let px = t.get("pixel_values").map(|p| p.unsqueeze(0)).transpose().map_err(internal)?;
+        (px, t.get("patch_tokens").cloned())
+    } else {
+        (None, None)
+    };
+    let pixels = match pixels {
+        Some(p) => p,
+        None => m.pixel_values(&test_image(640, 480))?,
+    };
+    let rel_l2 = match &want {
+        Some(w) => {
+            let ours = m.patch_tokens(&pixels)?;
+            let e = |e: candle_core::Error| Error::internal(format!("comparing: {e}"));
+            let num = (ours - w).and_then(|d| d.sqr()).and_then(|d| d.sum_all()).map_err(e)?;
+            let den = w.sqr().and_then(|d| d.sum_all()).map_err(e)?;
+            let (num, den): (f32, f32) = (num.to_scalar().map_err(e)?, den.to_scalar().map_err(e)?);
+            Some((num as f64 / den as f64).sqrt())
+        }
+        None => None,
+    };
+    let ours = pool.install(|| time(b.repeat, || m.patch_tokens(&pixels)))?;
+    drop(m);
+    let c = Dinov2::load_candle_blocks(dir, &Device::Cpu)?;
+    let candle = pool.install(|| time(b.repeat.min(3), || c.patch_tokens(&pixels)))?;
+    drop(c);
+    let r = match &b.python {
+        Some(py) => Some(reference(py, "dinov2_reference.py", args)?),
+        None => None,
+    };
+    Ok(vec![serde_json::json!({
+        "model": "dinov2", "input": "518x518", "what": "patch tokens (last_hidden_state[1:])",
+        "gpcr_seconds": ours, "candle_blocks_seconds": candle, "rel_l2_vs_transformers": rel_l2, "reference": r,
+    })])
 }

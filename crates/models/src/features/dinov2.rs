@@ -1,4 +1,6 @@
-//! DINOv2 ViT patch features through candle-transformers, read from a weights folder.
+//! DINOv2 ViT patch features, read from a weights folder: on the CPU through the project's own
+//! kernels (`super::vit`, exactly transformers' computation, about transformers' speed), on
+//! other devices through candle-transformers' `DinoVisionTransformer`.
 //!
 //! The folder is what `facebook/dinov2-small` ships (transformers `Dinov2Model`: `config.json` +
 //! `model.safetensors`), or a torch-hub checkpoint in the key layout candle-transformers uses
@@ -6,7 +8,8 @@
 //! keys are renamed onto candle's `DinoVisionTransformer` and the separate query/key/value
 //! projections fused into its `qkv`.
 //!
-//! Where candle-transformers 0.11.1 computes something else than transformers, and what gpcr does:
+//! Where candle-transformers 0.11.1 computes something else than transformers, and what gpcr does
+//! on that (non-CPU) path; the CPU forward has none of these differences:
 //! * LayerNorm eps is hard-coded to 1e-5 (DINOv2 uses 1e-6). LayerNorm(s x) with eps e equals
 //!   LayerNorm(x) with eps e / s^2, and every block adds `gamma * f(LayerNorm(x))` to its input,
 //!   so scaling the embeddings (patch projection, cls token, position embeddings) and both layer
@@ -27,6 +30,7 @@
 
 use super::backend::DenseBackend;
 use super::lift::{FeatureMap, View};
+use super::vit::Vit;
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
@@ -467,9 +471,17 @@ impl PatchGrid {
     }
 }
 
+/// Which forward runs the model.
+enum Net {
+    /// The project's own CPU kernels (`super::vit`).
+    Cpu(Vit),
+    /// candle-transformers' blocks, for other devices.
+    Candle(DinoVisionTransformer),
+}
+
 /// A loaded DINOv2 ViT.
 pub struct Dinov2 {
-    model: DinoVisionTransformer,
+    model: Net,
     arch: Arch,
     device: Device,
     path: PathBuf,
@@ -484,6 +496,17 @@ impl std::fmt::Debug for Dinov2 {
 impl Dinov2 {
     /// Load a weights folder (transformers or torch-hub layout, see the module note) onto `device`.
     pub fn load(dir: &Path, device: &Device) -> Result<Self> {
+        Self::load_on(dir, device, !device.is_cpu())
+    }
+
+    /// `load` with candle-transformers' blocks on any device (what non-CPU devices run; on the
+    /// CPU only for comparisons: `gpcr bench features` times both forwards).
+    pub fn load_candle_blocks(dir: &Path, device: &Device) -> Result<Self> {
+        Self::load_on(dir, device, true)
+    }
+
+    /// `load`, choosing candle-transformers' forward or the CPU one (tests compare the two).
+    fn load_on(dir: &Path, device: &Device, candle: bool) -> Result<Self> {
         if !dir.is_dir() {
             return Err(unavailable(
                 dir,
@@ -511,6 +534,10 @@ impl Dinov2 {
             let arch = HfConfig::read(&dir.join("config.json"))?.arch(&dir.join("config.json"))?;
             (arch, from_transformers(tensors, &arch, &file)?)
         };
+        if !candle {
+            let vit = Vit::new(mapped, &arch).map_err(|e| unavailable(&file, format!("preparing weights: {e}")))?;
+            return Ok(Dinov2 { model: Net::Cpu(vit), arch, device: device.clone(), path: dir.to_path_buf() });
+        }
         if arch.gelu == Gelu::Erf {
             tracing::debug!(
                 file = %file.display(),
@@ -522,7 +549,7 @@ impl Dinov2 {
         let vb = VarBuilder::from_tensors(mapped, DType::F32, device);
         let model = DinoVisionTransformer::new(vb, arch.depth, arch.dim, arch.heads)
             .map_err(|e| unavailable(&file, format!("building the DINOv2 model: {e}")))?;
-        Ok(Dinov2 { model, arch, device: device.clone(), path: dir.to_path_buf() })
+        Ok(Dinov2 { model: Net::Candle(model), arch, device: device.clone(), path: dir.to_path_buf() })
     }
 
     pub fn arch(&self) -> &Arch {
@@ -566,10 +593,18 @@ impl Dinov2 {
             return Err(Error::invalid_argument("pixels", format!("{:?}", pixels.dims()), why));
         }
         let run = || -> candle_core::Result<Tensor> {
-            let last = self.arch.depth - 1;
-            // (layers, batch, tokens, dim) with layers = batch = 1.
-            let out = self.model.get_intermediate_layers(pixels, &[last], false, false, true)?;
-            out.squeeze(0)?.squeeze(0)?.to_device(&Device::Cpu)?.to_dtype(DType::F32)
+            match &self.model {
+                Net::Cpu(vit) => {
+                    let px = pixels.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+                    Tensor::from_vec(vit.forward(&px), (GRID * GRID, self.arch.dim), &Device::Cpu)
+                }
+                Net::Candle(model) => {
+                    let last = self.arch.depth - 1;
+                    // (layers, batch, tokens, dim) with layers = batch = 1.
+                    let out = model.get_intermediate_layers(pixels, &[last], false, false, true)?;
+                    out.squeeze(0)?.squeeze(0)?.to_device(&Device::Cpu)?.to_dtype(DType::F32)
+                }
+            }
         };
         run().map_err(|e| Error::internal(format!("dinov2 forward: {e}")))
     }
@@ -821,6 +856,33 @@ mod tests {
         let e = Dinov2::load(folder(&narrow, None).path(), &Device::Cpu).unwrap_err();
         assert_eq!(e.code, ErrorCode::ModelUnavailable);
         assert!(e.message.contains("cls_token"), "{}", e.message);
+    }
+
+    #[test]
+    fn cpu_forward_matches_candle_transformers_blocks() {
+        // The two forwards on one tanh-GELU checkpoint (the GELU both compute), 64 wide, 2
+        // heads, 2 blocks, weights at scales where every part of a block matters.
+        let d = 64;
+        let mut w = transformers_weights_of(d, 2);
+        for (name, t) in w.iter_mut() {
+            if name.contains("lambda1") {
+                *t = (t.abs().unwrap() + 0.1).unwrap();
+            }
+        }
+        let mut c = config(2);
+        c["hidden_size"] = serde_json::json!(d);
+        let dir = folder(&w, Some(&c));
+        let (cpu, cdl) = (
+            Dinov2::load_on(dir.path(), &Device::Cpu, false).unwrap(),
+            Dinov2::load_on(dir.path(), &Device::Cpu, true).unwrap(),
+        );
+        assert!(matches!(cpu.model, Net::Cpu(_)) && matches!(cdl.model, Net::Candle(_)));
+        let img = RgbImage::from_fn(518, 518, |x, y| image::Rgb([(x % 251) as u8, (y * 3 % 256) as u8, ((x ^ y) % 256) as u8]));
+        let (a, b) = (cpu.patch_features(&img).unwrap().data, cdl.patch_features(&img).unwrap().data);
+        let num: f64 = a.iter().zip(&b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+        let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+        let e = (num / den).sqrt();
+        assert!(e < 1e-5, "relative L2 {e:.3e}");
     }
 
     #[test]

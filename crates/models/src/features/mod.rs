@@ -24,6 +24,7 @@ pub mod onnx;
 pub mod pca;
 pub mod sets;
 pub mod xfeat;
+mod vit;
 
 use serde::{Deserialize, Serialize};
 

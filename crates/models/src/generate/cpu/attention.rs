@@ -50,12 +50,46 @@ impl CustomOp3 for AttentionOp {
         }
         let (heads, d) = (self.heads, c / self.heads);
         crate::generate::profile::flops(crate::generate::profile::Op::Attention, 4 * (b * n * m * c) as u64);
+        let mut out = vec![0f32; b * n * c];
+        let rows = Rows { q, q_stride: c, k, v, kv_stride: c };
+        attend(&rows, b, n, m, heads, d, self.scale, &mut out, c);
+        Ok((CpuStorage::F32(out), Shape::from((b, n, c))))
+    }
+}
+
+/// Query rows `q_stride` floats apart, key and value rows `kv_stride` apart, each row holding the
+/// heads side by side from its first float: `(B, N, heads * d)` tensors have strides
+/// `heads * d`; a fused `[q | k | v]` projection output has `3 * heads * d` with `k` and `v`
+/// starting `heads * d` and `2 * heads * d` floats in.
+pub(crate) struct Rows<'a> {
+    pub q: &'a [f32],
+    pub q_stride: usize,
+    pub k: &'a [f32],
+    pub v: &'a [f32],
+    pub kv_stride: usize,
+}
+
+/// Multi-head attention of `b` images, `n` queries over `m` keys each, written to `out` (rows
+/// `os` floats apart, heads side by side like the inputs).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn attend(r: &Rows, b: usize, n: usize, m: usize, heads: usize, d: usize, scale: f32, out: &mut [f32], os: usize) {
+    let (qs, kvs) = (r.q_stride, r.kv_stride);
+    let last = |rows: usize, stride: usize| (rows.max(1) - 1) * stride + heads * d;
+    assert!(
+        r.q.len() >= last(b * n, qs)
+            && r.k.len() >= last(b * m, kvs)
+            && r.v.len() >= last(b * m, kvs)
+            && out.len() >= last(b * n, os)
+            && heads * d <= qs.min(kvs).min(os),
+        "attention: rows shorter than their strides say"
+    );
+    if b * n * m == 0 {
+        return;
+    }
         let rows = (SCORE_FLOATS / m.max(1)).clamp(1, n.max(1));
         let blocks = n.div_ceil(rows);
-        let mut out = vec![0f32; b * n * c];
         let optr = SendPtr(out.as_mut_ptr());
-        let scale = self.scale;
-        (0..b * heads * blocks).into_par_iter().for_each_init(
+                (0..b * heads * blocks).into_par_iter().for_each_init(
             || vec![0f32; rows * m],
             |scores, task| {
                 let (bh, blk) = (task / blocks, task % blocks);
@@ -63,13 +97,13 @@ impl CustomOp3 for AttentionOp {
                 let r0 = blk * rows;
                 let nr = rows.min(n - r0);
                 let s = &mut scores[..nr * m];
-                let qp = q[(bi * n + r0) * c + h * d..].as_ptr();
-                let kp = k[bi * m * c + h * d..].as_ptr();
-                let vp = v[bi * m * c + h * d..].as_ptr();
-                // SAFETY: q rows r0..r0+nr of image bi, head h, are `c` apart; k/v rows 0..m
-                // likewise; the output block (rows r0..r0+nr, columns h*d..h*d+d of image bi)
+                let qp = r.q[(bi * n + r0) * qs + h * d..].as_ptr();
+                let kp = r.k[bi * m * kvs + h * d..].as_ptr();
+                let vp = r.v[bi * m * kvs + h * d..].as_ptr();
+                // SAFETY: q rows r0..r0+nr of image bi, head h, are `qs` apart; k/v rows 0..m
+                // `kvs` apart (bounds checked above); the output block (rows r0..r0+nr, columns h*d..h*d+d of image bi)
                 // belongs to this task only.
-                let op = unsafe { optr.get().add((bi * n + r0) * c + h * d) };
+                let op = unsafe { optr.get().add((bi * n + r0) * os + h * d) };
                 unsafe {
                     // S (nr x m) = scale * Q (nr x d) K^T (d x m)
                     gemm::gemm(
@@ -82,9 +116,9 @@ impl CustomOp3 for AttentionOp {
                         false,
                         qp,
                         1,
-                        c as isize,
+                        qs as isize,
                         kp,
-                        c as isize,
+                        kvs as isize,
                         1,
                         0.0,
                         scale,
@@ -104,14 +138,14 @@ impl CustomOp3 for AttentionOp {
                         m,
                         op,
                         1,
-                        c as isize,
+                        os as isize,
                         false,
                         s.as_ptr(),
                         1,
                         m as isize,
                         vp,
                         1,
-                        c as isize,
+                        kvs as isize,
                         0.0,
                         1.0,
                         false,
@@ -120,7 +154,7 @@ impl CustomOp3 for AttentionOp {
                         gemm::Parallelism::None,
                     );
                     for (i, f) in inv.iter().enumerate() {
-                        let row = std::slice::from_raw_parts_mut(op.add(i * c), d);
+                        let row = std::slice::from_raw_parts_mut(op.add(i * os), d);
                         for x in row {
                             *x *= f;
                         }
@@ -128,8 +162,6 @@ impl CustomOp3 for AttentionOp {
                 }
             },
         );
-        Ok((CpuStorage::F32(out), Shape::from((b, n, c))))
-    }
 }
 
 #[cfg(test)]

@@ -19,8 +19,22 @@ fn run(x: &[f32], xl: &Layout, wt: &[f32], wl: &Layout, bias: Option<&[f32]>) ->
     if let Some(b) = bias {
         out.par_chunks_mut(d_out).for_each(|r| r.copy_from_slice(b));
     }
+    matmul_acc(rows, d_in, d_out, x, wt, &mut out, bias.is_some());
+    if let Some(last) = dims.last_mut() {
+        *last = d_out;
+    }
+    Ok((CpuStorage::F32(out), Shape::from(dims)))
+}
+
+/// `out (rows x d_out) = [out +] x (rows x d_in) wt (d_in x d_out)`, all row-major, on gemm's
+/// threads; `accumulate` keeps what `out` holds (a bias, a residual stream).
+pub(crate) fn matmul_acc(rows: usize, d_in: usize, d_out: usize, x: &[f32], wt: &[f32], out: &mut [f32], accumulate: bool) {
+    assert!(
+        x.len() >= rows * d_in && wt.len() >= d_in * d_out && out.len() >= rows * d_out,
+        "matmul: operands shorter than {rows}x{d_in} by {d_in}x{d_out}"
+    );
     let o = SendPtr(out.as_mut_ptr());
-    // SAFETY: out is rows x d_out row-major, x rows x d_in, wt d_in x d_out.
+    // SAFETY: out is rows x d_out row-major, x rows x d_in, wt d_in x d_out (checked above).
     unsafe {
         gemm::gemm(
             rows,
@@ -29,7 +43,7 @@ fn run(x: &[f32], xl: &Layout, wt: &[f32], wl: &Layout, bias: Option<&[f32]>) ->
             o.get(),
             1,
             d_out as isize,
-            bias.is_some(),
+            accumulate,
             x.as_ptr(),
             1,
             d_in as isize,
@@ -44,10 +58,6 @@ fn run(x: &[f32], xl: &Layout, wt: &[f32], wl: &Layout, bias: Option<&[f32]>) ->
             gemm_par(),
         );
     }
-    if let Some(last) = dims.last_mut() {
-        *last = d_out;
-    }
-    Ok((CpuStorage::F32(out), Shape::from(dims)))
 }
 
 impl CustomOp2 for LinearOp {

@@ -105,6 +105,36 @@ fn geglu_body<M: MulAdd>(hg: &[f32], out: &mut [f32]) {
     }
 }
 
+/// GELU in place: exact (erf, as above) or PyTorch's tanh approximation, with
+/// `tanh(u) = 1 - 2 / (1 + exp(2u))` (exp saturates cleanly at both ends).
+#[inline(always)]
+fn gelu_body<M: MulAdd>(x: &mut [f32], erf: bool) {
+    if erf {
+        for v in x.iter_mut() {
+            *v = 0.5 * *v * (1.0 + erf1::<M>(*v * std::f32::consts::FRAC_1_SQRT_2));
+        }
+    } else {
+        const K: f32 = 0.797_884_6; // sqrt(2 / pi)
+        for v in x.iter_mut() {
+            let u = K * M::ma(0.044_715 * *v * *v, *v, *v);
+            let tanh = 1.0 - 2.0 / (1.0 + exp1::<M>(2.0 * u));
+            *v = 0.5 * *v * (1.0 + tanh);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn gelu_avx512(x: &mut [f32], erf: bool) {
+    gelu_body::<Fused>(x, erf)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn gelu_avx2(x: &mut [f32], erf: bool) {
+    gelu_body::<Fused>(x, erf)
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
 unsafe fn softmax_avx512(row: &mut [f32]) -> f32 {
@@ -168,6 +198,20 @@ pub fn geglu(hg: &[f32], out: &mut [f32], inner: usize) {
             _ => {}
         }
         geglu_body::<Plain>(x, o)
+    });
+}
+
+/// GELU of every element in place (`erf`: exact; else the tanh approximation), in parallel.
+pub fn gelu(x: &mut [f32], erf: bool) {
+    x.par_chunks_mut(1 << 14).for_each(|c| {
+        #[cfg(target_arch = "x86_64")]
+        match simd_level() {
+            // SAFETY: the CPU supports the enabled features (checked at run time).
+            2 => return unsafe { gelu_avx512(c, erf) },
+            1 => return unsafe { gelu_avx2(c, erf) },
+            _ => {}
+        }
+        gelu_body::<Plain>(c, erf)
     });
 }
 
@@ -325,6 +369,23 @@ mod tests {
             s += (-t * t).exp();
         }
         s * h * 2.0 / std::f64::consts::PI.sqrt()
+    }
+
+    #[test]
+    fn gelu_matches_both_definitions() {
+        let xs: Vec<f32> = (-1200..1200).map(|i| i as f32 * 0.01).collect();
+        let (mut e, mut t) = (xs.clone(), xs.clone());
+        gelu(&mut e, true);
+        gelu(&mut t, false);
+        for ((&x, &e), &t) in xs.iter().zip(&e).zip(&t) {
+            let xd = x as f64;
+            let want_e = 0.5 * xd * (1.0 + libm_erf(xd / 2f64.sqrt()));
+            let u = (2.0 / std::f64::consts::PI).sqrt() * (xd + 0.044715 * xd.powi(3));
+            let want_t = 0.5 * xd * (1.0 + u.tanh());
+            let tol = 1e-6 * (1.0 + xd.abs());
+            assert!((e as f64 - want_e).abs() < tol, "erf gelu({x}): {e} vs {want_e}");
+            assert!((t as f64 - want_t).abs() < tol, "tanh gelu({x}): {t} vs {want_t}");
+        }
     }
 
     #[test]

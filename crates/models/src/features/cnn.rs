@@ -5,10 +5,12 @@
 //!
 //! Why not candle's own ops: on 640x480 inputs with 8-64 channels candle 0.11's CPU conv2d re-lays
 //! weights and input on one thread per call, and its upsampling has no align-corners variant;
-//! these run in parallel on the project's conv kernel (`generate::cpu::conv`).
+//! these run in parallel on the project's conv kernels (`generate::cpu::direct` for 3x3,
+//! `generate::cpu::conv`'s im2col + gemm for the rest).
 
 use crate::error::{Error, ErrorCode, Result};
 use crate::generate::cpu::conv::Conv2dOp;
+use crate::generate::cpu::direct::Direct3x3;
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::Path;
@@ -42,6 +44,9 @@ pub struct Conv {
     pub pad: usize,
     pub weight: Vec<f32>,
     pub bias: Vec<f32>,
+    /// The 3x3 kernel's packed weights, made on first use (`fold_batch_norm` clears it; the
+    /// weights are not to be changed otherwise once the convolution has run).
+    direct: std::sync::OnceLock<Direct3x3>,
 }
 
 impl Conv {
@@ -50,7 +55,7 @@ impl Conv {
     pub fn new(weight: Vec<f32>, shape: [usize; 4], bias: Option<Vec<f32>>, stride: usize) -> Conv {
         let [c_out, c_in, k, _] = shape;
         let bias = bias.unwrap_or_else(|| vec![0.0; c_out]);
-        Conv { c_out, c_in, k, stride, pad: k / 2, weight, bias }
+        Conv { c_out, c_in, k, stride, pad: k / 2, weight, bias, direct: Default::default() }
     }
 
     /// Fold an inference-mode batch norm that follows this convolution into it:
@@ -64,6 +69,7 @@ impl Conv {
         eps: f32,
     ) -> Conv {
         let per_out = self.c_in * self.k * self.k;
+        self.direct = Default::default();
         for o in 0..self.c_out {
             let s = gamma[o] / (var[o] + eps).sqrt();
             self.weight[o * per_out..(o + 1) * per_out].iter_mut().for_each(|w| *w *= s);
@@ -79,6 +85,14 @@ impl Conv {
     pub fn forward(&self, x: &Planes, relu: bool) -> Result<Planes> {
         if x.c != self.c_in {
             return Err(Error::internal(format!("conv: input has {} channels, expected {}", x.c, self.c_in)));
+        }
+        if self.k == 3 && self.pad == 1 && (1..=2).contains(&self.stride) {
+            // 3x3 (every one in both nets): the direct kernel, ReLU fused.
+            let k = self.direct.get_or_init(|| {
+                Direct3x3::new(&self.weight, &self.bias, self.c_out, self.c_in, self.stride)
+            });
+            let (data, h, w) = k.run(&x.data, x.h, x.w, relu);
+            return Ok(Planes { c: self.c_out, h, w, data });
         }
         let op = Conv2dOp { stride: self.stride, padding: self.pad };
         // Few output channels, many positions: the transposed gemm (see `run_oriented`).

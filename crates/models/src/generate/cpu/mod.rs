@@ -6,6 +6,7 @@
 
 pub mod attention;
 pub mod conv;
+pub mod direct;
 pub mod linear;
 pub mod math;
 

@@ -290,9 +290,13 @@ impl Alike {
         let mut scores = vec![0f32; n];
         let (dp, sp) = (SendPtr(descriptors.as_mut_ptr()), SendPtr(scores.as_mut_ptr()));
         let c1 = x1.c;
+        let widest = coarse.iter().map(|f| f.w).max().unwrap_or(0);
         ys.par_iter().enumerate().for_each_init(
-            || (vec![0f32; c1 * nx], vec![0f32; dim * nx], vec![0f32; dim * nx], vec![0f32; (dim + 1) * nx]),
-            |(g, cat, mid, out), (iy, &y)| {
+            || {
+                let v = |n: usize| vec![0f32; n];
+                (v(c1 * nx), v(dim * nx), v(dim * nx), v((dim + 1) * nx), v(widest))
+            },
+            |(g, cat, mid, out, blend), (iy, &y)| {
                 for c in 0..c1 {
                     let src = &x1.plane(c)[y * wp..(y + 1) * wp];
                     g[c * nx..(c + 1) * nx].iter_mut().zip(xs).for_each(|(d, &x)| *d = src[x]);
@@ -301,14 +305,18 @@ impl Alike {
                 for (k, (f, (ay, ax))) in coarse.iter().zip(&axes).enumerate() {
                     let (dst, plane_len) = (&mut cat[(k + 1) * q * nx..(k + 2) * q * nx], f.h * f.w);
                     let (i0, i1, fy) = (ay.i0[iy], ay.i1[iy], ay.f[iy]);
+                    // Separable: the two source rows blended first at the coarse width (one
+                    // vectorised pass), then one gather pair per output pixel instead of two.
+                    let v = &mut blend[..f.w];
                     for c in 0..f.c {
                         let plane = &f.data[c * plane_len..(c + 1) * plane_len];
                         let (r0, r1) = (&plane[i0 * f.w..(i0 + 1) * f.w], &plane[i1 * f.w..(i1 + 1) * f.w]);
+                        for ((v, a), b) in v.iter_mut().zip(r0).zip(r1) {
+                            *v = (1.0 - fy) * a + fy * b;
+                        }
                         for (j, d) in dst[c * nx..(c + 1) * nx].iter_mut().enumerate() {
                             let (a, b, fx) = (ax.i0[j], ax.i1[j], ax.f[j]);
-                            let top = (1.0 - fx) * r0[a] + fx * r0[b];
-                            let bottom = (1.0 - fx) * r1[a] + fx * r1[b];
-                            *d = (1.0 - fy) * top + fy * bottom;
+                            *d = (1.0 - fx) * v[a] + fx * v[b];
                         }
                     }
                 }

@@ -290,33 +290,43 @@ impl Alike {
         let mut scores = vec![0f32; n];
         let (dp, sp) = (SendPtr(descriptors.as_mut_ptr()), SendPtr(scores.as_mut_ptr()));
         let c1 = x1.c;
-        let widest = coarse.iter().map(|f| f.w).max().unwrap_or(0);
+        // Bilinear upsampling, horizontal pass first (PyTorch's order of operations): every coarse
+        // row interpolated once onto the output columns, so the per-row work below is one
+        // vectorised vertical blend instead of four gathers per pixel and channel.
+        let wide: Vec<Vec<f32>> = coarse
+            .iter()
+            .zip(&axes)
+            .map(|(f, (_, ax))| {
+                let mut rows = vec![0f32; f.c * f.h * nx];
+                rows.par_chunks_mut(nx).zip(f.data.par_chunks(f.w)).for_each(|(d, src)| {
+                    for (j, d) in d.iter_mut().enumerate() {
+                        let (a, b, fx) = (ax.i0[j], ax.i1[j], ax.f[j]);
+                        *d = (1.0 - fx) * src[a] + fx * src[b];
+                    }
+                });
+                rows
+            })
+            .collect();
         ys.par_iter().enumerate().for_each_init(
             || {
                 let v = |n: usize| vec![0f32; n];
-                (v(c1 * nx), v(dim * nx), v(dim * nx), v((dim + 1) * nx), v(widest))
+                (v(c1 * nx), v(dim * nx), v(dim * nx), v((dim + 1) * nx))
             },
-            |(g, cat, mid, out, blend), (iy, &y)| {
+            |(g, cat, mid, out), (iy, &y)| {
                 for c in 0..c1 {
                     let src = &x1.plane(c)[y * wp..(y + 1) * wp];
                     g[c * nx..(c + 1) * nx].iter_mut().zip(xs).for_each(|(d, &x)| *d = src[x]);
                 }
                 matmul(&self.aggregate[0].weight, q, c1, g, nx, &mut cat[..q * nx], true);
-                for (k, (f, (ay, ax))) in coarse.iter().zip(&axes).enumerate() {
-                    let (dst, plane_len) = (&mut cat[(k + 1) * q * nx..(k + 2) * q * nx], f.h * f.w);
+                for (k, (f, (ay, _))) in coarse.iter().zip(&axes).enumerate() {
+                    let dst = &mut cat[(k + 1) * q * nx..(k + 2) * q * nx];
                     let (i0, i1, fy) = (ay.i0[iy], ay.i1[iy], ay.f[iy]);
-                    // Separable: the two source rows blended first at the coarse width (one
-                    // vectorised pass), then one gather pair per output pixel instead of two.
-                    let v = &mut blend[..f.w];
-                    for c in 0..f.c {
-                        let plane = &f.data[c * plane_len..(c + 1) * plane_len];
-                        let (r0, r1) = (&plane[i0 * f.w..(i0 + 1) * f.w], &plane[i1 * f.w..(i1 + 1) * f.w]);
-                        for ((v, a), b) in v.iter_mut().zip(r0).zip(r1) {
-                            *v = (1.0 - fy) * a + fy * b;
-                        }
-                        for (j, d) in dst[c * nx..(c + 1) * nx].iter_mut().enumerate() {
-                            let (a, b, fx) = (ax.i0[j], ax.i1[j], ax.f[j]);
-                            *d = (1.0 - fx) * v[a] + fx * v[b];
+                    let rows = &wide[k];
+                    for (c, d) in dst.chunks_exact_mut(nx).enumerate().take(f.c) {
+                        let plane = &rows[c * f.h * nx..(c + 1) * f.h * nx];
+                        let (r0, r1) = (&plane[i0 * nx..(i0 + 1) * nx], &plane[i1 * nx..(i1 + 1) * nx]);
+                        for ((d, a), b) in d.iter_mut().zip(r0).zip(r1) {
+                            *d = (1.0 - fy) * a + fy * b;
                         }
                     }
                 }

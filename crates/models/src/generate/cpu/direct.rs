@@ -65,13 +65,18 @@ impl Direct3x3 {
         let pw = tiles * TW + 2;
         let rows = h + 2;
         let xp = pad_phases(x, self.c_in, h, w, s, pw);
-        let mut out = vec![0f32; self.c_out * oh * ow];
+        // Not zeroed first: the row tasks write every output element exactly once (zeroing
+        // megabytes per layer showed up as a tenth of ALIKE's time).
+        let len = self.c_out * oh * ow;
+        let mut out: Vec<f32> = Vec::with_capacity(len);
         let optr = SendPtr(out.as_mut_ptr());
         let g = Rowing { c_in: self.c_in, c_out: self.c_out, s, pw, rows, tiles, oh, ow };
         (0..oh).into_par_iter().for_each(|oy| {
-            // SAFETY: task `oy` writes row `oy` of every output plane only.
+            // SAFETY: task `oy` writes row `oy` of every output plane only, inside the capacity.
             unsafe { self.row(&xp, &g, oy, optr, relu) };
         });
+        // SAFETY: every (channel, row, column) of the c_out x oh x ow output was written above.
+        unsafe { out.set_len(len) };
         (out, oh, ow)
     }
 
@@ -105,26 +110,38 @@ struct Rowing {
 /// `xp[((c * rows + r) * s + p) * pw + j]` = padded pixel (r, s * j + p), zero past the input.
 fn pad_phases(x: &[f32], c_in: usize, h: usize, w: usize, s: usize, pw: usize) -> Vec<f32> {
     let rows = h + 2;
-    let mut xp = vec![0f32; c_in * rows * s * pw];
-    xp.par_chunks_mut(s * pw).enumerate().for_each(|(cr, dst)| {
+    let len = c_in * rows * s * pw;
+    let mut xp: Vec<f32> = Vec::with_capacity(len);
+    // Each padded row written whole (zeros and copies), so the buffer is never zeroed first.
+    xp.spare_capacity_mut()[..len].par_chunks_mut(s * pw).enumerate().for_each(|(cr, dst)| {
         let (c, r) = (cr / rows, cr % rows);
+        let zero = std::mem::MaybeUninit::new(0f32);
         if r == 0 || r > h {
+            dst.fill(zero);
             return;
         }
         let src = &x[(c * h + r - 1) * w..(c * h + r) * w];
         if s == 1 {
-            dst[1..=w].copy_from_slice(src);
+            dst[0] = zero;
+            for (d, v) in dst[1..=w].iter_mut().zip(src) {
+                d.write(*v);
+            }
+            dst[w + 1..].fill(zero);
         } else {
             // Padded column q = input column q - 1: even q to phase 0 at q / 2, odd q to phase 1.
             let (even, odd) = dst.split_at_mut(pw);
+            even.fill(zero);
+            odd.fill(zero);
             for (d, v) in even[1..].iter_mut().zip(src.iter().skip(1).step_by(2)) {
-                *d = *v;
+                d.write(*v);
             }
             for (d, v) in odd.iter_mut().zip(src.iter().step_by(2)) {
-                *d = *v;
+                d.write(*v);
             }
         }
     });
+    // SAFETY: every chunk of the first `len` elements was written above.
+    unsafe { xp.set_len(len) };
     xp
 }
 

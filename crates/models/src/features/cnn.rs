@@ -88,9 +88,9 @@ impl Conv {
         }
         if self.k == 3 && self.pad == 1 && (1..=2).contains(&self.stride) {
             // 3x3 (every one in both nets): the direct kernel, ReLU fused.
-            let k = self.direct.get_or_init(|| {
-                Direct3x3::new(&self.weight, &self.bias, self.c_out, self.c_in, self.stride)
-            });
+            let k = self
+                .direct
+                .get_or_init(|| Direct3x3::new(&self.weight, &self.bias, self.c_out, self.c_in, self.stride));
             let (data, h, w) = k.run(&x.data, x.h, x.w, relu);
             return Ok(Planes { c: self.c_out, h, w, data });
         }

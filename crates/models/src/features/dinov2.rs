@@ -535,8 +535,14 @@ impl Dinov2 {
             (arch, from_transformers(tensors, &arch, &file)?)
         };
         if !candle {
-            let vit = Vit::new(mapped, &arch).map_err(|e| unavailable(&file, format!("preparing weights: {e}")))?;
-            return Ok(Dinov2 { model: Net::Cpu(vit), arch, device: device.clone(), path: dir.to_path_buf() });
+            let vit =
+                Vit::new(mapped, &arch).map_err(|e| unavailable(&file, format!("preparing weights: {e}")))?;
+            return Ok(Dinov2 {
+                model: Net::Cpu(vit),
+                arch,
+                device: device.clone(),
+                path: dir.to_path_buf(),
+            });
         }
         if arch.gelu == Gelu::Erf {
             tracing::debug!(
@@ -877,7 +883,9 @@ mod tests {
             Dinov2::load_on(dir.path(), &Device::Cpu, true).unwrap(),
         );
         assert!(matches!(cpu.model, Net::Cpu(_)) && matches!(cdl.model, Net::Candle(_)));
-        let img = RgbImage::from_fn(518, 518, |x, y| image::Rgb([(x % 251) as u8, (y * 3 % 256) as u8, ((x ^ y) % 256) as u8]));
+        let img = RgbImage::from_fn(518, 518, |x, y| {
+            image::Rgb([(x % 251) as u8, (y * 3 % 256) as u8, ((x ^ y) % 256) as u8])
+        });
         let (a, b) = (cpu.patch_features(&img).unwrap().data, cdl.patch_features(&img).unwrap().data);
         let num: f64 = a.iter().zip(&b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
         let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();

@@ -23,8 +23,8 @@ pub mod lift;
 pub mod onnx;
 pub mod pca;
 pub mod sets;
-pub mod xfeat;
 mod vit;
+pub mod xfeat;
 
 use serde::{Deserialize, Serialize};
 

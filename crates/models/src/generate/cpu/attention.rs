@@ -72,7 +72,17 @@ pub(crate) struct Rows<'a> {
 /// Multi-head attention of `b` images, `n` queries over `m` keys each, written to `out` (rows
 /// `os` floats apart, heads side by side like the inputs).
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn attend(r: &Rows, b: usize, n: usize, m: usize, heads: usize, d: usize, scale: f32, out: &mut [f32], os: usize) {
+pub(crate) fn attend(
+    r: &Rows,
+    b: usize,
+    n: usize,
+    m: usize,
+    heads: usize,
+    d: usize,
+    scale: f32,
+    out: &mut [f32],
+    os: usize,
+) {
     let (qs, kvs) = (r.q_stride, r.kv_stride);
     let last = |rows: usize, stride: usize| (rows.max(1) - 1) * stride + heads * d;
     assert!(
@@ -86,82 +96,81 @@ pub(crate) fn attend(r: &Rows, b: usize, n: usize, m: usize, heads: usize, d: us
     if b * n * m == 0 {
         return;
     }
-        let rows = (SCORE_FLOATS / m.max(1)).clamp(1, n.max(1));
-        let blocks = n.div_ceil(rows);
-        let optr = SendPtr(out.as_mut_ptr());
-                (0..b * heads * blocks).into_par_iter().for_each_init(
-            || vec![0f32; rows * m],
-            |scores, task| {
-                let (bh, blk) = (task / blocks, task % blocks);
-                let (bi, h) = (bh / heads, bh % heads);
-                let r0 = blk * rows;
-                let nr = rows.min(n - r0);
-                let s = &mut scores[..nr * m];
-                let qp = r.q[(bi * n + r0) * qs + h * d..].as_ptr();
-                let kp = r.k[bi * m * kvs + h * d..].as_ptr();
-                let vp = r.v[bi * m * kvs + h * d..].as_ptr();
-                // SAFETY: q rows r0..r0+nr of image bi, head h, are `qs` apart; k/v rows 0..m
-                // `kvs` apart (bounds checked above); the output block (rows r0..r0+nr, columns h*d..h*d+d of image bi)
-                // belongs to this task only.
-                let op = unsafe { optr.get().add((bi * n + r0) * os + h * d) };
-                unsafe {
-                    // S (nr x m) = scale * Q (nr x d) K^T (d x m)
-                    gemm::gemm(
-                        nr,
-                        m,
-                        d,
-                        s.as_mut_ptr(),
-                        1,
-                        m as isize,
-                        false,
-                        qp,
-                        1,
-                        qs as isize,
-                        kp,
-                        kvs as isize,
-                        1,
-                        0.0,
-                        scale,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
-                    );
-                }
-                let inv: Vec<f32> =
-                    s.chunks_exact_mut(m).map(|row| 1.0 / softmax_unnormalised(row)).collect();
-                unsafe {
-                    // O (nr x d) = P (nr x m) V (m x d), written into the (B, N, C) output.
-                    gemm::gemm(
-                        nr,
-                        d,
-                        m,
-                        op,
-                        1,
-                        os as isize,
-                        false,
-                        s.as_ptr(),
-                        1,
-                        m as isize,
-                        vp,
-                        1,
-                        kvs as isize,
-                        0.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
-                    );
-                    for (i, f) in inv.iter().enumerate() {
-                        let row = std::slice::from_raw_parts_mut(op.add(i * os), d);
-                        for x in row {
-                            *x *= f;
-                        }
+    let rows = (SCORE_FLOATS / m.max(1)).clamp(1, n.max(1));
+    let blocks = n.div_ceil(rows);
+    let optr = SendPtr(out.as_mut_ptr());
+    (0..b * heads * blocks).into_par_iter().for_each_init(
+        || vec![0f32; rows * m],
+        |scores, task| {
+            let (bh, blk) = (task / blocks, task % blocks);
+            let (bi, h) = (bh / heads, bh % heads);
+            let r0 = blk * rows;
+            let nr = rows.min(n - r0);
+            let s = &mut scores[..nr * m];
+            let qp = r.q[(bi * n + r0) * qs + h * d..].as_ptr();
+            let kp = r.k[bi * m * kvs + h * d..].as_ptr();
+            let vp = r.v[bi * m * kvs + h * d..].as_ptr();
+            // SAFETY: q rows r0..r0+nr of image bi, head h, are `qs` apart; k/v rows 0..m
+            // `kvs` apart (bounds checked above); the output block (rows r0..r0+nr, columns h*d..h*d+d of image bi)
+            // belongs to this task only.
+            let op = unsafe { optr.get().add((bi * n + r0) * os + h * d) };
+            unsafe {
+                // S (nr x m) = scale * Q (nr x d) K^T (d x m)
+                gemm::gemm(
+                    nr,
+                    m,
+                    d,
+                    s.as_mut_ptr(),
+                    1,
+                    m as isize,
+                    false,
+                    qp,
+                    1,
+                    qs as isize,
+                    kp,
+                    kvs as isize,
+                    1,
+                    0.0,
+                    scale,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+            let inv: Vec<f32> = s.chunks_exact_mut(m).map(|row| 1.0 / softmax_unnormalised(row)).collect();
+            unsafe {
+                // O (nr x d) = P (nr x m) V (m x d), written into the (B, N, C) output.
+                gemm::gemm(
+                    nr,
+                    d,
+                    m,
+                    op,
+                    1,
+                    os as isize,
+                    false,
+                    s.as_ptr(),
+                    1,
+                    m as isize,
+                    vp,
+                    1,
+                    kvs as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+                for (i, f) in inv.iter().enumerate() {
+                    let row = std::slice::from_raw_parts_mut(op.add(i * os), d);
+                    for x in row {
+                        *x *= f;
                     }
                 }
-            },
-        );
+            }
+        },
+    );
 }
 
 #[cfg(test)]

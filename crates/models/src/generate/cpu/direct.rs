@@ -160,7 +160,14 @@ unsafe fn row_fma(k: &Direct3x3, xp: &[f32], g: &Rowing, oy: usize, out: SendPtr
 
 /// The row kernel for either stride; `FUSED` uses `mul_add` (a real FMA where compiled with it).
 #[inline(always)]
-unsafe fn row_body<const FUSED: bool>(k: &Direct3x3, xp: &[f32], g: &Rowing, oy: usize, out: SendPtr, relu: bool) {
+unsafe fn row_body<const FUSED: bool>(
+    k: &Direct3x3,
+    xp: &[f32],
+    g: &Rowing,
+    oy: usize,
+    out: SendPtr,
+    relu: bool,
+) {
     unsafe {
         if g.s == 1 {
             row_strided::<FUSED, 1>(k, xp, g, oy, out, relu)
@@ -209,7 +216,8 @@ unsafe fn row_strided<const FUSED: bool, const S: usize>(
                     let base = ((ci * rows + oy * S + ky) * S) * pw + t * TW;
                     // One bounds check per phase; the taps below index inside it.
                     let even: &[f32; SEG] = xp[base..base + SEG].try_into().unwrap();
-                    let odd: &[f32; SEG] = if S == 2 { xp[base + pw..base + pw + SEG].try_into().unwrap() } else { even };
+                    let odd: &[f32; SEG] =
+                        if S == 2 { xp[base + pw..base + pw + SEG].try_into().unwrap() } else { even };
                     for kx in 0..3 {
                         let seg = if kx % S == 0 { even } else { odd };
                         let x = &seg[kx / S..kx / S + TW];
@@ -227,7 +235,8 @@ unsafe fn row_strided<const FUSED: bool, const S: usize>(
                     break;
                 }
                 // SAFETY: (oc, oy, x0..x0 + n) is inside the output and row oy is this task's.
-                let dst = unsafe { std::slice::from_raw_parts_mut(out.get().add((oc * oh + oy) * ow + x0), n) };
+                let dst =
+                    unsafe { std::slice::from_raw_parts_mut(out.get().add((oc * oh + oy) * ow + x0), n) };
                 for (d, v) in dst.iter_mut().zip(a) {
                     *d = if relu { v.max(0.0) } else { *v };
                 }
@@ -242,15 +251,20 @@ mod tests {
     use crate::generate::cpu::conv::Conv2dOp;
 
     fn filled(n: usize, seed: usize) -> Vec<f32> {
-        (0..n).map(|i| (((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0 - 1.0)).collect()
+        (0..n).map(|i| ((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0 - 1.0).collect()
     }
 
     #[test]
     fn matches_im2col_conv_at_both_strides() {
         // Widths around the tile (24) and odd sizes, channel counts off the 4-block.
-        for (c_in, c_out, s, h, w) in
-            [(1, 4, 1, 5, 7), (3, 8, 1, 9, 30), (5, 6, 2, 11, 49), (8, 24, 2, 8, 24), (2, 3, 1, 1, 1), (4, 5, 2, 2, 3)]
-        {
+        for (c_in, c_out, s, h, w) in [
+            (1, 4, 1, 5, 7),
+            (3, 8, 1, 9, 30),
+            (5, 6, 2, 11, 49),
+            (8, 24, 2, 8, 24),
+            (2, 3, 1, 1, 1),
+            (4, 5, 2, 2, 3),
+        ] {
             let x = filled(c_in * h * w, 1);
             let wt = filled(c_out * c_in * 9, 2);
             let b = filled(c_out, 3);

@@ -28,7 +28,15 @@ fn run(x: &[f32], xl: &Layout, wt: &[f32], wl: &Layout, bias: Option<&[f32]>) ->
 
 /// `out (rows x d_out) = [out +] x (rows x d_in) wt (d_in x d_out)`, all row-major, on gemm's
 /// threads; `accumulate` keeps what `out` holds (a bias, a residual stream).
-pub(crate) fn matmul_acc(rows: usize, d_in: usize, d_out: usize, x: &[f32], wt: &[f32], out: &mut [f32], accumulate: bool) {
+pub(crate) fn matmul_acc(
+    rows: usize,
+    d_in: usize,
+    d_out: usize,
+    x: &[f32],
+    wt: &[f32],
+    out: &mut [f32],
+    accumulate: bool,
+) {
     assert!(
         x.len() >= rows * d_in && wt.len() >= d_in * d_out && out.len() >= rows * d_out,
         "matmul: operands shorter than {rows}x{d_in} by {d_in}x{d_out}"

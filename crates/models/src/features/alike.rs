@@ -310,9 +310,9 @@ impl Alike {
         ys.par_iter().enumerate().for_each_init(
             || {
                 let v = |n: usize| vec![0f32; n];
-                (v(c1 * nx), v(dim * nx), v(dim * nx), v((dim + 1) * nx))
+                (v(c1 * nx), v(dim * nx), v(dim * nx), v((dim + 1) * nx), v(nx))
             },
-            |(g, cat, mid, out), (iy, &y)| {
+            |(g, cat, mid, out, norms), (iy, &y)| {
                 for c in 0..c1 {
                     let src = &x1.plane(c)[y * wp..(y + 1) * wp];
                     g[c * nx..(c + 1) * nx].iter_mut().zip(xs).for_each(|(d, &x)| *d = src[x]);
@@ -338,12 +338,20 @@ impl Alike {
                     None => cat,
                 };
                 matmul(&self.head2.weight, dim + 1, dim, feats, nx, out, false);
-                cnn::normalise_columns(&mut out[..dim * nx], dim, nx);
+                // L2 normalisation fused into the copy out (this closure already runs in
+                // parallel: no nested parallel pass, no second sweep over the rows).
+                norms.iter_mut().for_each(|s| *s = 0.0);
+                for row in out[..dim * nx].chunks_exact(nx) {
+                    norms.iter_mut().zip(row).for_each(|(s, v)| *s += v * v);
+                }
+                norms.iter_mut().for_each(|s| *s = 1.0 / s.sqrt().max(1e-12));
                 // SAFETY: row iy owns columns iy*nx..(iy+1)*nx of every channel of both outputs.
                 unsafe {
                     for c in 0..dim {
-                        let dst = dp.get().add(c * n + iy * nx);
-                        std::ptr::copy_nonoverlapping(out[c * nx..].as_ptr(), dst, nx);
+                        let dst = std::slice::from_raw_parts_mut(dp.get().add(c * n + iy * nx), nx);
+                        for ((d, v), s) in dst.iter_mut().zip(&out[c * nx..(c + 1) * nx]).zip(norms.iter()) {
+                            *d = v * s;
+                        }
                     }
                     for (j, v) in out[dim * nx..].iter().enumerate() {
                         *sp.get().add(iy * nx + j) = cnn::sigmoid(*v);

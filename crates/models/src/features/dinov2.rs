@@ -1,6 +1,7 @@
 //! DINOv2 ViT patch features, read from a weights folder: on the CPU through the project's own
-//! kernels (`super::vit`, exactly transformers' computation, about transformers' speed), on
-//! other devices through candle-transformers' `DinoVisionTransformer`.
+//! kernels (`super::vit`: exactly transformers' computation, in about half of transformers'
+//! time at 518x518 on 2 threads here), on other devices through candle-transformers'
+//! `DinoVisionTransformer`.
 //!
 //! The folder is what `facebook/dinov2-small` ships (transformers `Dinov2Model`: `config.json` +
 //! `model.safetensors`), or a torch-hub checkpoint in the key layout candle-transformers uses

@@ -1,9 +1,9 @@
 //! DINOv2's ViT forward on the CPU with the project's own kernels (`generate::cpu`: gemm-backed
 //! matmuls, the fused attention, vectorised GELU), for [`super::dinov2`].
 //!
-//! Why not candle-transformers' blocks: at 518x518 (1370 tokens) they spent most of a view in
-//! generic one-thread element-wise ops and fresh allocations, 3-6x transformers' time here
-//! (bench/fusion/RESULTS-learned.md). This forward keeps a handful of buffers per call, runs
+//! Why not candle-transformers' blocks: at 518x518 (1370 tokens) they spend much of a view in
+//! generic one-thread element-wise ops and fresh allocations: 1.2-1.6x transformers' time in the
+//! same run, this forward about 0.5x (`gpcr bench features --dinov2`, RESULTS-learned.md). This forward keeps a handful of buffers per call, runs
 //! every matmul on gemm's threads straight into its destination (biases pre-filled, residual
 //! updates accumulated into the stream), reads q/k/v from the fused projection in place, and
 //! computes exactly what transformers' `Dinov2Model` does: the checkpoint's LayerNorm eps (no

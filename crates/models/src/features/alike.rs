@@ -290,25 +290,43 @@ impl Alike {
         let mut scores = vec![0f32; n];
         let (dp, sp) = (SendPtr(descriptors.as_mut_ptr()), SendPtr(scores.as_mut_ptr()));
         let c1 = x1.c;
+        // Bilinear upsampling, horizontal pass first (PyTorch's order of operations): every coarse
+        // row interpolated once onto the output columns, so the per-row work below is one
+        // vectorised vertical blend instead of four gathers per pixel and channel.
+        let wide: Vec<Vec<f32>> = coarse
+            .iter()
+            .zip(&axes)
+            .map(|(f, (_, ax))| {
+                let mut rows = vec![0f32; f.c * f.h * nx];
+                rows.par_chunks_mut(nx).zip(f.data.par_chunks(f.w)).for_each(|(d, src)| {
+                    for (j, d) in d.iter_mut().enumerate() {
+                        let (a, b, fx) = (ax.i0[j], ax.i1[j], ax.f[j]);
+                        *d = (1.0 - fx) * src[a] + fx * src[b];
+                    }
+                });
+                rows
+            })
+            .collect();
         ys.par_iter().enumerate().for_each_init(
-            || (vec![0f32; c1 * nx], vec![0f32; dim * nx], vec![0f32; dim * nx], vec![0f32; (dim + 1) * nx]),
-            |(g, cat, mid, out), (iy, &y)| {
+            || {
+                let v = |n: usize| vec![0f32; n];
+                (v(c1 * nx), v(dim * nx), v(dim * nx), v((dim + 1) * nx), v(nx))
+            },
+            |(g, cat, mid, out, norms), (iy, &y)| {
                 for c in 0..c1 {
                     let src = &x1.plane(c)[y * wp..(y + 1) * wp];
                     g[c * nx..(c + 1) * nx].iter_mut().zip(xs).for_each(|(d, &x)| *d = src[x]);
                 }
                 matmul(&self.aggregate[0].weight, q, c1, g, nx, &mut cat[..q * nx], true);
-                for (k, (f, (ay, ax))) in coarse.iter().zip(&axes).enumerate() {
-                    let (dst, plane_len) = (&mut cat[(k + 1) * q * nx..(k + 2) * q * nx], f.h * f.w);
+                for (k, (f, (ay, _))) in coarse.iter().zip(&axes).enumerate() {
+                    let dst = &mut cat[(k + 1) * q * nx..(k + 2) * q * nx];
                     let (i0, i1, fy) = (ay.i0[iy], ay.i1[iy], ay.f[iy]);
-                    for c in 0..f.c {
-                        let plane = &f.data[c * plane_len..(c + 1) * plane_len];
-                        let (r0, r1) = (&plane[i0 * f.w..(i0 + 1) * f.w], &plane[i1 * f.w..(i1 + 1) * f.w]);
-                        for (j, d) in dst[c * nx..(c + 1) * nx].iter_mut().enumerate() {
-                            let (a, b, fx) = (ax.i0[j], ax.i1[j], ax.f[j]);
-                            let top = (1.0 - fx) * r0[a] + fx * r0[b];
-                            let bottom = (1.0 - fx) * r1[a] + fx * r1[b];
-                            *d = (1.0 - fy) * top + fy * bottom;
+                    let rows = &wide[k];
+                    for (c, d) in dst.chunks_exact_mut(nx).enumerate().take(f.c) {
+                        let plane = &rows[c * f.h * nx..(c + 1) * f.h * nx];
+                        let (r0, r1) = (&plane[i0 * nx..(i0 + 1) * nx], &plane[i1 * nx..(i1 + 1) * nx]);
+                        for ((d, a), b) in d.iter_mut().zip(r0).zip(r1) {
+                            *d = (1.0 - fy) * a + fy * b;
                         }
                     }
                 }
@@ -320,12 +338,20 @@ impl Alike {
                     None => cat,
                 };
                 matmul(&self.head2.weight, dim + 1, dim, feats, nx, out, false);
-                cnn::normalise_columns(&mut out[..dim * nx], dim, nx);
+                // L2 normalisation fused into the copy out (this closure already runs in
+                // parallel: no nested parallel pass, no second sweep over the rows).
+                norms.iter_mut().for_each(|s| *s = 0.0);
+                for row in out[..dim * nx].chunks_exact(nx) {
+                    norms.iter_mut().zip(row).for_each(|(s, v)| *s += v * v);
+                }
+                norms.iter_mut().for_each(|s| *s = 1.0 / s.sqrt().max(1e-12));
                 // SAFETY: row iy owns columns iy*nx..(iy+1)*nx of every channel of both outputs.
                 unsafe {
                     for c in 0..dim {
-                        let dst = dp.get().add(c * n + iy * nx);
-                        std::ptr::copy_nonoverlapping(out[c * nx..].as_ptr(), dst, nx);
+                        let dst = std::slice::from_raw_parts_mut(dp.get().add(c * n + iy * nx), nx);
+                        for ((d, v), s) in dst.iter_mut().zip(&out[c * nx..(c + 1) * nx]).zip(norms.iter()) {
+                            *d = v * s;
+                        }
                     }
                     for (j, v) in out[dim * nx..].iter().enumerate() {
                         *sp.get().add(iy * nx + j) = cnn::sigmoid(*v);

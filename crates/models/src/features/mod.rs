@@ -23,6 +23,7 @@ pub mod lift;
 pub mod onnx;
 pub mod pca;
 pub mod sets;
+mod vit;
 pub mod xfeat;
 
 use serde::{Deserialize, Serialize};

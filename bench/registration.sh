@@ -15,6 +15,7 @@
 #   GPCR_BENCH_VENV  python venv with open3d/kiss-matcher/small_gicp (default /tmp/o3d; made if missing)
 #   GPCR_PAIRS       where the suites live (default /tmp/pairs; built if missing)
 #   GPCR_CRATE       the gpcr crate to build (default: <repo>)
+#   GPCR_BIN         an already built gpcr binary to measure instead (skips the build)
 #   OMP_NUM_THREADS  threads for the peers (default 2)
 #
 # Outputs in DIR: <method>-<gap>.jsonl (results), .log (stderr), .time (GNU time -v),
@@ -139,8 +140,10 @@ for g in "${SUITE_LIST[@]}"; do
 done
 
 # ---------------------------------------------------------------- (c) gpcr build
-GPCR_BIN=""
-if has_method gpcr || has_method gpcr-color; then
+GPCR_BIN="${GPCR_BIN:-}"
+if [ -n "$GPCR_BIN" ]; then
+  [ -x "$GPCR_BIN" ] || die "GPCR_BIN=$GPCR_BIN is not an executable"
+elif has_method gpcr || has_method gpcr-color; then
   [ -f "$CRATE/Cargo.toml" ] || die "gpcr: no Cargo.toml in $CRATE (set GPCR_CRATE), cannot build"
   command -v cargo >/dev/null || die "gpcr: cargo not found"
   echo "== cargo build --release in $CRATE" >&2

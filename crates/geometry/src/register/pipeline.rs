@@ -8,8 +8,8 @@ use super::freespace::FreeSpaceScene;
 use super::hypotheses;
 use super::matching::{Features, Match, nearest_table, select_matches};
 use super::params::RegistrationParams;
-use super::quality::{self, Polished, Verdict};
-use super::refine::{IcpParams, RefineMethod, RefineTarget, plane_covariances, refine};
+use super::quality::{self, Verdict};
+use super::refine::{RefineMethod, RefineTarget, plane_covariances};
 use super::result::{
     Candidate, CloudSummary, Estimator, RegistrationResult, SupportingPair, Timings, matrix_rows,
 };

@@ -42,7 +42,7 @@ def main(suite, results, failing):
             vis = c.get("visibility") or {}
             fs = (c.get("stats") or {}).get("free_space_search") if isinstance(c.get("stats"), dict) else None
             fs_txt = ""
-            if fs:
+            if isinstance(fs, dict):
                 fs_txt = f" fs[{fs['shift']:.2f}m {fs['score_here']:.0f}->{fs['score_best']:.0f} a {fs['agree_here']}->{fs['agree_best']}{' T' if fs['taken'] else ''}]"
             rows.append(
                 f"    {c['estimator']:<10} {str(c['match_set']):<22} {cre:6.1f} {cte:6.1f} {'OK ' if ok(cre, cte) else 'BAD'}"

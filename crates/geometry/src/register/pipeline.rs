@@ -451,7 +451,15 @@ fn slide_back(
         searched.push(lead);
         let t0 = Instant::now();
         let pose = finals[lead].expect("admissible candidates have a pose");
-        let out = ctx.scene.search(&pose);
+        let Some(out) = ctx.scene.search(&pose) else {
+            if let serde_json::Value::Object(m) = &mut candidates[lead].stats {
+                m.insert(
+                    "free_space_search".into(),
+                    "skipped: the scene needs more grid cells than the search allows".into(),
+                );
+            }
+            return;
+        };
         let taken = selection::take_offer(&out, v, p);
         let report = serde_json::json!({
             "shift": out.shift,

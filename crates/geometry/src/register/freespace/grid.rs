@@ -62,6 +62,26 @@ impl Block {
         Block { origin, voxel, dims }
     }
 
+    /// The block that holds the bulk of `points` (the 0.5-99.5 percentiles per axis, so a few
+    /// stray far returns cannot blow the grid up) and `keep` (the sensor), one voxel of slack.
+    pub fn around_bulk(points: &[[f64; 3]], keep: [f64; 3], voxel: f64) -> Self {
+        if points.is_empty() {
+            return Block::around(std::iter::once(&keep), voxel);
+        }
+        let mut lo = [0.0; 3];
+        let mut hi = [0.0; 3];
+        let mut axis: Vec<f64> = Vec::with_capacity(points.len());
+        for k in 0..3 {
+            axis.clear();
+            axis.extend(points.iter().map(|p| p[k]));
+            let n = axis.len();
+            let (a, b) = (n / 200, (n - 1) - n / 200);
+            lo[k] = *axis.select_nth_unstable_by(a, f64::total_cmp).1;
+            hi[k] = *axis.select_nth_unstable_by(b, f64::total_cmp).1;
+        }
+        Block::around([lo, hi, keep].iter(), voxel)
+    }
+
     pub fn len(&self) -> usize {
         self.dims[0] * self.dims[1] * self.dims[2]
     }

@@ -21,8 +21,14 @@ use super::Transform;
 use fft3::{Fft3, Spectrum, fast_len};
 use grid::{Block, Grids, ViewSpace};
 
+/// The largest correlation grid searched: 8 M cells, about 0.5 GB across the search's grids and
+/// spectra (7-Scenes frames at 5 cm take 1-1.5 M).
+pub const MAX_CELLS: usize = 8_000_000;
+
 /// Both views' occupied and free samples, prepared once per registration.
 pub struct FreeSpaceScene {
+    /// Where both sensors were, each in its own cloud's frame.
+    origin: [f32; 3],
     source: ViewSpace,
     target: ViewSpace,
     voxel: f64,
@@ -66,6 +72,7 @@ impl FreeSpaceScene {
             || ViewSpace::new(target, origin, voxel, margin),
         );
         FreeSpaceScene {
+            origin,
             source: s,
             target: t,
             voxel,
@@ -74,8 +81,9 @@ impl FreeSpaceScene {
         }
     }
 
-    /// Score every translation within the window around `pose`'s, keeping its rotation.
-    pub fn search(&self, pose: &Transform) -> SearchOutcome {
+    /// Score every translation within the window around `pose`'s, keeping its rotation; `None`
+    /// when the grid would exceed [`MAX_CELLS`] (a scene too large for the voxel size).
+    pub fn search(&self, pose: &Transform) -> Option<SearchOutcome> {
         let v = self.voxel;
         let w = self.window;
         let rot = pose.fixed_view::<3, 3>(0, 0).into_owned();
@@ -91,8 +99,14 @@ impl FreeSpaceScene {
             (self.target.occupied.iter().map(widen).collect(), self.target.free.iter().map(widen).collect());
         // The source block, padded so that every offset in [0, 2w] stays clear of wrap-around:
         // source cell i meets target cell i + d with i + d < ns + 2w <= n.
-        let tight = Block::around(s_occ.iter().chain(&s_free), v);
+        // The free space lies between the sensor and the surfaces, so surfaces and sensor bound it.
+        let sensor = turn(&self.origin);
+        let tight = Block::around_bulk(&s_occ, sensor, v);
         let dims = tight.dims.map(|ns| fast_len(ns + 2 * w + 1));
+        let cells = dims[0] * dims[1] * dims[2];
+        if cells > MAX_CELLS {
+            return None;
+        }
         let source_block = Block { dims, ..tight };
         // Target cell j sits where source cell j - w lands under the pose's own translation.
         let target_block =
@@ -138,7 +152,7 @@ impl FreeSpaceScene {
         let translation = |d: [usize; 3]| [0, 1, 2].map(|k| t0[k] + (d[k] as f64 - w as f64) * v);
         let tb = translation(best);
         let shift = ((tb[0] - t0[0]).powi(2) + (tb[1] - t0[1]).powi(2) + (tb[2] - t0[2]).powi(2)).sqrt();
-        SearchOutcome {
+        Some(SearchOutcome {
             here: t0,
             best: tb,
             score_here: score[cell([w; 3])].round() as f64,
@@ -146,8 +160,8 @@ impl FreeSpaceScene {
             agree_here,
             agree_best: agree[cell(best)].round() as usize,
             shift,
-            cells: nx * ny * nz,
-        }
+            cells,
+        })
     }
 }
 

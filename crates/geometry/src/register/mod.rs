@@ -13,6 +13,7 @@ pub mod result;
 pub mod robust;
 pub mod selection;
 pub mod sets;
+pub mod slide;
 pub mod visibility;
 
 use nalgebra::Matrix4;

@@ -10,11 +10,10 @@ use super::matching::{Features, Match, nearest_table, select_matches};
 use super::params::RegistrationParams;
 use super::quality::{self, Verdict};
 use super::refine::{RefineMethod, RefineTarget, plane_covariances};
-use super::result::{
-    Candidate, CloudSummary, Estimator, RegistrationResult, SupportingPair, Timings, matrix_rows,
-};
+use super::result::{CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
 use super::selection::{self, Fallback, Pool};
 use super::sets::MatchSetLabel;
+use super::slide;
 use super::visibility::{self, VisibilityCheck};
 use super::{Transform, transform_point};
 use crate::cloud::PointCloud;
@@ -165,7 +164,7 @@ pub struct MatchSet {
 }
 
 /// A match set's correspondences as positions: source points, target points.
-type OwnedPositions = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+pub(crate) type OwnedPositions = (Vec<[f32; 3]>, Vec<[f32; 3]>);
 
 impl MatchSet {
     fn positions(&self, pair: &PreparedPair) -> OwnedPositions {
@@ -327,8 +326,12 @@ pub fn finish(
                 p.free_space_window_voxels,
                 p.free_space_keep_agreement,
             );
-            let ctx = SearchContext { scene: &scene, source: &src.down.cloud.points, target: &coarse_target };
-            slide_back(
+            let ctx = slide::SearchContext {
+                scene: &scene,
+                source: &src.down.cloud.points,
+                target: &coarse_target,
+            };
+            slide::slide_back(
                 &ctx,
                 &mut candidates,
                 &mut finals,
@@ -417,91 +420,6 @@ pub fn finish(
         fallback,
     ))
 }
-
-/// What the free-space search works with.
-struct SearchContext<'a> {
-    scene: &'a FreeSpaceScene,
-    source: &'a [[f32; 3]],
-    target: &'a RefineTarget<'a>,
-}
-
-/// The free-space translation search on the leading candidate: when the selection takes its
-/// offer, a `free_space` candidate with the leader's rotation and the found translation
-/// (polished like the others) joins, and the leader no longer competes, nor does any candidate
-/// that agrees with the leader's pose (the same slide, found by another estimator or set). Then
-/// the new leader is searched too, up to [`SEARCH_ROUNDS`] leaders. The search's figures go
-/// into each searched candidate's `stats.free_space_search`.
-#[allow(clippy::too_many_arguments)]
-fn slide_back(
-    ctx: &SearchContext,
-    candidates: &mut Vec<Candidate>,
-    finals: &mut Vec<Option<Transform>>,
-    set_of: &mut Vec<usize>,
-    positions: &[OwnedPositions],
-    visibility: Option<&VisibilityCheck>,
-    v: f64,
-    p: &RegistrationParams,
-) {
-    let mut searched = Vec::new();
-    for _ in 0..SEARCH_ROUNDS {
-        let Some(lead) = selection::best(candidates, |i| finals[i].is_some()) else { return };
-        if searched.contains(&lead) || candidates[lead].estimator == Estimator::FreeSpace {
-            return;
-        }
-        searched.push(lead);
-        let t0 = Instant::now();
-        let pose = finals[lead].expect("admissible candidates have a pose");
-        let Some(out) = ctx.scene.search(&pose) else {
-            if let serde_json::Value::Object(m) = &mut candidates[lead].stats {
-                m.insert(
-                    "free_space_search".into(),
-                    "skipped: the scene needs more grid cells than the search allows".into(),
-                );
-            }
-            return;
-        };
-        let taken = selection::take_offer(&out, v, p);
-        let report = serde_json::json!({
-            "shift": out.shift,
-            "score_here": out.score_here,
-            "score_best": out.score_best,
-            "agree_here": out.agree_here,
-            "agree_best": out.agree_best,
-            "cells": out.cells,
-            "taken": taken,
-        });
-        if let serde_json::Value::Object(m) = &mut candidates[lead].stats {
-            m.insert("free_space_search".into(), report.clone());
-        }
-        if !taken {
-            return;
-        }
-        let mut moved = pose;
-        for k in 0..3 {
-            moved[(k, 3)] = out.best[k];
-        }
-        let icp = hypotheses::coarse_icp(v, p);
-        let (c, t) = hypotheses::polish_pose(&moved, ctx.source, ctx.target, visibility, &icp);
-        let (sx, tx) = &positions[set_of[lead]];
-        let inliers = quality::inliers_under(&t, sx, tx, p.inlier_factor * v).len();
-        let mut stats = report;
-        stats["replaces"] = lead.into();
-        candidates.push(Candidate {
-            estimator: Estimator::FreeSpace,
-            match_set: candidates[lead].match_set,
-            inliers,
-            seconds: t0.elapsed().as_secs_f64(),
-            stats,
-            ..c
-        });
-        selection::withdraw_slid(finals, &pose, v, p);
-        finals.push(Some(t));
-        set_of.push(set_of[lead]);
-    }
-}
-
-/// How many leaders the free-space search examines at most.
-const SEARCH_ROUNDS: usize = 2;
 
 /// Every set's correspondences as positions (pairs repeated across sets kept once): the common
 /// evidence the fallback rule counts inliers on.

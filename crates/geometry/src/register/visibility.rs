@@ -142,28 +142,24 @@ struct SphericalImage {
 
 impl SphericalImage {
     fn new(points: &[[f32; 3]], origin: [f32; 3], tolerance: f32) -> Self {
-        let polar = |p: &[f32; 3]| {
-            let d = [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]];
-            let flat = (d[0] * d[0] + d[1] * d[1]).sqrt();
-            (d[1].atan2(d[0]), d[2].atan2(flat), (flat * flat + d[2] * d[2]).sqrt())
-        };
-        let mut ranges: Vec<f32> = points.iter().map(|p| polar(p).2).filter(|r| r.is_finite()).collect();
+        // One pass for the ranges (their median sets the bin size) and the elevation span.
+        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+        let mut ranges: Vec<f32> = Vec::with_capacity(points.len());
+        for p in points {
+            if let Some((_, el, r)) = polar(*p, origin) {
+                ranges.push(r);
+                lo = lo.min(el);
+                hi = hi.max(el);
+            }
+        }
         let median = if ranges.is_empty() {
+            (lo, hi) = (0.0, 0.0);
             1.0
         } else {
             let mid = ranges.len() / 2;
             *ranges.select_nth_unstable_by(mid, f32::total_cmp).1
         };
         let step = (tolerance / median.max(1e-3)).clamp(0.1f32.to_radians(), 2f32.to_radians());
-        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
-        for p in points {
-            let el = polar(p).1;
-            lo = lo.min(el);
-            hi = hi.max(el);
-        }
-        if !lo.is_finite() {
-            (lo, hi) = (0.0, 0.0);
-        }
         let cols = (std::f32::consts::TAU / step).ceil() as usize;
         let rows = ((hi - lo) / step).floor() as usize + 1;
         let mut img = SphericalImage {
@@ -184,20 +180,24 @@ impl SphericalImage {
 
     #[inline]
     fn bin_of(&self, p: [f32; 3]) -> Option<(usize, f32)> {
-        let d = [p[0] - self.origin[0], p[1] - self.origin[1], p[2] - self.origin[2]];
-        let flat = (d[0] * d[0] + d[1] * d[1]).sqrt();
-        let r = (flat * flat + d[2] * d[2]).sqrt();
-        if !(r > 0.0 && r.is_finite()) {
-            return None;
-        }
-        let az = d[1].atan2(d[0]) + std::f32::consts::PI;
-        let row = ((d[2].atan2(flat) - self.elevation_min) / self.step).floor();
+        let (az, el, r) = polar(p, self.origin)?;
+        let row = ((el - self.elevation_min) / self.step).floor();
         if !(row >= 0.0 && (row as usize) < self.rows) {
             return None;
         }
-        let col = ((az / self.step).floor() as usize).min(self.cols - 1);
+        let col = (((az + std::f32::consts::PI) / self.step).floor() as usize).min(self.cols - 1);
         Some((row as usize * self.cols + col, r))
     }
+}
+
+/// Azimuth, elevation (radians) and range of a point seen from `origin`; `None` at the origin
+/// itself or for non-finite points.
+#[inline]
+fn polar(p: [f32; 3], origin: [f32; 3]) -> Option<(f32, f32, f32)> {
+    let d = [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]];
+    let flat = (d[0] * d[0] + d[1] * d[1]).sqrt();
+    let r = (flat * flat + d[2] * d[2]).sqrt();
+    (r > 0.0 && r.is_finite()).then(|| (d[1].atan2(d[0]), d[2].atan2(flat), r))
 }
 
 fn one_way(points: &[[f32; 3]], t: &Transform, depth: &RangeImage, tol: f32) -> (usize, usize, usize) {

@@ -7,10 +7,10 @@
 //! free space without holes. The same construction serves a pinhole camera and a spherical
 //! sweep: only the sensor's position matters, not how it scanned.
 
-/// Occupied and free-space samples of one view, in its own frame.
+/// Occupied and free-space samples of one view, in its own frame (f64, as the grids place them).
 pub struct ViewSpace {
-    pub occupied: Vec<[f32; 3]>,
-    pub free: Vec<[f32; 3]>,
+    pub occupied: Vec<[f64; 3]>,
+    pub free: Vec<[f64; 3]>,
 }
 
 impl ViewSpace {
@@ -28,11 +28,11 @@ impl ViewSpace {
             let u = [d[0] / r, d[1] / r, d[2] / r];
             let mut s = 0.5 * step;
             while s < r - margin {
-                free.push([origin[0] + u[0] * s, origin[1] + u[1] * s, origin[2] + u[2] * s]);
+                free.push([0, 1, 2].map(|k| (origin[k] + u[k] * s) as f64));
                 s += step;
             }
         }
-        ViewSpace { occupied: points.to_vec(), free }
+        ViewSpace { occupied: points.iter().map(|p| p.map(f64::from)).collect(), free }
     }
 }
 
@@ -145,11 +145,9 @@ mod tests {
             .collect();
         let v = ViewSpace::new(&wall, [0.0; 3], 0.05, 0.1);
         assert!(v.free.iter().all(|p| p[2] < 1.95 && p[2] > 0.0), "free space stops before the wall");
-        let as64 = |p: &[f32; 3]| [p[0] as f64, p[1] as f64, p[2] as f64];
-        let (occ, free): (Vec<_>, Vec<_>) =
-            (v.occupied.iter().map(as64).collect(), v.free.iter().map(as64).collect());
-        let block = Block::around(occ.iter().chain(&free), 0.05);
-        let g = Grids::new(&block, &occ, &free);
+        let (occ, free) = (&v.occupied, &v.free);
+        let block = Block::around(occ.iter().chain(free), 0.05);
+        let g = Grids::new(&block, occ, free);
         assert_eq!(g.occupied.iter().sum::<f32>(), (11 * 11) as f32, "one cell per wall point");
         // The voxel halfway to the wall on the optical axis is free.
         let mid = block.cell(&[0.01, 0.01, 1.0]).unwrap();

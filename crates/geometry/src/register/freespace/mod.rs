@@ -88,20 +88,17 @@ impl FreeSpaceScene {
         let w = self.window;
         let rot = pose.fixed_view::<3, 3>(0, 0).into_owned();
         let t0 = [pose[(0, 3)], pose[(1, 3)], pose[(2, 3)]];
-        let turn = |p: &[f32; 3]| {
-            let q = rot * nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        let turn = |p: &[f64; 3]| {
+            let q = rot * nalgebra::Vector3::from(*p);
             [q.x, q.y, q.z]
         };
-        let widen = |p: &[f32; 3]| [p[0] as f64, p[1] as f64, p[2] as f64];
         let (s_occ, s_free): (Vec<[f64; 3]>, Vec<[f64; 3]>) =
             (self.source.occupied.iter().map(turn).collect(), self.source.free.iter().map(turn).collect());
-        let (t_occ, t_free): (Vec<[f64; 3]>, Vec<[f64; 3]>) =
-            (self.target.occupied.iter().map(widen).collect(), self.target.free.iter().map(widen).collect());
+        // The free space lies between the sensor and the surfaces, so surfaces and sensor bound it.
+        let origin = self.origin.map(f64::from);
+        let tight = Block::around_bulk(&s_occ, turn(&origin), v);
         // The source block, padded so that every offset in [0, 2w] stays clear of wrap-around:
         // source cell i meets target cell i + d with i + d < ns + 2w <= n.
-        // The free space lies between the sensor and the surfaces, so surfaces and sensor bound it.
-        let sensor = turn(&self.origin);
-        let tight = Block::around_bulk(&s_occ, sensor, v);
         let dims = tight.dims.map(|ns| fast_len(ns + 2 * w + 1));
         let cells = dims[0] * dims[1] * dims[2];
         if cells > MAX_CELLS {
@@ -113,13 +110,20 @@ impl FreeSpaceScene {
             Block { origin: [0, 1, 2].map(|k| tight.origin[k] + t0[k] - w as f64 * v), voxel: v, dims };
         let (gs, gt) = rayon::join(
             || Grids::new(&source_block, &s_occ, &s_free),
-            || Grids::new(&target_block, &t_occ, &t_free),
+            || Grids::new(&target_block, &self.target.occupied, &self.target.free),
         );
+        drop((s_occ, s_free));
         let fft = Fft3::new(dims);
-        let weighted: Vec<f32> = gt.occupied.iter().zip(&gt.free).map(|(o, f)| o - 2.0 * f).collect();
+        // The target's free grid becomes To - 2 Tf in place: the grids go into the transforms
+        // as they are, with no copies.
+        let Grids { occupied: so, free: sf } = gs;
+        let Grids { occupied: to, free: mut tw } = gt;
+        for (f, o) in tw.iter_mut().zip(&to) {
+            *f = o - 2.0 * *f;
+        }
         let ((fso, fsf), (fto, ftw)) = rayon::join(
-            || rayon::join(|| fft.forward(gs.occupied.clone()), || fft.forward(gs.free.clone())),
-            || rayon::join(|| fft.forward(gt.occupied.clone()), || fft.forward(weighted)),
+            || rayon::join(|| fft.forward(so), || fft.forward(sf)),
+            || rayon::join(|| fft.forward(to), || fft.forward(tw)),
         );
         // score = corr(So, To - 2 Tf) - 2 corr(Sf, To), with corr(a, b) <-> conj(A) B; and
         // agree = corr(So, To) on its own, since the best score is sought only among

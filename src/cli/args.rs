@@ -21,7 +21,7 @@ pub struct RegistrationFlags {
     /// Seed for every random choice (reported in the result).
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Refinement: gicp, point_to_plane (or point-to-plane) or none.
+    /// Refinement: auto (GICP on sensor frames, point-to-plane on fused clouds), gicp, point_to_plane (or point-to-plane) or none.
     #[arg(long)]
     pub refine: Option<RefineMethod>,
     /// How many supporting correspondences to report.

@@ -77,6 +77,7 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs, registrar: &Registrar) -> Result<Out
         "inliers": r.inliers,
         "fitness": r.fitness,
         "voxel": r.voxel.voxel,
+        "refinement": r.refinement,
         "seed": r.seed,
         "timings": r.timings,
         "candidates": r.candidates,

@@ -1,5 +1,5 @@
-//! The chosen candidate's last refinement at the refinement resolution: the stages of
-//! `refine_distance_factors` (coarse to fine), checked against the free-space evidence.
+//! The chosen candidate's last refinement at the refinement resolution: the stages of the pair's
+//! [`RefinePlan`] (coarse to fine), checked against the free-space evidence.
 //!
 //! On repetitive structure the wide first stage (2 voxels) can pull a right pose back onto the
 //! slide the descriptors preferred, the very slide the free-space search undid: the geometry
@@ -11,6 +11,7 @@ use super::Transform;
 use super::params::RegistrationParams;
 use super::quality::Polished;
 use super::refine::{IcpParams, RefineTarget, refine};
+use super::refine_plan::RefinePlan;
 use super::visibility::VisibilityCheck;
 use nalgebra::Matrix3;
 
@@ -27,10 +28,11 @@ pub fn polish(
     visibility: Option<&VisibilityCheck>,
     start: &Transform,
     voxel: f64,
+    plan: &RefinePlan,
     p: &RegistrationParams,
 ) -> Polished {
-    let factors = &p.refine_distance_factors;
-    let mut staged = run_stages(source, target, start, factors, voxel, p);
+    let factors = &plan.distance_factors;
+    let mut staged = run_stages(source, target, start, plan, factors, voxel, p);
     let Some(vc) = visibility else { return staged };
     let (before, after) = (vc.check(start), vc.check(&staged.transform));
     staged.visibility = Some(after);
@@ -38,7 +40,7 @@ pub fn polish(
         return staged;
     }
     let finest = &factors[factors.len() - 1..];
-    let mut direct = run_stages(source, target, start, finest, voxel, p);
+    let mut direct = run_stages(source, target, start, plan, finest, voxel, p);
     let seen = vc.check(&direct.transform);
     direct.visibility = Some(seen);
     if seen.score > after.score { direct } else { staged }
@@ -48,6 +50,7 @@ fn run_stages(
     (points, covariances): Source,
     target: &RefineTarget,
     start: &Transform,
+    plan: &RefinePlan,
     factors: &[f64],
     voxel: f64,
     p: &RegistrationParams,
@@ -56,7 +59,7 @@ fn run_stages(
     let mut last = None;
     for &f in factors {
         let ip = IcpParams {
-            method: p.refine,
+            method: plan.residual,
             max_correspondence_distance: f * voxel,
             max_iterations: p.refine_max_iterations,
             rotation_epsilon: 1e-4,

@@ -4,7 +4,7 @@
 use super::Transform;
 use super::params::{Method, RegistrationParams};
 use super::quality::pose_difference;
-use super::refine::{IcpParams, RefineMethod, RefineTarget, refine};
+use super::refine::{IcpParams, RefineMethod, RefineTarget, Residual, refine};
 use super::result::{Candidate, Estimator, matrix_rows};
 use super::robust::{self, Estimate, Failure, KcoreParams, RansacParams};
 use super::sets::MatchSetLabel;
@@ -131,7 +131,7 @@ pub fn polish(
 /// The per-candidate refinement: a short point-to-plane pass at the descriptor resolution.
 pub fn coarse_icp(voxel: f64, p: &RegistrationParams) -> IcpParams {
     IcpParams {
-        method: if p.refine == RefineMethod::None { RefineMethod::None } else { RefineMethod::PointToPlane },
+        method: (p.refine != RefineMethod::None).then_some(Residual::PointToPlane),
         max_correspondence_distance: p.refine_coarse_distance_factor * voxel,
         max_iterations: p.refine_max_iterations,
         rotation_epsilon: 1e-3,

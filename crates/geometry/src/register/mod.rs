@@ -9,6 +9,7 @@ pub mod params;
 pub mod pipeline;
 pub mod quality;
 pub mod refine;
+pub mod refine_plan;
 pub mod result;
 pub mod robust;
 pub mod selection;

@@ -64,6 +64,9 @@ pub struct RegistrationParams {
     /// Correspondence distances of the final refinement stages at the refinement resolution,
     /// as factors of the voxel size (coarse to fine).
     pub refine_distance_factors: Vec<f64>,
+    /// The same for `refine = auto` on clouds without a sensor model (fused surfaces; see
+    /// `refine_plan`).
+    pub refine_fused_distance_factors: Vec<f64>,
     /// At most this many source points take part in the final refinement (regular subsample).
     pub refine_max_points: usize,
     pub refine_max_iterations: usize,
@@ -125,10 +128,11 @@ impl Default for RegistrationParams {
             ransac_confidence: 0.999,
             ransac_hypotheses: 6,
             matching: MatchParams::default(),
-            refine: RefineMethod::Gicp,
+            refine: RefineMethod::Auto,
             refine_voxel_factor: 0.5,
             refine_coarse_distance_factor: 1.0,
             refine_distance_factors: vec![2.0, 0.5],
+            refine_fused_distance_factors: vec![0.4],
             refine_max_points: 6000,
             refine_max_iterations: 30,
             viewpoint: [0.0, 0.0, 0.0],

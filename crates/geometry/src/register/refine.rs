@@ -16,6 +16,8 @@ use serde::Serialize;
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum RefineMethod {
+    /// Chosen per pair from how the clouds were sensed ([`super::refine_plan`]).
+    Auto,
     #[serde(alias = "point-to-plane", alias = "icp")]
     PointToPlane,
     Gicp,
@@ -24,9 +26,21 @@ pub enum RefineMethod {
 
 crate::choice_names!(RefineMethod => "refinement");
 
+/// The residual one refinement pass minimises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum Residual {
+    /// Distance along the target's normal.
+    PointToPlane,
+    /// Mahalanobis distance under both points' plane covariances (GICP).
+    Gicp,
+}
+
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct IcpParams {
-    pub method: RefineMethod,
+    /// `None`: no refinement, the pose is only scored.
+    pub method: Option<Residual>,
     pub max_correspondence_distance: f64,
     pub max_iterations: usize,
     /// Stop when an update rotates less than this (rad)...
@@ -124,10 +138,10 @@ pub fn refine(
     let mut iterations = 0;
     let mut converged = false;
     let d_max = p.max_correspondence_distance;
-    if p.method != RefineMethod::None {
+    if let Some(method) = p.method {
         for _ in 0..p.max_iterations {
             iterations += 1;
-            let acc = linearise(source, source_cov, target, &t, p.method, d_max);
+            let acc = linearise(source, source_cov, target, &t, method, d_max);
             if acc.count < 6 {
                 break;
             }
@@ -150,7 +164,7 @@ fn linearise(
     source_cov: Option<&[Matrix3<f64>]>,
     target: &RefineTarget,
     t: &Transform,
-    method: RefineMethod,
+    method: Residual,
     d_max: f64,
 ) -> Accum {
     let rot = t.fixed_view::<3, 3>(0, 0).into_owned();
@@ -184,7 +198,7 @@ fn accumulate(
     target: &RefineTarget,
     t: &Transform,
     rot: &Matrix3<f64>,
-    method: RefineMethod,
+    method: Residual,
     d_max: f64,
     d2_max: f32,
 ) {
@@ -199,7 +213,7 @@ fn accumulate(
     let u = (nn.dist2 as f64) / (d_max * d_max);
     let w = (1.0 - u) * (1.0 - u);
     match method {
-        RefineMethod::PointToPlane => {
+        Residual::PointToPlane => {
             let Some(ns) = target.normals else { return };
             let n = v3(ns[j]);
             let r = (qv - tv).dot(&n);
@@ -209,7 +223,7 @@ fn accumulate(
             acc.h += w * jac * jac.transpose();
             acc.b += w * r * jac;
         }
-        RefineMethod::Gicp => {
+        Residual::Gicp => {
             let (Some(tc), Some(sc)) = (target.covariances, source_cov) else { return };
             let c = tc[j] + rot * sc[i] * rot.transpose();
             let Some(m) = c.try_inverse() else { return };
@@ -222,7 +236,6 @@ fn accumulate(
             acc.h += w * jm * jac;
             acc.b += w * jm * e;
         }
-        RefineMethod::None => {}
     }
     acc.count += 1;
     acc.sq += nn.dist2 as f64;
@@ -296,9 +309,9 @@ mod tests {
         let sc = plane_covariances(&source, &sidx, 20);
         let tgt =
             RefineTarget { points: &target, normals: Some(&normals), covariances: Some(&tc), index: &index };
-        for method in [RefineMethod::PointToPlane, RefineMethod::Gicp] {
+        for method in [Residual::PointToPlane, Residual::Gicp] {
             let p = IcpParams {
-                method,
+                method: Some(method),
                 max_correspondence_distance: 0.15,
                 max_iterations: 50,
                 rotation_epsilon: 1e-7,

@@ -107,6 +107,8 @@ pub struct RegistrationResult {
     pub correspondences: Vec<SupportingPair>,
     pub candidates: Vec<Candidate>,
     pub voxel: VoxelChoice,
+    /// How the final refinement ran (`refine = auto` decides per pair).
+    pub refinement: super::refine_plan::RefinePlan,
     pub seed: u64,
     pub threads: usize,
     pub source: CloudSummary,

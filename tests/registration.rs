@@ -9,6 +9,8 @@ use gpcr::cloud::voxel::downsample;
 use gpcr::eval::pose_errors;
 use gpcr::register::params::{Method, RegistrationParams, Sensor};
 use gpcr::register::pipeline::{Quiet, register};
+use gpcr::register::refine::Residual;
+use gpcr::register::refine_plan::RefineReason;
 use gpcr::register::visibility::{Viewer, VisibilityCheck};
 
 #[test]
@@ -23,6 +25,8 @@ fn kinect_frames_fifty_apart_match_ground_truth() {
     assert_eq!(r.voxel.source, gpcr::cloud::voxel::VoxelSource::Auto);
     assert!((r.voxel.voxel - 0.05).abs() < 1e-6, "auto voxel {}", r.voxel.voxel);
     assert!(r.visibility.is_some(), "depth frames carry a camera: the free-space check ran");
+    assert_eq!(r.refinement.reason, RefineReason::SensorFrames, "{:?}", r.refinement);
+    assert_eq!(r.refinement.residual, Some(Residual::Gicp));
     assert!(r.inliers >= 6 && !r.correspondences.is_empty());
     // Supporting correspondences index the clouds as given and agree with the pose.
     for c in &r.correspondences {
@@ -154,4 +158,10 @@ fn a_3dmatch_benchmark_fragment_pair_registers_without_a_camera() {
     assert!(r.success, "verdict: {:?}", r.reason);
     assert!(re < 5.0 && te < 0.15, "rotation error {re:.2} deg, translation error {te:.3} m");
     assert!(r.visibility.is_none(), "fragments carry no camera");
+    // Fused surfaces: one tight point-to-plane stage (bench/RESULTS-registration.md).
+    assert_eq!(r.refinement.reason, RefineReason::FusedSurfaces, "{:?}", r.refinement);
+    assert_eq!(
+        (r.refinement.residual, r.refinement.distance_factors.as_slice()),
+        (Some(Residual::PointToPlane), &[0.4][..])
+    );
 }

@@ -76,6 +76,7 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs, registrar: &Registrar) -> Result<Out
         "fusion": r.fusion,
         "inliers": r.inliers,
         "fitness": r.fitness,
+        "visibility": r.visibility,
         "voxel": r.voxel.voxel,
         "refinement": r.refinement,
         "seed": r.seed,

@@ -9,8 +9,8 @@ use super::hypotheses;
 use super::matching::{Features, Match, nearest_table, select_matches};
 use super::params::RegistrationParams;
 use super::quality::{self, Verdict};
-use super::refine_plan;
 use super::refine::{RefineTarget, Residual, plane_covariances};
+use super::refine_plan;
 use super::result::{CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
 use super::selection::{self, Fallback, Pool};
 use super::sets::MatchSetLabel;
@@ -289,80 +289,81 @@ pub fn finish(
     obs.stage(Stage::Refining);
     let (fs, ft) = std::mem::replace(&mut pair.fine, (empty_downsampled(), empty_downsampled()));
     let (src, tgt) = (&pair.source, &pair.target);
-    let (candidates, verdict, fine_counts, set_of, fallback, refinement) = timed(&mut pair.timings.refinement, || {
-        // Every candidate gets a cheap point-to-plane pass at the descriptor resolution, which
-        // is enough to tell a right pose from a wrong one; only the chosen one is polished at the
-        // refinement resolution.
-        let sensed = visibility::viewers(source, target, p);
-        let plan = refine_plan::plan(p, sensed.is_some());
-        let (fine_src, fine_tgt) = prepare_fine(fs, ft, v, p, plan.residual);
-        let viewers = sensed.filter(|_| p.visibility);
-        let visibility = viewers.map(|(sv, tv)| {
-            let tolerance = (p.visibility_tolerance_factor * v) as f32;
-            VisibilityCheck::new(&fine_src.points, sv, &fine_tgt.points, tv, tolerance)
-        });
-        let coarse_target = RefineTarget {
-            points: &tgt.down.cloud.points,
-            normals: Some(&tgt.normals),
-            covariances: None,
-            index: &tgt.index,
-        };
-        let (set_of, props): (Vec<usize>, Vec<_>) = proposals.into_iter().unzip();
-        let (mut candidates, finals) =
-            hypotheses::polish(props, &src.down.cloud.points, &coarse_target, visibility.as_ref(), v, p);
-        for (c, &k) in candidates.iter_mut().zip(&set_of) {
-            c.match_set = sets[k].label;
-        }
-        let fallback = (sets.len() > 1).then(|| {
-            let pool = common_pool(&src.down.cloud.points, &tgt.down.cloud.points, &sets);
-            selection::fallback(&candidates, &pool, v, p, fallback_to_geometry)
-        });
-        let mut finals: Vec<Option<Transform>> = match &fallback {
-            Some(f) => finals.into_iter().zip(&f.allowed).map(|(t, ok)| t.filter(|_| *ok)).collect(),
-            None => finals,
-        };
-        let mut set_of = set_of;
-        if let Some((sv, _)) = viewers.filter(|_| p.free_space_search) {
-            let scene = FreeSpaceScene::new(
-                &fine_src.points,
-                &fine_tgt.points,
-                sv.origin(),
-                v,
-                2.0 * v,
-                p.free_space_window_voxels,
-                p.free_space_keep_agreement,
-            );
-            let ctx = slide::SearchContext {
-                scene: &scene,
-                source: &src.down.cloud.points,
-                target: &coarse_target,
+    let (candidates, verdict, fine_counts, set_of, fallback, refinement) =
+        timed(&mut pair.timings.refinement, || {
+            // Every candidate gets a cheap point-to-plane pass at the descriptor resolution, which
+            // is enough to tell a right pose from a wrong one; only the chosen one is polished at the
+            // refinement resolution.
+            let sensed = visibility::viewers(source, target, p);
+            let plan = refine_plan::plan(p, sensed.is_some());
+            let (fine_src, fine_tgt) = prepare_fine(fs, ft, v, p, plan.residual);
+            let viewers = sensed.filter(|_| p.visibility);
+            let visibility = viewers.map(|(sv, tv)| {
+                let tolerance = (p.visibility_tolerance_factor * v) as f32;
+                VisibilityCheck::new(&fine_src.points, sv, &fine_tgt.points, tv, tolerance)
+            });
+            let coarse_target = RefineTarget {
+                points: &tgt.down.cloud.points,
+                normals: Some(&tgt.normals),
+                covariances: None,
+                index: &tgt.index,
             };
-            slide::slide_back(
-                &ctx,
-                &mut candidates,
-                &mut finals,
-                &mut set_of,
-                &positions,
-                visibility.as_ref(),
-                v,
-                p,
-            );
-        }
-        let polish = |t: &Transform| {
-            let view = RefineTarget {
-                points: &fine_tgt.points,
-                normals: fine_tgt.normals.as_deref(),
-                covariances: fine_tgt.covariances.as_deref(),
-                index: &fine_tgt.index,
+            let (set_of, props): (Vec<usize>, Vec<_>) = proposals.into_iter().unzip();
+            let (mut candidates, finals) =
+                hypotheses::polish(props, &src.down.cloud.points, &coarse_target, visibility.as_ref(), v, p);
+            for (c, &k) in candidates.iter_mut().zip(&set_of) {
+                c.match_set = sets[k].label;
+            }
+            let fallback = (sets.len() > 1).then(|| {
+                let pool = common_pool(&src.down.cloud.points, &tgt.down.cloud.points, &sets);
+                selection::fallback(&candidates, &pool, v, p, fallback_to_geometry)
+            });
+            let mut finals: Vec<Option<Transform>> = match &fallback {
+                Some(f) => finals.into_iter().zip(&f.allowed).map(|(t, ok)| t.filter(|_| *ok)).collect(),
+                None => finals,
             };
-            let source = (fine_src.points.as_slice(), fine_src.covariances.as_deref());
-            final_polish::polish(source, &view, visibility.as_ref(), t, v, &plan, p)
-        };
-        let sets_xyz: Vec<quality::SetPositions> =
-            set_of.iter().map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice())).collect();
-        let verdict = quality::judge(&candidates, &finals, polish, &sets_xyz, inlier_dist, v, p);
-        (candidates, verdict, (fine_src.points.len(), fine_tgt.points.len()), set_of, fallback, plan)
-    });
+            let mut set_of = set_of;
+            if let Some((sv, _)) = viewers.filter(|_| p.free_space_search) {
+                let scene = FreeSpaceScene::new(
+                    &fine_src.points,
+                    &fine_tgt.points,
+                    sv.origin(),
+                    v,
+                    2.0 * v,
+                    p.free_space_window_voxels,
+                    p.free_space_keep_agreement,
+                );
+                let ctx = slide::SearchContext {
+                    scene: &scene,
+                    source: &src.down.cloud.points,
+                    target: &coarse_target,
+                };
+                slide::slide_back(
+                    &ctx,
+                    &mut candidates,
+                    &mut finals,
+                    &mut set_of,
+                    &positions,
+                    visibility.as_ref(),
+                    v,
+                    p,
+                );
+            }
+            let polish = |t: &Transform| {
+                let view = RefineTarget {
+                    points: &fine_tgt.points,
+                    normals: fine_tgt.normals.as_deref(),
+                    covariances: fine_tgt.covariances.as_deref(),
+                    index: &fine_tgt.index,
+                };
+                let source = (fine_src.points.as_slice(), fine_src.covariances.as_deref());
+                final_polish::polish(source, &view, visibility.as_ref(), t, v, &plan, p)
+            };
+            let sets_xyz: Vec<quality::SetPositions> =
+                set_of.iter().map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice())).collect();
+            let verdict = quality::judge(&candidates, &finals, polish, &sets_xyz, inlier_dist, v, p);
+            (candidates, verdict, (fine_src.points.len(), fine_tgt.points.len()), set_of, fallback, plan)
+        });
     let verdict: Verdict = verdict;
     // By index, not label: the correspondences the verdict's inlier indices point into.
     let chosen_set = verdict.candidate.map_or(0, |c| set_of[c]);

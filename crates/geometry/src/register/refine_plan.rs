@@ -75,7 +75,10 @@ mod tests {
         assert_eq!((sensed.residual, sensed.reason), (Some(Residual::Gicp), RefineReason::SensorFrames));
         assert_eq!(sensed.distance_factors, p.refine_distance_factors);
         let fused = plan(&p, false);
-        assert_eq!((fused.residual, fused.reason), (Some(Residual::PointToPlane), RefineReason::FusedSurfaces));
+        assert_eq!(
+            (fused.residual, fused.reason),
+            (Some(Residual::PointToPlane), RefineReason::FusedSurfaces)
+        );
         assert_eq!(fused.distance_factors, p.refine_fused_distance_factors);
         p.refine = RefineMethod::Gicp;
         assert_eq!(plan(&p, false).residual, Some(Residual::Gicp));

@@ -48,10 +48,13 @@ impl SpatialIndex {
         if self.len == 0 {
             return None;
         }
-        let one = NonZero::new(1).expect("1 is not zero");
+        // A radius query (a handful of points at the refinement's distances) and its minimum:
+        // cheaper than the tree's bounded n-nearest search with its heap, and unlike the
+        // unbounded nearest-one search it never leaves the radius for far queries.
         self.tree
-            .nearest_n_within::<SquaredEuclidean>(q, radius * radius, one, false)
-            .first()
+            .within_unsorted::<SquaredEuclidean>(q, radius * radius)
+            .into_iter()
+            .min_by(|a, b| a.distance.total_cmp(&b.distance).then(a.item.cmp(&b.item)))
             .map(|n| Neighbour { index: n.item, dist2: n.distance })
     }
 
@@ -69,8 +72,12 @@ impl SpatialIndex {
             .into_iter()
             .map(|n| Neighbour { index: n.item, dist2: n.distance })
             .collect();
-        v.sort_unstable_by(|a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)));
-        v.truncate(max_nn);
+        let order = |a: &Neighbour, b: &Neighbour| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index));
+        if v.len() > max_nn {
+            v.select_nth_unstable_by(max_nn - 1, order);
+            v.truncate(max_nn);
+        }
+        v.sort_unstable_by(order);
         v
     }
 

@@ -119,7 +119,7 @@ fn backend_maps_the_square_patch_grid_onto_a_non_square_view() {
     // 259 x 777 (1:3): the model sees it squashed to 518 x 518.
     let img = image::imageops::resize(&image(), 259, 777, image::imageops::FilterType::Triangle);
     let backend = Dinov2Backend(model());
-    let map = backend.feature_map(&view(img.clone()), 0.01).unwrap();
+    let map = backend.feature_map(&view(img.clone()), 0.01, &[]).unwrap();
     let s = dinov2::CELL_STRIDE;
     assert_eq!((map.width, map.height, map.dim), (259u32.div_ceil(s), 777u32.div_ceil(s), 32));
     assert_eq!(map.stride, s as f64);

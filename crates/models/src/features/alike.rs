@@ -406,7 +406,7 @@ pub const CELL_STRIDE: usize = 2;
 pub struct AlikeBackend(pub std::sync::Arc<Alike>);
 
 impl DenseBackend for AlikeBackend {
-    fn feature_map(&self, view: &View, _voxel: f32) -> Result<FeatureMap> {
+    fn feature_map(&self, view: &View, _voxel: f32, _at: &[(f64, f64)]) -> Result<FeatureMap> {
         Ok(self.0.dense(&view.image, CELL_STRIDE)?.feature_map(CELL_STRIDE))
     }
 }

@@ -16,14 +16,16 @@ use std::sync::Arc;
 /// A backend that turns a view into a dense feature map.
 pub trait DenseBackend: Sync {
     /// `voxel` is the registration's voxel size (metres), for backends with metric windows.
-    fn feature_map(&self, view: &View, voxel: f32) -> Result<FeatureMap>;
+    /// `at` holds the pixels the map will be sampled at: a backend that pays per cell may
+    /// describe only the cells those samples read and leave the rest invalid.
+    fn feature_map(&self, view: &View, voxel: f32, at: &[(f64, f64)]) -> Result<FeatureMap>;
 }
 
 pub struct ColorBackend(pub ColorParams);
 
 impl DenseBackend for ColorBackend {
-    fn feature_map(&self, view: &View, voxel: f32) -> Result<FeatureMap> {
-        Ok(color::feature_map(view, voxel, &self.0))
+    fn feature_map(&self, view: &View, voxel: f32, at: &[(f64, f64)]) -> Result<FeatureMap> {
+        Ok(color::feature_map(view, voxel, &self.0, Some(at)))
     }
 }
 
@@ -41,7 +43,7 @@ fn unet_size(w: u32, h: u32, multiple: u32) -> (u32, u32) {
 }
 
 impl DenseBackend for SdBackend {
-    fn feature_map(&self, view: &View, _voxel: f32) -> Result<FeatureMap> {
+    fn feature_map(&self, view: &View, _voxel: f32, _at: &[(f64, f64)]) -> Result<FeatureMap> {
         let (w, h) = view.image.dimensions();
         let (uw, uh) = unet_size(w, h, self.generator.latent_cell() * 4);
         let resized;

@@ -14,7 +14,7 @@
 //! Then the patch contrast and brightness relative to the view's (log ratios) and its mean
 //! chromaticity.
 
-use super::lift::{FeatureMap, View};
+use super::lift::{FeatureMap, View, cells_read};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -90,17 +90,24 @@ const NOISE: f32 = 4.0;
 /// Fewer neighbourhood samples than this: no descriptor.
 const MIN_SAMPLES: usize = 16;
 
-/// The dense colour descriptor map of a view; `voxel` sets the neighbourhood radius.
-pub fn feature_map(view: &View, voxel: f32, p: &ColorParams) -> FeatureMap {
+/// The dense colour descriptor map of a view; `voxel` sets the neighbourhood radius. With `at`
+/// (the pixels the map will be sampled at) only the cells those samples read are described, the
+/// others left invalid: a registration samples a few thousand points, a fraction of the cells,
+/// and every cell costs a few hundred depth-checked pixels.
+pub fn feature_map(view: &View, voxel: f32, p: &ColorParams, at: Option<&[(f64, f64)]>) -> FeatureMap {
     let px = pixels(view);
     let (w, h) = (view.camera.width, view.camera.height);
     let stride = p.stride.max(1);
     let (mw, mh) = (w.div_ceil(stride), h.div_ceil(stride));
     let dim = p.dim();
     let radius = voxel * p.radius_factor;
+    let wanted = at.map(|at| cells_read(mw, mh, stride as f64, at));
     let cells: Vec<Option<Vec<f32>>> = (0..mw * mh)
         .into_par_iter()
-        .map(|c| describe(view, &px, (c % mw) * stride, (c / mw) * stride, radius, p))
+        .map(|c| {
+            let skip = wanted.as_ref().is_some_and(|w| !w[c as usize]);
+            if skip { None } else { describe(view, &px, (c % mw) * stride, (c / mw) * stride, radius, p) }
+        })
         .collect();
     let valid: Vec<bool> = cells.iter().map(Option::is_some).collect();
     let data = cells.into_iter().flat_map(|c| c.unwrap_or_else(|| vec![0.0; dim])).collect();
@@ -226,7 +233,7 @@ mod tests {
         let p = ColorParams::default();
         let near = wall_view(1.5, 1.0, [1.0, 1.0, 1.0]);
         let far = wall_view(2.0, 0.7, [1.1, 1.0, 0.85]);
-        let (mn, mf) = (feature_map(&near, 0.05, &p), feature_map(&far, 0.05, &p));
+        let (mn, mf) = (feature_map(&near, 0.05, &p, None), feature_map(&far, 0.05, &p, None));
         assert_eq!(mn.dim, p.dim());
         let here = [0.05f32, -0.04];
         let there = [-0.21f32, 0.13];
@@ -234,5 +241,21 @@ mod tests {
         let b = at(&mf, &far, [here[0], here[1], 2.0]);
         let c = at(&mf, &far, [there[0], there[1], 2.0]);
         assert!(dist(&a, &b) < 0.6 * dist(&a, &c), "same {} other {}", dist(&a, &b), dist(&a, &c));
+    }
+
+    #[test]
+    fn a_map_told_where_it_is_sampled_gives_the_same_samples_and_skips_the_rest() {
+        let p = ColorParams::default();
+        let view = wall_view(1.5, 1.0, [1.0, 1.0, 1.0]);
+        let at = [(40.3, 30.7), (41.0, 30.0), (100.5, 77.25)];
+        let (full, some) = (feature_map(&view, 0.05, &p, None), feature_map(&view, 0.05, &p, Some(&at)));
+        for &(u, v) in &at {
+            let (mut a, mut b) = (vec![0.0; p.dim()], vec![0.0; p.dim()]);
+            assert!(full.sample(u, v, &mut a) && some.sample(u, v, &mut b));
+            assert_eq!(a, b, "sample at ({u}, {v})");
+        }
+        let described = some.valid.iter().filter(|v| **v).count();
+        assert!((1..=12).contains(&described), "{described} of {} cells described", some.valid.len());
+        assert!(full.valid.iter().filter(|v| **v).count() > 1000);
     }
 }

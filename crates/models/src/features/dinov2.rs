@@ -688,7 +688,7 @@ pub fn upsample(grid: &PatchGrid, width: u32, height: u32, stride: u32) -> Featu
 pub struct Dinov2Backend(pub Arc<Dinov2>);
 
 impl DenseBackend for Dinov2Backend {
-    fn feature_map(&self, view: &View, _voxel: f32) -> Result<FeatureMap> {
+    fn feature_map(&self, view: &View, _voxel: f32, _at: &[(f64, f64)]) -> Result<FeatureMap> {
         let (w, h) = (view.camera.width, view.camera.height);
         if w == 0 || h == 0 {
             return Err(Error::invalid_argument("camera", format!("{w}x{h}"), "has no pixels"));

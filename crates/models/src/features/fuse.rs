@@ -10,18 +10,14 @@
 //!   An image probability of exactly pi carries no evidence, so points without an image feature
 //!   fall back to geometry alone.
 
+use super::softmax::softmax_parts;
 use crate::register::matching::{Features, Match, MatchParams};
-use nalgebra::DMatrix;
 use rayon::prelude::*;
 
-fn unit(row: &[f32]) -> impl Iterator<Item = f32> + '_ {
+pub(crate) fn unit(row: &[f32]) -> impl Iterator<Item = f32> + '_ {
     let n = row.iter().map(|x| x * x).sum::<f32>().sqrt();
     let inv = if n > 0.0 { 1.0 / n } else { 0.0 };
     row.iter().map(move |x| x * inv)
-}
-
-fn normalised(f: &Features) -> Features {
-    Features { dim: f.dim, data: (0..f.len()).flat_map(|i| unit(f.row(i)).collect::<Vec<_>>()).collect() }
 }
 
 /// The concatenated descriptor of every point.
@@ -36,58 +32,8 @@ pub fn concat(geometry: &Features, image: &Features, w: f32) -> Features {
     Features { dim, data }
 }
 
-const BLOCK_ROWS: usize = 128;
-
-/// One modality's dual-softmax ingredients: E_ij = exp((S_ij - 1) / t) for S the cosine
-/// similarity (row-major, `na` x `nb`; cosine <= 1, so nothing overflows), and the row and column
-/// sums over valid entries (kept as reciprocals). P_ij = (E_ij / row_i) (E_ij / col_j) is formed
-/// on the fly.
-struct Softmax {
-    e: Vec<f32>,
-    row: Vec<f32>,
-    col: Vec<f32>,
-}
-
-fn softmax_parts(a: &Features, b: &Features, va: &[bool], vb: &[bool], t: f32) -> Softmax {
-    let (na, nb) = (a.len(), b.len());
-    let (a, b) = (normalised(a), normalised(b));
-    let mb = DMatrix::from_column_slice(b.dim, nb, &b.data).transpose(); // nb x dim
-    let blocks: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = (0..na.div_ceil(BLOCK_ROWS))
-        .into_par_iter()
-        .map(|k| {
-            let (lo, hi) = (k * BLOCK_ROWS, ((k + 1) * BLOCK_ROWS).min(na));
-            let ma = DMatrix::from_column_slice(a.dim, hi - lo, &a.data[lo * a.dim..hi * a.dim]);
-            let dots = &mb * ma; // nb x rows: column r holds row lo + r of S, contiguous over j
-            let mut e = Vec::with_capacity((hi - lo) * nb);
-            let mut row = vec![0f32; hi - lo];
-            let mut col = vec![0f32; nb];
-            for r in 0..hi - lo {
-                for (j, &d) in dots.column(r).iter().enumerate() {
-                    let x = ((d - 1.0) / t).exp();
-                    e.push(x);
-                    if vb[j] {
-                        row[r] += x;
-                    }
-                    if va[lo + r] {
-                        col[j] += x;
-                    }
-                }
-            }
-            (e, row, col)
-        })
-        .collect();
-    let mut out =
-        Softmax { e: Vec::with_capacity(na * nb), row: Vec::with_capacity(na), col: vec![0f32; nb] };
-    // Blocks merge in order: the sums are deterministic for a given block size.
-    for (e, row, col) in blocks {
-        out.e.extend(e);
-        out.row.extend(row);
-        out.col.iter_mut().zip(col).for_each(|(c, x)| *c += x);
-    }
-    // Stored as reciprocals: the fused pass multiplies instead of dividing.
-    out.row.iter_mut().chain(out.col.iter_mut()).for_each(|x| *x = 1.0 / x.max(1e-30));
-    out
-}
+/// Rows of the fused matrix a parallel task scans.
+const FUSED_BLOCK_ROWS: usize = 128;
 
 /// Noisy-AND of two probabilities under prior `pi`.
 #[inline]
@@ -130,42 +76,47 @@ pub fn noisy_and_matches(
     );
     let pi = np.prior;
     // One pass over the fused matrix: each row's best, and per block of rows each column's best.
-    type Best = (Vec<(usize, f32)>, Vec<(usize, f32)>);
-    let per_block: Vec<Best> = (0..ns.div_ceil(BLOCK_ROWS))
+    // A row's probabilities go to a buffer first, in a loop without branches that vectorises.
+    type Best = (Vec<(usize, f32)>, Vec<f32>, Vec<u32>);
+    let per_block: Vec<Best> = (0..ns.div_ceil(FUSED_BLOCK_ROWS))
         .into_par_iter()
         .map(|k| {
-            let (lo, hi) = (k * BLOCK_ROWS, ((k + 1) * BLOCK_ROWS).min(ns));
+            let (lo, hi) = (k * FUSED_BLOCK_ROWS, ((k + 1) * FUSED_BLOCK_ROWS).min(ns));
             let mut rows = Vec::with_capacity(hi - lo);
-            let mut cols = vec![(usize::MAX, -1f32); nt];
+            let (mut col_p, mut col_i) = (vec![-1f32; nt], vec![u32::MAX; nt]);
+            let mut p = vec![0f32; nt];
             for (i, &ok_s) in valid_s.iter().enumerate().take(hi).skip(lo) {
-                let mut best = (0usize, -1f32);
                 let (ge, ie) = (&g.e[i * nt..(i + 1) * nt], &im.e[i * nt..(i + 1) * nt]);
                 let (gr, ir) = (g.row[i], im.row[i]);
                 for j in 0..nt {
-                    let x = ge[j];
-                    let p_geo = x * x * gr * g.col[j];
+                    let p_geo = ge[j] * ge[j] * gr * g.col[j];
                     // No image feature on either side: exactly the prior, i.e. no evidence.
-                    let p_img = if ok_s && valid_t[j] { ie[j] * ie[j] * ir * im.col[j] } else { pi };
-                    let p = noisy_and(p_img, p_geo, pi);
-                    if p > best.1 {
-                        best = (j, p);
-                    }
-                    if p > cols[j].1 {
-                        cols[j] = (i, p);
+                    let p_img = if ok_s & valid_t[j] { ie[j] * ie[j] * ir * im.col[j] } else { pi };
+                    p[j] = noisy_and(p_img, p_geo, pi);
+                }
+                let mut best = (0usize, -1f32);
+                for (j, &x) in p.iter().enumerate() {
+                    if x > best.1 {
+                        best = (j, x);
                     }
                 }
                 rows.push(best);
+                for ((cp, ci), &x) in col_p.iter_mut().zip(col_i.iter_mut()).zip(&p) {
+                    let better = x > *cp;
+                    *cp = if better { x } else { *cp };
+                    *ci = if better { i as u32 } else { *ci };
+                }
             }
-            (rows, cols)
+            (rows, col_p, col_i)
         })
         .collect();
     let mut row_best = Vec::with_capacity(ns);
     let mut col_best = vec![(usize::MAX, -1f32); nt];
-    for (rows, cols) in per_block {
+    for (rows, col_p, col_i) in per_block {
         row_best.extend(rows);
-        for (slot, c) in col_best.iter_mut().zip(cols) {
-            if c.1 > slot.1 {
-                *slot = c;
+        for ((slot, p), i) in col_best.iter_mut().zip(col_p).zip(col_i) {
+            if p > slot.1 {
+                *slot = (i as usize, p);
             }
         }
     }

@@ -217,22 +217,25 @@ impl FeatureMap {
         self.valid[i].then(|| &self.data[i * self.dim..(i + 1) * self.dim])
     }
 
-    /// Bilinear sample at image pixel (u, v), over the valid cells only (weights renormalised);
-    /// `None` when valid cells carry less than half the weight.
-    pub fn sample(&self, u: f64, v: f64, out: &mut [f32]) -> bool {
-        let (x, y) = (u / self.stride, v / self.stride);
+    /// The four cells a bilinear sample at image pixel (u, v) reads, with their weights, on a
+    /// `width` x `height` map of `stride` pixels a cell. One place, so a backend told where it
+    /// will be sampled computes exactly the cells [`FeatureMap::sample`] reads.
+    pub fn footprint(width: u32, height: u32, stride: f64, u: f64, v: f64) -> [(u32, u32, f32); 4] {
+        let (x, y) = (u / stride, v / stride);
         let (x0, y0) = (x.floor().max(0.0), y.floor().max(0.0));
         let (fx, fy) = ((x - x0).clamp(0.0, 1.0) as f32, (y - y0).clamp(0.0, 1.0) as f32);
         let (x0, y0) = (x0 as u32, y0 as u32);
+        let at = |dx: u32, dy: u32| ((x0 + dx).min(width - 1), (y0 + dy).min(height - 1));
+        let [(a, b), (c, d), (e, f), (g, h)] = [at(0, 0), at(1, 0), at(0, 1), at(1, 1)];
+        [(a, b, (1.0 - fx) * (1.0 - fy)), (c, d, fx * (1.0 - fy)), (e, f, (1.0 - fx) * fy), (g, h, fx * fy)]
+    }
+
+    /// Bilinear sample at image pixel (u, v), over the valid cells only (weights renormalised);
+    /// `None` when valid cells carry less than half the weight.
+    pub fn sample(&self, u: f64, v: f64, out: &mut [f32]) -> bool {
         out.iter_mut().for_each(|o| *o = 0.0);
         let mut total = 0.0;
-        for (dx, dy, wgt) in [
-            (0, 0, (1.0 - fx) * (1.0 - fy)),
-            (1, 0, fx * (1.0 - fy)),
-            (0, 1, (1.0 - fx) * fy),
-            (1, 1, fx * fy),
-        ] {
-            let (cx, cy) = ((x0 + dx).min(self.width - 1), (y0 + dy).min(self.height - 1));
+        for (cx, cy, wgt) in Self::footprint(self.width, self.height, self.stride, u, v) {
             if wgt <= 0.0 {
                 continue;
             }
@@ -249,6 +252,20 @@ impl FeatureMap {
     }
 }
 
+/// Which cells of a `width` x `height` map of `stride` pixels a cell the samples at `pixels`
+/// read: backends that pay per cell describe only these.
+pub fn cells_read(width: u32, height: u32, stride: f64, pixels: &[(f64, f64)]) -> Vec<bool> {
+    let mut wanted = vec![false; (width * height) as usize];
+    for &(u, v) in pixels {
+        for (x, y, w) in FeatureMap::footprint(width, height, stride, u, v) {
+            if w > 0.0 {
+                wanted[(y * width + x) as usize] = true;
+            }
+        }
+    }
+    wanted
+}
+
 /// Image features on points: one row per point (zeros where invalid) and a validity flag.
 #[derive(Debug, Clone)]
 pub struct Lifted {
@@ -263,13 +280,19 @@ impl Lifted {
 }
 
 /// Lift a view's feature map onto cloud-frame points.
-pub fn lift(points: &[[f32; 3]], view: &View, map: &FeatureMap, tolerance: f32) -> Lifted {
+/// Where the camera saw each point: its sub-pixel position, `None` where hidden or outside.
+pub fn visible_pixels(points: &[[f32; 3]], view: &View, tolerance: f32) -> Vec<Option<(f64, f64)>> {
+    points.par_iter().map(|p| view.visible_pixel(*p, tolerance)).collect()
+}
+
+/// The map sampled at each point's pixel (from [`visible_pixels`]).
+pub fn lift(pixels: &[Option<(f64, f64)>], map: &FeatureMap) -> Lifted {
     let dim = map.dim;
-    let per: Vec<(Vec<f32>, bool)> = points
+    let per: Vec<(Vec<f32>, bool)> = pixels
         .par_iter()
-        .map(|p| {
+        .map(|px| {
             let mut row = vec![0.0; dim];
-            let ok = view.visible_pixel(*p, tolerance).is_some_and(|(u, v)| map.sample(u, v, &mut row));
+            let ok = px.is_some_and(|(u, v)| map.sample(u, v, &mut row));
             if !ok {
                 row.iter_mut().for_each(|x| *x = 0.0);
             }
@@ -347,7 +370,7 @@ mod tests {
         let map = FeatureMap { width: w, height: h, dim: 1, stride: 2.0, data, valid };
         let k = camera();
         let pts = [k.unproject(7.0, 9.0, 2.0), k.unproject(25.0, 25.0, 2.0), k.unproject(0.0, 0.0, 2.0)];
-        let l = lift(&pts, &view, &map, 0.05);
+        let l = lift(&visible_pixels(&pts, &view, 0.05), &map);
         // Point 0 interpolates columns 6 and 8; point 1 is hidden by the box; point 2 sits on the
         // invalid cell.
         assert_eq!(l.valid, vec![true, false, false]);

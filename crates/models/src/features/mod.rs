@@ -23,6 +23,7 @@ pub mod lift;
 pub mod onnx;
 pub mod pca;
 pub mod sets;
+pub mod softmax;
 mod vit;
 pub mod xfeat;
 

@@ -5,7 +5,7 @@
 use super::backend::dense_backend;
 use super::fuse::{NoisyAndParams, concat, noisy_and_matches};
 use super::keypoints::{detect, match_keypoints};
-use super::lift::{Lifted, View, lift};
+use super::lift::{Lifted, View, lift, visible_pixels};
 use super::pca::Pca;
 use super::{FeatureModels, FusionOptions, FusionStrategy, ImageBackend};
 use crate::error::Result;
@@ -72,13 +72,16 @@ pub fn lifted_image_features(
     let Some(backend) = dense_backend(b, o, models)? else { return Ok(None) };
     let t0 = Instant::now();
     let v = pair.voxel.voxel;
-    let (ms, mt) = rayon::join(|| backend.feature_map(vs, v), || backend.feature_map(vt, v));
-    let (ms, mt) = (ms?, mt?);
     let tol = v * o.visibility_tolerance_factor;
-    let (ls, lt): (Lifted, Lifted) = rayon::join(
-        || lift(&pair.source.down.cloud.points, vs, &ms, tol),
-        || lift(&pair.target.down.cloud.points, vt, &mt, tol),
+    let (ps, pt) = rayon::join(
+        || visible_pixels(&pair.source.down.cloud.points, vs, tol),
+        || visible_pixels(&pair.target.down.cloud.points, vt, tol),
     );
+    let seen = |px: &[Option<(f64, f64)>]| px.iter().flatten().copied().collect::<Vec<_>>();
+    let (ms, mt) =
+        rayon::join(|| backend.feature_map(vs, v, &seen(&ps)), || backend.feature_map(vt, v, &seen(&pt)));
+    let (ms, mt) = (ms?, mt?);
+    let (ls, lt): (Lifted, Lifted) = rayon::join(|| lift(&ps, &ms), || lift(&pt, &mt));
     let Some(pca) = Pca::fit(&[(&ls.features, &ls.valid), (&lt.features, &lt.valid)], o.pca_dims) else {
         return Ok(None);
     };

@@ -331,7 +331,7 @@ pub fn descriptor_map(m: &XfeatMaps, w: usize, h: usize, stride: usize) -> Featu
 pub struct XfeatBackend(pub std::sync::Arc<Xfeat>);
 
 impl DenseBackend for XfeatBackend {
-    fn feature_map(&self, view: &View, _voxel: f32) -> Result<FeatureMap> {
+    fn feature_map(&self, view: &View, _voxel: f32, _at: &[(f64, f64)]) -> Result<FeatureMap> {
         let (w, h) = (view.image.width() as usize, view.image.height() as usize);
         let m = self.0.dense(&view.image)?;
         Ok(descriptor_map(&m, w, h, CELL_STRIDE))

@@ -63,25 +63,10 @@ impl Fft3 {
             },
         );
         // y: lines [x][kz] gathered from a[x][y][kz].
-        let mut b = vec![Complex32::default(); nx * h * ny];
-        b.par_chunks_mut(ny).enumerate().for_each(|(line, out)| {
-            let (x, kz) = (line / h, line % h);
-            for (y, slot) in out.iter_mut().enumerate() {
-                *slot = a[(x * ny + y) * h + kz];
-            }
-            self.y_fwd.process(out);
-        });
+        let b = gathered_lines(&a, nx * h, ny, |line, y| (line / h * ny + y) * h + line % h, &*self.y_fwd);
         drop(a);
         // x: lines [kz][y] gathered from b[x][kz][y].
-        let mut c = vec![Complex32::default(); h * ny * nx];
-        c.par_chunks_mut(nx).enumerate().for_each(|(line, out)| {
-            let (kz, y) = (line / ny, line % ny);
-            for (x, slot) in out.iter_mut().enumerate() {
-                *slot = b[(x * h + kz) * ny + y];
-            }
-            self.x_fwd.process(out);
-        });
-        Spectrum(c)
+        Spectrum(gathered_lines(&b, h * ny, nx, |line, x| (x * h + line / ny) * ny + line % ny, &*self.x_fwd))
     }
 
     /// The inverse transform, normalised: `inverse(forward(g)) == g` up to rounding.
@@ -91,14 +76,8 @@ impl Fft3 {
         let mut c = spectrum.0;
         assert_eq!(c.len(), h * ny * nx, "spectrum size");
         c.par_chunks_mut(nx).for_each(|line| self.x_inv.process(line));
-        let mut b = vec![Complex32::default(); nx * h * ny];
-        b.par_chunks_mut(ny).enumerate().for_each(|(line, out)| {
-            let (x, kz) = (line / h, line % h);
-            for (y, slot) in out.iter_mut().enumerate() {
-                *slot = c[(kz * ny + y) * nx + x];
-            }
-            self.y_inv.process(out);
-        });
+        // y: lines [x][kz] gathered from c[kz][y][x].
+        let b = gathered_lines(&c, nx * h, ny, |line, y| (line % h * ny + y) * nx + line / h, &*self.y_inv);
         drop(c);
         let scale = 1.0 / (nx * ny * nz) as f32;
         let mut grid = vec![0f32; nx * ny * nz];
@@ -123,6 +102,25 @@ impl Fft3 {
         );
         grid
     }
+}
+
+/// `lines` lines of `len` values, value k of line l taken from `src[at(l, k)]`, each line then
+/// transformed in place: one pass of the 3-D transform, every line contiguous.
+fn gathered_lines(
+    src: &[Complex32],
+    lines: usize,
+    len: usize,
+    at: impl Fn(usize, usize) -> usize + Sync,
+    fft: &dyn Fft<f32>,
+) -> Vec<Complex32> {
+    let mut out = vec![Complex32::default(); lines * len];
+    out.par_chunks_mut(len).enumerate().for_each(|(line, dst)| {
+        for (k, slot) in dst.iter_mut().enumerate() {
+            *slot = src[at(line, k)];
+        }
+        fft.process(dst);
+    });
+    out
 }
 
 /// The smallest length >= `n` whose only prime factors are 2, 3 and 5 (fast FFT sizes).

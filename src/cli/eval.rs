@@ -48,15 +48,12 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs, registrar: &Registrar) -> Result<Out
     a.reg.apply(&mut options)?;
     a.fusion.apply(&mut options)?;
     a.generation.apply(&mut options);
-    let input = |name: &str, (cloud, load): (PointCloud, LoadReport)| CloudInput {
-        name: pair.dir.join(name).display().to_string(),
-        cloud,
-        load,
-        upload: None,
+    let input = |role: &str, (cloud, load): (PointCloud, LoadReport)| -> Result<CloudInput> {
+        Ok(CloudInput { name: pair.cloud_file(role)?.display().to_string(), cloud, load, upload: None })
     };
     let request = Request {
-        source: input("source.ply", source),
-        target: input("target.ply", target),
+        source: input("source", source)?,
+        target: input("target", target)?,
         // The pair's colour images are its views' uploaded colour.
         source_image: pair.color_image("source")?,
         target_image: pair.color_image("target")?,

@@ -156,6 +156,63 @@ impl Intrinsics {
     }
 }
 
+/// A virtual pinhole camera standing at `origin` of a cloud's frame and looking along `axis`:
+/// what the free-space checks use for a sensor read from the points (no intrinsics known). Its
+/// square pixels span `pixel` radians and its image holds every point within the view.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PosedCamera {
+    pub origin: [f64; 3],
+    /// Rows: the camera's x, y and z (viewing) axes in the cloud's frame.
+    pub rotation: [[f64; 3]; 3],
+    pub intrinsics: Intrinsics,
+}
+
+impl PosedCamera {
+    /// The camera at `origin` looking along `axis` (unit), with `pixel`-radian pixels covering
+    /// `points` (those in front of it; at most 4096 pixels a side).
+    pub fn fit(points: &[[f32; 3]], origin: [f64; 3], axis: [f64; 3], pixel: f64) -> PosedCamera {
+        let z = nalgebra::Vector3::from(axis).normalize();
+        let helper = if z.x.abs() < 0.9 { nalgebra::Vector3::x() } else { nalgebra::Vector3::y() };
+        let x = z.cross(&helper).normalize();
+        let y = z.cross(&x);
+        let rotation = [[x.x, x.y, x.z], [y.x, y.y, y.z], [z.x, z.y, z.z]];
+        let mut cam = PosedCamera {
+            origin,
+            rotation,
+            intrinsics: Intrinsics { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0, width: 1, height: 1 },
+        };
+        let (mut u0, mut u1, mut v0, mut v1) =
+            (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        for p in points {
+            let q = cam.to_camera(*p);
+            if q[2] > 0.0 {
+                let (u, v) = (q[0] as f64 / q[2] as f64, q[1] as f64 / q[2] as f64);
+                (u0, u1, v0, v1) = (u0.min(u), u1.max(u), v0.min(v), v1.max(v));
+            }
+        }
+        if !u0.is_finite() {
+            (u0, u1, v0, v1) = (-1.0, 1.0, -1.0, 1.0);
+        }
+        let f = (1.0 / pixel.max(1e-6)).min(4095.0 / (u1 - u0).max(1e-9)).min(4095.0 / (v1 - v0).max(1e-9));
+        cam.intrinsics = Intrinsics {
+            fx: f,
+            fy: f,
+            cx: -f * u0 + 0.5,
+            cy: -f * v0 + 0.5,
+            width: (f * (u1 - u0)).ceil() as u32 + 2,
+            height: (f * (v1 - v0)).ceil() as u32 + 2,
+        };
+        cam
+    }
+
+    /// A point of the cloud's frame in the camera's frame.
+    #[inline]
+    pub fn to_camera(&self, p: [f32; 3]) -> [f32; 3] {
+        let d = [p[0] as f64 - self.origin[0], p[1] as f64 - self.origin[1], p[2] as f64 - self.origin[2]];
+        self.rotation.map(|r| (r[0] * d[0] + r[1] * d[1] + r[2] * d[2]) as f32)
+    }
+}
+
 /// Render camera-frame points into a z-buffer, keeping the nearest point per pixel, on an image
 /// `downscale` times smaller than the camera's (1 = full size).
 pub fn render_depth(points: &[[f32; 3]], camera: &Intrinsics, downscale: u32) -> DepthImage {

@@ -1,5 +1,6 @@
 //! Evaluation on folders of registration pairs as written by `shared/bench/rgbd_pairs.py`:
-//! `pairs.tsv`, `<id>/source.ply`, `<id>/target.ply`, `<id>/camera.json`, `<id>/gt.txt`.
+//! `pairs.tsv`, `<id>/source.ply`, `<id>/target.ply` (or any format gpcr reads: `.pcd`, `.xyz`,
+//! `.npy`, `.depth.png`), `<id>/camera.json`, `<id>/gt.txt`.
 //! Metrics follow `shared/bench/score.py` exactly, so numbers printed here and there agree.
 
 use crate::camera::Intrinsics;
@@ -10,6 +11,10 @@ use crate::register::Transform;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
+/// The names a pair's cloud may have, by preference: a suite written by `rgbd_pairs.py` has both
+/// `source.ply` and `source.depth.png` (the same frame), and the PLY comes first.
+pub const CLOUD_FILES: [&str; 6] = ["ply", "pcd", "xyz", "npy", "depth.png", "png"];
+
 /// One pair of a suite.
 #[derive(Debug, Clone)]
 pub struct PairEntry {
@@ -18,7 +23,9 @@ pub struct PairEntry {
 }
 
 impl PairEntry {
-    /// Both clouds, read with the pair's camera (intrinsics and depth scale) when it has one.
+    /// Both clouds, read with the pair's camera (intrinsics and depth scale) when it has one,
+    /// each from the first of [`CLOUD_FILES`] present (`source.ply`, `source.pcd`, ...), so a
+    /// suite in any format gpcr reads evaluates alike.
     pub fn clouds(&self, max_points: usize) -> Result<[(PointCloud, LoadReport); 2]> {
         let camera = read_camera(&self.dir)?;
         let opts = ReadOptions {
@@ -27,9 +34,24 @@ impl PairEntry {
             max_points,
             ..Default::default()
         };
-        let source = read_cloud(&self.dir.join("source.ply"), &opts)?;
-        let target = read_cloud(&self.dir.join("target.ply"), &opts)?;
+        let source = read_cloud(&self.cloud_file("source")?, &opts)?;
+        let target = read_cloud(&self.cloud_file("target")?, &opts)?;
         Ok([source, target])
+    }
+
+    /// The file holding the `role` (source or target) cloud.
+    pub fn cloud_file(&self, role: &str) -> Result<PathBuf> {
+        CLOUD_FILES.iter().map(|ext| self.dir.join(format!("{role}.{ext}"))).find(|p| p.exists()).ok_or_else(
+            || {
+                let tried: Vec<String> = CLOUD_FILES.iter().map(|ext| format!("{role}.{ext}")).collect();
+                Error::new(
+                    ErrorCode::InvalidArgument,
+                    format!("{}: no {role} cloud (looked for {})", self.dir.display(), tried.join(", ")),
+                )
+                .with("folder", self.dir.display().to_string())
+                .with("role", role)
+            },
+        )
     }
 
     /// The colour image next to a cloud (`source.color.jpg` or `.png`, `role` = source or

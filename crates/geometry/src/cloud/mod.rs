@@ -4,6 +4,7 @@ pub mod eigen3;
 pub mod index;
 pub mod io;
 pub mod normals;
+pub mod viewpoint;
 pub mod voxel;
 
 use crate::camera::Intrinsics;

@@ -58,18 +58,30 @@ pub fn propose(sx: &[[f32; 3]], tx: &[[f32; 3]], voxel: f64, p: &RegistrationPar
             a
         }
     };
-    dedupe(all, inlier_dist)
+    dedupe(all, centroid(sx), inlier_dist)
+}
+
+/// The correspondences' source centroid: where [`dedupe`] compares poses.
+fn centroid(sx: &[[f32; 3]]) -> [f32; 3] {
+    let n = sx.len().max(1) as f64;
+    let mut c = [0f64; 3];
+    for q in sx {
+        for k in 0..3 {
+            c[k] += q[k] as f64 / n;
+        }
+    }
+    c.map(|x| x as f32)
 }
 
 /// Drop proposals whose pose repeats an earlier one (5 degrees, 3 inlier distances): the
 /// estimators often agree, and refining the same pose twice only costs time.
-fn dedupe(all: Vec<Proposal>, inlier_dist: f64) -> Vec<Proposal> {
+fn dedupe(all: Vec<Proposal>, pivot: [f32; 3], inlier_dist: f64) -> Vec<Proposal> {
     let mut kept: Vec<Proposal> = Vec::with_capacity(all.len());
     for prop in all {
         let repeat = match &prop.outcome {
             Ok(e) => kept.iter().any(|k| {
                 k.outcome.as_ref().is_ok_and(|ke| {
-                    let (deg, dist) = pose_difference(&ke.transform, &e.transform);
+                    let (deg, dist) = pose_difference(&ke.transform, &e.transform, pivot);
                     deg < 5.0 && dist < 3.0 * inlier_dist
                 })
             }),

@@ -13,6 +13,7 @@ pub mod refine_plan;
 pub mod result;
 pub mod robust;
 pub mod selection;
+pub mod sensing;
 pub mod sets;
 pub mod slide;
 pub mod visibility;

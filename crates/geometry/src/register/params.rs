@@ -23,10 +23,11 @@ pub enum Method {
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum Sensor {
-    /// Pinhole depth cameras: free space is checked when both clouds carry intrinsics.
+    /// Pinhole depth cameras: the intrinsics when given, else the camera position the points
+    /// show (`sensing`); free space is checked when both clouds have one.
     Camera,
-    /// Range sweeps around `viewpoint` (spinning LiDAR, terrestrial scanners): free space is
-    /// checked on a spherical range image, no intrinsics needed.
+    /// Range sweeps around `viewpoint` (the origin by default; spinning LiDAR, terrestrial
+    /// scanners): free space is checked on a spherical range image, no intrinsics needed.
     Spherical,
 }
 
@@ -70,13 +71,14 @@ pub struct RegistrationParams {
     /// At most this many source points take part in the final refinement (regular subsample).
     pub refine_max_points: usize,
     pub refine_max_iterations: usize,
-    /// Where the sensor was: normals are flipped to face it. Clouds in their sensor's frame
-    /// (depth frames, scans) have it at the origin.
-    pub viewpoint: [f32; 3],
+    /// Where both clouds' sensors stood, each in its cloud's frame, when the caller knows it;
+    /// `null`: read from the data (a given camera is at the origin; otherwise the points tell,
+    /// see `sensing`). Normals face the sensor; the free-space checks cast rays from it.
+    pub viewpoint: Option<[f32; 3]>,
     /// How the clouds were sensed (what the free-space checks can use).
     pub sensor: Sensor,
-    /// Rank candidates by the free-space check when both clouds have a camera (or with
-    /// `sensor = spherical`).
+    /// Rank candidates by the free-space check when both clouds have a sensor (a camera, one
+    /// the points show, or `sensor = spherical`).
     pub visibility: bool,
     /// Search all translations around the leading candidate's rotation for the one the views'
     /// free space favours (FFT cross-correlation of voxel grids; needs the free-space check).
@@ -109,6 +111,10 @@ pub struct RegistrationParams {
     /// `disagreement_voxels` voxel sizes: the verdict then distrusts a close call, and the
     /// selection's fallback to geometry compares the two estimates' support.
     pub disagreement_degrees: f64,
+    /// The refined pose must keep this fraction of the correspondences that supported the
+    /// estimate it started from (within the inlier distance), unless the free-space check
+    /// strongly agrees with it; otherwise it is no success.
+    pub refine_support_keep: f64,
     pub disagreement_voxels: f64,
 }
 
@@ -135,7 +141,7 @@ impl Default for RegistrationParams {
             refine_fused_distance_factors: vec![0.4],
             refine_max_points: 6000,
             refine_max_iterations: 30,
-            viewpoint: [0.0, 0.0, 0.0],
+            viewpoint: None,
             sensor: Sensor::Camera,
             visibility: true,
             free_space_search: true,
@@ -150,6 +156,7 @@ impl Default for RegistrationParams {
             min_fitness: 0.08,
             max_reported_correspondences: 200,
             disagreement_degrees: 10.0,
+            refine_support_keep: 0.8,
             disagreement_voxels: 4.0,
         }
     }

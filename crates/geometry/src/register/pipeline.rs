@@ -13,9 +13,10 @@ use super::refine::{RefineTarget, Residual, plane_covariances};
 use super::refine_plan;
 use super::result::{CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
 use super::selection::{self, Fallback, Pool};
+use super::sensing::{self, Sensing};
 use super::sets::MatchSetLabel;
 use super::slide;
-use super::visibility::{self, VisibilityCheck};
+use super::visibility::VisibilityCheck;
 use super::{Transform, transform_point};
 use crate::cloud::PointCloud;
 use crate::cloud::index::SpatialIndex;
@@ -155,6 +156,8 @@ pub struct PreparedPair {
     pub source: Prepared,
     pub target: Prepared,
     fine: (Downsampled, Downsampled),
+    /// Where each cloud's sensor stood, decided once ([`sensing`]).
+    pub sensing: Sensing,
     pub timings: Timings,
     started: Instant,
 }
@@ -224,13 +227,16 @@ pub fn prepare(
     check_canceled(obs)?;
 
     obs.stage(Stage::Normals);
+    let sensing = timed(&mut tm.normals, || {
+        sensing::sense((source, target), (&fs.cloud.points, &ft.cloud.points), fine_voxel.min(v) as f64, p)
+    });
     let (sp, tp) = timed(&mut tm.normals, || {
         let idx = |d: &Downsampled| SpatialIndex::new(&d.cloud.points);
         let (si, ti) = rayon::join(|| idx(&ds), || idx(&dt));
         let r = v * p.normal_radius_factor;
         let (sn, tn) = rayon::join(
-            || estimate_normals(&ds.cloud.points, &si, r, p.normal_max_nn, p.viewpoint),
-            || estimate_normals(&dt.cloud.points, &ti, r, p.normal_max_nn, p.viewpoint),
+            || estimate_normals(&ds.cloud.points, &si, r, p.normal_max_nn, sensing.anchor(0)),
+            || estimate_normals(&dt.cloud.points, &ti, r, p.normal_max_nn, sensing.anchor(1)),
         );
         ((si, sn), (ti, tn))
     });
@@ -246,7 +252,7 @@ pub fn prepare(
         rayon::join(|| feat(ds, sp), || feat(dt, tp))
     });
     check_canceled(obs)?;
-    Ok(PreparedPair { voxel, source: src, target: tgt, fine: (fs, ft), timings: tm, started })
+    Ok(PreparedPair { voxel, source: src, target: tgt, fine: (fs, ft), sensing, timings: tm, started })
 }
 
 /// FPFH nearest-neighbour matches (mutual, topped up by the ratio test): the "geometry" set.
@@ -294,9 +300,14 @@ pub fn finish(
             // Every candidate gets a cheap point-to-plane pass at the descriptor resolution, which
             // is enough to tell a right pose from a wrong one; only the chosen one is polished at the
             // refinement resolution.
-            let sensed = visibility::viewers(source, target, p);
-            let plan = refine_plan::plan(p, sensed.is_some());
-            let (fine_src, fine_tgt) = prepare_fine(fs, ft, v, p, plan.residual);
+            let sensed = pair.sensing.viewers();
+            // Pose differences are measured at the source's sensor (or, without one, the place
+            // its surfaces are best seen from): a physical point, so the thresholds mean the same
+            // in any frame, and for camera frames exactly what they meant at the camera origin.
+            let pivot = pair.sensing.anchor(0);
+            let plan = refine_plan::plan(p, &pair.sensing);
+            let anchor = pair.sensing.anchor(1);
+            let (fine_src, fine_tgt) = prepare_fine(fs, ft, v, p, plan.residual, anchor);
             let viewers = sensed.filter(|_| p.visibility);
             let visibility = viewers.map(|(sv, tv)| {
                 let tolerance = (p.visibility_tolerance_factor * v) as f32;
@@ -316,18 +327,18 @@ pub fn finish(
             }
             let fallback = (sets.len() > 1).then(|| {
                 let pool = common_pool(&src.down.cloud.points, &tgt.down.cloud.points, &sets);
-                selection::fallback(&candidates, &pool, v, p, fallback_to_geometry)
+                selection::fallback(&candidates, &pool, pivot, v, p, fallback_to_geometry)
             });
             let mut finals: Vec<Option<Transform>> = match &fallback {
                 Some(f) => finals.into_iter().zip(&f.allowed).map(|(t, ok)| t.filter(|_| *ok)).collect(),
                 None => finals,
             };
             let mut set_of = set_of;
-            if let Some((sv, _)) = viewers.filter(|_| p.free_space_search) {
+            if let Some((sv, tv)) = viewers.filter(|_| p.free_space_search) {
                 let scene = FreeSpaceScene::new(
                     &fine_src.points,
                     &fine_tgt.points,
-                    sv.origin(),
+                    (sv.origin(), tv.origin()),
                     v,
                     2.0 * v,
                     p.free_space_window_voxels,
@@ -337,6 +348,7 @@ pub fn finish(
                     scene: &scene,
                     source: &src.down.cloud.points,
                     target: &coarse_target,
+                    pivot,
                 };
                 slide::slide_back(
                     &ctx,
@@ -361,10 +373,12 @@ pub fn finish(
             };
             let sets_xyz: Vec<quality::SetPositions> =
                 set_of.iter().map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice())).collect();
-            let verdict = quality::judge(&candidates, &finals, polish, &sets_xyz, inlier_dist, v, p);
+            let verdict = quality::judge(&candidates, &finals, polish, &sets_xyz, inlier_dist, pivot, v, p);
             (candidates, verdict, (fine_src.points.len(), fine_tgt.points.len()), set_of, fallback, plan)
         });
     let verdict: Verdict = verdict;
+    let mut refinement = refinement;
+    refinement.effect = verdict.effect;
     // By index, not label: the correspondences the verdict's inlier indices point into.
     let chosen_set = verdict.candidate.map_or(0, |c| set_of[c]);
     let matches: &[Match] = sets.get(chosen_set).map_or(&[], |s| &s.matches);
@@ -454,6 +468,7 @@ fn prepare_fine(
     v: f64,
     p: &RegistrationParams,
     residual: Option<Residual>,
+    target_anchor: [f32; 3],
 ) -> (Fine, Fine) {
     let build = |d: Downsampled, is_target: bool| {
         let mut points = d.cloud.points;
@@ -473,7 +488,7 @@ fn prepare_fine(
                 &index,
                 (v * (p.normal_radius_factor * p.refine_voxel_factor) as f64) as f32,
                 p.normal_max_nn,
-                p.viewpoint,
+                target_anchor,
             )
         });
         let covariances = (residual == Some(Residual::Gicp)).then(|| plane_covariances(&points, &index, 20));

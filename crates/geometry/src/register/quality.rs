@@ -2,6 +2,7 @@
 //! A failed registration still returns the best transform found, but never as a success.
 
 use super::params::RegistrationParams;
+use super::refine_plan::RefineEffect;
 use super::result::{Candidate, Estimator};
 use super::selection::{best, disagree, rank_key};
 use super::visibility::Visibility;
@@ -21,14 +22,19 @@ pub struct Verdict {
     pub fitness: f64,
     pub inlier_rmse: f64,
     pub visibility: Option<Visibility>,
+    pub effect: Option<RefineEffect>,
 }
 
-/// Rotation angle (degrees) and translation distance between two transforms.
-pub fn pose_difference(a: &Transform, b: &Transform) -> (f64, f64) {
+/// Rotation angle (degrees) between two transforms and how far apart they put `pivot`, a
+/// physical point of the source's scene (where its sensor stood: [`super::sensing::Sensing::anchor`]),
+/// not its coordinate origin: the same two poses then differ by the same distance in whatever
+/// frame the clouds come (with an origin 5 m away, 1 degree alone would read as 8.7 cm).
+pub fn pose_difference(a: &Transform, b: &Transform, pivot: [f32; 3]) -> (f64, f64) {
     let d = a.try_inverse().unwrap_or_else(Transform::identity) * b;
     let r = Rotation3::from_matrix(&d.fixed_view::<3, 3>(0, 0).into_owned());
-    let t = (d[(0, 3)].powi(2) + d[(1, 3)].powi(2) + d[(2, 3)].powi(2)).sqrt();
-    (r.angle().to_degrees(), t)
+    let (qa, qb) = (transform_point(a, pivot), transform_point(b, pivot));
+    let t = ((qa[0] - qb[0]).powi(2) + (qa[1] - qb[1]).powi(2) + (qa[2] - qb[2]).powi(2)).sqrt();
+    (r.angle().to_degrees(), t as f64)
 }
 
 pub fn inliers_under(t: &Transform, sx: &[[f32; 3]], tx: &[[f32; 3]], dist: f64) -> Vec<usize> {
@@ -53,6 +59,7 @@ pub fn judge(
     polish: impl FnOnce(&Transform) -> Polished,
     positions: &[SetPositions],
     inlier_dist: f64,
+    pivot: [f32; 3],
     voxel: f64,
     p: &RegistrationParams,
 ) -> Verdict {
@@ -71,15 +78,23 @@ pub fn judge(
             fitness: 0.0,
             inlier_rmse: 0.0,
             visibility: None,
+            effect: None,
         };
     };
     let c = &candidates[best];
     let (sx, tx) = positions[best];
     let start = finals[best].expect("filtered above");
     let fin = polish(&start);
-    let (moved, moved_deg, moved_dist) = disagree(&start, &fin.transform, voxel, p);
+    let (moved, moved_deg, moved_dist) = disagree(&start, &fin.transform, pivot, voxel, p);
     let t = fin.transform;
     let inliers = inliers_under(&t, sx, tx, inlier_dist);
+    let before = inliers_under(&start, sx, tx, inlier_dist).len();
+    let effect = RefineEffect {
+        moved_degrees: moved_deg,
+        moved_meters: moved_dist,
+        support_before: before,
+        support_after: inliers.len(),
+    };
     let fail = |reason: String| Some(reason);
     // Strong free-space agreement is independent evidence: it lets a pose through with fewer
     // supporting matches (low-overlap pairs rarely keep a dozen correct FPFH matches).
@@ -104,13 +119,22 @@ pub fn judge(
         fail(format!(
             "the final refinement moved the chosen pose by {moved_deg:.1} deg and {moved_dist:.3} m: no stable basin"
         ))
+    } else if support_fell(before, inliers.len(), p) && !vis_strong {
+        // The refinement pulled the pose off the correspondences that chose it, toward what the
+        // dense surfaces prefer: without a free-space check to back the new pose, neither is
+        // evidence for it (camera frames refined as fused surfaces slid 30 cm this way).
+        fail(format!(
+            "the final refinement lost support: {} correspondences backed the estimate, {} back the refined pose",
+            before,
+            inliers.len()
+        ))
     } else if let Some(vis) = fin.visibility.filter(|v| v.ratio < p.min_visibility_ratio) {
         fail(format!(
             "the pose puts {} points in space the other camera saw as empty ({} agree): ratio {:.2} < {:.2}",
             vis.violate, vis.agree, vis.ratio, p.min_visibility_ratio
         ))
     } else {
-        disagreement(candidates, finals, best, voxel, p)
+        disagreement(candidates, finals, best, pivot, voxel, p)
     };
     Verdict {
         candidate: Some(best),
@@ -122,7 +146,14 @@ pub fn judge(
         fitness: fin.fitness,
         inlier_rmse: fin.inlier_rmse,
         visibility: fin.visibility,
+        effect: Some(effect),
     }
+}
+
+/// Whether the support fell by more than the noise of re-scoring a pose the refinement only
+/// tightened: `refine_support_keep` of the estimate's inliers must remain.
+fn support_fell(before: usize, after: usize, p: &RegistrationParams) -> bool {
+    (after as f64) < p.refine_support_keep * before as f64
 }
 
 /// The chosen candidate after the final refinement.
@@ -153,6 +184,7 @@ fn disagreement(
     candidates: &[Candidate],
     finals: &[Option<Transform>],
     best: usize,
+    pivot: [f32; 3],
     voxel: f64,
     p: &RegistrationParams,
 ) -> Option<String> {
@@ -163,7 +195,7 @@ fn disagreement(
         if i == best {
             continue;
         }
-        let (differ, deg, dist) = disagree(&tb, ti, voxel, p);
+        let (differ, deg, dist) = disagree(&tb, ti, pivot, voxel, p);
         let ki = rank_key(&candidates[i]).0;
         if differ && kb > 0.0 && ki > 0.9 * kb {
             return Some(format!(

@@ -1,9 +1,9 @@
 //! How the chosen pose's final refinement runs: decided once per pair, here.
 //!
-//! `refine = auto` picks by how the clouds were sensed. Single sensor frames (both clouds with a
-//! camera, or spherical sweeps) carry per-point noise of about the refinement resolution: GICP's
+//! `refine = auto` picks by how the clouds were sensed ([`super::sensing`]: a camera given, a
+//! sensor position the points show, or a spherical sweep). Single sensor frames carry per-point noise of about the refinement resolution: GICP's
 //! plane covariances absorb it, in stages from 2 voxels to 0.5 (7-Scenes gap 50: Trans@5 81.6
-//! against 78.9 for point-to-plane). Clouds without a sensor model are fused reconstructions
+//! against 78.9 for point-to-plane). Clouds no single viewpoint explains are fused reconstructions
 //! (TSDF fragments, merged scans) whose surfaces are averaged smooth: there a single
 //! point-to-plane stage at 0.4 voxels lands closest, because a wider distance lets the
 //! non-overlapping rims and the fusion's small distortions pull the pose (3DMatch: Trans@5 72.1
@@ -12,6 +12,7 @@
 
 use super::params::RegistrationParams;
 use super::refine::{RefineMethod, Residual};
+use super::sensing::{CloudSensing, Sensing};
 use serde::Serialize;
 
 /// Why the refinement runs as it does.
@@ -21,9 +22,11 @@ use serde::Serialize;
 pub enum RefineReason {
     /// The request named the method (`refine`), with `refine_distance_factors`.
     Requested,
-    /// `auto` on clouds with a sensor model (cameras, or `sensor = spherical`).
+    /// `auto` on two single views: both clouds have a sensor (a camera given, a position their
+    /// points show, or `sensor = spherical`).
     SensorFrames,
-    /// `auto` on clouds without one: fused surfaces, `refine_fused_distance_factors`.
+    /// `auto` when a cloud has none (no single viewpoint explains it): fused surfaces,
+    /// `refine_fused_distance_factors`.
     FusedSurfaces,
 }
 
@@ -36,30 +39,47 @@ pub struct RefinePlan {
     /// Correspondence distances of the stages, coarse to fine, as factors of the voxel size.
     pub distance_factors: Vec<f64>,
     pub reason: RefineReason,
+    /// How each cloud was sensed: the evidence the plan and the free-space checks rest on.
+    pub source_sensor: CloudSensing,
+    pub target_sensor: CloudSensing,
+    /// What the final refinement did to the chosen pose (`null` when no pose was chosen).
+    pub effect: Option<RefineEffect>,
 }
 
-/// The plan for a pair; `sensed`: both clouds come with a sensor model the free-space checks
-/// can use (see [`super::visibility::viewers`]).
-pub fn plan(p: &RegistrationParams, sensed: bool) -> RefinePlan {
-    let requested = |residual| RefinePlan {
+/// How far the final refinement moved the pose it started from, and the correspondences that
+/// support it (within the verdict's inlier distance) before and after: the verdict distrusts a
+/// pose the refinement dragged away from its own evidence.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
+pub struct RefineEffect {
+    pub moved_degrees: f64,
+    pub moved_meters: f64,
+    pub support_before: usize,
+    pub support_after: usize,
+}
+
+/// The plan for a pair, from the request and how its clouds were sensed.
+pub fn plan(p: &RegistrationParams, sensing: &Sensing) -> RefinePlan {
+    let sensed = sensing.viewers().is_some();
+    let with = |residual, distance_factors: &Vec<f64>, reason| RefinePlan {
         residual,
-        distance_factors: p.refine_distance_factors.clone(),
-        reason: RefineReason::Requested,
+        distance_factors: distance_factors.clone(),
+        reason,
+        source_sensor: sensing.source.clone(),
+        target_sensor: sensing.target.clone(),
+        effect: None,
     };
+    let requested = |residual| with(residual, &p.refine_distance_factors, RefineReason::Requested);
     match p.refine {
         RefineMethod::PointToPlane => requested(Some(Residual::PointToPlane)),
         RefineMethod::Gicp => requested(Some(Residual::Gicp)),
         RefineMethod::None => requested(None),
-        RefineMethod::Auto if sensed => RefinePlan {
-            residual: Some(Residual::Gicp),
-            distance_factors: p.refine_distance_factors.clone(),
-            reason: RefineReason::SensorFrames,
-        },
-        RefineMethod::Auto => RefinePlan {
-            residual: Some(Residual::PointToPlane),
-            distance_factors: p.refine_fused_distance_factors.clone(),
-            reason: RefineReason::FusedSurfaces,
-        },
+        RefineMethod::Auto if sensed => {
+            with(Some(Residual::Gicp), &p.refine_distance_factors, RefineReason::SensorFrames)
+        }
+        RefineMethod::Auto => {
+            with(Some(Residual::PointToPlane), &p.refine_fused_distance_factors, RefineReason::FusedSurfaces)
+        }
     }
 }
 
@@ -71,18 +91,19 @@ mod tests {
     fn auto_follows_the_sensor_model_and_a_named_method_wins() {
         let mut p = RegistrationParams::default();
         assert_eq!(p.refine, RefineMethod::Auto);
-        let sensed = plan(&p, true);
+        let (cameras, fused) = (Sensing::cameras_for_tests(), Sensing::unknown_for_tests());
+        let sensed = plan(&p, &cameras);
         assert_eq!((sensed.residual, sensed.reason), (Some(Residual::Gicp), RefineReason::SensorFrames));
         assert_eq!(sensed.distance_factors, p.refine_distance_factors);
-        let fused = plan(&p, false);
+        let fused = plan(&p, &fused);
         assert_eq!(
             (fused.residual, fused.reason),
             (Some(Residual::PointToPlane), RefineReason::FusedSurfaces)
         );
         assert_eq!(fused.distance_factors, p.refine_fused_distance_factors);
         p.refine = RefineMethod::Gicp;
-        assert_eq!(plan(&p, false).residual, Some(Residual::Gicp));
+        assert_eq!(plan(&p, &Sensing::unknown_for_tests()).residual, Some(Residual::Gicp));
         p.refine = RefineMethod::None;
-        assert_eq!(plan(&p, true).residual, None);
+        assert_eq!(plan(&p, &cameras).residual, None);
     }
 }

@@ -38,8 +38,14 @@ pub fn best(c: &[Candidate], admissible: impl Fn(usize) -> bool) -> Option<usize
 }
 
 /// Whether two poses disagree, with their difference (degrees, distance).
-pub fn disagree(a: &Transform, b: &Transform, voxel: f64, p: &RegistrationParams) -> (bool, f64, f64) {
-    let (deg, dist) = pose_difference(a, b);
+pub fn disagree(
+    a: &Transform,
+    b: &Transform,
+    pivot: [f32; 3],
+    voxel: f64,
+    p: &RegistrationParams,
+) -> (bool, f64, f64) {
+    let (deg, dist) = pose_difference(a, b, pivot);
     (deg > p.disagreement_degrees || dist > p.disagreement_voxels * voxel, deg, dist)
 }
 
@@ -56,9 +62,15 @@ pub fn take_offer(o: &SearchOutcome, voxel: f64, p: &RegistrationParams) -> bool
 
 /// After the search took its offer, the searched pose and every candidate that agrees with it
 /// (the same slide, found by another estimator or match set) stop competing.
-pub fn withdraw_slid(finals: &mut [Option<Transform>], slid: &Transform, voxel: f64, p: &RegistrationParams) {
+pub fn withdraw_slid(
+    finals: &mut [Option<Transform>],
+    slid: &Transform,
+    pivot: [f32; 3],
+    voxel: f64,
+    p: &RegistrationParams,
+) {
     for f in finals.iter_mut() {
-        if f.is_some_and(|other| !disagree(slid, &other, voxel, p).0) {
+        if f.is_some_and(|other| !disagree(slid, &other, pivot, voxel, p).0) {
             *f = None;
         }
     }
@@ -81,7 +93,14 @@ pub struct Fallback {
 /// A geometry estimate that the free-space check itself rejects (ratio below the verdict's
 /// `min_visibility_ratio`) is no reference to fall back to, since the verdict would refuse it
 /// anyway: the fused estimate stands (measured on the 7-Scenes gap-100 suite).
-pub fn fallback(c: &[Candidate], pool: &Pool, voxel: f64, p: &RegistrationParams, enabled: bool) -> Fallback {
+pub fn fallback(
+    c: &[Candidate],
+    pool: &Pool,
+    pivot: [f32; 3],
+    voxel: f64,
+    p: &RegistrationParams,
+    enabled: bool,
+) -> Fallback {
     let stand = |why: String| Fallback { allowed: vec![true; c.len()], applied: false, why };
     let Some(top) = best(c, |i| c[i].ok) else {
         return stand("no estimator produced a pose".into());
@@ -95,7 +114,7 @@ pub fn fallback(c: &[Candidate], pool: &Pool, voxel: f64, p: &RegistrationParams
     };
     let as_transform = |rows: &[[f64; 4]; 4]| Transform::from_fn(|i, j| rows[i][j]);
     let (tf, tg) = (as_transform(&c[top].transform), as_transform(&c[geo].transform));
-    let (differ, deg, dist) = disagree(&tf, &tg, voxel, p);
+    let (differ, deg, dist) = disagree(&tf, &tg, pivot, voxel, p);
     if !differ {
         return stand(format!(
             "the {label} estimate ranked first and agrees with geometry's ({deg:.1} deg, {dist:.2} m)"
@@ -172,7 +191,7 @@ mod tests {
     const VOXEL: f64 = 0.05;
 
     fn rule(c: &[Candidate], enabled: bool) -> (Vec<bool>, bool, String) {
-        let f = fallback(c, &pool(), VOXEL, &RegistrationParams::default(), enabled);
+        let f = fallback(c, &pool(), [0.0; 3], VOXEL, &RegistrationParams::default(), enabled);
         (f.allowed, f.applied, f.why)
     }
 
@@ -218,8 +237,8 @@ mod tests {
         let mut t = Transform::identity();
         t[(0, 3)] = 0.15;
         let p = RegistrationParams::default();
-        assert!(!disagree(&Transform::identity(), &t, VOXEL, &p).0, "15 cm < 4 voxels");
+        assert!(!disagree(&Transform::identity(), &t, [0.0; 3], VOXEL, &p).0, "15 cm < 4 voxels");
         let tight = RegistrationParams { disagreement_voxels: 2.0, ..p };
-        assert!(disagree(&Transform::identity(), &t, VOXEL, &tight).0, "15 cm > 2 voxels");
+        assert!(disagree(&Transform::identity(), &t, [0.0; 3], VOXEL, &tight).0, "15 cm > 2 voxels");
     }
 }

@@ -18,6 +18,8 @@ pub struct SearchContext<'a> {
     pub scene: &'a FreeSpaceScene,
     pub source: &'a [[f32; 3]],
     pub target: &'a RefineTarget<'a>,
+    /// Where pose differences are measured ([`super::quality::pivot`]).
+    pub pivot: [f32; 3],
 }
 
 /// The free-space translation search on the leading candidate: when the selection takes its
@@ -89,7 +91,7 @@ pub fn slide_back(
             stats,
             ..c
         });
-        selection::withdraw_slid(finals, &pose, v, p);
+        selection::withdraw_slid(finals, &pose, ctx.pivot, v, p);
         finals.push(Some(t));
         set_of.push(set_of[lead]);
     }

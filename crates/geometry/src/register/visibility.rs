@@ -12,20 +12,19 @@
 //! LiDAR) keep a spherical range image, and "in front" means a shorter range along the same
 //! bearing.
 
-use super::params::{RegistrationParams, Sensor};
 use super::{Transform, transform_point};
-use crate::camera::{DepthImage, Intrinsics, render_depth};
-use crate::cloud::PointCloud;
+use crate::camera::{DepthImage, Intrinsics, PosedCamera, render_depth};
 use serde::Serialize;
 
 /// What the free-space checks know of one view's sensor.
 #[derive(Debug, Clone, Copy)]
 pub enum Viewer {
+    /// A camera with known intrinsics at the cloud's origin, looking along +z.
     Pinhole(Intrinsics),
+    /// A virtual camera where the points say their sensor stood (see `sensing`).
+    Posed(PosedCamera),
     /// A sweep around `origin` (in the cloud's frame).
-    Spherical {
-        origin: [f32; 3],
-    },
+    Spherical { origin: [f32; 3] },
 }
 
 impl Viewer {
@@ -33,19 +32,8 @@ impl Viewer {
     pub fn origin(&self) -> [f32; 3] {
         match self {
             Viewer::Pinhole(_) => [0.0; 3],
+            Viewer::Posed(c) => c.origin.map(|x| x as f32),
             Viewer::Spherical { origin } => *origin,
-        }
-    }
-}
-
-/// Both clouds' sensors when the free-space checks can use them: cameras on both clouds, or
-/// spherical sweeps by the parameters' word.
-pub fn viewers(source: &PointCloud, target: &PointCloud, p: &RegistrationParams) -> Option<(Viewer, Viewer)> {
-    match p.sensor {
-        Sensor::Camera => Some((Viewer::Pinhole(source.camera?), Viewer::Pinhole(target.camera?))),
-        Sensor::Spherical => {
-            let v = Viewer::Spherical { origin: p.viewpoint };
-            Some((v, v))
         }
     }
 }
@@ -73,7 +61,7 @@ pub struct VisibilityCheck {
     tolerance: f32,
 }
 
-/// z-buffers at 1/4 of the camera resolution: coarse enough that a voxel-downsampled cloud
+/// z-buffers at 1/4 of a given camera's resolution: coarse enough that a voxel-downsampled cloud
 /// covers its pixels, fine enough to see objects.
 const DOWNSCALE: u32 = 4;
 
@@ -105,6 +93,7 @@ impl VisibilityCheck {
 /// One view's nearest surface along each bearing.
 enum RangeImage {
     Pinhole(DepthImage),
+    Posed(PosedCamera, DepthImage),
     Spherical(SphericalImage),
 }
 
@@ -112,6 +101,11 @@ impl RangeImage {
     fn new(points: &[[f32; 3]], viewer: Viewer, tolerance: f32) -> Self {
         match viewer {
             Viewer::Pinhole(k) => RangeImage::Pinhole(render_depth(points, &k, DOWNSCALE)),
+            // The virtual camera's pixels already have the check's resolution.
+            Viewer::Posed(c) => {
+                let seen: Vec<[f32; 3]> = points.iter().map(|p| c.to_camera(*p)).collect();
+                RangeImage::Posed(c, render_depth(&seen, &c.intrinsics, 1))
+            }
             Viewer::Spherical { origin } => {
                 RangeImage::Spherical(SphericalImage::new(points, origin, tolerance))
             }
@@ -123,6 +117,7 @@ impl RangeImage {
     fn lookup(&self, p: [f32; 3]) -> Option<(f32, f32)> {
         match self {
             RangeImage::Pinhole(d) => d.pixel_of(p).map(|(u, v, z)| (z, d.at(u, v))),
+            RangeImage::Posed(c, d) => d.pixel_of(c.to_camera(p)).map(|(u, v, z)| (z, d.at(u, v))),
             RangeImage::Spherical(s) => s.bin_of(p).map(|(i, r)| (r, s.range[i])),
         }
     }

@@ -27,7 +27,7 @@ pub const MAX_CELLS: usize = 8_000_000;
 
 /// Both views' occupied and free samples, prepared once per registration.
 pub struct FreeSpaceScene {
-    /// Where both sensors were, each in its own cloud's frame.
+    /// Where the source's sensor was, in its cloud's frame.
     origin: [f32; 3],
     source: ViewSpace,
     target: ViewSpace,
@@ -55,24 +55,25 @@ pub struct SearchOutcome {
 }
 
 impl FreeSpaceScene {
-    /// Clouds in their sensors' frames, each sensor at `origin`; free space stops `margin`
+    /// The clouds with their sensors' positions (source, target), each in its cloud's frame;
+    /// free space stops `margin`
     /// before each surface; translations within `window_voxels` voxels of a pose that keep
     /// `keep_agreement` of its agreeing voxels are searched.
     pub fn new(
         source: &[[f32; 3]],
         target: &[[f32; 3]],
-        origin: [f32; 3],
+        origins: ([f32; 3], [f32; 3]),
         voxel: f64,
         margin: f64,
         window_voxels: f64,
         keep_agreement: f64,
     ) -> Self {
         let (s, t) = rayon::join(
-            || ViewSpace::new(source, origin, voxel, margin),
-            || ViewSpace::new(target, origin, voxel, margin),
+            || ViewSpace::new(source, origins.0, voxel, margin),
+            || ViewSpace::new(target, origins.1, voxel, margin),
         );
         FreeSpaceScene {
-            origin,
+            origin: origins.0,
             source: s,
             target: t,
             voxel,

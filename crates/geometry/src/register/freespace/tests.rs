@@ -70,7 +70,7 @@ fn pose(t: [f64; 3]) -> Transform {
 fn a_pose_slid_along_a_row_of_identical_boxes_finds_its_way_back() {
     let (cs, ct) = ([0.35, 0.0, 0.2], [0.0, 0.0, 0.0]);
     let truth = [cs[0] - ct[0], cs[1] - ct[1], cs[2] - ct[2]];
-    let scene = FreeSpaceScene::new(&view(cs), &view(ct), [0.0; 3], 0.05, 0.1, 20.0, 0.5);
+    let scene = FreeSpaceScene::new(&view(cs), &view(ct), ([0.0; 3], [0.0; 3]), 0.05, 0.1, 20.0, 0.5);
     let slid = [truth[0] + 0.6, truth[1], truth[2]];
     let out = scene.search(&pose(slid)).expect("a small room fits the grid");
     let err = ((out.best[0] - truth[0]).powi(2)
@@ -90,7 +90,7 @@ fn a_pose_slid_along_a_row_of_identical_boxes_finds_its_way_back() {
 fn stray_far_returns_do_not_grow_the_grid() {
     let mut far = view([0.35, 0.0, 0.2]);
     far.push([400.0, -300.0, 900.0]);
-    let scene = FreeSpaceScene::new(&far, &view([0.0; 3]), [0.0; 3], 0.05, 0.1, 20.0, 0.5);
+    let scene = FreeSpaceScene::new(&far, &view([0.0; 3]), ([0.0; 3], [0.0; 3]), 0.05, 0.1, 20.0, 0.5);
     let out = scene.search(&pose([0.35, 0.0, 0.2])).expect("the bulk of the room fits");
     assert!(out.cells < 2_000_000, "{} cells", out.cells);
 }

@@ -1,0 +1,318 @@
+//! Where a cloud's sensor stood, read from its points alone.
+//!
+//! A depth frame is a 2.5-D surface: seen from its sensor every point is visible, so along each
+//! line of sight nothing lies in front of the surface the points form. Seen from anywhere else,
+//! parts of that surface hide others. [`self_occlusion`] measures the fraction of points hidden
+//! from a candidate origin behind the cloud's own surface (a z-buffer over bearings, with a depth
+//! tolerance that grows at grazing incidence, where one bin spans a long stretch of surface).
+//! Measured on 7-Scenes Kinect frames at 2.5 cm: 0.4-3.3 % from each frame's own sensor; 4.1 %
+//! from 13 cm away and 6-17 % from 0.3-1.2 m away (the first frame's camera, as a SLAM export puts
+//! every frame in it). [`recover`] searches for the origin that hides the fewest points; the
+//! callers decide what fraction makes a single view (`register::sensing`).
+
+use super::normals::covariance;
+use nalgebra::{SymmetricEigen, Vector3};
+
+/// A pinhole view has all its bearings within this angle of their mean (depth cameras: 30-60
+/// degrees half-diagonal); farther spreads are no single pinhole view from there.
+pub const MAX_HALF_ANGLE_DEG: f64 = 75.0;
+
+/// Points allowed outside that cone (stray returns) before the origin is ruled out.
+const OUTSIDE_CONE: f64 = 0.002;
+
+/// Enclosed gaps longer than this many bins are openings (windows, out of range), not shadows.
+const GAP_RUN: usize = 40;
+
+/// The z-buffer's bins at most: coarser bins beyond (a far origin sees the cloud tiny).
+const MAX_BINS: usize = 4_000_000;
+
+/// What one candidate origin sees of a cloud.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Occlusion {
+    /// Fraction of points hidden behind the cloud's own surface.
+    pub hidden: f64,
+    /// Uncovered bins enclosed by covered ones along rows and columns (shadows seen from the
+    /// side), as a fraction of the covered bins.
+    pub gaps: f64,
+    /// Mean bearing from the origin (unit).
+    pub axis: [f64; 3],
+    /// Largest angle between a bearing and the axis, degrees (stray returns excluded).
+    pub half_angle_deg: f64,
+}
+
+/// The fraction of `points` hidden from `origin` behind the cloud's own surface. `normals`
+/// (unoriented, one per point) set the incidence; `spacing` is the points' spacing (their voxel
+/// size). `None` when the points are not one pinhole view from `origin`: bearings wider than
+/// [`MAX_HALF_ANGLE_DEG`], or a point at the origin itself.
+pub fn self_occlusion(
+    points: &[[f32; 3]],
+    normals: &[[f32; 3]],
+    origin: [f64; 3],
+    spacing: f64,
+) -> Option<Occlusion> {
+    if points.is_empty() || normals.len() != points.len() || !(spacing > 0.0) {
+        return None;
+    }
+    let mut bearings = Vec::with_capacity(points.len());
+    let mut ranges = Vec::with_capacity(points.len());
+    let mut sum = Vector3::zeros();
+    for p in points {
+        let d = Vector3::new(p[0] as f64 - origin[0], p[1] as f64 - origin[1], p[2] as f64 - origin[2]);
+        let r = d.norm();
+        if !(r > 1e-6 && r.is_finite()) {
+            return None;
+        }
+        let b = d / r;
+        sum += b;
+        bearings.push(b);
+        ranges.push(r);
+    }
+    let axis = sum.try_normalize(1e-12)?;
+    let min_cos = MAX_HALF_ANGLE_DEG.to_radians().cos();
+    let cosines: Vec<f64> = bearings.iter().map(|b| b.dot(&axis)).collect();
+    let outside = cosines.iter().filter(|&&c| c < min_cos).count();
+    if outside as f64 > OUTSIDE_CONE * points.len() as f64 {
+        return None;
+    }
+    let half_angle_deg = cosines
+        .iter()
+        .filter(|&&c| c >= min_cos)
+        .fold(1.0f64, |m, &c| m.min(c))
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees();
+    // Gnomonic coordinates around the axis: a virtual pinhole looking along it.
+    let helper = if axis.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let e1 = axis.cross(&helper).normalize();
+    let e2 = axis.cross(&e1);
+    let mut median = ranges.clone();
+    let mid = median.len() / 2;
+    let median = *median.select_nth_unstable_by(mid, f64::total_cmp).1;
+    let (mut u0, mut u1, mut v0, mut v1) =
+        (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    let uv: Vec<Option<(f64, f64)>> = bearings
+        .iter()
+        .zip(&cosines)
+        .map(|(b, &c)| {
+            (c >= min_cos).then(|| {
+                let (u, v) = (b.dot(&e1) / c, b.dot(&e2) / c);
+                (u0, u1, v0, v1) = (u0.min(u), u1.max(u), v0.min(v), v1.max(v));
+                (u, v)
+            })
+        })
+        .collect();
+    // One bin spans about 0.7 point spacings at the median range (the prototype's 0.4 degrees for
+    // 2.5 cm voxels at 2.5 m), coarser when the grid would be too large.
+    let mut bin = 0.7 * spacing / median.max(1e-9);
+    let cells = |bin: f64| ((u1 - u0) / bin + 1.0) * ((v1 - v0) / bin + 1.0);
+    while cells(bin) > MAX_BINS as f64 {
+        bin *= 1.5;
+    }
+    let cols = ((u1 - u0) / bin) as usize + 1;
+    let rows = ((v1 - v0) / bin) as usize + 1;
+    let cell = |(u, v): (f64, f64)| {
+        let (c, r) = (((u - u0) / bin) as usize, ((v - v0) / bin) as usize);
+        r.min(rows - 1) * cols + c.min(cols - 1)
+    };
+    let mut nearest = vec![f64::INFINITY; rows * cols];
+    for (q, &r) in uv.iter().zip(&ranges) {
+        if let Some(q) = q {
+            let slot = &mut nearest[cell(*q)];
+            *slot = slot.min(r);
+        }
+    }
+    let mut hidden = 0usize;
+    let mut covered = vec![false; rows * cols];
+    for (((q, &r), b), n) in uv.iter().zip(&ranges).zip(&bearings).zip(normals) {
+        let Some(q) = q else { continue };
+        let n = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+        let incidence = n.dot(b).abs().clamp(0.1, 1.0);
+        // Along a surface at this incidence one bin spans bin * r * tan(incidence angle) in depth.
+        let tolerance = spacing + bin * r * (1.0 - incidence * incidence).sqrt() / incidence;
+        if r > nearest[cell(*q)] + tolerance {
+            hidden += 1;
+        }
+        // The point's patch of surface (0.75 spacings across) as bins, for the coverage.
+        let reach = (0.75 * spacing / (r * bin)).round() as isize;
+        let (c, row) = (((q.0 - u0) / bin) as isize, ((q.1 - v0) / bin) as isize);
+        for dr in -reach..=reach {
+            for dc in -reach..=reach {
+                let (rr, cc) = (row + dr, c + dc);
+                if rr >= 0 && cc >= 0 && (rr as usize) < rows && (cc as usize) < cols {
+                    covered[rr as usize * cols + cc as usize] = true;
+                }
+            }
+        }
+    }
+    let filled = covered.iter().filter(|c| **c).count().max(1);
+    let gaps = enclosed_gaps(&covered, rows, cols, GAP_RUN)
+        .min(enclosed_gaps_columns(&covered, rows, cols, GAP_RUN));
+    Some(Occlusion {
+        hidden: hidden as f64 / points.len() as f64,
+        gaps: gaps as f64 / filled as f64,
+        axis: [axis.x, axis.y, axis.z],
+        half_angle_deg,
+    })
+}
+
+/// Uncovered bins between covered ones in the same row, in runs of at most `run`.
+fn enclosed_gaps(covered: &[bool], rows: usize, cols: usize, run: usize) -> usize {
+    (0..rows).map(|r| gaps_in((0..cols).map(|c| covered[r * cols + c]), run)).sum()
+}
+
+fn enclosed_gaps_columns(covered: &[bool], rows: usize, cols: usize, run: usize) -> usize {
+    (0..cols).map(|c| gaps_in((0..rows).map(|r| covered[r * cols + c]), run)).sum()
+}
+
+fn gaps_in(line: impl Iterator<Item = bool>, run: usize) -> usize {
+    let (mut total, mut open, mut seen) = (0, 0, false);
+    for c in line {
+        if c {
+            if seen && open <= run {
+                total += open;
+            }
+            (open, seen) = (0, true);
+        } else {
+            open += 1;
+        }
+    }
+    total
+}
+
+impl Occlusion {
+    /// What the search minimises: hidden points (an origin too far forward or aside) plus
+    /// enclosed gaps (one too far back or aside sees the shadows behind objects).
+    pub fn cost(&self) -> f64 {
+        self.hidden + self.gaps
+    }
+}
+
+/// The origin from which the fewest points are hidden, searched deterministically: starts in 26
+/// directions around the centroid at 0.4, 0.8 and 1.5 times the cloud's extent, the four best
+/// refined by a shrinking pattern search down to `spacing`. `None` when no start
+/// sees the cloud as one pinhole view.
+pub fn recover(points: &[[f32; 3]], normals: &[[f32; 3]], spacing: f64) -> Option<([f64; 3], Occlusion)> {
+    let (cov, n) = covariance(points.iter().copied());
+    if n < 10 {
+        return None;
+    }
+    let mut centroid = Vector3::zeros();
+    for p in points {
+        centroid += Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+    }
+    centroid /= n as f64;
+    let extent = points
+        .iter()
+        .map(|p| (Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - centroid).norm())
+        .fold(0.0f64, f64::max)
+        .max(spacing);
+    let eig = SymmetricEigen::new(cov);
+    let axes: Vec<Vector3<f64>> = (0..3).map(|k| eig.eigenvectors.column(k).into_owned()).collect();
+    let score = |o: &Vector3<f64>| self_occlusion(points, normals, [o.x, o.y, o.z], spacing);
+    // Starts all around the cloud: the 26 directions of a cube in its principal frame (faces,
+    // edges, corners) at three distances. Axis-only starts missed sensors that look along a
+    // diagonal of the room (28 of 72 7-Scenes frames under random poses).
+    let mut starts: Vec<(Vector3<f64>, Occlusion)> = Vec::new();
+    for (a, b, c) in cube_directions() {
+        let dir = (axes[0] * a + axes[1] * b + axes[2] * c).normalize();
+        for f in [0.4, 0.8, 1.5] {
+            let o = centroid + dir * (f * extent);
+            if let Some(s) = score(&o) {
+                starts.push((o, s));
+            }
+        }
+    }
+    starts.sort_by(|a, b| a.1.cost().total_cmp(&b.1.cost()));
+    starts.truncate(4);
+    let mut best: Option<(Vector3<f64>, Occlusion)> = None;
+    for (mut o, mut s) in starts {
+        let mut step = 0.25 * extent;
+        let mut evaluations = 0;
+        while step >= spacing && evaluations < 120 {
+            let mut moved = false;
+            for axis in &axes {
+                for sign in [1.0, -1.0] {
+                    let q = o + axis * (sign * step);
+                    evaluations += 1;
+                    if let Some(t) = score(&q)
+                        && t.cost() < s.cost()
+                    {
+                        (o, s, moved) = (q, t, true);
+                    }
+                }
+            }
+            if !moved {
+                step *= 0.5;
+            }
+        }
+        if best.as_ref().is_none_or(|b| s.cost() < b.1.cost()) {
+            best = Some((o, s));
+        }
+    }
+    best.map(|(o, s)| ([o.x, o.y, o.z], s))
+}
+
+/// The 26 neighbours of a cube's centre, as direction weights.
+fn cube_directions() -> impl Iterator<Item = (f64, f64, f64)> {
+    (0..27)
+        .map(|k| ((k % 3) as f64 - 1.0, ((k / 3) % 3) as f64 - 1.0, (k / 9) as f64 - 1.0))
+        .filter(|&d| d != (0.0, 0.0, 0.0))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A room corner seen from `eye`: a back wall at z = 3 with a box in front, as the surface
+    /// points a depth camera at the origin would return (every ray's first hit).
+    fn frame() -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        let (mut pts, mut nrm) = (Vec::new(), Vec::new());
+        for i in 0..120 {
+            for j in 0..90 {
+                let (x, y) = (-0.8 + i as f32 * (1.6 / 120.0), -0.6 + j as f32 * (1.2 / 90.0));
+                // The ray through (x, y, 1) hits the box face at z = 1.5 when it passes inside.
+                let (z, n) = if x.abs() < 0.2 && y.abs() < 0.2 {
+                    (1.5, [0.0, 0.0, 1.0])
+                } else {
+                    (3.0, [0.0, 0.0, 1.0])
+                };
+                pts.push([x * z, y * z, z]);
+                nrm.push(n);
+            }
+        }
+        (pts, nrm)
+    }
+
+    #[test]
+    fn the_sensor_sees_every_point_and_a_displaced_origin_does_not() {
+        let (pts, nrm) = frame();
+        // 0.04 m: the wall's sample spacing (rays 0.0133 rad apart at 3 m).
+        let at = self_occlusion(&pts, &nrm, [0.0; 3], 0.04).unwrap();
+        assert!(at.hidden < 0.005 && at.gaps < 0.02, "{at:?}");
+        // The frame's corner rays: atan(hypot(0.8, 0.6)) = 45 degrees off the axis.
+        assert!((at.half_angle_deg - 45.0).abs() < 3.0, "{at:?}");
+        let off = self_occlusion(&pts, &nrm, [0.4, 0.0, 0.0], 0.04).unwrap();
+        assert!(off.hidden > 4.0 * at.hidden.max(0.002), "{off:?}");
+    }
+
+    #[test]
+    fn bearings_all_around_are_no_pinhole_view() {
+        let pts: Vec<[f32; 3]> =
+            (0..360).map(|d| (d as f32).to_radians()).map(|a| [a.cos(), a.sin(), 0.0]).collect();
+        let nrm = vec![[1.0, 0.0, 0.0]; pts.len()];
+        assert!(self_occlusion(&pts, &nrm, [0.0; 3], 0.02).is_none());
+    }
+
+    #[test]
+    fn the_search_finds_a_moved_sensor() {
+        let (pts, nrm) = frame();
+        let shift = [1.0f32, -2.0, 0.5];
+        let moved: Vec<[f32; 3]> =
+            pts.iter().map(|p| [p[0] + shift[0], p[1] + shift[1], p[2] + shift[2]]).collect();
+        let (o, s) = recover(&moved, &nrm, 0.04).unwrap();
+        // Occlusion pins the sensor across the view, not along it (backing away hides nothing):
+        // check the distance to the true viewing axis, the line x = 1, y = -2.
+        let lateral = ((o[0] - 1.0).powi(2) + (o[1] + 2.0).powi(2)).sqrt();
+        assert!(s.hidden < 0.01 && lateral < 0.2, "{o:?} {s:?}");
+    }
+}

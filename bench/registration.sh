@@ -2,13 +2,19 @@
 # One command: run gpcr and both peers (Open3D, KISS-Matcher) on the shared 7-Scenes suites, score
 # everything with the shared score.py and print a side-by-side table per suite.
 #
-#   bench/registration.sh [--suites 50,100,200] [--methods gpcr,gpcr-color,open3d,kiss] [--gpcr-args "..."] [--out DIR]
+#   bench/registration.sh [--suites 50,100,200] [--methods gpcr,gpcr-color,open3d,kiss] [--forms all]
+#                         [--gpcr-args "..."] [--out DIR]
 #
 # Suites: a number N = 7-Scenes frame pairs N frames apart (stride 25); fN = the same from frame 10
 # on (held-out frames, `rgbd_pairs.py --first 10`); 3dm / 3dlm = the 3DMatch / 3DLoMatch
 # benchmark's fused-fragment pairs of the redkitchen test scene (`fragment_pairs.py`, no camera).
 # Methods: gpcr = geometry only (--image-source none); gpcr-color = gpcr with the pairs' colour
 # images fused (its default, --image-source auto); open3d, kiss = the peers.
+# Forms (--forms png,ply,ply-normals,world,pcd,xyz,thin4,rgb or all): each suite also in every
+# form a user sends the same frames in (bench/forms.py, into <suite>-forms/<form>/); the world
+# form's results are scored in the cameras' frames (bench/unmove.py) and every gpcr run gets
+# success precision / recall (bench/success.py). The peers read source.ply only: on the png, pcd
+# and xyz forms (the ply form's points in other files) the table shows their ply-form run.
 #
 # Environment:
 #   GPCR_SHARED      shared folder (default: <repo>/../shared); its bench/ and data/ are read-only
@@ -35,10 +41,11 @@ export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
 SUITES="50,100,200"
 METHODS="gpcr,gpcr-color,open3d,kiss"
 GPCR_ARGS=""
+FORMS=""
 OUT=""
 
 die() { echo "registration.sh: $*" >&2; exit 1; }
-usage() { sed -n '2,17p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,23p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; }
 
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -46,6 +53,8 @@ while [ $# -gt 0 ]; do
     --suites=*) SUITES="${1#*=}"; shift ;;
     --methods) METHODS="${2:?--methods needs a value}"; shift 2 ;;
     --methods=*) METHODS="${1#*=}"; shift ;;
+    --forms) FORMS="${2:?--forms needs a value}"; shift 2 ;;
+    --forms=*) FORMS="${1#*=}"; shift ;;
     --gpcr-args) GPCR_ARGS="${2-}"; shift 2 ;;
     --gpcr-args=*) GPCR_ARGS="${1#*=}"; shift ;;
     --out) OUT="${2:?--out needs a value}"; shift 2 ;;
@@ -75,6 +84,15 @@ suite_dir() {
 for m in "${METHOD_LIST[@]}"; do
   case "$m" in gpcr|gpcr-color|open3d|kiss) ;; *) die "unknown method '$m' (gpcr, gpcr-color, open3d, kiss)" ;; esac
 done
+ALL_FORMS="png,ply,ply-normals,world,pcd,xyz,thin4,rgb"
+[ "$FORMS" = all ] && FORMS="$ALL_FORMS"
+FORM_LIST=()
+if [ -n "$FORMS" ]; then
+  IFS=, read -r -a FORM_LIST <<< "$FORMS"
+  for f in "${FORM_LIST[@]}"; do
+    [[ ",$ALL_FORMS," = *",$f,"* ]] || die "unknown form '$f' (one of $ALL_FORMS, or all)"
+  done
+fi
 has_method() { local m; for m in "${METHOD_LIST[@]}"; do [ "$m" = "$1" ] && return 0; done; return 1; }
 
 [ -f "$BENCH/score.py" ] || die "shared bench kit not found at $BENCH (set GPCR_SHARED)"
@@ -139,6 +157,27 @@ for g in "${SUITE_LIST[@]}"; do
   esac
 done
 
+# ---------------------------------------------------------------- (b2) forms
+# A case is a suite, or a suite in one form: "100" or "100:world".
+CASES=()
+for g in "${SUITE_LIST[@]}"; do
+  if [ ${#FORM_LIST[@]} -eq 0 ]; then CASES+=("$g"); continue; fi
+  d="$(suite_dir "$g")"
+  for f in "${FORM_LIST[@]}"; do
+    # a fragment suite has no depth PNG: forms.py skips that form, and so do we
+    if [ "$f" = png ] && [ ! -f "$d/$(tail -n 1 "$d/pairs.tsv" | cut -f1)/source.depth.png" ]; then continue; fi
+    if [ ! -f "$d-forms/$f/pairs.tsv" ]; then
+      echo "== writing suite $g as $f into $d-forms/$f" >&2
+      "$PY" "$REPO/bench/forms.py" "$d" "$d-forms" --forms "$f" >&2 || die "forms.py failed for $g as $f"
+    fi
+    CASES+=("$g:$f")
+  done
+done
+case_dir() {  # the folder a case's pairs are in
+  case "$1" in *:*) echo "$(suite_dir "${1%%:*}")-forms/${1#*:}" ;; *) suite_dir "$1" ;; esac
+}
+case_name() { echo "${1/:/-}"; }
+
 # ---------------------------------------------------------------- (c) gpcr build
 GPCR_BIN="${GPCR_BIN:-}"
 if [ -n "$GPCR_BIN" ]; then
@@ -176,12 +215,18 @@ timed() {  # timed NAME cmd...   (stderr -> NAME.log, GNU time -> NAME.time, exi
 }
 
 FAILED=0
-for g in "${SUITE_LIST[@]}"; do
-  d="$(suite_dir "$g")"
+for c in "${CASES[@]}"; do
+  d="$(case_dir "$c")"
+  g="$(case_name "$c")"
+  form="${c#*:}"; [ "$form" = "$c" ] && form=""
   for m in "${METHOD_LIST[@]}"; do
     res="$OUT/$m-$g.jsonl"
-    rm -f "$res" "$OUT/$m-$g.score.json" "$OUT/$m-$g.score.txt"
-    echo "== $m on gap $g" >&2
+    rm -f "$res" "$OUT/$m-$g".*.json "$OUT/$m-$g.score.txt"
+    if [[ "$m" = open3d || "$m" = kiss ]] && [ ! -f "$d/$(tail -n 1 "$d/pairs.tsv" | cut -f1)/source.ply" ]; then
+      echo "== $m on $c: reads source.ply only, see its ply-form run" >&2
+      continue
+    fi
+    echo "== $m on $c" >&2
     t0=$(date +%s)
     case "$m" in
       gpcr)
@@ -202,16 +247,23 @@ for g in "${SUITE_LIST[@]}"; do
       tail -n 5 "$OUT/$m-$g.log" >&2 || true
     fi
     if [ -s "$res" ]; then
-      "$PY" "$BENCH/score.py" "$d" "$res" --json > "$OUT/$m-$g.score.json" || FAILED=1
-      "$PY" "$BENCH/score.py" "$d" "$res" > "$OUT/$m-$g.score.txt" || true
+      scored="$res"; truth="$d"
+      if [ "$form" = world ]; then
+        # scored in the cameras' frames, against the suite the world form was made from
+        scored="$OUT/$m-$g.camera.jsonl"; truth="$(suite_dir "${c%%:*}")"
+        "$PY" "$REPO/bench/unmove.py" "$d" "$res" "$scored" || FAILED=1
+      fi
+      "$PY" "$BENCH/score.py" "$truth" "$scored" --json > "$OUT/$m-$g.score.json" || FAILED=1
+      "$PY" "$BENCH/score.py" "$truth" "$scored" > "$OUT/$m-$g.score.txt" || true
+      "$PY" "$REPO/bench/success.py" "$truth" "$scored" --json > "$OUT/$m-$g.success.json" || FAILED=1
     else
-      echo "   no results from $m on gap $g" >&2
+      echo "   no results from $m on $c" >&2
       FAILED=1
     fi
   done
 done
 
 # ---------------------------------------------------------------- (e) table
-"$PY" "$REPO/bench/table.py" "$OUT" --suites "$SUITES" --methods "$METHODS"
+"$PY" "$REPO/bench/table.py" "$OUT" --suites "$SUITES" --methods "$METHODS" ${FORMS:+--forms "$FORMS"}
 echo "== summary: $OUT/summary.md, $OUT/summary.json" >&2
 exit "$FAILED"

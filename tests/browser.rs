@@ -225,6 +225,13 @@ async fn real_pair(c: &Client, base: &str) -> Step<()> {
         20,
     )
     .await?;
+    // The Refine selector's unset choice names the server's default (config: auto), read from
+    // /v1/models, not a constant of the page.
+    let refine =
+        eval(c, "return document.querySelector('#opt-refine option[value=\"\"]').textContent;").await?;
+    if refine.as_str() != Some("default (auto)") {
+        return Err(format!("the Refine selector's default reads {refine}, the server's is auto"));
+    }
     upload(c, "#pair0-source", &frame_path(100, "depth.png")).await?;
     upload(c, "#pair0-target", &frame_path(150, "depth.png")).await?;
     click(c, "#kinect-preset").await?;

@@ -45,7 +45,7 @@ impl PairEntry {
             || {
                 let tried: Vec<String> = CLOUD_FILES.iter().map(|ext| format!("{role}.{ext}")).collect();
                 Error::new(
-                    ErrorCode::InvalidArgument,
+                    ErrorCode::NotFound,
                     format!("{}: no {role} cloud (looked for {})", self.dir.display(), tried.join(", ")),
                 )
                 .with("folder", self.dir.display().to_string())

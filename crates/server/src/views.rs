@@ -137,10 +137,23 @@ pub struct CapabilitiesView {
     #[schema(value_type = Vec<String>)]
     pub image_features: Vec<crate::engine::choices::ImageBackend>,
     pub models: Vec<ModelView>,
+    /// What the options a request leaves out become on this server (`[registration]`).
+    pub defaults: DefaultsView,
+}
+
+/// The server's registration defaults, so that clients (the page's selectors) show what an
+/// unset option really means here instead of a constant of their own.
+#[derive(Serialize, ToSchema)]
+pub struct DefaultsView {
+    pub method: crate::register::params::Method,
+    pub refine: crate::register::refine::RefineMethod,
+    pub voxel: f32,
+    pub seed: u64,
+    pub correspondences: usize,
 }
 
 impl CapabilitiesView {
-    pub fn of(c: &Capabilities) -> CapabilitiesView {
+    pub fn of(c: &Capabilities, d: &crate::config::RegistrationDefaults) -> CapabilitiesView {
         let model = |m: &ModelInfo| ModelView {
             name: m.name.to_string(),
             kind: m.kind.to_string(),
@@ -155,6 +168,13 @@ impl CapabilitiesView {
             generation_reason: c.generation_reason.clone(),
             image_features: c.image_features.clone(),
             models: c.models.iter().map(model).collect(),
+            defaults: DefaultsView {
+                method: d.method,
+                refine: d.refine,
+                voxel: d.voxel,
+                seed: d.seed,
+                correspondences: d.correspondences,
+            },
         }
     }
 }

@@ -50,7 +50,7 @@ pub fn self_occlusion(
     origin: [f64; 3],
     spacing: f64,
 ) -> Option<Occlusion> {
-    if points.is_empty() || normals.len() != points.len() || !(spacing > 0.0) {
+    if points.is_empty() || normals.len() != points.len() || spacing.is_nan() || spacing <= 0.0 {
         return None;
     }
     let mut bearings = Vec::with_capacity(points.len());
@@ -264,14 +264,15 @@ mod tests {
     use super::*;
 
     /// A room corner seen from `eye`: a back wall at z = 3 with a box in front, as the surface
-    /// points a depth camera at the origin would return (every ray's first hit).
+    /// points a depth camera at the origin would return (every ray's first hit). The box's shadow
+    /// on the wall (0.6 m across) stays under [`GAP_RUN`] bins: a shadow, not an opening.
     fn frame() -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
         let (mut pts, mut nrm) = (Vec::new(), Vec::new());
         for i in 0..120 {
             for j in 0..90 {
                 let (x, y) = (-0.8 + i as f32 * (1.6 / 120.0), -0.6 + j as f32 * (1.2 / 90.0));
                 // The ray through (x, y, 1) hits the box face at z = 1.5 when it passes inside.
-                let (z, n) = if x.abs() < 0.2 && y.abs() < 0.2 {
+                let (z, n) = if x.abs() < 0.1 && y.abs() < 0.1 {
                     (1.5, [0.0, 0.0, 1.0])
                 } else {
                     (3.0, [0.0, 0.0, 1.0])

@@ -206,3 +206,82 @@ fn disagreement(
     }
     None
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::register::sets::MatchSetLabel;
+
+    const VOXEL: f64 = 0.05;
+
+    /// 50 correspondences over a 2 m block: 30 exact, 20 whose targets sit 6 cm short in x.
+    fn correspondences() -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        let src: Vec<[f32; 3]> = (0..50)
+            .map(|i| [(i % 5) as f32 * 0.5, ((i / 5) % 5) as f32 * 0.5, (i / 25) as f32 * 1.0 + 1.0])
+            .collect();
+        let tgt = src
+            .iter()
+            .enumerate()
+            .map(|(i, p)| if i % 5 < 3 { *p } else { [p[0] - 0.06, p[1], p[2]] })
+            .collect();
+        (src, tgt)
+    }
+
+    fn estimate() -> Candidate {
+        Candidate {
+            estimator: Estimator::Kcore,
+            match_set: MatchSetLabel::Geometry,
+            ok: true,
+            error: None,
+            inliers: 50,
+            fitness: 0.5,
+            inlier_rmse: 0.02,
+            visibility: None,
+            seconds: 0.0,
+            stats: serde_json::json!({}),
+            transform: [
+                [1.0, 0.0, 0.0, 0.0],
+                [0.0, 1.0, 0.0, 0.0],
+                [0.0, 0.0, 1.0, 0.0],
+                [0.0, 0.0, 0.0, 1.0],
+            ],
+        }
+    }
+
+    fn verdict_after(shift_x: f64) -> Verdict {
+        let (src, tgt) = correspondences();
+        let p = RegistrationParams::default();
+        let polish = |start: &Transform| {
+            let mut t = *start;
+            t[(0, 3)] += shift_x;
+            Polished { transform: t, fitness: 0.6, inlier_rmse: 0.01, visibility: None }
+        };
+        let positions: [SetPositions; 1] = [(&src, &tgt)];
+        let inlier_dist = p.inlier_factor * VOXEL;
+        judge(
+            &[estimate()],
+            &[Some(Transform::identity())],
+            polish,
+            &positions,
+            inlier_dist,
+            [1.0, 1.0, 1.5],
+            VOXEL,
+            &p,
+        )
+    }
+
+    #[test]
+    fn a_refinement_that_drags_the_pose_off_its_support_is_refused() {
+        // 3 cm: far under the movement thresholds, but it puts the 20 short matches 9 cm off,
+        // beyond the inlier distance (7.5 cm): 30 of the 50 remain, under refine_support_keep.
+        let v = verdict_after(0.03);
+        assert!(!v.success, "a pose its refinement pulled off its own evidence was trusted");
+        assert!(v.reason.as_deref().is_some_and(|r| r.contains("lost support")), "{:?}", v.reason);
+        let e = v.effect.expect("a chosen pose reports what its refinement did");
+        assert_eq!((e.support_before, e.support_after), (50, 30));
+        assert!((e.moved_meters - 0.03).abs() < 1e-6 && e.moved_degrees.abs() < 1e-9, "{e:?}");
+        // A refinement that only tightens the pose keeps its support and its trust.
+        let kept = verdict_after(0.01);
+        assert!(kept.success, "{:?}", kept.reason);
+    }
+}

@@ -56,7 +56,7 @@ pub async fn readyz(State(state): State<AppState>) -> Response {
         queue_depth: state.engine.queue_depth().await.unwrap_or(0),
         queue_capacity: state.engine.queue_capacity(),
         running_jobs: state.engine.running_jobs(),
-        capabilities: CapabilitiesView::of(&state.engine.capabilities()),
+        capabilities: CapabilitiesView::of(&state.engine.capabilities(), &state.settings.registration),
     };
     let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
     (status, Json(body)).into_response()
@@ -65,7 +65,7 @@ pub async fn readyz(State(state): State<AppState>) -> Response {
 /// The models this server holds and what they allow.
 #[utoipa::path(get, path = "/v1/models", tag = "system", responses((status = 200, body = CapabilitiesView), (status = 401, body = ErrorBody)))]
 pub async fn models(State(state): State<AppState>) -> Json<CapabilitiesView> {
-    Json(CapabilitiesView::of(&state.engine.capabilities()))
+    Json(CapabilitiesView::of(&state.engine.capabilities(), &state.settings.registration))
 }
 
 /// Prometheus metrics (text exposition format).

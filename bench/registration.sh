@@ -7,14 +7,16 @@
 #
 # Suites: a number N = 7-Scenes frame pairs N frames apart (stride 25); fN = the same from frame 10
 # on (held-out frames, `rgbd_pairs.py --first 10`); 3dm / 3dlm = the 3DMatch / 3DLoMatch
-# benchmark's fused-fragment pairs of the redkitchen test scene (`fragment_pairs.py`, no camera).
+# benchmark's fused-fragment pairs of the redkitchen test scene (`fragment_pairs.py`, no camera);
+# lidar = the shared LiDAR scan pair (one pair; its transform is a reference, not ground truth).
 # Methods: gpcr = geometry only (--image-source none); gpcr-color = gpcr with the pairs' colour
 # images fused (its default, --image-source auto); open3d, kiss = the peers.
 # Forms (--forms png,ply,ply-normals,world,pcd,xyz,thin4,rgb or all): each suite also in every
 # form a user sends the same frames in (bench/forms.py, into <suite>-forms/<form>/); the world
 # form's results are scored in the cameras' frames (bench/unmove.py) and every gpcr run gets
-# success precision / recall (bench/success.py). The peers read source.ply only: on the png, pcd
-# and xyz forms (the ply form's points in other files) the table shows their ply-form run.
+# success precision / recall (bench/success.py). The peers read source.ply's points only (they
+# estimate their own normals and use no colour): on the png, pcd, xyz, ply-normals and rgb forms
+# (the ply form's points in other files or with more fields) the table shows their ply-form run.
 #
 # Environment:
 #   GPCR_SHARED      shared folder (default: <repo>/../shared); its bench/ and data/ are read-only
@@ -70,13 +72,15 @@ IFS=, read -r -a METHOD_LIST <<< "$METHODS"
 [ ${#SUITE_LIST[@]} -gt 0 ] || die "no suites given"
 [ ${#METHOD_LIST[@]} -gt 0 ] || die "no methods given"
 for g in "${SUITE_LIST[@]}"; do
-  [[ "$g" =~ ^f?[0-9]+$ || "$g" = 3dm || "$g" = 3dlm ]] || die "suite must be N, fN, 3dm or 3dlm, got '$g'"
+  [[ "$g" =~ ^f?[0-9]+$ || "$g" = 3dm || "$g" = 3dlm || "$g" = lidar ]] \
+    || die "suite must be N, fN, 3dm, 3dlm or lidar, got '$g'"
 done
 # The folder a suite lives in.
 suite_dir() {
   case "$1" in
     3dm) echo "$PAIRS/3dm-frag" ;;
     3dlm) echo "$PAIRS/3dlm-frag" ;;
+    lidar) echo "$PAIRS/lidar" ;;
     f*) echo "$PAIRS/7s-first10-gap${1#f}" ;;
     *) echo "$PAIRS/7s-gap$1" ;;
   esac
@@ -140,6 +144,12 @@ for g in "${SUITE_LIST[@]}"; do
   [ -d "$DATA/frames" ] || die "data not found at $DATA"
   echo "== building suite $g into $d" >&2
   case "$g" in
+    lidar)
+      src="$SHARED/data/lidar-small_gicp"
+      mkdir -p "$d/000"
+      cp "$src/source.ply" "$src/target.ply" "$d/000/"
+      cp "$src/T_target_source.txt" "$d/000/gt.txt"
+      printf 'id\tsource_frame\ttarget_frame\trot_deg\ttrans_m\n000\t0\t1\t0.72\t0.504\n' > "$d/pairs.tsv" ;;
     3dm|3dlm)
       name=3DMatch; [ "$g" = 3dlm ] && name=3DLoMatch
       # The fragments are the same for both suites: reuse the other suite's if it has them.
@@ -222,8 +232,8 @@ for c in "${CASES[@]}"; do
   for m in "${METHOD_LIST[@]}"; do
     res="$OUT/$m-$g.jsonl"
     rm -f "$res" "$OUT/$m-$g".*.json "$OUT/$m-$g.score.txt"
-    if [[ "$m" = open3d || "$m" = kiss ]] && [ ! -f "$d/$(tail -n 1 "$d/pairs.tsv" | cut -f1)/source.ply" ]; then
-      echo "== $m on $c: reads source.ply only, see its ply-form run" >&2
+    if [[ "$m" = open3d || "$m" = kiss ]] && [[ " png pcd xyz ply-normals rgb " = *" $form "* ]]; then
+      echo "== $m on $c: the ply form's points (the peers read source.ply's points only), see that run" >&2
       continue
     fi
     echo "== $m on $c" >&2

@@ -75,7 +75,8 @@ def fastest_peer(rows):
 
 
 def title_of(g):
-    return {"3dm": "3DMatch redkitchen fragments", "3dlm": "3DLoMatch redkitchen fragments"}.get(
+    return {"3dm": "3DMatch redkitchen fragments", "3dlm": "3DLoMatch redkitchen fragments",
+            "lidar": "LiDAR scan pair (reference transform)"}.get(
         g, f"7s gap {g[1:]}, held-out frames (from frame 10)" if g.startswith("f") else f"7s gap {g}")
 
 
@@ -100,9 +101,9 @@ def suite_table(out, g, methods, lines):
     return rows
 
 
-# The peers read source.ply only: on forms that carry the same points in another file they ran
-# the ply form (registration.sh skips them there).
-PLY_TWIN = {"png": "ply", "pcd": "ply", "xyz": "ply"}
+# The peers read source.ply's points only: on forms that carry the same points in another file or
+# with normals / colour they ran the ply form (registration.sh skips them there).
+PLY_TWIN = {"png": "ply", "pcd": "ply", "xyz": "ply", "ply-normals": "ply", "rgb": "ply"}
 
 
 def forms_table(out, g, forms, methods, lines):

@@ -187,36 +187,84 @@ impl Occlusion {
     }
 }
 
+/// The search renders every start and step on at most this many points (every k-th, at a
+/// spacing sqrt(k) times coarser, so a sparser cloud hides and leaves gaps alike): one
+/// rendering of a 40 000-point fragment cost as much as the rest of its registration.
+const SEARCH_POINTS: usize = 6000;
+
+/// Renderings of the full-resolution polish after the search on fewer points: without it the
+/// normals of fused fragments (which face the best viewpoint found) moved enough to cost
+/// 3DLoMatch 5 of 42 pairs.
+const POLISH_EVALUATIONS: usize = 36;
+
 /// The origin from which the fewest points are hidden, searched deterministically: starts in 26
 /// directions around the centroid at 0.4, 0.8 and 1.5 times the cloud's extent, the four best
-/// refined by a shrinking pattern search down to `spacing`. `None` when no start
-/// sees the cloud as one pinhole view.
+/// refined by a shrinking pattern search, on at most [`SEARCH_POINTS`] points; then polished
+/// and measured on all of them down to `spacing` (what the single-view thresholds were
+/// calibrated on). `None` when no start sees the cloud as one
+/// pinhole view.
 pub fn recover(points: &[[f32; 3]], normals: &[[f32; 3]], spacing: f64) -> Option<([f64; 3], Occlusion)> {
-    let (cov, n) = covariance(points.iter().copied());
-    if n < 10 {
-        return None;
+    let frame = Frame::of(points, spacing)?;
+    let k = points.len().div_ceil(SEARCH_POINTS).max(1);
+    if k == 1 || normals.len() != points.len() {
+        let (o, s) = search(points, normals, spacing, &frame)?;
+        return Some(([o.x, o.y, o.z], s));
     }
-    let mut centroid = Vector3::zeros();
-    for p in points {
-        centroid += Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+    let (few, few_normals): (Vec<[f32; 3]>, Vec<[f32; 3]>) =
+        points.iter().zip(normals).step_by(k).map(|(p, n)| (*p, *n)).unzip();
+    let coarse = spacing * (k as f64).sqrt();
+    let (o, _) = search(&few, &few_normals, coarse, &frame)?;
+    let score = |o: &Vector3<f64>| self_occlusion(points, normals, [o.x, o.y, o.z], spacing);
+    let s = score(&o)?;
+    let (o, s) = pattern_search(&score, &frame.axes, o, s, coarse, spacing, POLISH_EVALUATIONS);
+    Some(([o.x, o.y, o.z], s))
+}
+
+/// A cloud's centroid, principal axes and extent: where the search starts and which way it steps.
+struct Frame {
+    centroid: Vector3<f64>,
+    axes: Vec<Vector3<f64>>,
+    extent: f64,
+}
+
+impl Frame {
+    fn of(points: &[[f32; 3]], spacing: f64) -> Option<Frame> {
+        let (cov, n) = covariance(points.iter().copied());
+        if n < 10 {
+            return None;
+        }
+        let mut centroid = Vector3::zeros();
+        for p in points {
+            centroid += Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        }
+        centroid /= n as f64;
+        let extent = points
+            .iter()
+            .map(|p| (Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - centroid).norm())
+            .fold(0.0f64, f64::max)
+            .max(spacing);
+        let eig = SymmetricEigen::new(cov);
+        let axes = (0..3).map(|k| eig.eigenvectors.column(k).into_owned()).collect();
+        Some(Frame { centroid, axes, extent })
     }
-    centroid /= n as f64;
-    let extent = points
-        .iter()
-        .map(|p| (Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - centroid).norm())
-        .fold(0.0f64, f64::max)
-        .max(spacing);
-    let eig = SymmetricEigen::new(cov);
-    let axes: Vec<Vector3<f64>> = (0..3).map(|k| eig.eigenvectors.column(k).into_owned()).collect();
+}
+
+fn search(
+    points: &[[f32; 3]],
+    normals: &[[f32; 3]],
+    spacing: f64,
+    frame: &Frame,
+) -> Option<(Vector3<f64>, Occlusion)> {
     let score = |o: &Vector3<f64>| self_occlusion(points, normals, [o.x, o.y, o.z], spacing);
     // Starts all around the cloud: the 26 directions of a cube in its principal frame (faces,
     // edges, corners) at three distances. Axis-only starts missed sensors that look along a
     // diagonal of the room (28 of 72 7-Scenes frames under random poses).
+    let axes = &frame.axes;
     let mut starts: Vec<(Vector3<f64>, Occlusion)> = Vec::new();
     for (a, b, c) in cube_directions() {
         let dir = (axes[0] * a + axes[1] * b + axes[2] * c).normalize();
         for f in [0.4, 0.8, 1.5] {
-            let o = centroid + dir * (f * extent);
+            let o = frame.centroid + dir * (f * frame.extent);
             if let Some(s) = score(&o) {
                 starts.push((o, s));
             }
@@ -225,31 +273,45 @@ pub fn recover(points: &[[f32; 3]], normals: &[[f32; 3]], spacing: f64) -> Optio
     starts.sort_by(|a, b| a.1.cost().total_cmp(&b.1.cost()));
     starts.truncate(4);
     let mut best: Option<(Vector3<f64>, Occlusion)> = None;
-    for (mut o, mut s) in starts {
-        let mut step = 0.25 * extent;
-        let mut evaluations = 0;
-        while step >= spacing && evaluations < 120 {
-            let mut moved = false;
-            for axis in &axes {
-                for sign in [1.0, -1.0] {
-                    let q = o + axis * (sign * step);
-                    evaluations += 1;
-                    if let Some(t) = score(&q)
-                        && t.cost() < s.cost()
-                    {
-                        (o, s, moved) = (q, t, true);
-                    }
-                }
-            }
-            if !moved {
-                step *= 0.5;
-            }
-        }
+    for (o, s) in starts {
+        let (o, s) = pattern_search(&score, axes, o, s, 0.25 * frame.extent, spacing, 120);
         if best.as_ref().is_none_or(|b| s.cost() < b.1.cost()) {
             best = Some((o, s));
         }
     }
-    best.map(|(o, s)| ([o.x, o.y, o.z], s))
+    best
+}
+
+/// Steps along the principal axes while one lowers the cost, halving the step when none does,
+/// down to `min_step` or `evaluations` renderings.
+fn pattern_search(
+    score: &impl Fn(&Vector3<f64>) -> Option<Occlusion>,
+    axes: &[Vector3<f64>],
+    mut o: Vector3<f64>,
+    mut s: Occlusion,
+    mut step: f64,
+    min_step: f64,
+    evaluations: usize,
+) -> (Vector3<f64>, Occlusion) {
+    let mut spent = 0;
+    while step >= min_step && spent < evaluations {
+        let mut moved = false;
+        for axis in axes {
+            for sign in [1.0, -1.0] {
+                let q = o + axis * (sign * step);
+                spent += 1;
+                if let Some(t) = score(&q)
+                    && t.cost() < s.cost()
+                {
+                    (o, s, moved) = (q, t, true);
+                }
+            }
+        }
+        if !moved {
+            step *= 0.5;
+        }
+    }
+    (o, s)
 }
 
 /// The 26 neighbours of a cube's centre, as direction weights.

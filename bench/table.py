@@ -115,7 +115,8 @@ def forms_table(out, g, forms, methods, lines):
             if r.get("missing") and m in PEERS and f in PLY_TWIN:
                 r = dict(read_row(out, f"{m}-{g}-{PLY_TWIN[f]}"), twin=PLY_TWIN[f])
             rows[f][m] = r
-    present = [f for f in forms if any(not r.get("missing") for r in rows[f].values())]
+    # a form this suite lacks (no depth PNG for fragments) has only the peers' stand-in rows
+    present = [f for f in forms if any(not r.get("missing") and not r.get("twin") for r in rows[f].values())]
     if not present:
         return {}
     n = next((r["pairs"] for f in present for r in rows[f].values() if "pairs" in r), "?")

@@ -26,6 +26,19 @@ pub struct PointCloud {
     pub camera: Option<Intrinsics>,
 }
 
+/// The mean of `points` (the origin for none), summed in f64: clouds of a million points at
+/// metres from their origin lose centimetres summed in f32.
+pub fn centroid(points: &[[f32; 3]]) -> [f32; 3] {
+    let n = points.len().max(1) as f64;
+    let mut c = [0f64; 3];
+    for q in points {
+        for k in 0..3 {
+            c[k] += q[k] as f64 / n;
+        }
+    }
+    c.map(|x| x as f32)
+}
+
 /// What sanitising did to a cloud, reported with every result.
 #[derive(Debug, Clone, Copy, Default, Serialize, serde::Deserialize, PartialEq, Eq)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]

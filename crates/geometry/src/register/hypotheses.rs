@@ -9,6 +9,7 @@ use super::result::{Candidate, Estimator, matrix_rows};
 use super::robust::{self, Estimate, Failure, KcoreParams, RansacParams};
 use super::sets::MatchSetLabel;
 use super::visibility::VisibilityCheck;
+use crate::cloud::centroid;
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -58,19 +59,8 @@ pub fn propose(sx: &[[f32; 3]], tx: &[[f32; 3]], voxel: f64, p: &RegistrationPar
             a
         }
     };
+    // The correspondences' source centroid: where the poses are compared.
     dedupe(all, centroid(sx), inlier_dist)
-}
-
-/// The correspondences' source centroid: where [`dedupe`] compares poses.
-fn centroid(sx: &[[f32; 3]]) -> [f32; 3] {
-    let n = sx.len().max(1) as f64;
-    let mut c = [0f64; 3];
-    for q in sx {
-        for k in 0..3 {
-            c[k] += q[k] as f64 / n;
-        }
-    }
-    c.map(|x| x as f32)
 }
 
 /// Drop proposals whose pose repeats an earlier one (5 degrees, 3 inlier distances): the

@@ -13,10 +13,10 @@
 use super::params::{RegistrationParams, Sensor};
 use super::visibility::Viewer;
 use crate::camera::PosedCamera;
-use crate::cloud::PointCloud;
 use crate::cloud::index::SpatialIndex;
 use crate::cloud::normals::estimate_normals;
 use crate::cloud::viewpoint::{self, Occlusion};
+use crate::cloud::{PointCloud, centroid};
 use serde::Serialize;
 
 /// A viewpoint hides at most this fraction of a cloud's points (at the refinement resolution)
@@ -220,15 +220,4 @@ fn median_range(points: &[[f32; 3]], origin: [f64; 3]) -> f64 {
         .collect();
     let mid = r.len() / 2;
     *r.select_nth_unstable_by(mid, f64::total_cmp).1
-}
-
-fn centroid(points: &[[f32; 3]]) -> [f32; 3] {
-    let n = points.len().max(1) as f64;
-    let mut c = [0f64; 3];
-    for p in points {
-        for k in 0..3 {
-            c[k] += p[k] as f64 / n;
-        }
-    }
-    c.map(|x| x as f32)
 }

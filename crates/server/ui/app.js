@@ -663,8 +663,12 @@
       $("#server-status").textContent = `Connected · ${gen} · image features: ${caps.image_features.join(", ")}`;
       $("#generation-box").hidden = !caps.generation;
       for (const c of $$('input[name=feature]')) c.disabled = !caps.image_features.includes(c.value);
-      // The unset choice is whatever this server defaults to: say which, from the server.
-      if (caps.defaults) $('#opt-refine option[value=""]').textContent = `default (${caps.defaults.refine})`;
+      // The unset choices are whatever this server defaults to: say which, from the server.
+      if (caps.defaults) {
+        for (const name of ["method", "refine"]) {
+          $(`#opt-${name} option[value=""]`).textContent = `default (${caps.defaults[name]})`;
+        }
+      }
     } catch (err) {
       $("#server-status").textContent = "Not connected: " + (err.code || "") + " " + err.message;
       if (err.status !== 401) showError(err, "server");

@@ -70,5 +70,12 @@ fn run_stages(
         last = Some(stage);
     }
     let r = last.expect("validated: at least one refinement stage");
-    Polished { transform: r.transform, fitness: r.fitness, inlier_rmse: r.inlier_rmse, visibility: None }
+    Polished {
+        transform: r.transform,
+        fitness: r.fitness,
+        inlier_rmse: r.inlier_rmse,
+        visibility: None,
+        constraint: None,
+        best_view_visibility: None,
+    }
 }

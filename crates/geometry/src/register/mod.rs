@@ -1,5 +1,6 @@
 //! Geometric registration: descriptors, matching, robust estimation, refinement, verdict.
 
+pub mod constraint;
 pub mod final_polish;
 pub mod fpfh;
 pub mod freespace;

@@ -101,6 +101,12 @@ pub struct RegistrationParams {
     /// `min_inliers_with_visibility` supporting matches suffice.
     pub strong_visibility_ratio: f64,
     pub min_inliers_with_visibility: usize,
+    /// Verdict: with the free-space check, at most this many points hidden behind the other
+    /// camera's surfaces per point agreeing with them.
+    pub max_hidden_per_agreeing: f64,
+    /// Verdict: without both sensors, from fused clouds' best viewpoints, at least this fraction
+    /// of agreeing points among agreeing and violating ones.
+    pub min_best_view_ratio: f64,
     /// Verdict: at least this many estimator inliers.
     pub min_inliers: usize,
     /// Verdict: at least this fraction of source points within the final inlier distance.
@@ -116,6 +122,12 @@ pub struct RegistrationParams {
     /// strongly agrees with it; otherwise it is no success.
     pub refine_support_keep: f64,
     pub disagreement_voxels: f64,
+    /// Verdict: a final pose whose overlap pins some translation direction with less than this
+    /// share of its normals (the smallest eigenvalue of their mean n n^T, at most 1/3:
+    /// `register::constraint`) is no success ...
+    pub min_translation_constraint: f64,
+    /// ... unless at least this many correspondences support it.
+    pub constraint_waiver_inliers: usize,
 }
 
 impl Default for RegistrationParams {
@@ -152,12 +164,16 @@ impl Default for RegistrationParams {
             min_visibility_ratio: 0.7,
             strong_visibility_ratio: 0.85,
             min_inliers_with_visibility: 6,
+            max_hidden_per_agreeing: 1.0,
+            min_best_view_ratio: 0.6,
             min_inliers: 12,
             min_fitness: 0.08,
             max_reported_correspondences: 200,
             disagreement_degrees: 10.0,
             refine_support_keep: 0.8,
             disagreement_voxels: 4.0,
+            min_translation_constraint: 0.02,
+            constraint_waiver_inliers: 30,
         }
     }
 }

@@ -2,6 +2,7 @@
 //! robust estimation -> refinement -> verdict. Each stage is parallel inside; the two clouds
 //! are processed side by side with `rayon::join`.
 
+use super::constraint;
 use super::final_polish;
 use super::fpfh::compute_fpfh;
 use super::freespace::FreeSpaceScene;
@@ -124,6 +125,15 @@ pub fn validate(p: &RegistrationParams) -> Result<()> {
     }
     if !(0.0..1.0).contains(&p.ransac_confidence) {
         return Err(Error::invalid_argument("ransac_confidence", p.ransac_confidence, "must be in [0, 1)"));
+    }
+    // A mean of unit n n^T has eigenvalues summing to 1: its smallest is at most 1/3 (0 turns
+    // the check off).
+    if !(0.0..=1.0 / 3.0).contains(&p.min_translation_constraint) {
+        return Err(Error::invalid_argument(
+            "min_translation_constraint",
+            p.min_translation_constraint,
+            "must be in [0, 1/3]",
+        ));
     }
     if p.normal_max_nn < 3 || p.fpfh_max_nn < 2 {
         return Err(Error::invalid_argument("normal_max_nn/fpfh_max_nn", p.normal_max_nn, "too small"));
@@ -361,6 +371,12 @@ pub fn finish(
                     p,
                 );
             }
+            // Fused clouds have no sensor to vouch for a pose, but their best viewpoints can still
+            // contradict one: for the verdict only, nothing ranks or searches by them.
+            let best_view_check = pair.sensing.best_views().filter(|_| p.visibility).map(|(sv, tv)| {
+                let tolerance = (p.visibility_tolerance_factor * v) as f32;
+                VisibilityCheck::new(&fine_src.points, sv, &fine_tgt.points, tv, tolerance)
+            });
             let polish = |t: &Transform| {
                 let view = RefineTarget {
                     points: &fine_tgt.points,
@@ -369,7 +385,17 @@ pub fn finish(
                     index: &fine_tgt.index,
                 };
                 let source = (fine_src.points.as_slice(), fine_src.covariances.as_deref());
-                final_polish::polish(source, &view, visibility.as_ref(), t, v, &plan, p)
+                let mut out = final_polish::polish(source, &view, visibility.as_ref(), t, v, &plan, p);
+                // At the descriptor resolution, whatever the refinement's residual: every plan
+                // has normals there, and contacts within a voxel sample the overlap evenly.
+                out.constraint = constraint::translation_constraint(
+                    &src.down.cloud.points,
+                    &coarse_target,
+                    &out.transform,
+                    v,
+                );
+                out.best_view_visibility = best_view_check.as_ref().map(|c| c.check(&out.transform));
+                out
             };
             let sets_xyz: Vec<quality::SetPositions> =
                 set_of.iter().map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice())).collect();
@@ -419,6 +445,7 @@ pub fn finish(
             fitness: verdict.fitness,
             inlier_rmse: verdict.inlier_rmse,
             visibility: verdict.visibility,
+            best_view_visibility: verdict.best_view_visibility,
             correspondences: support,
             candidates,
             voxel: pair.voxel,

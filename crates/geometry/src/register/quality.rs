@@ -1,6 +1,7 @@
 //! The verdict: pick the best candidate and decide, with a reason, whether to trust it.
 //! A failed registration still returns the best transform found, but never as a success.
 
+use super::constraint::TranslationConstraint;
 use super::params::RegistrationParams;
 use super::refine_plan::RefineEffect;
 use super::result::{Candidate, Estimator};
@@ -22,6 +23,7 @@ pub struct Verdict {
     pub fitness: f64,
     pub inlier_rmse: f64,
     pub visibility: Option<Visibility>,
+    pub best_view_visibility: Option<Visibility>,
     pub effect: Option<RefineEffect>,
 }
 
@@ -78,6 +80,7 @@ pub fn judge(
             fitness: 0.0,
             inlier_rmse: 0.0,
             visibility: None,
+            best_view_visibility: None,
             effect: None,
         };
     };
@@ -94,6 +97,7 @@ pub fn judge(
         moved_meters: moved_dist,
         support_before: before,
         support_after: inliers.len(),
+        translation_constraint: fin.constraint,
     };
     let fail = |reason: String| Some(reason);
     // Strong free-space agreement is independent evidence: it lets a pose through with fewer
@@ -113,6 +117,18 @@ pub fn judge(
         ))
     } else if let Some(why) = degenerate(&inliers, sx, voxel) {
         fail(why)
+    } else if let Some(c) = fin.constraint.filter(|c| loose(c, inliers.len(), p)) {
+        // The dense surfaces cannot place the pose along this direction, and a few dozen
+        // correspondences are too few to: seen as poses 31-52 cm off along a floor-wall line.
+        let [x, y, z] = c.direction;
+        fail(format!(
+            "translation unconstrained: the overlapping surfaces pin the pose along ({x:.2}, {y:.2}, {z:.2}) \
+             with {:.3} of their normals' weight (< {:.3}) and only {} correspondences support it ({} would suffice)",
+            c.weakest,
+            p.min_translation_constraint,
+            inliers.len(),
+            p.constraint_waiver_inliers
+        ))
     } else if moved {
         // A right pose sits in a basin the refinement stays in; one that the last stages carry
         // this far was not converged evidence (seen with slid poses on repetitive structure).
@@ -133,6 +149,35 @@ pub fn judge(
             "the pose puts {} points in space the other camera saw as empty ({} agree): ratio {:.2} < {:.2}",
             vis.violate, vis.agree, vis.ratio, p.min_visibility_ratio
         ))
+    } else if let Some(vis) = fin.visibility.filter(|v| hidden_overlap(v, p)) {
+        // Two views of one scene in their true pose see each other's points mostly on the
+        // surfaces they saw (7-Scenes right poses: at most 0.45 hidden per agreeing point); a
+        // pose that tucks the source behind the target's walls claims an overlap nobody saw,
+        // and its few violations say nothing (a 178-degree pose passed with ratio 0.997 so).
+        fail(format!(
+            "the free-space check sees little of the claimed overlap: {} points lie hidden behind the other \
+             camera's surfaces, {} on them ({:.2} hidden per agreeing point > {:.2})",
+            vis.occluded,
+            vis.agree,
+            vis.occluded as f64 / vis.agree.max(1) as f64,
+            p.max_hidden_per_agreeing
+        ))
+    } else if let Some(vis) = fin.best_view_visibility.filter(|v| contradicts_best_views(v, p)) {
+        // A fragment fused along a short camera path saw the space in front of its surfaces
+        // empty about as a camera there would: 3DLoMatch right poses keep 0.74-0.92 of their
+        // checked points there and hide at most 0.47 per agreeing one; the 90-degree poses that
+        // passed 0.45-0.47 and 1.4-1.6.
+        fail(format!(
+            "seen from the fused clouds' best viewpoints the pose contradicts free space: {} points in space \
+             seen empty, {} agree, {} hidden (ratio {:.2}, at least {:.2}; {:.2} hidden per agreeing point, at most {:.2})",
+            vis.violate,
+            vis.agree,
+            vis.occluded,
+            vis.ratio,
+            p.min_best_view_ratio,
+            vis.occluded as f64 / vis.agree.max(1) as f64,
+            p.max_hidden_per_agreeing
+        ))
     } else {
         disagreement(candidates, finals, best, pivot, voxel, p)
     };
@@ -146,6 +191,7 @@ pub fn judge(
         fitness: fin.fitness,
         inlier_rmse: fin.inlier_rmse,
         visibility: fin.visibility,
+        best_view_visibility: fin.best_view_visibility,
         effect: Some(effect),
     }
 }
@@ -156,12 +202,32 @@ fn support_fell(before: usize, after: usize, p: &RegistrationParams) -> bool {
     (after as f64) < p.refine_support_keep * before as f64
 }
 
+/// More of the pose's overlap hidden from the other camera than seen by it.
+fn hidden_overlap(v: &Visibility, p: &RegistrationParams) -> bool {
+    v.occluded as f64 > p.max_hidden_per_agreeing * v.agree as f64
+}
+
+/// Free space from best viewpoints is looser than a sensor's (the viewpoint is approximate,
+/// parts of the cloud were seen from elsewhere): a lower ratio bound, the same hidden bound.
+fn contradicts_best_views(v: &Visibility, p: &RegistrationParams) -> bool {
+    v.ratio < p.min_best_view_ratio || hidden_overlap(v, p)
+}
+
+/// A translation the overlap leaves loose, with too little correspondence support to pin it.
+fn loose(c: &TranslationConstraint, inliers: usize, p: &RegistrationParams) -> bool {
+    c.weakest < p.min_translation_constraint && inliers < p.constraint_waiver_inliers
+}
+
 /// The chosen candidate after the final refinement.
 pub struct Polished {
     pub transform: Transform,
     pub fitness: f64,
     pub inlier_rmse: f64,
     pub visibility: Option<Visibility>,
+    /// How firmly the overlap pins the final pose's translation (`None` where not measured).
+    pub constraint: Option<TranslationConstraint>,
+    /// The free-space check from fused clouds' best viewpoints, where there are no sensors.
+    pub best_view_visibility: Option<Visibility>,
 }
 
 /// Inliers that all lie near one line leave a rotation about it unconstrained.
@@ -250,13 +316,41 @@ mod tests {
 
     fn verdict_after(shift_x: f64) -> Verdict {
         let (src, tgt) = correspondences();
+        judge_polished(&src, &tgt, shift_x, None, None)
+    }
+
+    fn judge_polished(
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        shift_x: f64,
+        constraint: Option<TranslationConstraint>,
+        visibility: Option<Visibility>,
+    ) -> Verdict {
+        judge_seen(src, tgt, shift_x, constraint, visibility, None)
+    }
+
+    fn judge_seen(
+        src: &[[f32; 3]],
+        tgt: &[[f32; 3]],
+        shift_x: f64,
+        constraint: Option<TranslationConstraint>,
+        visibility: Option<Visibility>,
+        best_view_visibility: Option<Visibility>,
+    ) -> Verdict {
         let p = RegistrationParams::default();
         let polish = |start: &Transform| {
             let mut t = *start;
             t[(0, 3)] += shift_x;
-            Polished { transform: t, fitness: 0.6, inlier_rmse: 0.01, visibility: None }
+            Polished {
+                transform: t,
+                fitness: 0.6,
+                inlier_rmse: 0.01,
+                visibility,
+                constraint,
+                best_view_visibility,
+            }
         };
-        let positions: [SetPositions; 1] = [(&src, &tgt)];
+        let positions: [SetPositions; 1] = [(src, tgt)];
         let inlier_dist = p.inlier_factor * VOXEL;
         judge(
             &[estimate()],
@@ -268,6 +362,28 @@ mod tests {
             VOXEL,
             &p,
         )
+    }
+
+    #[test]
+    fn a_loose_translation_needs_many_correspondences() {
+        // The overlap pins y with 1 % of its normals' weight: a floor and a wall along y.
+        let loose = TranslationConstraint { weakest: 0.01, direction: [0.0, 1.0, 0.0], contacts: 4000 };
+        let (src, tgt) = correspondences();
+        // 20 of the matches (all exact or 6 cm short: every one an inlier): too few to pin it.
+        let few = judge_polished(&src[..20], &tgt[..20], 0.0, Some(loose), None);
+        assert!(!few.success, "a pose its overlap cannot place was trusted on 20 matches");
+        assert!(
+            few.reason.as_deref().is_some_and(|r| r.contains("translation unconstrained")),
+            "{:?}",
+            few.reason
+        );
+        assert_eq!(few.effect.and_then(|e| e.translation_constraint), Some(loose));
+        // All 50 pin it.
+        let many = judge_polished(&src, &tgt, 0.0, Some(loose), None);
+        assert!(many.success, "{:?}", many.reason);
+        // A firm overlap needs no more than the usual floor.
+        let firm = TranslationConstraint { weakest: 0.1, ..loose };
+        assert!(judge_polished(&src[..20], &tgt[..20], 0.0, Some(firm), None).success);
     }
 
     #[test]
@@ -283,5 +399,49 @@ mod tests {
         // A refinement that only tightens the pose keeps its support and its trust.
         let kept = verdict_after(0.01);
         assert!(kept.success, "{:?}", kept.reason);
+    }
+
+    #[test]
+    fn an_overlap_the_other_camera_sees_little_of_is_refused() {
+        // 7-Scenes gap-100 pair 017 as every 4th point: a pose 178 degrees off with 3 violations, 1093
+        // agreeing points and 3164 hidden ones.
+        let seen = |occluded| Visibility {
+            agree: 1093,
+            violate: 3,
+            occluded,
+            ratio: 1093.0 / 1096.0,
+            score: 1087.0,
+        };
+        let (src, tgt) = correspondences();
+        let tucked = judge_polished(&src, &tgt, 0.0, None, Some(seen(3164)));
+        assert!(!tucked.success, "a pose hiding its overlap from the other camera was trusted");
+        assert!(tucked.reason.as_deref().is_some_and(|r| r.contains("sees little")), "{:?}", tucked.reason);
+        // Right poses hide up to 0.45 points per agreeing one.
+        assert!(judge_polished(&src, &tgt, 0.0, None, Some(seen(490))).success);
+    }
+
+    #[test]
+    fn fused_clouds_best_viewpoints_can_refuse_but_not_vouch() {
+        let (src, tgt) = correspondences();
+        let seen = |agree: usize, violate: usize, occluded| Visibility {
+            agree,
+            violate,
+            occluded,
+            ratio: agree as f64 / (agree + violate) as f64,
+            score: agree as f64 - 2.0 * violate as f64,
+        };
+        // 3DLoMatch pair 003 at 94 degrees: 1245 points in space seen empty, 1005 agree.
+        let turned = judge_seen(&src, &tgt, 0.0, None, None, Some(seen(1005, 1245, 1563)));
+        assert!(!turned.success, "a pose the fused clouds' free space contradicts was trusted");
+        assert!(
+            turned.reason.as_deref().is_some_and(|r| r.contains("best viewpoints")),
+            "{:?}",
+            turned.reason
+        );
+        // A right pose there: 0.85 agree, 0.40 hidden per agreeing point.
+        assert!(judge_seen(&src, &tgt, 0.0, None, None, Some(seen(1995, 357, 793))).success);
+        // Strong agreement from best viewpoints is no evidence: 8 matches stay too few.
+        let thin = judge_seen(&src[..8], &tgt[..8], 0.0, None, None, Some(seen(2000, 10, 100)));
+        assert!(!thin.success && thin.reason.as_deref().is_some_and(|r| r.contains("too few inliers")));
     }
 }

@@ -10,6 +10,7 @@
 //! against 68.9 for the GICP stages; 3DLoMatch Trans@10 47.6 against 42.9; GICP started at the
 //! ground truth itself ends at 72.1 and 52.4). `bench/RESULTS-registration.md` has the figures.
 
+use super::constraint::TranslationConstraint;
 use super::params::RegistrationParams;
 use super::refine::{RefineMethod, Residual};
 use super::sensing::{CloudSensing, Sensing};
@@ -56,6 +57,9 @@ pub struct RefineEffect {
     pub moved_meters: f64,
     pub support_before: usize,
     pub support_after: usize,
+    /// How firmly the overlapping surfaces pin the final pose's translation.
+    #[serde(default)]
+    pub translation_constraint: Option<TranslationConstraint>,
 }
 
 /// The plan for a pair, from the request and how its clouds were sensed.

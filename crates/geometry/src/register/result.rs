@@ -104,6 +104,10 @@ pub struct RegistrationResult {
     /// Free-space check of the chosen pose, when both clouds have a camera.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub visibility: Option<super::visibility::Visibility>,
+    /// Without both sensors: the same check from each fused cloud's best viewpoint (and the
+    /// other's sensor), which can refuse a pose but never vouches for one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub best_view_visibility: Option<super::visibility::Visibility>,
     pub correspondences: Vec<SupportingPair>,
     pub candidates: Vec<Candidate>,
     pub voxel: VoxelChoice,

@@ -28,6 +28,11 @@ pub const SINGLE_VIEW_HIDDEN: f64 = 0.04;
 /// beside the sensor).
 pub const SINGLE_VIEW_GAPS: f64 = 0.06;
 
+/// A fused cloud's best viewpoint serves the verdict's free-space contradiction check when it
+/// hides at most this fraction of the points: 3DMatch fragments 4-11 %; a model seen from all
+/// sides has no such viewpoint.
+pub const BEST_VIEW_HIDDEN: f64 = 0.15;
+
 /// How gpcr knows where a cloud's sensor stood.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
@@ -70,12 +75,27 @@ pub struct Sensing {
     /// Where each cloud's normals face: its sensor, or for an unknown sensor the viewpoint that
     /// hides the fewest points (a place the surfaces were seen from, wherever the origin is).
     anchors: [[f32; 3]; 2],
+    /// For a cloud no single viewpoint explains but one nearly does (a fragment fused from a short
+    /// camera path: 4-11 % hidden from its best viewpoint), a camera there: the space in front
+    /// of its nearest surfaces was seen empty by the path, well enough to contradict a pose
+    /// (`best_views`), not to vouch for one.
+    best_views: [Option<Viewer>; 2],
 }
 
 impl Sensing {
     /// Both sensors when the free-space checks can use them.
     pub fn viewers(&self) -> Option<(Viewer, Viewer)> {
         Some((self.viewers[0]?, self.viewers[1]?))
+    }
+
+    /// Where the verdict may look for free-space contradictions when [`Self::viewers`] has none:
+    /// each cloud's sensor or, for a fused one, its best viewpoint (at least one of them).
+    pub fn best_views(&self) -> Option<(Viewer, Viewer)> {
+        if self.viewers().is_some() {
+            return None;
+        }
+        let side = |k: usize| self.viewers[k].or(self.best_views[k]);
+        Some((side(0)?, side(1)?))
     }
 
     /// Where the source's (0) or target's (1) normals face.
@@ -98,6 +118,7 @@ impl Sensing {
             target: c,
             viewers: [Some(Viewer::Pinhole(k)), Some(Viewer::Pinhole(k))],
             anchors: [[0.0; 3]; 2],
+            best_views: [None, None],
         }
     }
 
@@ -108,6 +129,7 @@ impl Sensing {
             target: unknown(None),
             viewers: [None, None],
             anchors: [[0.0; 3]; 2],
+            best_views: [None, None],
         }
     }
 }
@@ -120,9 +142,9 @@ pub fn sense(
     spacing: f64,
     p: &RegistrationParams,
 ) -> Sensing {
-    let ((s, sa, sv), (t, ta, tv)) =
+    let ((s, sa, sv, sx), (t, ta, tv, tx)) =
         rayon::join(|| sense_one(clouds.0, fine.0, spacing, p), || sense_one(clouds.1, fine.1, spacing, p));
-    Sensing { source: s, target: t, viewers: [sv, tv], anchors: [sa, ta] }
+    Sensing { source: s, target: t, viewers: [sv, tv], anchors: [sa, ta], best_views: [sx, tx] }
 }
 
 fn sense_one(
@@ -130,10 +152,11 @@ fn sense_one(
     fine: &[[f32; 3]],
     spacing: f64,
     p: &RegistrationParams,
-) -> (CloudSensing, [f32; 3], Option<Viewer>) {
+) -> (CloudSensing, [f32; 3], Option<Viewer>, Option<Viewer>) {
+    // (what was found, where normals face, the sensor, the best view of a fused cloud)
     let stated = |evidence, origin: [f32; 3], viewer| {
         let c = CloudSensing { evidence, origin: Some(origin.map(f64::from)), hidden: None, gaps: None };
-        (c, origin, viewer)
+        (c, origin, viewer, None)
     };
     if p.sensor == Sensor::Spherical {
         let origin = p.viewpoint.unwrap_or([0.0; 3]);
@@ -143,7 +166,7 @@ fn sense_one(
         return stated(SensorEvidence::Camera, [0.0; 3], Some(Viewer::Pinhole(k)));
     }
     if fine.is_empty() {
-        return (unknown(None), [0.0; 3], None);
+        return (unknown(None), [0.0; 3], None, None);
     }
     // Normals for the incidence only: their sign does not matter here.
     let index = SpatialIndex::new(fine);
@@ -169,7 +192,7 @@ fn sense_one(
     if let Some(origin) = p.viewpoint {
         let o = origin.map(f64::from);
         return match viewpoint::self_occlusion(fine, &normals, o, spacing) {
-            Some(seen) => (measured(SensorEvidence::Stated, o, &seen), origin, Some(camera(o, &seen))),
+            Some(seen) => (measured(SensorEvidence::Stated, o, &seen), origin, Some(camera(o, &seen)), None),
             None => stated(SensorEvidence::Stated, origin, None),
         };
     }
@@ -180,18 +203,20 @@ fn sense_one(
             measured(SensorEvidence::SensorFrame, [0.0; 3], &seen),
             [0.0; 3],
             Some(camera([0.0; 3], &seen)),
+            None,
         );
     }
     match viewpoint::recover(fine, &normals, spacing) {
         Some((o, seen)) if single_view(&seen) => {
-            (measured(SensorEvidence::Recovered, o, &seen), o.map(|x| x as f32), Some(camera(o, &seen)))
+            (measured(SensorEvidence::Recovered, o, &seen), o.map(|x| x as f32), Some(camera(o, &seen)), None)
         }
         Some((o, seen)) => {
             let mut c = unknown(Some(&seen));
             c.origin = None;
-            (c, o.map(|x| x as f32), None)
+            let best = (seen.hidden <= BEST_VIEW_HIDDEN).then(|| camera(o, &seen));
+            (c, o.map(|x| x as f32), None, best)
         }
-        None => (unknown(None), centroid(fine), None),
+        None => (unknown(None), centroid(fine), None, None),
     }
 }
 

@@ -200,6 +200,37 @@ fn frames_that_do_not_overlap_are_no_success_in_any_form() {
     }
 }
 
+#[test]
+fn a_translation_the_overlap_cannot_pin_is_no_success() {
+    require_test_data!();
+    // Two pairs whose best pose slid along a line the overlapping surfaces leave free (floor and
+    // one wall), called a success before the verdict measured it: frames 685 -> 785 as PLY
+    // (0.6 deg, 31 cm off, 23 matches) and 650 -> 750 as every 4th point (94 deg, 12 matches).
+    let thin = |c: PointCloud| PointCloud { points: c.points.iter().step_by(4).copied().collect(), ..c };
+    let cases = [
+        ("685-785 ply", bare(685), bare(785), (685, 785)),
+        ("650-750 thin4", thin(bare(650)), thin(bare(750)), (650, 750)),
+    ];
+    for (form, s, t, (i, j)) in cases {
+        let r = register(&s, &t, &RegistrationParams::default(), &Quiet).unwrap();
+        let (re, te) = pose_errors(&as_matrix(&r.transform), &frame_gt(i, j));
+        let right = re <= 15.0 && te <= 0.3;
+        assert_eq!(
+            r.success, right,
+            "{form}: success {} at {re:.1} deg, {te:.2} m: {:?}",
+            r.success, r.reason
+        );
+        let c = r.refinement.effect.and_then(|e| e.translation_constraint).expect("the overlap is measured");
+        if !right && c.weakest < 0.02 {
+            assert!(
+                r.reason.as_deref().is_some_and(|why| why.contains("translation unconstrained")),
+                "{form}: refused, but not for the loose translation ({c:?}): {:?}",
+                r.reason
+            );
+        }
+    }
+}
+
 /// The frame's cloud with normals estimated by the library's own rule, facing its camera.
 fn frame_cloud_with_normals(c: &PointCloud) -> PointCloud {
     use gpcr::cloud::index::SpatialIndex;

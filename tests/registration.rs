@@ -146,6 +146,35 @@ fn lidar_scan_pair_agrees_with_reference() {
 }
 
 #[test]
+fn a_3dlomatch_pose_turned_onto_other_walls_is_refused_by_free_space() {
+    // Fused fragments 16 -> 0 (3DLoMatch, low overlap): the descriptors agree best on a pose 94
+    // degrees off, which passed as a success at the inlier floor before the verdict looked at
+    // free space from each fused cloud's best viewpoint (tests/fixtures/fragments-lomatch).
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fragments-lomatch");
+    let (source, _) = read_cloud(&dir.join("source.ply"), &ReadOptions::default()).unwrap();
+    let (target, _) = read_cloud(&dir.join("target.ply"), &ReadOptions::default()).unwrap();
+    let gt = gpcr::eval::read_matrix(&dir.join("gt.txt")).unwrap();
+    let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
+    let right = re <= 15.0 && te <= 0.3;
+    assert_eq!(
+        r.success, right,
+        "success {} for a pose {re:.1} deg, {te:.2} m off: {:?}",
+        r.success, r.reason
+    );
+    assert!(r.visibility.is_none(), "fragments carry no camera");
+    let seen =
+        r.best_view_visibility.expect("fused clouds with a best viewpoint get the contradiction check");
+    if !right {
+        assert!(
+            r.reason.as_deref().is_some_and(|why| why.contains("best viewpoints")),
+            "refused, but not by free space: {:?} ({seen:?})",
+            r.reason
+        );
+    }
+}
+
+#[test]
 fn a_3dmatch_benchmark_fragment_pair_registers_without_a_camera() {
     // Fused fragments 19 -> 0 of the 3DMatch benchmark's redkitchen scene (overlap 0.39, 36
     // degrees apart), a committed 2.5 cm crop of ../shared/bench/fragment_pairs.py's output.

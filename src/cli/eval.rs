@@ -74,6 +74,7 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs, registrar: &Registrar) -> Result<Out
         "inliers": r.inliers,
         "fitness": r.fitness,
         "visibility": r.visibility,
+        "best_view_visibility": r.best_view_visibility,
         "voxel": r.voxel.voxel,
         "refinement": r.refinement,
         "seed": r.seed,

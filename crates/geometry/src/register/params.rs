@@ -104,9 +104,6 @@ pub struct RegistrationParams {
     /// Verdict: with the free-space check, at most this many points hidden behind the other
     /// camera's surfaces per point agreeing with them.
     pub max_hidden_per_agreeing: f64,
-    /// Verdict: without both sensors, from fused clouds' best viewpoints, at least this fraction
-    /// of agreeing points among agreeing and violating ones.
-    pub min_best_view_ratio: f64,
     /// Verdict: at least this many estimator inliers.
     pub min_inliers: usize,
     /// Verdict: at least this fraction of source points within the final inlier distance.
@@ -165,7 +162,6 @@ impl Default for RegistrationParams {
             strong_visibility_ratio: 0.85,
             min_inliers_with_visibility: 6,
             max_hidden_per_agreeing: 1.0,
-            min_best_view_ratio: 0.6,
             min_inliers: 12,
             min_fitness: 0.08,
             max_reported_correspondences: 200,

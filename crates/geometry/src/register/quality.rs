@@ -164,9 +164,9 @@ pub fn judge(
         ))
     } else if let Some(vis) = fin.best_view_visibility.filter(|v| contradicts_best_views(v, p)) {
         // A fragment fused along a short camera path saw the space in front of its surfaces
-        // empty about as a camera there would: 3DLoMatch right poses keep 0.74-0.92 of their
-        // checked points there and hide at most 0.47 per agreeing one; the 90-degree poses that
-        // passed 0.45-0.47 and 1.4-1.6.
+        // empty about as a camera there would: right poses keep 0.74 and more of their checked
+        // points there and hide at most 0.84 per agreeing one; the 90-degree poses that passed
+        // 0.45-0.62 and 0.9-1.6.
         fail(format!(
             "seen from the fused clouds' best viewpoints the pose contradicts free space: {} points in space \
              seen empty, {} agree, {} hidden (ratio {:.2}, at least {:.2}; {:.2} hidden per agreeing point, at most {:.2})",
@@ -174,7 +174,7 @@ pub fn judge(
             vis.agree,
             vis.occluded,
             vis.ratio,
-            p.min_best_view_ratio,
+            p.min_visibility_ratio,
             vis.occluded as f64 / vis.agree.max(1) as f64,
             p.max_hidden_per_agreeing
         ))
@@ -207,10 +207,11 @@ fn hidden_overlap(v: &Visibility, p: &RegistrationParams) -> bool {
     v.occluded as f64 > p.max_hidden_per_agreeing * v.agree as f64
 }
 
-/// Free space from best viewpoints is looser than a sensor's (the viewpoint is approximate,
-/// parts of the cloud were seen from elsewhere): a lower ratio bound, the same hidden bound.
+/// The bounds of a sensor's check: from best viewpoints right poses still keep 0.74 of their
+/// checked points in agreement (3DMatch and 3DLoMatch, every form), the poses turned onto other
+/// walls 0.45-0.67.
 fn contradicts_best_views(v: &Visibility, p: &RegistrationParams) -> bool {
-    v.ratio < p.min_best_view_ratio || hidden_overlap(v, p)
+    v.ratio < p.min_visibility_ratio || hidden_overlap(v, p)
 }
 
 /// A translation the overlap leaves loose, with too little correspondence support to pin it.

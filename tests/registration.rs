@@ -145,15 +145,20 @@ fn lidar_scan_pair_agrees_with_reference() {
     );
 }
 
+/// A committed pair under tests/fixtures: source.ply, target.ply and gt.txt.
+fn fixture_pair(name: &str) -> (PointCloud, PointCloud, gpcr::register::Transform) {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name);
+    let (source, _) = read_cloud(&dir.join("source.ply"), &ReadOptions::default()).unwrap();
+    let (target, _) = read_cloud(&dir.join("target.ply"), &ReadOptions::default()).unwrap();
+    (source, target, gpcr::eval::read_matrix(&dir.join("gt.txt")).unwrap())
+}
+
 #[test]
 fn a_3dlomatch_pose_turned_onto_other_walls_is_refused_by_free_space() {
     // Fused fragments 16 -> 0 (3DLoMatch, low overlap): the descriptors agree best on a pose 94
     // degrees off, which passed as a success at the inlier floor before the verdict looked at
     // free space from each fused cloud's best viewpoint (tests/fixtures/fragments-lomatch).
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fragments-lomatch");
-    let (source, _) = read_cloud(&dir.join("source.ply"), &ReadOptions::default()).unwrap();
-    let (target, _) = read_cloud(&dir.join("target.ply"), &ReadOptions::default()).unwrap();
-    let gt = gpcr::eval::read_matrix(&dir.join("gt.txt")).unwrap();
+    let (source, target, gt) = fixture_pair("fragments-lomatch");
     let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
     let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
     let right = re <= 15.0 && te <= 0.3;
@@ -178,10 +183,7 @@ fn a_3dlomatch_pose_turned_onto_other_walls_is_refused_by_free_space() {
 fn a_3dmatch_benchmark_fragment_pair_registers_without_a_camera() {
     // Fused fragments 19 -> 0 of the 3DMatch benchmark's redkitchen scene (overlap 0.39, 36
     // degrees apart), a committed 2.5 cm crop of ../shared/bench/fragment_pairs.py's output.
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fragments");
-    let (source, _) = read_cloud(&dir.join("source.ply"), &ReadOptions::default()).unwrap();
-    let (target, _) = read_cloud(&dir.join("target.ply"), &ReadOptions::default()).unwrap();
-    let gt = gpcr::eval::read_matrix(&dir.join("gt.txt")).unwrap();
+    let (source, target, gt) = fixture_pair("fragments");
     let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
     let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
     assert!(r.success, "verdict: {:?}", r.reason);

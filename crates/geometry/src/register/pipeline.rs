@@ -319,10 +319,9 @@ pub fn finish(
             let anchor = pair.sensing.anchor(1);
             let (fine_src, fine_tgt) = prepare_fine(fs, ft, v, p, plan.residual, anchor);
             let viewers = sensed.filter(|_| p.visibility);
-            let visibility = viewers.map(|(sv, tv)| {
-                let tolerance = (p.visibility_tolerance_factor * v) as f32;
-                VisibilityCheck::new(&fine_src.points, sv, &fine_tgt.points, tv, tolerance)
-            });
+            let tolerance = (p.visibility_tolerance_factor * v) as f32;
+            let visibility = viewers
+                .map(|(sv, tv)| VisibilityCheck::new(&fine_src.points, sv, &fine_tgt.points, tv, tolerance));
             let coarse_target = RefineTarget {
                 points: &tgt.down.cloud.points,
                 normals: Some(&tgt.normals),
@@ -373,10 +372,10 @@ pub fn finish(
             }
             // Fused clouds have no sensor to vouch for a pose, but their best viewpoints can still
             // contradict one: for the verdict only, nothing ranks or searches by them.
-            let best_view_check = pair.sensing.best_views().filter(|_| p.visibility).map(|(sv, tv)| {
-                let tolerance = (p.visibility_tolerance_factor * v) as f32;
-                VisibilityCheck::new(&fine_src.points, sv, &fine_tgt.points, tv, tolerance)
-            });
+            let best_view_check =
+                pair.sensing.best_views().filter(|_| p.visibility).map(|(sv, tv)| {
+                    VisibilityCheck::new(&fine_src.points, sv, &fine_tgt.points, tv, tolerance)
+                });
             let polish = |t: &Transform| {
                 let view = RefineTarget {
                     points: &fine_tgt.points,

@@ -159,7 +159,7 @@ pub fn judge(
              camera's surfaces, {} on them ({:.2} hidden per agreeing point > {:.2})",
             vis.occluded,
             vis.agree,
-            vis.occluded as f64 / vis.agree.max(1) as f64,
+            vis.hidden_per_agreeing(),
             p.max_hidden_per_agreeing
         ))
     } else if let Some(vis) = fin.best_view_visibility.filter(|v| contradicts_best_views(v, p)) {
@@ -175,7 +175,7 @@ pub fn judge(
             vis.occluded,
             vis.ratio,
             p.min_visibility_ratio,
-            vis.occluded as f64 / vis.agree.max(1) as f64,
+            vis.hidden_per_agreeing(),
             p.max_hidden_per_agreeing
         ))
     } else {
@@ -317,17 +317,7 @@ mod tests {
 
     fn verdict_after(shift_x: f64) -> Verdict {
         let (src, tgt) = correspondences();
-        judge_polished(&src, &tgt, shift_x, None, None)
-    }
-
-    fn judge_polished(
-        src: &[[f32; 3]],
-        tgt: &[[f32; 3]],
-        shift_x: f64,
-        constraint: Option<TranslationConstraint>,
-        visibility: Option<Visibility>,
-    ) -> Verdict {
-        judge_seen(src, tgt, shift_x, constraint, visibility, None)
+        judge_seen(&src, &tgt, shift_x, None, None, None)
     }
 
     fn judge_seen(
@@ -365,13 +355,24 @@ mod tests {
         )
     }
 
+    /// A free-space check's counts, with its ratio and score as the check computes them.
+    fn seen(agree: usize, violate: usize, occluded: usize) -> Visibility {
+        Visibility {
+            agree,
+            violate,
+            occluded,
+            ratio: agree as f64 / (agree + violate) as f64,
+            score: agree as f64 - 2.0 * violate as f64,
+        }
+    }
+
     #[test]
     fn a_loose_translation_needs_many_correspondences() {
         // The overlap pins y with 1 % of its normals' weight: a floor and a wall along y.
         let loose = TranslationConstraint { weakest: 0.01, direction: [0.0, 1.0, 0.0], contacts: 4000 };
         let (src, tgt) = correspondences();
         // 20 of the matches (all exact or 6 cm short: every one an inlier): too few to pin it.
-        let few = judge_polished(&src[..20], &tgt[..20], 0.0, Some(loose), None);
+        let few = judge_seen(&src[..20], &tgt[..20], 0.0, Some(loose), None, None);
         assert!(!few.success, "a pose its overlap cannot place was trusted on 20 matches");
         assert!(
             few.reason.as_deref().is_some_and(|r| r.contains("translation unconstrained")),
@@ -380,11 +381,11 @@ mod tests {
         );
         assert_eq!(few.effect.and_then(|e| e.translation_constraint), Some(loose));
         // All 50 pin it.
-        let many = judge_polished(&src, &tgt, 0.0, Some(loose), None);
+        let many = judge_seen(&src, &tgt, 0.0, Some(loose), None, None);
         assert!(many.success, "{:?}", many.reason);
         // A firm overlap needs no more than the usual floor.
         let firm = TranslationConstraint { weakest: 0.1, ..loose };
-        assert!(judge_polished(&src[..20], &tgt[..20], 0.0, Some(firm), None).success);
+        assert!(judge_seen(&src[..20], &tgt[..20], 0.0, Some(firm), None, None).success);
     }
 
     #[test]
@@ -406,31 +407,17 @@ mod tests {
     fn an_overlap_the_other_camera_sees_little_of_is_refused() {
         // 7-Scenes gap-100 pair 017 as every 4th point: a pose 178 degrees off with 3 violations, 1093
         // agreeing points and 3164 hidden ones.
-        let seen = |occluded| Visibility {
-            agree: 1093,
-            violate: 3,
-            occluded,
-            ratio: 1093.0 / 1096.0,
-            score: 1087.0,
-        };
         let (src, tgt) = correspondences();
-        let tucked = judge_polished(&src, &tgt, 0.0, None, Some(seen(3164)));
+        let tucked = judge_seen(&src, &tgt, 0.0, None, Some(seen(1093, 3, 3164)), None);
         assert!(!tucked.success, "a pose hiding its overlap from the other camera was trusted");
         assert!(tucked.reason.as_deref().is_some_and(|r| r.contains("sees little")), "{:?}", tucked.reason);
         // Right poses hide up to 0.45 points per agreeing one.
-        assert!(judge_polished(&src, &tgt, 0.0, None, Some(seen(490))).success);
+        assert!(judge_seen(&src, &tgt, 0.0, None, Some(seen(1093, 3, 490)), None).success);
     }
 
     #[test]
     fn fused_clouds_best_viewpoints_can_refuse_but_not_vouch() {
         let (src, tgt) = correspondences();
-        let seen = |agree: usize, violate: usize, occluded| Visibility {
-            agree,
-            violate,
-            occluded,
-            ratio: agree as f64 / (agree + violate) as f64,
-            score: agree as f64 - 2.0 * violate as f64,
-        };
         // 3DLoMatch pair 003 at 94 degrees: 1245 points in space seen empty, 1005 agree.
         let turned = judge_seen(&src, &tgt, 0.0, None, None, Some(seen(1005, 1245, 1563)));
         assert!(!turned.success, "a pose the fused clouds' free space contradicts was trusted");

@@ -71,21 +71,45 @@ pub struct CloudSensing {
 pub struct Sensing {
     pub source: CloudSensing,
     pub target: CloudSensing,
-    viewers: [Option<Viewer>; 2],
+    views: [View; 2],
     /// Where each cloud's normals face: its sensor, or for an unknown sensor the viewpoint that
     /// hides the fewest points (a place the surfaces were seen from, wherever the origin is).
     anchors: [[f32; 3]; 2],
-    /// For a cloud no single viewpoint explains but one nearly does (a fragment fused from a short
-    /// camera path: 4-11 % hidden from its best viewpoint), a camera there: the space in front
-    /// of its nearest surfaces was seen empty by the path, well enough to contradict a pose
-    /// (`best_views`), not to vouch for one.
-    best_views: [Option<Viewer>; 2],
+}
+
+/// What a cloud can be checked from.
+#[derive(Debug, Clone, Copy)]
+enum View {
+    /// Its sensor: the free-space checks and search, and strong evidence.
+    Sensor(Viewer),
+    /// A cloud no single viewpoint explains but one nearly does (a fragment fused from a short
+    /// camera path: 4-11 % hidden from its best viewpoint): a camera there. The space in front of
+    /// its nearest surfaces was seen empty by the path, well enough to contradict a pose
+    /// ([`Sensing::best_views`]), not to vouch for one.
+    Best(Viewer),
+    None,
+}
+
+impl View {
+    fn sensor(self) -> Option<Viewer> {
+        match self {
+            View::Sensor(v) => Some(v),
+            _ => None,
+        }
+    }
+
+    fn any(self) -> Option<Viewer> {
+        match self {
+            View::Sensor(v) | View::Best(v) => Some(v),
+            View::None => None,
+        }
+    }
 }
 
 impl Sensing {
     /// Both sensors when the free-space checks can use them.
     pub fn viewers(&self) -> Option<(Viewer, Viewer)> {
-        Some((self.viewers[0]?, self.viewers[1]?))
+        Some((self.views[0].sensor()?, self.views[1].sensor()?))
     }
 
     /// Where the verdict may look for free-space contradictions when [`Self::viewers`] has none:
@@ -94,8 +118,7 @@ impl Sensing {
         if self.viewers().is_some() {
             return None;
         }
-        let side = |k: usize| self.viewers[k].or(self.best_views[k]);
-        Some((side(0)?, side(1)?))
+        Some((self.views[0].any()?, self.views[1].any()?))
     }
 
     /// Where the source's (0) or target's (1) normals face.
@@ -116,9 +139,8 @@ impl Sensing {
         Sensing {
             source: c.clone(),
             target: c,
-            viewers: [Some(Viewer::Pinhole(k)), Some(Viewer::Pinhole(k))],
+            views: [View::Sensor(Viewer::Pinhole(k)); 2],
             anchors: [[0.0; 3]; 2],
-            best_views: [None, None],
         }
     }
 
@@ -127,9 +149,8 @@ impl Sensing {
         Sensing {
             source: unknown(None),
             target: unknown(None),
-            viewers: [None, None],
+            views: [View::None; 2],
             anchors: [[0.0; 3]; 2],
-            best_views: [None, None],
         }
     }
 }
@@ -142,9 +163,9 @@ pub fn sense(
     spacing: f64,
     p: &RegistrationParams,
 ) -> Sensing {
-    let ((s, sa, sv, sx), (t, ta, tv, tx)) =
+    let ((s, sa, sv), (t, ta, tv)) =
         rayon::join(|| sense_one(clouds.0, fine.0, spacing, p), || sense_one(clouds.1, fine.1, spacing, p));
-    Sensing { source: s, target: t, viewers: [sv, tv], anchors: [sa, ta], best_views: [sx, tx] }
+    Sensing { source: s, target: t, views: [sv, tv], anchors: [sa, ta] }
 }
 
 fn sense_one(
@@ -152,21 +173,20 @@ fn sense_one(
     fine: &[[f32; 3]],
     spacing: f64,
     p: &RegistrationParams,
-) -> (CloudSensing, [f32; 3], Option<Viewer>, Option<Viewer>) {
-    // (what was found, where normals face, the sensor, the best view of a fused cloud)
-    let stated = |evidence, origin: [f32; 3], viewer| {
+) -> (CloudSensing, [f32; 3], View) {
+    let stated = |evidence, origin: [f32; 3], view| {
         let c = CloudSensing { evidence, origin: Some(origin.map(f64::from)), hidden: None, gaps: None };
-        (c, origin, viewer, None)
+        (c, origin, view)
     };
     if p.sensor == Sensor::Spherical {
         let origin = p.viewpoint.unwrap_or([0.0; 3]);
-        return stated(SensorEvidence::Spherical, origin, Some(Viewer::Spherical { origin }));
+        return stated(SensorEvidence::Spherical, origin, View::Sensor(Viewer::Spherical { origin }));
     }
     if let Some(k) = cloud.camera {
-        return stated(SensorEvidence::Camera, [0.0; 3], Some(Viewer::Pinhole(k)));
+        return stated(SensorEvidence::Camera, [0.0; 3], View::Sensor(Viewer::Pinhole(k)));
     }
     if fine.is_empty() {
-        return (unknown(None), [0.0; 3], None, None);
+        return (unknown(None), [0.0; 3], View::None);
     }
     // Normals for the incidence only: their sign does not matter here.
     let index = SpatialIndex::new(fine);
@@ -192,8 +212,10 @@ fn sense_one(
     if let Some(origin) = p.viewpoint {
         let o = origin.map(f64::from);
         return match viewpoint::self_occlusion(fine, &normals, o, spacing) {
-            Some(seen) => (measured(SensorEvidence::Stated, o, &seen), origin, Some(camera(o, &seen)), None),
-            None => stated(SensorEvidence::Stated, origin, None),
+            Some(seen) => {
+                (measured(SensorEvidence::Stated, o, &seen), origin, View::Sensor(camera(o, &seen)))
+            }
+            None => stated(SensorEvidence::Stated, origin, View::None),
         };
     }
     if let Some(seen) = viewpoint::self_occlusion(fine, &normals, [0.0; 3], spacing)
@@ -202,21 +224,23 @@ fn sense_one(
         return (
             measured(SensorEvidence::SensorFrame, [0.0; 3], &seen),
             [0.0; 3],
-            Some(camera([0.0; 3], &seen)),
-            None,
+            View::Sensor(camera([0.0; 3], &seen)),
         );
     }
     match viewpoint::recover(fine, &normals, spacing) {
-        Some((o, seen)) if single_view(&seen) => {
-            (measured(SensorEvidence::Recovered, o, &seen), o.map(|x| x as f32), Some(camera(o, &seen)), None)
-        }
+        Some((o, seen)) if single_view(&seen) => (
+            measured(SensorEvidence::Recovered, o, &seen),
+            o.map(|x| x as f32),
+            View::Sensor(camera(o, &seen)),
+        ),
         Some((o, seen)) => {
             let mut c = unknown(Some(&seen));
             c.origin = None;
-            let best = (seen.hidden <= BEST_VIEW_HIDDEN).then(|| camera(o, &seen));
-            (c, o.map(|x| x as f32), None, best)
+            let view =
+                if seen.hidden <= BEST_VIEW_HIDDEN { View::Best(camera(o, &seen)) } else { View::None };
+            (c, o.map(|x| x as f32), view)
         }
-        None => (unknown(None), centroid(fine), None, None),
+        None => (unknown(None), centroid(fine), View::None),
     }
 }
 

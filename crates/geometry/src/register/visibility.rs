@@ -51,6 +51,13 @@ pub struct Visibility {
     pub score: f64,
 }
 
+impl Visibility {
+    /// Points hidden behind the other cloud's surfaces per point agreeing with them.
+    pub fn hidden_per_agreeing(&self) -> f64 {
+        self.occluded as f64 / self.agree.max(1) as f64
+    }
+}
+
 /// Both clouds' range images, prepared once per registration, scoring any number of poses.
 pub struct VisibilityCheck {
     source_points: Vec<[f32; 3]>,

@@ -69,38 +69,35 @@ pub fn self_occlusion(
     }
     let axis = sum.try_normalize(1e-12)?;
     let min_cos = MAX_HALF_ANGLE_DEG.to_radians().cos();
-    let cosines: Vec<f64> = bearings.iter().map(|b| b.dot(&axis)).collect();
-    let outside = cosines.iter().filter(|&&c| c < min_cos).count();
-    if outside as f64 > OUTSIDE_CONE * points.len() as f64 {
-        return None;
-    }
-    let half_angle_deg = cosines
-        .iter()
-        .filter(|&&c| c >= min_cos)
-        .fold(1.0f64, |m, &c| m.min(c))
-        .clamp(-1.0, 1.0)
-        .acos()
-        .to_degrees();
-    // Gnomonic coordinates around the axis: a virtual pinhole looking along it.
+    // Gnomonic coordinates around the axis: a virtual pinhole looking along it. Bearings outside
+    // the cone keep NaN coordinates and take no part below.
     let helper = if axis.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
     let e1 = axis.cross(&helper).normalize();
     let e2 = axis.cross(&e1);
+    let (mut outside, mut widest) = (0usize, 1.0f64);
+    let (mut u0, mut u1, mut v0, mut v1) =
+        (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    let uv: Vec<[f64; 2]> = bearings
+        .iter()
+        .map(|b| {
+            let c = b.dot(&axis);
+            if c < min_cos {
+                outside += 1;
+                return [f64::NAN; 2];
+            }
+            widest = widest.min(c);
+            let (u, v) = (b.dot(&e1) / c, b.dot(&e2) / c);
+            (u0, u1, v0, v1) = (u0.min(u), u1.max(u), v0.min(v), v1.max(v));
+            [u, v]
+        })
+        .collect();
+    if outside as f64 > OUTSIDE_CONE * points.len() as f64 {
+        return None;
+    }
+    let half_angle_deg = widest.clamp(-1.0, 1.0).acos().to_degrees();
     let mut median = ranges.clone();
     let mid = median.len() / 2;
     let median = *median.select_nth_unstable_by(mid, f64::total_cmp).1;
-    let (mut u0, mut u1, mut v0, mut v1) =
-        (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
-    let uv: Vec<Option<(f64, f64)>> = bearings
-        .iter()
-        .zip(&cosines)
-        .map(|(b, &c)| {
-            (c >= min_cos).then(|| {
-                let (u, v) = (b.dot(&e1) / c, b.dot(&e2) / c);
-                (u0, u1, v0, v1) = (u0.min(u), u1.max(u), v0.min(v), v1.max(v));
-                (u, v)
-            })
-        })
-        .collect();
     // One bin spans about 0.7 point spacings at the median range (the prototype's 0.4 degrees for
     // 2.5 cm voxels at 2.5 m), coarser when the grid would be too large.
     let mut bin = 0.7 * spacing / median.max(1e-9);
@@ -110,38 +107,51 @@ pub fn self_occlusion(
     }
     let cols = ((u1 - u0) / bin) as usize + 1;
     let rows = ((v1 - v0) / bin) as usize + 1;
-    let cell = |(u, v): (f64, f64)| {
-        let (c, r) = (((u - u0) / bin) as usize, ((v - v0) / bin) as usize);
-        r.min(rows - 1) * cols + c.min(cols - 1)
-    };
+    // Each point's bin (column, row) once: u0 <= u <= u1 keeps both inside the grid.
+    const OUT: u32 = u32::MAX;
+    let bins: Vec<[u32; 2]> = uv
+        .iter()
+        .map(|&[u, v]| {
+            if u.is_nan() {
+                return [OUT; 2];
+            }
+            let (c, r) = (((u - u0) / bin) as usize, ((v - v0) / bin) as usize);
+            [c.min(cols - 1) as u32, r.min(rows - 1) as u32]
+        })
+        .collect();
+    drop(uv);
+    let slot = |[c, r]: [u32; 2]| r as usize * cols + c as usize;
     let mut nearest = vec![f64::INFINITY; rows * cols];
-    for (q, &r) in uv.iter().zip(&ranges) {
-        if let Some(q) = q {
-            let slot = &mut nearest[cell(*q)];
-            *slot = slot.min(r);
+    for (&q, &r) in bins.iter().zip(&ranges) {
+        if q[0] != OUT {
+            let s = &mut nearest[slot(q)];
+            *s = s.min(r);
         }
     }
     let mut hidden = 0usize;
     let mut covered = vec![false; rows * cols];
-    for (((q, &r), b), n) in uv.iter().zip(&ranges).zip(&bearings).zip(normals) {
-        let Some(q) = q else { continue };
-        let n = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
-        let incidence = n.dot(b).abs().clamp(0.1, 1.0);
-        // Along a surface at this incidence one bin spans bin * r * tan(incidence angle) in depth.
-        let tolerance = spacing + bin * r * (1.0 - incidence * incidence).sqrt() / incidence;
-        if r > nearest[cell(*q)] + tolerance {
-            hidden += 1;
+    for (((&q, &r), b), n) in bins.iter().zip(&ranges).zip(&bearings).zip(normals) {
+        if q[0] == OUT {
+            continue;
+        }
+        // The tolerance is at least `spacing`: most points (the visible ones) need no more.
+        let front = nearest[slot(q)];
+        if r > front + spacing {
+            let n = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+            let incidence = n.dot(b).abs().clamp(0.1, 1.0);
+            // Along a surface at this incidence one bin spans bin * r * tan(incidence angle) in
+            // depth.
+            let tolerance = spacing + bin * r * (1.0 - incidence * incidence).sqrt() / incidence;
+            if r > front + tolerance {
+                hidden += 1;
+            }
         }
         // The point's patch of surface (0.75 spacings across) as bins, for the coverage.
-        let reach = (0.75 * spacing / (r * bin)).round() as isize;
-        let (c, row) = (((q.0 - u0) / bin) as isize, ((q.1 - v0) / bin) as isize);
-        for dr in -reach..=reach {
-            for dc in -reach..=reach {
-                let (rr, cc) = (row + dr, c + dc);
-                if rr >= 0 && cc >= 0 && (rr as usize) < rows && (cc as usize) < cols {
-                    covered[rr as usize * cols + cc as usize] = true;
-                }
-            }
+        let reach = (0.75 * spacing / (r * bin)).round() as usize;
+        let (c, row) = (q[0] as usize, q[1] as usize);
+        let (c0, c1) = (c.saturating_sub(reach), c.saturating_add(reach).min(cols - 1));
+        for rr in row.saturating_sub(reach)..=row.saturating_add(reach).min(rows - 1) {
+            covered[rr * cols + c0..=rr * cols + c1].fill(true);
         }
     }
     let filled = covered.iter().filter(|c| **c).count().max(1);
@@ -157,11 +167,25 @@ pub fn self_occlusion(
 
 /// Uncovered bins between covered ones in the same row, in runs of at most `run`.
 fn enclosed_gaps(covered: &[bool], rows: usize, cols: usize, run: usize) -> usize {
-    (0..rows).map(|r| gaps_in((0..cols).map(|c| covered[r * cols + c]), run)).sum()
+    (0..rows).map(|r| gaps_in(covered[r * cols..(r + 1) * cols].iter().copied(), run)).sum()
 }
 
+/// The same down the columns, read row by row (one open run per column) to stay in cache.
 fn enclosed_gaps_columns(covered: &[bool], rows: usize, cols: usize, run: usize) -> usize {
-    (0..cols).map(|c| gaps_in((0..rows).map(|r| covered[r * cols + c]), run)).sum()
+    let (mut open, mut seen, mut total) = (vec![0usize; cols], vec![false; cols], 0);
+    for row in covered.chunks_exact(cols).take(rows) {
+        for ((&c, open), seen) in row.iter().zip(&mut open).zip(&mut seen) {
+            if c {
+                if *seen && *open <= run {
+                    total += *open;
+                }
+                (*open, *seen) = (0, true);
+            } else {
+                *open += 1;
+            }
+        }
+    }
+    total
 }
 
 fn gaps_in(line: impl Iterator<Item = bool>, run: usize) -> usize {

@@ -88,6 +88,8 @@ pub struct ServerSettings {
 pub struct LimitSettings {
     pub max_points: usize,
     pub max_batch_pairs: usize,
+    /// Memory the uploads being parsed at once may take, MiB (from their headers).
+    pub parse_memory_mib: u64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -255,6 +257,7 @@ impl Settings {
             ("server.max_concurrent_parses", self.server.max_concurrent_parses as f64),
             ("limits.max_points", self.limits.max_points as f64),
             ("limits.max_batch_pairs", self.limits.max_batch_pairs as f64),
+            ("limits.parse_memory_mib", self.limits.parse_memory_mib as f64),
             ("queue.capacity", self.queue.capacity as f64),
             ("queue.batch_max_pairs", self.queue.batch_max_pairs as f64),
             ("results.ttl_s", self.results.ttl_s as f64),

@@ -43,7 +43,7 @@ error_table! {
     PayloadTooLarge   => ("payload_too_large", 413, 3, "The upload or the cloud exceeds a configured size or point limit."),
     UnsupportedFormat => ("unsupported_format", 415, 3, "The file format or content type is not one gpcr reads."),
     ValidationFailed  => ("validation_failed", 422, 2, "The request was well-formed but its settings are inconsistent."),
-    QueueFull         => ("queue_full", 503, 5, "The job queue is full; retry after the advertised delay."),
+    QueueFull         => ("queue_full", 503, 5, "The job queue, or the memory for parsing uploads, is full; retry after the advertised delay."),
     ModelUnavailable  => ("model_unavailable", 503, 5, "A model needed for this request is not configured or failed to load."),
     ShuttingDown      => ("shutting_down", 503, 5, "The server is shutting down and takes no new work."),
     StoreUnavailable  => ("store_unavailable", 503, 5, "The shared job store (Redis) cannot be reached; retry shortly."),

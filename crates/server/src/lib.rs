@@ -24,6 +24,7 @@ use state::AppState;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
+use upload::parse_budget_permits;
 
 /// Build the engine and the application state from settings (also used by tests).
 pub fn build_state(settings: Settings) -> Result<AppState> {
@@ -56,6 +57,7 @@ pub fn build_state(settings: Settings) -> Result<AppState> {
     )?;
     Ok(AppState {
         parse_slots: Arc::new(tokio::sync::Semaphore::new(settings.server.max_concurrent_parses)),
+        parse_memory: Arc::new(tokio::sync::Semaphore::new(parse_budget_permits(&settings))),
         settings: Arc::new(settings),
         engine,
         metrics,

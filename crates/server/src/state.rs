@@ -14,6 +14,8 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     /// Uploads parsed at once (parsing is CPU work).
     pub parse_slots: Arc<Semaphore>,
+    /// MiB of `limits.parse_memory_mib` free for uploads being parsed.
+    pub parse_memory: Arc<Semaphore>,
     /// False while starting and once shutting down.
     pub ready: Arc<AtomicBool>,
 }

@@ -12,13 +12,80 @@ use image::codecs::png::PngDecoder;
 use image::{ColorType, DynamicImage, ImageDecoder, ImageReader, Limits};
 use std::io::Cursor;
 
-/// Decoders may not reserve more than this: a PNG header can claim any size.
-const MAX_DECODE_BYTES: u64 = 256 << 20;
+/// Pixels a colour image may have for each point the limit allows: colour cameras often have
+/// more pixels than their depth camera (1920 x 1080 beside a 512 x 424 depth image).
+pub const COLOR_PIXELS_PER_POINT: u64 = 4;
 
-fn limits() -> Limits {
+/// Room for a decoder's own buffers beyond the decoded pixels (JPEG's MCU rows, PNG's zlib
+/// window).
+const DECODER_SLACK: u64 = 16 << 20;
+
+/// An image's pixel count from its header, refused beyond `max_pixels` before anything is
+/// decoded: zlib packs zeros about 1000:1, so a 1.8 MB PNG can declare 30000 x 30000 pixels.
+pub(super) fn check_pixels(
+    file: &str,
+    what: &str,
+    (w, h): (u32, u32),
+    max_pixels: u64,
+    limit: &str,
+) -> Result<()> {
+    let pixels = u64::from(w) * u64::from(h);
+    if pixels <= max_pixels {
+        return Ok(());
+    }
+    Err(Error::new(
+        ErrorCode::PayloadTooLarge,
+        format!("{file}: the {what} declares {w} x {h} = {pixels} pixels, over the limit of {max_pixels} ({limit})"),
+    )
+    .with("file", file)
+    .with("width", w)
+    .with("height", h)
+    .with("pixels", pixels)
+    .with("limit", max_pixels))
+}
+
+/// Decoder limits that let it allocate the declared image and its own buffers, no more.
+fn limits_for(decoded_bytes: u64) -> Limits {
     let mut l = Limits::default();
-    l.max_alloc = Some(MAX_DECODE_BYTES);
+    l.max_alloc = Some(decoded_bytes + DECODER_SLACK);
     l
+}
+
+/// A depth PNG's width and height from its header (nothing decoded).
+pub(super) fn depth_dimensions(file: &str, bytes: &[u8]) -> Result<(u32, u32)> {
+    let decoder = PngDecoder::new(Cursor::new(bytes)).map_err(|e| depth_decode_error(file, e))?;
+    Ok(decoder.dimensions())
+}
+
+/// A colour image's width and height from its header (nothing decoded).
+pub(super) fn color_dimensions(file: &str, bytes: &[u8]) -> Result<(u32, u32)> {
+    ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| color_error(file, e.to_string()))?
+        .into_dimensions()
+        .map_err(|e| color_error(file, e.to_string()))
+}
+
+fn depth_decode_error(file: &str, e: image::ImageError) -> Error {
+    Error::invalid_cloud(file, format!("cannot decode depth PNG: {e}")).expected_found("a 16-bit grey PNG", e)
+}
+
+fn color_error(file: &str, e: String) -> Error {
+    Error::new(ErrorCode::UnsupportedFormat, format!("{file}: not a PNG/JPEG colour image: {e}"))
+        .with("file", file)
+        .expected_found("a PNG or JPEG colour image", e)
+}
+
+/// Decode a PNG/JPEG colour image of at most `max_pixels` pixels (its header is read first).
+pub fn decode_color_image(file: &str, bytes: &[u8], max_pixels: u64) -> Result<image::RgbImage> {
+    let (w, h) = color_dimensions(file, bytes)?;
+    check_pixels(file, "colour image", (w, h), max_pixels, "limits.max_points x 4")?;
+    let mut reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| color_error(file, e.to_string()))?;
+    // RGBA is the widest layout a decoder produces before the conversion to RGB.
+    reader.limits(limits_for(u64::from(w) * u64::from(h) * 4));
+    Ok(reader.decode().map_err(|e| color_error(file, e.to_string()))?.into_rgb8())
 }
 
 fn color_name(c: ColorType) -> String {
@@ -41,12 +108,12 @@ pub(super) fn parse(
     color: Option<&[u8]>,
     max_points: usize,
 ) -> Result<PointCloud> {
-    let decode_err = |e: image::ImageError| {
-        Error::invalid_cloud(file, format!("cannot decode depth PNG: {e}"))
-            .expected_found("a 16-bit grey PNG", e)
-    };
+    let decode_err = |e: image::ImageError| depth_decode_error(file, e);
     let mut decoder = PngDecoder::new(Cursor::new(bytes)).map_err(decode_err)?;
-    decoder.set_limits(limits()).map_err(decode_err)?;
+    let (w, h) = decoder.dimensions();
+    // Each pixel can be a point: the header's size is the declared point count.
+    check_pixels(file, "depth image", (w, h), max_points as u64, "limits.max_points")?;
+    decoder.set_limits(limits_for(decoder.total_bytes())).map_err(decode_err)?;
     let found = decoder.color_type();
     if found != ColorType::L16 {
         let what = color_name(found);
@@ -75,27 +142,16 @@ pub(super) fn parse(
     if let Some(t) = trunc.filter(|t| t.is_nan() || *t <= 0.0) {
         return Err(Error::invalid_argument("depth_trunc", t, "must be a positive number of metres"));
     }
-    let (w, h) = decoder.dimensions();
     let depth = DynamicImage::from_decoder(decoder).map_err(decode_err)?.into_luma16();
     let rgb = match color {
-        Some(c) => Some(decode_color(file, c)?),
+        Some(c) => Some(decode_color_image(file, c, max_points as u64 * COLOR_PIXELS_PER_POINT)?),
         None => None,
     };
     let keep = |d: u16| {
         let z = f64::from(d) / scale;
         (d != 0 && trunc.is_none_or(|t| z <= t)).then_some(z)
     };
-    // Depth points are always finite, so the limit can be applied before allocating.
     let valid = depth.pixels().filter(|p| keep(p.0[0]).is_some()).count();
-    if valid > max_points {
-        return Err(Error::new(
-            ErrorCode::PayloadTooLarge,
-            format!("{file}: {valid} valid depth pixels exceed the limit of {max_points} points"),
-        )
-        .with("file", file)
-        .with("points", valid)
-        .with("limit", max_points));
-    }
     let mut points = Vec::with_capacity(valid);
     let mut colors = rgb.as_ref().map(|_| Vec::with_capacity(valid));
     for (u, v, p) in depth.enumerate_pixels() {
@@ -118,18 +174,6 @@ fn nearest(i: u32, n: u32, m: u32) -> u32 {
     }
     let x = ((f64::from(i) + 0.5) * f64::from(m) / f64::from(n)).floor() as u32;
     x.min(m.saturating_sub(1))
-}
-
-fn decode_color(file: &str, bytes: &[u8]) -> Result<image::RgbImage> {
-    let err = |e: String| {
-        Error::invalid_cloud(file, format!("cannot decode the colour image: {e}"))
-            .with("part", "color_image")
-            .expected_found("a PNG or JPEG colour image", e)
-    };
-    let mut reader =
-        ImageReader::new(Cursor::new(bytes)).with_guessed_format().map_err(|e| err(e.to_string()))?;
-    reader.limits(limits());
-    Ok(reader.decode().map_err(|e| err(e.to_string()))?.into_rgb8())
 }
 
 #[cfg(test)]

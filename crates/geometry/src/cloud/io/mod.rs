@@ -6,12 +6,15 @@
 
 mod common;
 mod depth;
+mod footprint;
 pub mod npy;
 mod pcd;
 mod ply;
 mod write;
 mod xyz;
 
+pub use depth::{COLOR_PIXELS_PER_POINT, decode_color_image};
+pub use footprint::{PARSE_BYTES_PER_POINT, color_footprint, parse_footprint};
 pub use write::{encode_ply, write_ply};
 
 use crate::camera::Intrinsics;
@@ -89,7 +92,7 @@ pub fn parse_cloud(name: &str, bytes: &[u8], opts: &ReadOptions) -> Result<(Poin
     let mut cloud = match format {
         Format::Ply => ply::parse(name, bytes, max)?,
         Format::Pcd => pcd::parse(name, bytes, max)?,
-        Format::Xyz => xyz::parse(name, bytes)?,
+        Format::Xyz => xyz::parse(name, bytes, max)?,
         Format::Npy => npy::parse(name, bytes, max)?,
         Format::DepthPng => depth::parse(
             name,

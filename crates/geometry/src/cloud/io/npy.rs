@@ -218,6 +218,18 @@ pub fn write_f32(path: &std::path::Path, shape: &[usize], data: &[f32]) -> Resul
     std::fs::write(path, encode_f32(shape, data)).map_err(|e| crate::error::Error::io(path, &e))
 }
 
+/// The most rows the header lets the data hold, refused beyond `max_points` (header only).
+pub(super) fn holdable_points(file: &str, bytes: &[u8], max_points: usize) -> Result<usize> {
+    let h = header(file, bytes)?;
+    let (rows, cols) = match h.shape[..] {
+        [n, c] => (n, c as usize),
+        _ => return Ok(0),
+    };
+    let n = check_declared(file, rows, max_points)?;
+    let data = bytes.len().saturating_sub(h.data_start);
+    Ok(super::common::safe_capacity(n, data, cols.saturating_mul(h.ty.size())))
+}
+
 pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<PointCloud> {
     let h = header(file, bytes)?;
     let (ty, big, fortran, shape, data_start, start) =

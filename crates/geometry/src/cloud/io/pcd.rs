@@ -249,6 +249,21 @@ impl Sink {
     }
 }
 
+/// The most points the header lets the body hold, refused beyond `max_points`, and the bytes a
+/// binary_compressed body inflates to (header and size words only).
+pub(super) fn holdable_points(file: &str, bytes: &[u8], max_points: usize) -> Result<(usize, u64)> {
+    let h = parse_header(file, bytes)?;
+    let count = check_declared(file, h.points, max_points)?;
+    let stride: usize = h.fields.iter().map(|f| f.ty.size() * f.count).sum();
+    let body = bytes.get(h.body..).unwrap_or_default();
+    Ok(match h.data {
+        Data::Ascii => (safe_capacity(count, body.len(), 6), 0),
+        Data::Binary => (safe_capacity(count, body.len(), stride), 0),
+        // What `decompress` would reserve: the declared size, once it passed its checks.
+        Data::Compressed => (count, count.saturating_mul(stride) as u64),
+    })
+}
+
 pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<PointCloud> {
     let h = parse_header(file, bytes)?;
     let roles = roles(file, &h.fields, h.body_line.saturating_sub(1))?;

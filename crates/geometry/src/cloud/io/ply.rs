@@ -251,6 +251,15 @@ impl<'c> Sink<'c> {
     }
 }
 
+/// The most vertices the header lets the body hold, refused beyond `max_points` (header only).
+pub(super) fn holdable_points(file: &str, bytes: &[u8], max_points: usize) -> Result<usize> {
+    let h = parse_header(file, bytes)?;
+    let Some(v) = h.elements.iter().find(|e| e.name == "vertex") else { return Ok(0) };
+    let count = check_declared(file, v.count, max_points)?;
+    let min_record = if h.encoding == Encoding::Ascii { 6 } else { v.min_size() };
+    Ok(safe_capacity(count, bytes.len().saturating_sub(h.body), min_record))
+}
+
 pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<PointCloud> {
     let h = parse_header(file, bytes)?;
     let Some(vi) = h.elements.iter().position(|e| e.name == "vertex") else {

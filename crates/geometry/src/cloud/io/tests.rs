@@ -64,14 +64,17 @@ fn all_nan_cloud_reports_how_many_were_dropped() {
 }
 
 #[test]
-fn point_limit_applies_after_parsing_and_before_allocating() {
+fn point_limit_counts_what_a_file_declares_before_allocating() {
     let o = ReadOptions { max_points: 2, ..opts() };
     let e = parse_cloud("a.xyz", b"1 2 3\n1 2 3\n1 2 3\n", &o).unwrap_err();
     assert_eq!(e.code, ErrorCode::PayloadTooLarge);
     let f = npy("<f4", false, (3, 3), &[0.0; 9]);
     assert_eq!(parse_cloud("a.npy", &f, &o).unwrap_err().code, ErrorCode::PayloadTooLarge);
-    let (c, r) = parse_cloud("a.xyz", b"1 2 3\nnan 0 0\n1 2 3\n", &o).unwrap();
-    assert_eq!((c.len(), r.sanitize.dropped_non_finite), (2, 1));
+    // Rows count as a header's points do, finite or not: a row is memory before it is checked.
+    let e = parse_cloud("a.xyz", b"1 2 3\nnan 0 0\n1 2 3\n", &o).unwrap_err();
+    assert_eq!((e.code, &e.details["line"]), (ErrorCode::PayloadTooLarge, &serde_json::json!(3)));
+    let (c, r) = parse_cloud("a.xyz", b"1 2 3\nnan 0 0\n", &o).unwrap();
+    assert_eq!((c.len(), r.sanitize.dropped_non_finite), (1, 1));
 }
 
 #[test]

@@ -12,7 +12,7 @@ use super::common::{
     ExpectedFound, as_text, at_column, at_line, colors_from_numbers, column_of, numbered_lines, shown,
 };
 use crate::cloud::PointCloud;
-use crate::error::Result;
+use crate::error::{Error, ErrorCode, Result};
 
 #[derive(Debug, PartialEq, Eq)]
 struct Layout {
@@ -59,7 +59,12 @@ fn by_names(names: &[&str]) -> Option<Layout> {
     })
 }
 
-pub(super) fn parse(file: &str, bytes: &[u8]) -> Result<PointCloud> {
+/// The most rows a text cloud can hold: every row takes at least 6 bytes (`0 0 0\n`).
+pub(super) fn max_rows(bytes: &[u8]) -> usize {
+    bytes.len() / 6 + 1
+}
+
+pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<PointCloud> {
     let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
     let text = as_text(file, bytes, 1, 0)?;
     let mut layout: Option<Layout> = None;
@@ -114,6 +119,18 @@ pub(super) fn parse(file: &str, bytes: &[u8]) -> Result<PointCloud> {
                     .expected_found("a number", tok)
             })?);
         }
+        if points.len() == max_points {
+            // Text has no header to count rows from: stop at the first row over the limit.
+            return Err(Error::new(
+                ErrorCode::PayloadTooLarge,
+                format!(
+                    "{file}: more than {max_points} rows (line {n}), over the limit of {max_points} points"
+                ),
+            )
+            .with("file", file)
+            .with("line", n)
+            .with("limit", max_points));
+        }
         let value = |i: usize| nums.get(i).copied().unwrap_or(f64::NAN);
         points.push(l.xyz.map(|i| value(i) as f32));
         if let Some(idx) = l.normals {
@@ -136,12 +153,11 @@ pub(super) fn parse(file: &str, bytes: &[u8]) -> Result<PointCloud> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::error::ErrorCode;
 
     #[test]
     fn reads_whitespace_comma_and_semicolon() {
         for text in ["1 2 3\n4\t5 6\n", "1,2,3\n4, 5, 6\n", "1;2;3\r\n4;5;6\r\n", "# c\n\n1 2 3\n\n4 5 6"] {
-            let c = parse("a.xyz", text.as_bytes()).unwrap();
+            let c = parse("a.xyz", text.as_bytes(), 100).unwrap();
             assert_eq!(c.points, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], "{text:?}");
             assert!(c.colors.is_none() && c.normals.is_none());
         }
@@ -149,45 +165,45 @@ mod tests {
 
     #[test]
     fn colours_scale_per_file() {
-        let c = parse("a.txt", b"0 0 0 0 0.5 1\n1 1 1 1 1 1\n").unwrap();
+        let c = parse("a.txt", b"0 0 0 0 0.5 1\n1 1 1 1 1 1\n", 100).unwrap();
         assert_eq!(c.colors.unwrap(), vec![[0, 128, 255], [255, 255, 255]]);
-        let c = parse("a.txt", b"0 0 0 0 0 1\n1 1 1 200 10 255\n").unwrap();
+        let c = parse("a.txt", b"0 0 0 0 0 1\n1 1 1 200 10 255\n", 100).unwrap();
         assert_eq!(c.colors.unwrap(), vec![[0, 0, 1], [200, 10, 255]]);
     }
 
     #[test]
     fn header_names_normals_and_colours() {
-        let c = parse("a.csv", b"x,y,z,nx,ny,nz\n1,2,3,0,0,1\n").unwrap();
+        let c = parse("a.csv", b"x,y,z,nx,ny,nz\n1,2,3,0,0,1\n", 100).unwrap();
         assert_eq!(c.normals.unwrap(), vec![[0.0, 0.0, 1.0]]);
         assert!(c.colors.is_none());
-        let c = parse("a.txt", b"//X,Y,Z,R,G,B\n1,2,3,255,0,0\n").unwrap();
+        let c = parse("a.txt", b"//X,Y,Z,R,G,B\n1,2,3,255,0,0\n", 100).unwrap();
         assert_eq!(c.colors.unwrap(), vec![[255, 0, 0]]);
-        let c = parse("a.csv", b"a b c\n1 2 3\n").unwrap();
+        let c = parse("a.csv", b"a b c\n1 2 3\n", 100).unwrap();
         assert_eq!(c.points, vec![[1.0, 2.0, 3.0]]);
     }
 
     #[test]
     fn pts_count_line_and_intensity() {
-        let c = parse("a.pts", b"2\n1 2 3 -120 10 20 30\n4 5 6 -50 40 50 60\n").unwrap();
+        let c = parse("a.pts", b"2\n1 2 3 -120 10 20 30\n4 5 6 -50 40 50 60\n", 100).unwrap();
         assert_eq!(c.points.len(), 2);
         assert_eq!(c.colors.unwrap(), vec![[10, 20, 30], [40, 50, 60]]);
     }
 
     #[test]
     fn wrong_column_count_names_the_line() {
-        let e = parse("a.xyz", b"1 2 3\n4 5 6\n7 8\n").unwrap_err();
+        let e = parse("a.xyz", b"1 2 3\n4 5 6\n7 8\n", 100).unwrap_err();
         assert_eq!(e.code, ErrorCode::InvalidPointCloud);
         assert!(e.message.contains("a.xyz") && e.message.contains("line 3"), "{}", e.message);
         assert_eq!(e.details["line"], 3);
         assert_eq!(e.details["expected"], "3 columns");
         assert_eq!(e.details["found"], "2");
-        let e = parse("a.xyz", b"1 2 3 4 5\n").unwrap_err();
+        let e = parse("a.xyz", b"1 2 3 4 5\n", 100).unwrap_err();
         assert!(e.message.contains("found 5"), "{}", e.message);
     }
 
     #[test]
     fn non_numeric_field_names_line_and_column() {
-        let e = parse("a.csv", b"x,y,z\n1,2,3\n1,abc,3\n").unwrap_err();
+        let e = parse("a.csv", b"x,y,z\n1,2,3\n1,abc,3\n", 100).unwrap_err();
         assert!(e.message.contains("line 3, column 3") && e.message.contains("\"abc\""), "{}", e.message);
         assert_eq!(e.details["column"], 3);
         assert_eq!(e.details["found"], "abc");
@@ -195,7 +211,7 @@ mod tests {
 
     #[test]
     fn binary_is_not_text() {
-        let e = parse("a.xyz", b"1 2 3\n\xff\xfe\n").unwrap_err();
+        let e = parse("a.xyz", b"1 2 3\n\xff\xfe\n", 100).unwrap_err();
         assert!(e.message.contains("line 2"), "{}", e.message);
     }
 }

@@ -6,11 +6,9 @@
 
 mod common;
 
-use common::free_port;
+use common::ServeProcess as Serve;
 use reqwest::multipart::{Form, Part};
 use serde_json::Value;
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
 
 /// The settings the bombs meet: the point limit, a small parse budget.
 const MAX_POINTS: &str = "300000";
@@ -197,48 +195,6 @@ fn small_ply() -> Vec<u8> {
         }
     }
     f
-}
-
-/// One `gpcr serve` process on a free port.
-struct Serve {
-    base: String,
-    child: Child,
-}
-
-impl Serve {
-    fn start(env: &[(&str, &str)]) -> Serve {
-        let port = free_port();
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_gpcr"));
-        cmd.args(["serve", "--bind", &format!("127.0.0.1:{port}")])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null());
-        for (k, v) in env {
-            cmd.env(k, v);
-        }
-        let child = cmd.spawn().expect("gpcr serve starts");
-        let s = Serve { base: format!("http://127.0.0.1:{port}"), child };
-        let deadline = Instant::now() + Duration::from_secs(30);
-        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-            assert!(Instant::now() < deadline, "gpcr serve did not listen within 30 s");
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        s
-    }
-
-    /// The process's peak resident memory so far, MiB (Linux `VmHWM`).
-    fn peak_rss_mib(&self) -> u64 {
-        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).unwrap();
-        let line = status.lines().find(|l| l.starts_with("VmHWM:")).expect("VmHWM in /proc status");
-        let kb: u64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
-        kb / 1024
-    }
-}
-
-impl Drop for Serve {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
 }
 
 /// Post `source` (as `name`) against a small target; the status, the error code, the body.

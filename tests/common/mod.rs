@@ -1,8 +1,9 @@
 //! Helpers shared by the integration tests: the real data in `../shared/data`.
-#![allow(dead_code)]
+#![allow(dead_code, unused_imports)]
 
+mod process;
 mod server;
-#[allow(unused_imports)]
+pub use process::ServeProcess;
 pub use server::TestServer;
 
 use gpcr::camera::Intrinsics;

@@ -1,0 +1,284 @@
+//! What the README promises a client over HTTP, on `gpcr sample`'s synthetic pairs: runs in a
+//! lone clone (no `../shared`). Each check asserts the exact status, code and the detail a
+//! client acts on. Accuracy on real frames stays in `tests/server.rs`.
+
+mod common;
+
+use common::*;
+use gpcr::synth::{View, sample_pair};
+use reqwest::multipart::{Form, Part};
+use serde_json::Value;
+use std::time::Duration;
+
+/// The synthetic pair `seed` as a registration upload, with its intrinsics.
+fn sample_form(seed: u64) -> Form {
+    let pair = sample_pair(seed, false);
+    let info = pair.info();
+    let options = serde_json::json!({"intrinsics": info["intrinsics"], "depth_scale": info["depth_scale"]});
+    Form::new()
+        .part("source", Part::bytes(pair.depth_png(View::Source)).file_name("source.png"))
+        .part("target", Part::bytes(pair.depth_png(View::Target)).file_name("target.png"))
+        .text("options", options.to_string())
+}
+
+/// The same pairs as one batch upload (`source_k`, `target_k`, one shared options part).
+fn sample_batch(seeds: &[u64], broken: Option<usize>) -> Form {
+    let mut form = Form::new();
+    let mut options = Value::Null;
+    for (k, &seed) in seeds.iter().enumerate() {
+        let pair = sample_pair(seed, false);
+        let info = pair.info();
+        options = serde_json::json!({"intrinsics": info["intrinsics"], "depth_scale": info["depth_scale"]});
+        let source = if broken == Some(k) { b"ply\nbroken".to_vec() } else { pair.depth_png(View::Source) };
+        form = form.part(format!("source_{k}"), Part::bytes(source).file_name(format!("s{k}.png"))).part(
+            format!("target_{k}"),
+            Part::bytes(pair.depth_png(View::Target)).file_name(format!("t{k}.png")),
+        );
+    }
+    form.text("options", options.to_string())
+}
+
+async fn answer(resp: reqwest::Response) -> (u16, String, Value) {
+    let status = resp.status().as_u16();
+    let body: Value = resp.json().await.unwrap_or(Value::Null);
+    (status, body["error"]["code"].as_str().unwrap_or("").to_string(), body)
+}
+
+/// One metric's value in the Prometheus text (labels included in `name`), 0 when absent.
+async fn metric(http: &reqwest::Client, srv: &TestServer, name: &str) -> f64 {
+    let text = http.get(srv.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    text.lines()
+        .filter(|l| l.starts_with(name) && l[name.len()..].starts_with([' ', '{']))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
+}
+
+async fn wait_terminal(http: &reqwest::Client, srv: &TestServer, id: &str) -> Value {
+    for _ in 0..600 {
+        let v: Value =
+            http.get(srv.url(&format!("/v1/registrations/{id}"))).send().await.unwrap().json().await.unwrap();
+        if ["succeeded", "failed", "canceled"].contains(&v["status"].as_str().unwrap_or("")) {
+            return v;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("job {id} did not finish");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn request_errors_carry_their_exact_status_code_and_detail() {
+    let srv = TestServer::start(&[("GPCR_LIMITS__MAX_BATCH_PAIRS", "2")]).await;
+    let http = reqwest::Client::new();
+    let post = |form: Form| http.post(srv.url("/v1/registrations")).multipart(form).send();
+    let png = || sample_pair(1, false).depth_png(View::Source);
+
+    // A depth image without intrinsics: the field to send.
+    let form = Form::new()
+        .part("source", Part::bytes(png()).file_name("a.png"))
+        .part("target", Part::bytes(png()).file_name("b.png"));
+    let (s, c, body) = answer(post(form).await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (400, "invalid_argument"), "{body}");
+    assert_eq!(
+        (&body["error"]["details"]["field"], &body["error"]["details"]["part"]),
+        (&"intrinsics".into(), &"source".into())
+    );
+
+    // A multipart body that breaks off: invalid_argument, not a hang or a 500.
+    let (s, c, body) = answer(
+        http.post(srv.url("/v1/registrations"))
+            .header("content-type", "multipart/form-data; boundary=XYZ")
+            .body("--XYZ\r\nContent-Disposition: form-data; name=\"source\"\r\n\r\nabc")
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!((s, c.as_str()), (400, "invalid_argument"), "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("multipart"), "{body}");
+    // A query that does not parse.
+    let resp = http.post(srv.url("/v1/registrations?wait=soon")).multipart(sample_form(1)).send().await;
+    let (s, c, body) = answer(resp.unwrap()).await;
+    assert_eq!((s, c.as_str()), (400, "invalid_argument"), "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("wait"), "{body}");
+
+    // A batch over limits.max_batch_pairs: 413 with the limit, nothing queued.
+    let resp =
+        http.post(srv.url("/v1/batches")).multipart(sample_batch(&[1, 2, 3], None)).send().await.unwrap();
+    let (s, c, body) = answer(resp).await;
+    assert_eq!(
+        (s, c.as_str(), &body["error"]["details"]["limit"]),
+        (413, "payload_too_large", &2.into()),
+        "{body}"
+    );
+
+    // A batch with one broken pair is refused whole: the pair named, no job made.
+    let before = metric(&http, &srv, "gpcr_jobs_total").await;
+    let resp =
+        http.post(srv.url("/v1/batches")).multipart(sample_batch(&[1, 2], Some(1))).send().await.unwrap();
+    let (s, c, body) = answer(resp).await;
+    assert_eq!((s, c.as_str()), (400, "invalid_point_cloud"), "{body}");
+    assert_eq!(
+        (&body["error"]["details"]["pair"], &body["error"]["details"]["part"]),
+        (&1.into(), &"source_1".into())
+    );
+    assert_eq!(metric(&http, &srv, "gpcr_queue_depth").await, 0.0);
+    assert_eq!(metric(&http, &srv, "gpcr_jobs_running").await, 0.0);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert_eq!(metric(&http, &srv, "gpcr_jobs_total").await, before, "no job ran");
+    srv.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn products_of_an_unfinished_job_are_not_ready_and_events_show_progress() {
+    let srv = TestServer::start(&[]).await;
+    let http = reqwest::Client::new();
+    // Four jobs on one worker: the last waits behind three.
+    let mut ids = Vec::new();
+    for seed in 1..=4 {
+        let resp = http.post(srv.url("/v1/registrations")).multipart(sample_form(seed)).send().await.unwrap();
+        assert_eq!(resp.status().as_u16(), 202);
+        ids.push(resp.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string());
+    }
+    let last = ids.last().unwrap();
+    let view: Value =
+        http.get(srv.url(&format!("/v1/registrations/{last}"))).send().await.unwrap().json().await.unwrap();
+    let status = view["status"].as_str().unwrap().to_string();
+    assert!(status == "queued" || status == "running", "{view}");
+    for product in ["aligned.ply", "images/preview.png"] {
+        let resp = http.get(srv.url(&format!("/v1/registrations/{last}/{product}"))).send().await.unwrap();
+        let (s, c, body) = answer(resp).await;
+        assert_eq!((s, c.as_str()), (409, "not_ready"), "{product}: {body}");
+        let st = body["error"]["details"]["status"].as_str().unwrap();
+        assert!(st == "queued" || st == "running", "{body}");
+    }
+    // Its event stream: progress events (queue position, stages) before the one `done`.
+    let events = http.get(srv.url(&format!("/v1/registrations/{last}/events"))).send().await.unwrap();
+    let text =
+        tokio::time::timeout(Duration::from_secs(120), events.text()).await.expect("stream ends").unwrap();
+    let names: Vec<&str> = text.lines().filter_map(|l| l.strip_prefix("event: ")).collect();
+    let (done, progress) = names.split_last().expect("events");
+    assert_eq!(*done, "done", "{text}");
+    assert!(!progress.is_empty() && progress.iter().all(|n| *n == "progress"), "{names:?}");
+    let views: Vec<Value> = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("data: "))
+        .map(|d| serde_json::from_str(d).unwrap())
+        .collect();
+    let statuses: Vec<&str> = views.iter().map(|v| v["status"].as_str().unwrap()).collect();
+    assert!(statuses.contains(&"running"), "a running event is sent: {statuses:?}");
+    assert_eq!(statuses.last(), Some(&"succeeded"), "{statuses:?}");
+    // Once succeeded, the products are there.
+    let resp =
+        http.get(srv.url(&format!("/v1/registrations/{last}/images/preview.png"))).send().await.unwrap();
+    assert_eq!(resp.status().as_u16(), 200);
+    for id in &ids {
+        assert_eq!(wait_terminal(&http, &srv, id).await["status"], "succeeded");
+    }
+    srv.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cors_answers_preflight_for_listed_origins_only() {
+    let srv = TestServer::start(&[("GPCR_SERVER__CORS_ORIGINS", r#"["https://app.example"]"#)]).await;
+    let http = reqwest::Client::new();
+    let preflight = |origin: &str| {
+        http.request(reqwest::Method::OPTIONS, srv.url("/v1/registrations"))
+            .header("origin", origin)
+            .header("access-control-request-method", "POST")
+            .header("access-control-request-headers", "authorization, content-type")
+            .send()
+    };
+    let resp = preflight("https://app.example").await.unwrap();
+    assert_eq!(resp.status().as_u16(), 200);
+    let h = resp.headers();
+    assert_eq!(h["access-control-allow-origin"], "https://app.example");
+    let methods = h["access-control-allow-methods"].to_str().unwrap().to_ascii_uppercase();
+    assert!(methods.contains("POST") && methods.contains("DELETE"), "{methods}");
+    let headers = h["access-control-allow-headers"].to_str().unwrap().to_ascii_lowercase();
+    assert!(headers.contains("authorization") && headers.contains("content-type"), "{headers}");
+    // Another origin gets no grant.
+    let resp = preflight("https://evil.example").await.unwrap();
+    assert!(resp.headers().get("access-control-allow-origin").is_none(), "{:?}", resp.headers());
+    // A simple request from the listed origin: the grant and the headers a client reads.
+    let resp = http.get(srv.url("/v1/models")).header("origin", "https://app.example").send().await.unwrap();
+    assert_eq!(resp.headers()["access-control-allow-origin"], "https://app.example");
+    let exposed = resp.headers()["access-control-expose-headers"].to_str().unwrap().to_ascii_lowercase();
+    assert!(
+        exposed.contains("retry-after") && exposed.contains("location") && exposed.contains("x-request-id"),
+        "{exposed}"
+    );
+    srv.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_finished_job_expires_after_its_ttl_with_410() {
+    let srv = TestServer::start(&[("GPCR_RESULTS__TTL_S", "1")]).await;
+    let http = reqwest::Client::new();
+    let view: Value = http
+        .post(srv.url("/v1/registrations?wait=60"))
+        .multipart(sample_form(2))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(view["status"], "succeeded", "{view}");
+    let id = view["id"].as_str().unwrap().to_string();
+    let mut seen = None;
+    for _ in 0..100 {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let resp = http.get(srv.url(&format!("/v1/registrations/{id}"))).send().await.unwrap();
+        if resp.status().as_u16() != 200 {
+            seen = Some(answer(resp).await);
+            break;
+        }
+    }
+    let (s, c, body) = seen.expect("evicted within 10 s");
+    assert_eq!((s, c.as_str()), (410, "expired"), "{body}");
+    srv.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_turns_readiness_and_new_jobs_away_while_the_running_job_finishes() {
+    let mut srv = ServeProcess::start(&[("GPCR_SERVER__SHUTDOWN_GRACE_S", "60")]);
+    let http = reqwest::Client::new();
+    assert_eq!(http.get(srv.url("/readyz")).send().await.unwrap().status().as_u16(), 200);
+    // A job of a few seconds (a fine voxel on the synthetic pair), running when the signal comes.
+    let info = sample_pair(3, false).info();
+    let slow = serde_json::json!({"intrinsics": info["intrinsics"], "depth_scale": info["depth_scale"], "voxel": 0.03});
+    let pair = sample_pair(3, false);
+    let form = Form::new()
+        .part("source", Part::bytes(pair.depth_png(View::Source)).file_name("source.png"))
+        .part("target", Part::bytes(pair.depth_png(View::Target)).file_name("target.png"))
+        .text("options", slow.to_string());
+    let view: Value =
+        http.post(srv.url("/v1/registrations")).multipart(form).send().await.unwrap().json().await.unwrap();
+    let job = srv.url(&format!("/v1/registrations/{}", view["id"].as_str().unwrap()));
+    loop {
+        let v: Value = http.get(&job).send().await.unwrap().json().await.unwrap();
+        match v["status"].as_str().unwrap() {
+            "running" => break,
+            "queued" => tokio::time::sleep(Duration::from_millis(10)).await,
+            other => panic!("the slow job ended before the signal: {other} {v}"),
+        }
+    }
+    // Its event stream, opened before the signal, tells how it ends.
+    let events = http.get(format!("{job}/events")).send().await.unwrap();
+    srv.terminate();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let resp = http.get(srv.url("/readyz")).send().await.unwrap();
+    assert_eq!(resp.status().as_u16(), 503, "not ready once shutting down");
+    let resp = http.post(srv.url("/v1/registrations")).multipart(sample_form(4)).send().await.unwrap();
+    assert_eq!(resp.headers()["retry-after"], "5");
+    let (s, c, body) = answer(resp).await;
+    assert_eq!((s, c.as_str()), (503, "shutting_down"), "{body}");
+    // The running job is finished, not dropped, and the process then exits cleanly.
+    let text =
+        tokio::time::timeout(Duration::from_secs(60), events.text()).await.expect("stream ends").unwrap();
+    let last = text.lines().rev().find_map(|l| l.strip_prefix("data: ")).expect("events");
+    let v: Value = serde_json::from_str(last).unwrap();
+    assert_eq!(v["status"], "succeeded", "{text}");
+    let exit = srv.wait_exit(Duration::from_secs(30)).expect("gpcr serve exits after its last job");
+    assert!(exit.success(), "{exit:?}");
+}

@@ -110,7 +110,7 @@ async fn browser() -> Option<(Driver, Client)> {
         (find_program(&["chromedriver"]), find_program(&["chromium", "chromium-browser", "google-chrome"]))
     else {
         assert!(!required(), "browser test: chromedriver or chromium is not on PATH; {how}");
-        eprintln!("SKIPPED browser test: chromedriver or chromium is not on PATH; {how}");
+        common::loud_skip(&format!("browser test: chromedriver or chromium is not on PATH; {how}"));
         return None;
     };
     let mut why = String::new();

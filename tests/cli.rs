@@ -74,7 +74,7 @@ fn readable_summary_by_default() {
 
 #[test]
 fn broken_inputs_give_coded_errors_naming_the_file() {
-    require_test_data!();
+    // Synthetic files only: this runs in a lone clone.
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("broken.ply");
     std::fs::write(&bad, b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\nproperty float y\nproperty float z\nend_header\n\x00\x00").unwrap();
@@ -86,14 +86,13 @@ fn broken_inputs_give_coded_errors_naming_the_file() {
     let out = gpcr().arg("register").arg(dir.path().join("missing.ply")).arg(&bad).output().unwrap();
     assert_eq!(out.status.code(), Some(4), "not_found exits with 4");
 
-    // A depth PNG without intrinsics says what is missing.
-    let out = gpcr()
-        .arg("register")
-        .arg(frame_path(0, "depth.png"))
-        .arg(frame_path(1, "depth.png"))
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
+    // A depth PNG without intrinsics says what is missing: invalid_argument exits with 2.
+    let pair = gpcr::synth::sample_pair(5, false);
+    let (s, t) = (dir.path().join("s.png"), dir.path().join("t.png"));
+    std::fs::write(&s, pair.depth_png(gpcr::synth::View::Source)).unwrap();
+    std::fs::write(&t, pair.depth_png(gpcr::synth::View::Target)).unwrap();
+    let out = gpcr().arg("register").arg(&s).arg(&t).output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(
         String::from_utf8_lossy(&out.stderr).contains("--intrinsics"),
         "{}",
@@ -103,6 +102,41 @@ fn broken_inputs_give_coded_errors_naming_the_file() {
     let out = gpcr().args(["register", "a.ply", "b.ply", "--set", "no_such_knob=1"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("no_such_knob"));
+}
+
+#[test]
+fn a_registration_the_verdict_does_not_trust_exits_with_8() {
+    // The synthetic room against a flat floor tile: it runs, and no pose is trusted.
+    let dir = tempfile::tempdir().unwrap();
+    let pair = gpcr::synth::sample_pair(6, false);
+    let room = dir.path().join("room.png");
+    std::fs::write(&room, pair.depth_png(gpcr::synth::View::Source)).unwrap();
+    let floor: Vec<[f32; 3]> =
+        (0..4000).map(|i| [(i % 80) as f32 * 0.02, (i / 80) as f32 * 0.02, 1.5]).collect();
+    let tile = dir.path().join("floor.ply");
+    std::fs::write(&tile, encode_ply(&gpcr::cloud::PointCloud::from_points(floor))).unwrap();
+    let k = pair.info()["intrinsics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.to_string())
+        .collect::<Vec<_>>()
+        .join(",");
+    let out = gpcr()
+        .args(["register", "--format", "json", "--intrinsics", &k])
+        .arg(&room)
+        .arg(&tile)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(8), "{}", String::from_utf8_lossy(&out.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(doc["result"]["success"], false);
+    assert!(doc["result"]["reason"].as_str().is_some_and(|r| !r.is_empty()), "{doc}");
+    // The same room against its partner view: trusted, exit 0.
+    let partner = dir.path().join("partner.png");
+    std::fs::write(&partner, pair.depth_png(gpcr::synth::View::Target)).unwrap();
+    let out = gpcr().args(["register", "--intrinsics", &k]).arg(&room).arg(&partner).output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stdout));
 }
 
 /// A pairs folder in the layout of shared/bench/rgbd_pairs.py, built from real frames.

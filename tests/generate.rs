@@ -219,6 +219,19 @@ fn cli_init_tiny_then_generate_writes_every_file() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(data.len(), 4 * 16 * 8);
+    // The second run read those latents: the same step from the seed's own noise differs.
+    let (shape2, resumed) = gpcr::generate::npy::read_f32(&dir.path().join("out2/latents.npy")).unwrap();
+    assert_eq!(shape2, shape);
+    assert!(resumed.iter().all(|v| v.is_finite()));
+    let o = generate_depths(&models, &a, &b)
+        .args(["--steps", "1", "--width", "64", "--height", "64", "--scheduler", "dpm-solver++", "--out"])
+        .arg(dir.path().join("out3"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (_, fresh) = gpcr::generate::npy::read_f32(&dir.path().join("out3/latents.npy")).unwrap();
+    let moved: f32 = resumed.iter().zip(&fresh).map(|(a, b)| (a - b).abs()).sum::<f32>() / fresh.len() as f32;
+    assert!(moved > 1e-3, "--init-latents changed nothing (mean difference {moved})");
 }
 
 #[test]

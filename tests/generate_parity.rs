@@ -1,10 +1,10 @@
 //! Parity with diffusers 0.43 / transformers 5 (PyTorch 2.15, f32, CPU) on the tiny random
 //! SD-shaped model of tests/fixtures/generate (made once by make.py; torch is never needed here).
 //!
-//! Tolerance: relative L2 error (||ours - ref|| / ||ref||) below 1e-3 for everything (loose
-//! enough for f32 on any CPU); measured values are ~1e-6 (f32 rounding: different summation
-//! orders in matmul, conv and softmax; f32 exp/sin in the timestep embedding). Token ids must
-//! match exactly.
+//! Tolerance: relative L2 error (||ours - ref|| / ||ref||) below 2e-5 for everything, about ten
+//! times the largest measured (2.2e-6; f32 rounding: different summation orders in matmul, conv
+//! and softmax; f32 exp/sin in the timestep embedding), so a real regression fails. Token ids
+//! must match exactly.
 
 mod common;
 
@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
-const TOL: f64 = 1e-3;
+const TOL: f64 = 2e-5;
 
 fn fixture(p: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/generate").join(p)
@@ -63,11 +63,10 @@ fn token_ids_match_transformers_clip_tokenizer() {
 
 /// Opt-in: the full 49408-token CLIP vocabulary (not committed: see make.py --real-clip).
 #[test]
+#[ignore = "needs GPCR_REAL_CLIP_DIR, a real CLIP tokenizer folder with ids.json (make.py --real-clip)"]
 fn real_clip_vocabulary_matches() {
-    let Ok(dir) = std::env::var("GPCR_REAL_CLIP_DIR") else {
-        eprintln!("GPCR_REAL_CLIP_DIR not set: skipped");
-        return;
-    };
+    let dir = std::env::var("GPCR_REAL_CLIP_DIR")
+        .expect("GPCR_REAL_CLIP_DIR: the folder make.py --real-clip wrote");
     let dir = PathBuf::from(dir);
     let tok = gpcr::generate::text::ClipTokenizer::from_dir(&dir, 77).unwrap();
     let want: serde_json::Value =

@@ -12,13 +12,7 @@ use std::time::Duration;
 
 /// The synthetic pair `seed` as a registration upload, with its intrinsics.
 fn sample_form(seed: u64) -> Form {
-    let pair = sample_pair(seed, false);
-    let info = pair.info();
-    let options = serde_json::json!({"intrinsics": info["intrinsics"], "depth_scale": info["depth_scale"]});
-    Form::new()
-        .part("source", Part::bytes(pair.depth_png(View::Source)).file_name("source.png"))
-        .part("target", Part::bytes(pair.depth_png(View::Target)).file_name("target.png"))
-        .text("options", options.to_string())
+    synthetic_form(seed, &synthetic_options(seed))
 }
 
 /// The same pairs as one batch upload (`source_k`, `target_k`, one shared options part).
@@ -269,7 +263,12 @@ async fn sigterm_turns_readiness_and_new_jobs_away_while_the_running_job_finishe
     tokio::time::sleep(Duration::from_millis(200)).await;
     let resp = http.get(srv.url("/readyz")).send().await.unwrap();
     assert_eq!(resp.status().as_u16(), 503, "not ready once shutting down");
-    let resp = http.post(srv.url("/v1/registrations")).multipart(sample_form(4)).send().await.unwrap();
+    // A small upload: the answer comes before the body is read, and a large one still being
+    // written would see the connection close instead.
+    let form = Form::new()
+        .part("source", Part::bytes(b"0 0 1\n".to_vec()).file_name("a.xyz"))
+        .part("target", Part::bytes(b"0 0 1\n".to_vec()).file_name("b.xyz"));
+    let resp = http.post(srv.url("/v1/registrations")).multipart(form).send().await.unwrap();
     assert_eq!(resp.headers()["retry-after"], "5");
     let (s, c, body) = answer(resp).await;
     assert_eq!((s, c.as_str()), (503, "shutting_down"), "{body}");

@@ -3,9 +3,9 @@
 //! the same `.pth`, XFeat against onnxruntime running the ONNX file itself; fixtures in
 //! tests/fixtures/learned (README there), trained weights from ../shared/models.
 //!
-//! Tolerance: relative L2 (||ours - ref|| / ||ref||) below 1e-4 on every map. Both sides are f32
+//! Tolerance: relative L2 (||ours - ref|| / ||ref||) below 2e-5 on every map. Both sides are f32
 //! from the same weights; what is left is summation order and gpcr folding batch norm into the
-//! convolutions (measured 1e-7 to 1e-6, printed by each test).
+//! convolutions (measured 5e-7 to 4.5e-6, printed by each test).
 
 mod common;
 
@@ -18,7 +18,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
-const TOL: f64 = 1e-4;
+const TOL: f64 = 2e-5;
 
 fn fixture(p: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/learned").join(p)
@@ -81,7 +81,8 @@ fn xfeat_dense_maps_match_onnxruntime() {
     for frame in [100, 150] {
         let out = m.dense(&image(&format!("xfeat/frame{frame}_360x640.png"))).unwrap();
         assert_eq!((out.rows, out.cols), (80, 44));
-        let (n, key) = (80 * 44, format!("frame{frame}"));
+        let key = format!("frame{frame}");
+        assert_eq!(out.descriptors.len(), 64 * 80 * 44, "64 channels on the 80 x 44 grid");
         let ed = rel_l2(
             &tensor(out.descriptors, &[64, 80, 44]),
             &reference("xfeat", &format!("{key}/descriptors")),
@@ -98,7 +99,6 @@ fn xfeat_dense_maps_match_onnxruntime() {
             eprintln!("xfeat {key}: keypoint logits rel L2 {ek:.2e}");
             assert!(ek < TOL, "keypoint logits {ek:.3e}");
         }
-        assert_eq!(n, 3520);
     }
 }
 

@@ -4,6 +4,7 @@ mod common;
 
 use common::*;
 use gpcr::eval::pose_errors;
+use gpcr::synth::View;
 use reqwest::multipart::{Form, Part};
 use serde_json::Value;
 use std::time::Duration;
@@ -26,6 +27,24 @@ fn batch_form(pairs: [(usize, usize); 2]) -> Form {
         form = form
             .part(format!("source_{k}"), Part::bytes(depth_png(s)).file_name(format!("{s}.png")))
             .part(format!("target_{k}"), Part::bytes(depth_png(t)).file_name(format!("{t}.png")));
+    }
+    form
+}
+
+/// Two synthetic pairs as one batch upload (`source_K`/`target_K` parts), one options part
+/// (the sample pairs share their camera).
+fn synthetic_batch(seeds: [u64; 2]) -> Form {
+    let mut form = Form::new().text("options", synthetic_options(seeds[0]));
+    for (k, seed) in seeds.into_iter().enumerate() {
+        form = form
+            .part(
+                format!("source_{k}"),
+                Part::bytes(synthetic_png(seed, View::Source)).file_name(format!("s{seed}.png")),
+            )
+            .part(
+                format!("target_{k}"),
+                Part::bytes(synthetic_png(seed, View::Target)).file_name(format!("t{seed}.png")),
+            );
     }
     form
 }
@@ -124,15 +143,14 @@ async fn registers_a_real_pair_and_serves_its_products() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_error_code_is_reachable() {
-    require_test_data!();
-    let srv = TestServer::start(&[("GPCR_SERVER__BODY_LIMIT_MIB", "1"), ("GPCR_RESULTS__TTL_S", "1")]).await;
+    let srv = TestServer::start(&[("GPCR_SERVER__BODY_LIMIT_MIB", "1")]).await;
     let http = reqwest::Client::new();
     let post = |form: Form| http.post(srv.url("/v1/registrations")).multipart(form).send();
 
     // Garbage bytes named .ply: invalid_point_cloud naming the part.
     let form = Form::new()
         .part("source", Part::bytes(b"\x00\x01garbage".to_vec()).file_name("a.ply"))
-        .part("target", Part::bytes(depth_png(0)).file_name("b.png"));
+        .part("target", Part::bytes(synthetic_png(0, View::Source)).file_name("b.png"));
     let (s, c, body) = error_code(post(form).await.unwrap()).await;
     assert_eq!((s, c.as_str()), (400, "invalid_point_cloud"), "{body}");
     assert_eq!(body["error"]["details"]["part"], "source");
@@ -141,20 +159,21 @@ async fn every_error_code_is_reachable() {
     let ply = b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\nproperty float y\nproperty float z\nend_header\n\x00\x00\x80\x3f".to_vec();
     let form = Form::new()
         .part("source", Part::bytes(ply).file_name("short.ply"))
-        .part("target", Part::bytes(depth_png(0)).file_name("b.png"));
+        .part("target", Part::bytes(synthetic_png(0, View::Source)).file_name("b.png"));
     let (s, c, body) = error_code(post(form).await.unwrap()).await;
     assert_eq!((s, c.as_str()), (400, "invalid_point_cloud"), "{body}");
     assert!(body["error"]["message"].as_str().unwrap().contains("short.ply"), "{body}");
 
     // A depth PNG without intrinsics, an unknown format, a JPEG.
     let form = Form::new()
-        .part("source", Part::bytes(depth_png(0)).file_name("a.png"))
-        .part("target", Part::bytes(depth_png(1)).file_name("b.png"));
-    let (s, _, body) = error_code(post(form).await.unwrap()).await;
-    assert!(s == 400 || s == 422, "{body}");
+        .part("source", Part::bytes(synthetic_png(0, View::Source)).file_name("a.png"))
+        .part("target", Part::bytes(synthetic_png(1, View::Source)).file_name("b.png"));
+    let (s, c, body) = error_code(post(form).await.unwrap()).await;
+    assert_eq!((s, c.as_str()), (400, "invalid_argument"), "{body}");
+    assert_eq!(body["error"]["details"]["field"], "intrinsics");
     let form = Form::new()
         .part("source", Part::bytes(b"hello".to_vec()).file_name("a.weird"))
-        .part("target", Part::bytes(depth_png(1)).file_name("b.png"));
+        .part("target", Part::bytes(synthetic_png(1, View::Source)).file_name("b.png"));
     let (s, c, _) = error_code(post(form).await.unwrap()).await;
     assert_eq!((s, c.as_str()), (415, "unsupported_format"));
 
@@ -164,7 +183,7 @@ async fn every_error_code_is_reachable() {
     for _ in 0..10 {
         let form = Form::new()
             .part("source", Part::bytes(vec![7u8; 10 * 1024 * 1024]).file_name("a.ply"))
-            .part("target", Part::bytes(depth_png(1)).file_name("b.png"));
+            .part("target", Part::bytes(synthetic_png(1, View::Source)).file_name("b.png"));
         if let Ok(resp) = post(form).await {
             answered = Some(error_code(resp).await);
             break;
@@ -174,14 +193,15 @@ async fn every_error_code_is_reachable() {
     assert_eq!((s, c.as_str()), (413, "payload_too_large"));
 
     // Missing part, bad options JSON, unknown option, wrong content type, unknown route/method.
-    let form =
-        Form::new().part("source", Part::bytes(depth_png(0)).file_name("a.png")).text("options", KINECT);
+    let form = Form::new()
+        .part("source", Part::bytes(synthetic_png(0, View::Source)).file_name("a.png"))
+        .text("options", synthetic_options(0));
     let (s, c, body) = error_code(post(form).await.unwrap()).await;
     assert_eq!((s, c.as_str()), (422, "validation_failed"));
     assert_eq!(body["error"]["details"]["part"], "target");
-    let (s, c, _) = error_code(post(pair_form(0, 1, "{not json")).await.unwrap()).await;
+    let (s, c, _) = error_code(post(synthetic_form(1, "{not json")).await.unwrap()).await;
     assert_eq!((s, c.as_str()), (422, "validation_failed"));
-    let (s, c, body) = error_code(post(pair_form(0, 1, r#"{"voxle": 1}"#)).await.unwrap()).await;
+    let (s, c, body) = error_code(post(synthetic_form(1, r#"{"voxle": 1}"#)).await.unwrap()).await;
     assert_eq!((s, c.as_str()), (422, "validation_failed"));
     assert!(body["error"]["message"].as_str().unwrap().contains("voxle"));
     let (s, c, _) = error_code(http.post(srv.url("/v1/registrations")).body("x").send().await.unwrap()).await;
@@ -193,25 +213,16 @@ async fn every_error_code_is_reachable() {
     let (s, c, _) = error_code(http.get(srv.url("/v1/registrations/no-such-id")).send().await.unwrap()).await;
     assert_eq!((s, c.as_str()), (404, "not_found"));
 
-    // A finished job is evicted after its TTL: 410 expired.
-    let view: Value = post(pair_form(0, 10, KINECT)).await.unwrap().json().await.unwrap();
-    let id = view["id"].as_str().unwrap().to_string();
-    let mut code = String::new();
-    for _ in 0..100 {
-        tokio::time::sleep(Duration::from_millis(200)).await;
-        let resp = http.get(srv.url(&format!("/v1/registrations/{id}"))).send().await.unwrap();
-        if resp.status().as_u16() == 410 {
-            code = error_code(resp).await.1;
-            break;
-        }
-    }
-    assert_eq!(code, "expired");
+    // Checked elsewhere: 410 expired, 409 not_ready, 503 shutting_down, 413 for batches and
+    // invalid_argument for broken bodies and queries (tests/http_contract.rs); 401 and 503
+    // queue_full (full_queue_cancel_and_auth); 408 (a_slow_upload_is_a_request_timeout); 503
+    // model_unavailable (configured_generator_batches_pairs_in_lockstep...); store_unavailable
+    // (tests/shared_store.rs).
     srv.stop().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn full_queue_cancel_and_auth() {
-    require_test_data!();
     let srv =
         TestServer::start(&[("GPCR_QUEUE__CAPACITY", "2"), ("GPCR_SERVER__AUTH_TOKEN", "s3cret")]).await;
     let http = reqwest::Client::new();
@@ -229,7 +240,7 @@ async fn full_queue_cancel_and_auth() {
     let mut refused = None;
     for k in 0..8 {
         let resp = auth(http.post(srv.url("/v1/registrations")))
-            .multipart(pair_form(k * 5, k * 5 + 20, KINECT))
+            .multipart(synthetic_form(k, &synthetic_options(k)))
             .send()
             .await
             .unwrap();
@@ -267,11 +278,13 @@ async fn full_queue_cancel_and_auth() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn events_stream_progress_until_done_and_batches_summarise() {
-    require_test_data!();
     let srv = TestServer::start(&[]).await;
     let http = reqwest::Client::new();
-    let view: Value =
-        http.post(srv.url("/v1/registrations")).multipart(pair_form(200, 250, KINECT)).json_value().await;
+    let view: Value = http
+        .post(srv.url("/v1/registrations"))
+        .multipart(synthetic_form(2, &synthetic_options(2)))
+        .json_value()
+        .await;
     let events = http.get(srv.url(view["links"]["events"].as_str().unwrap())).send().await.unwrap();
     assert!(events.headers()["content-type"].to_str().unwrap().starts_with("text/event-stream"));
     let text = tokio::time::timeout(Duration::from_secs(60), events.text())
@@ -285,8 +298,7 @@ async fn events_stream_progress_until_done_and_batches_summarise() {
     assert_eq!(done["status"], "succeeded");
 
     // A batch of two pairs, one shared options part.
-    let resp =
-        http.post(srv.url("/v1/batches")).multipart(batch_form([(0, 20), (300, 330)])).send().await.unwrap();
+    let resp = http.post(srv.url("/v1/batches")).multipart(synthetic_batch([3, 4])).send().await.unwrap();
     assert_eq!(resp.status().as_u16(), 202);
     let batch: Value = resp.json().await.unwrap();
     assert_eq!(batch["jobs"].as_array().unwrap().len(), 2);

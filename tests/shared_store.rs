@@ -433,13 +433,20 @@ async fn a_stopping_worker_hands_back_what_it_holds() {
     // SIGTERM with no grace: the worker gives the job back before it exits.
     let mut w1 = w1;
     signal(&w1.child, "TERM");
+    // Polled with a deadline: a worker that hangs fails the test instead of hanging CI.
     let exited = tokio::task::spawn_blocking(move || {
-        let w = &mut w1;
-        w.child.wait()
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while Instant::now() < deadline {
+            if let Some(status) = w1.child.try_wait().unwrap() {
+                return Some(status);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        None
     })
     .await
     .unwrap();
-    assert!(exited.is_ok(), "the worker exits on SIGTERM");
+    assert!(exited.is_some(), "the worker exits within 30 s of SIGTERM");
     let v = view(&http, &api, &id).await.1;
     assert_eq!(
         (v["status"].as_str(), v["attempts"].as_u64()),

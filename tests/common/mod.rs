@@ -26,7 +26,6 @@ pub fn shared_data() -> PathBuf {
 /// early; with `GPCR_REQUIRE_TEST_DATA=1` (what `.ci/run` sets) a missing folder fails instead,
 /// so CI can never skip these tests silently.
 pub fn have_test_data() -> bool {
-    use std::io::Write;
     // libtest names each test's thread after the test.
     let test = std::thread::current().name().unwrap_or("a test").to_string();
     let dir = shared_data();
@@ -40,12 +39,17 @@ pub fn have_test_data() -> bool {
          (set GPCR_TEST_DATA to the folder holding 7scenes-redkitchen/)",
         dir.display()
     );
-    let _ = writeln!(
-        std::io::stderr(),
-        "SKIPPED {test}: no test data at {} (set GPCR_TEST_DATA to ../shared/data's copy to run it)",
+    loud_skip(&format!(
+        "{test}: no test data at {} (set GPCR_TEST_DATA to ../shared/data's copy to run it)",
         dir.display()
-    );
+    ));
     false
+}
+
+/// Say `SKIPPED why` on the terminal itself: the harness keeps `eprintln!` of passing tests.
+pub fn loud_skip(why: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "SKIPPED {why}");
 }
 
 /// Return from the test, loudly, when the real data is not there (see [`have_test_data`]).
@@ -203,5 +207,33 @@ pub fn pair_form(src: usize, tgt: usize, options: &str) -> reqwest::multipart::F
     Form::new()
         .part("source", Part::bytes(depth_png(src)).file_name(format!("frame-{src}.depth.png")))
         .part("target", Part::bytes(depth_png(tgt)).file_name(format!("frame-{tgt}.depth.png")))
+        .text("options", options.to_string())
+}
+
+/// `gpcr sample`'s synthetic pair `seed` (a procedural room seen twice): one view's depth PNG.
+/// Needs no data, so tests built on it run in a lone clone.
+pub fn synthetic_png(seed: u64, view: gpcr::synth::View) -> Vec<u8> {
+    gpcr::synth::sample_pair(seed, false).depth_png(view)
+}
+
+/// The options a client sends with synthetic pair `seed`: its intrinsics and depth scale.
+pub fn synthetic_options(seed: u64) -> String {
+    let info = gpcr::synth::sample_pair(seed, false).info();
+    serde_json::json!({"intrinsics": info["intrinsics"], "depth_scale": info["depth_scale"]}).to_string()
+}
+
+/// An upload of synthetic pair `seed` with an `options` part.
+pub fn synthetic_form(seed: u64, options: &str) -> reqwest::multipart::Form {
+    use gpcr::synth::View;
+    use reqwest::multipart::{Form, Part};
+    Form::new()
+        .part(
+            "source",
+            Part::bytes(synthetic_png(seed, View::Source)).file_name(format!("sample-{seed}.source.png")),
+        )
+        .part(
+            "target",
+            Part::bytes(synthetic_png(seed, View::Target)).file_name(format!("sample-{seed}.target.png")),
+        )
         .text("options", options.to_string())
 }

@@ -35,6 +35,10 @@ impl TestServer {
         if let Some(tx) = self.stop.take() {
             let _ = tx.send(());
         }
-        let _ = tokio::time::timeout(Duration::from_secs(20), self.handle).await;
+        let joined = tokio::time::timeout(Duration::from_secs(20), self.handle)
+            .await
+            .expect("the server stops within 20 s of its shutdown signal");
+        // The task unwraps `serve_with`'s result: a serve error is a panic here.
+        joined.expect("the server ends without an error");
     }
 }

@@ -17,11 +17,18 @@ struct Redis {
     port: u16,
     dir: tempfile::TempDir,
     child: Option<Child>,
+    /// More `redis-server` arguments (a memory limit).
+    extra: Vec<String>,
 }
 
 impl Redis {
     fn start() -> Redis {
-        let mut r = Redis { port: free_port(), dir: tempfile::tempdir().unwrap(), child: None };
+        Redis::start_with(&[])
+    }
+
+    fn start_with(extra: &[&str]) -> Redis {
+        let extra = extra.iter().map(|a| a.to_string()).collect();
+        let mut r = Redis { port: free_port(), dir: tempfile::tempdir().unwrap(), child: None, extra };
         r.restart();
         r
     }
@@ -35,6 +42,7 @@ impl Redis {
         let child = Command::new("redis-server")
             .args(["--port", &self.port.to_string(), "--bind", "127.0.0.1", "--save", ""])
             .args(["--appendonly", "yes", "--appendfsync", "everysec"])
+            .args(&self.extra)
             .arg("--dir")
             .arg(self.dir.path())
             .stdout(Stdio::null())
@@ -188,6 +196,18 @@ fn env_of<'a>(pairs: &'a [(&'static str, String)]) -> Vec<(&'static str, &'a str
 
 fn skip_without_redis() -> bool {
     !have_test_data() || !have_program("redis-server")
+}
+
+/// The tests on synthetic pairs need Redis only (they run in a lone clone).
+fn skip_without_redis_server() -> bool {
+    !have_program("redis-server")
+}
+
+/// Synthetic pair `seed` at a fine voxel: a job of a few seconds on this machine.
+fn slow_synthetic(seed: u64) -> Form {
+    let mut o: Value = serde_json::from_str(&synthetic_options(seed)).unwrap();
+    o["voxel"] = 0.03.into();
+    synthetic_form(seed, &o.to_string())
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -457,4 +477,94 @@ async fn a_stopping_worker_hands_back_what_it_holds() {
     let v = wait_view(&http, &api, &id, 120, finished).await;
     assert_registered(&v, 100, 150);
     assert_eq!(v["attempts"], 1, "{v}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_whose_workers_die_max_attempts_times_fails_with_worker_lost() {
+    if skip_without_redis_server() {
+        return;
+    }
+    let redis = Redis::start();
+    let once = [("GPCR_STORE__MAX_ATTEMPTS", "1")];
+    let api = Gpcr::start("api", &redis, &once);
+    let w1 = Gpcr::start("worker", &redis, &once);
+    let http = reqwest::Client::new();
+    let (status, j) = submit(&http, &api, slow_synthetic(7)).await;
+    assert_eq!(status, 202, "{j}");
+    let id = j["id"].as_str().unwrap().to_string();
+    wait_view(&http, &api, &id, 60, |v| v["status"] == "running").await;
+    w1.kill9();
+    // Another worker reaps the lapsed claim: one attempt was all store.max_attempts allows.
+    let _w2 = Gpcr::start("worker", &redis, &once);
+    let v = wait_view(&http, &api, &id, 60, finished).await;
+    assert_eq!(
+        (v["status"].as_str(), v["error"]["code"].as_str()),
+        (Some("failed"), Some("worker_lost")),
+        "{v}"
+    );
+    assert_eq!(v["attempts"], 1, "{v}");
+    assert!(v["error"]["message"].as_str().unwrap().contains("store.max_attempts"), "{v}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_result_in_redis_expires_after_its_ttl_with_410() {
+    if skip_without_redis_server() {
+        return;
+    }
+    let redis = Redis::start();
+    let all = Gpcr::start("all", &redis, &[("GPCR_RESULTS__TTL_S", "1")]);
+    let http = reqwest::Client::new();
+    let resp = http
+        .post(all.url("/v1/registrations?wait=60"))
+        .multipart(synthetic_form(8, &synthetic_options(8)))
+        .send()
+        .await
+        .unwrap();
+    let v: Value = resp.json().await.unwrap();
+    assert_eq!(v["status"], "succeeded", "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let deadline = Instant::now() + Duration::from_secs(15);
+    loop {
+        let (status, body) = view(&http, &all, &id).await;
+        if status != 200 {
+            assert_eq!((status, body["error"]["code"].as_str()), (410, Some("expired")), "{body}");
+            break;
+        }
+        assert!(Instant::now() < deadline, "still served 15 s after a 1 s TTL: {body}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn redis_out_of_memory_is_store_unavailable_with_retry_after_2() {
+    if skip_without_redis_server() {
+        return;
+    }
+    // Redis refuses writes beyond 3 MB (noeviction: what a job store must use).
+    let redis = Redis::start_with(&["--maxmemory", "3mb", "--maxmemory-policy", "noeviction"]);
+    // No worker: the uploads stay in Redis.
+    let api = Gpcr::start("api", &redis, &[]);
+    let http = reqwest::Client::new();
+    let mut refused = None;
+    let mut accepted = Vec::new();
+    for seed in 0..60 {
+        let form = synthetic_form(seed, &synthetic_options(seed));
+        let resp = http.post(api.url("/v1/registrations")).multipart(form).send().await.unwrap();
+        if resp.status().as_u16() != 202 {
+            let retry = resp.headers().get("retry-after").map(|v| v.to_str().unwrap().to_string());
+            let body: Value = resp.json().await.unwrap();
+            refused = Some((seed, retry, body));
+            break;
+        }
+        accepted.push(resp.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string());
+    }
+    let (seed, retry, body) = refused.expect("Redis never ran out of memory");
+    assert!(seed > 0, "the first upload fits: {body}");
+    assert_eq!(body["error"]["code"], "store_unavailable", "{body}");
+    assert_eq!(retry.as_deref(), Some("2"), "{body}");
+    eprintln!("out of memory after {seed} uploads: {body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("memory"), "{body}");
+    // What was accepted before is still there, queued.
+    let (status, v) = view(&http, &api, &accepted[0]).await;
+    assert_eq!((status, v["status"].as_str()), (200, Some("queued")), "{v}");
 }

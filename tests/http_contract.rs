@@ -38,11 +38,12 @@ async fn answer(resp: reqwest::Response) -> (u16, String, Value) {
     (status, body["error"]["code"].as_str().unwrap_or("").to_string(), body)
 }
 
-/// One metric's value in the Prometheus text (labels included in `name`), 0 when absent.
+/// A metric's value in the Prometheus text, summed over its series (`name` may begin the
+/// labels: `gpcr_jobs_total{outcome="failed"`), 0 when absent.
 async fn metric(http: &reqwest::Client, srv: &TestServer, name: &str) -> f64 {
     let text = http.get(srv.url("/metrics")).send().await.unwrap().text().await.unwrap();
     text.lines()
-        .filter(|l| l.starts_with(name) && l[name.len()..].starts_with([' ', '{']))
+        .filter(|l| l.starts_with(name) && (name.contains('{') || l[name.len()..].starts_with([' ', '{'])))
         .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
         .sum()
 }
@@ -280,4 +281,58 @@ async fn sigterm_turns_readiness_and_new_jobs_away_while_the_running_job_finishe
     assert_eq!(v["status"], "succeeded", "{text}");
     let exit = srv.wait_exit(Duration::from_secs(30)).expect("gpcr serve exits after its last job");
     assert!(exit.success(), "{exit:?}");
+}
+
+/// The real runner, except that a job whose source upload is named `panic*` panics inside.
+fn panics_on_marked_uploads(
+    r: &gpcr::engine::Registrar,
+    plan: &gpcr::engine::Plan,
+    g: Option<gpcr::engine::registrar::Generated>,
+    obs: &dyn gpcr::register::pipeline::Observer,
+) -> gpcr::Result<gpcr::engine::Outcome> {
+    if plan.source.name.contains("(panic") {
+        panic!("injected failure");
+    }
+    gpcr::engine::run_plan(r, plan, g, obs)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_panicking_job_fails_alone_with_internal_and_the_server_lives_on() {
+    let srv = TestServer::start_with_runner(&[], panics_on_marked_uploads).await;
+    let http = reqwest::Client::new();
+    let pair = sample_pair(9, false);
+    let form = Form::new()
+        .part("source", Part::bytes(pair.depth_png(View::Source)).file_name("panic.png"))
+        .part("target", Part::bytes(pair.depth_png(View::Target)).file_name("target.png"))
+        .text("options", synthetic_options(9));
+    let resp = http.post(srv.url("/v1/registrations")).multipart(form).send().await.unwrap();
+    assert_eq!(resp.status().as_u16(), 202);
+    let id = resp.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string();
+    let v = wait_terminal(&http, &srv, &id).await;
+    assert_eq!(
+        (v["status"].as_str(), v["error"]["code"].as_str()),
+        (Some("failed"), Some("internal")),
+        "{v}"
+    );
+    let msg = v["error"]["message"].as_str().unwrap();
+    assert!(msg.contains("panicked") && msg.contains("injected failure"), "{msg}");
+    let resp = http.get(srv.url(&format!("/v1/registrations/{id}/aligned.ply"))).send().await.unwrap();
+    let (s, c, body) = answer(resp).await;
+    assert_eq!(
+        (s, c.as_str(), body["error"]["details"]["status"].as_str()),
+        (409, "not_ready", Some("failed"))
+    );
+    // The same server, the next job: registered.
+    let v: Value = http
+        .post(srv.url("/v1/registrations?wait=60"))
+        .multipart(sample_form(9))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(v["status"], "succeeded", "{v}");
+    assert_eq!(metric(&http, &srv, "gpcr_jobs_total{outcome=\"failed\"").await, 1.0);
+    srv.stop().await;
 }

@@ -12,9 +12,14 @@ pub struct TestServer {
 impl TestServer {
     /// Settings from the embedded defaults and `env` (`GPCR_*` pairs).
     pub async fn start(env: &[(&str, &str)]) -> TestServer {
+        TestServer::start_with_runner(env, gpcr::engine::run_plan).await
+    }
+
+    /// The same with another job runner (one that panics on some jobs).
+    pub async fn start_with_runner(env: &[(&str, &str)], runner: gpcr::engine::Runner) -> TestServer {
         let env: Vec<(String, String)> = env.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
         let settings = Settings::load(None, env, &FlagOverrides::default()).unwrap();
-        let state = gpcr::server::build_state(settings).expect("server state");
+        let state = gpcr::server::build_state_with_runner(settings, runner).expect("server state");
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let base = format!("http://{}", listener.local_addr().unwrap());
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();

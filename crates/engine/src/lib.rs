@@ -21,6 +21,7 @@ pub use models::{Capabilities, LoadedModels, ModelConfig, ModelInfo};
 pub use registrar::{Outcome, Plan, Registrar};
 pub use request::{CloudInput, ImageName, Request, RequestDefaults, RequestOptions, Upload};
 pub use service::{Engine, EngineConfig, NoTelemetry, StoreConfig, Telemetry};
+pub use worker::{Runner, run_plan};
 
 /// The choices a request names, for the layers above that must not reach the model layer
 /// itself (the server never touches tensors): the plain enums only.

@@ -101,7 +101,9 @@ impl Engine {
         Self::start_with_runner(cfg, telemetry, worker::run_plan)
     }
 
-    pub(crate) fn start_with_runner(
+    /// Start with another job runner than [`worker::run_plan`]: for tests of the failure paths
+    /// (a runner that panics on some jobs), over the library or over HTTP.
+    pub fn start_with_runner(
         cfg: EngineConfig,
         telemetry: Arc<dyn Telemetry>,
         runner: worker::Runner,

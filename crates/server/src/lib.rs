@@ -28,6 +28,12 @@ use upload::parse_budget_permits;
 
 /// Build the engine and the application state from settings (also used by tests).
 pub fn build_state(settings: Settings) -> Result<AppState> {
+    build_state_with_runner(settings, engine::run_plan)
+}
+
+/// [`build_state`] with another job runner (tests of the failure paths: a panicking job).
+#[doc(hidden)]
+pub fn build_state_with_runner(settings: Settings, runner: engine::Runner) -> Result<AppState> {
     let replica = settings.replica_name();
     let metrics = Arc::new(metrics::Metrics::new(&replica));
     let store = match settings.store.backend {
@@ -41,7 +47,7 @@ pub fn build_state(settings: Settings) -> Result<AppState> {
             max_attempts: settings.store.max_attempts,
         },
     };
-    let engine = Engine::start(
+    let engine = Engine::start_with_runner(
         EngineConfig {
             queue_capacity: settings.queue.capacity,
             batch_max_pairs: settings.queue.batch_max_pairs,
@@ -54,6 +60,7 @@ pub fn build_state(settings: Settings) -> Result<AppState> {
             defaults: RequestDefaults::from_settings(&settings),
         },
         metrics.clone(),
+        runner,
     )?;
     Ok(AppState {
         parse_slots: Arc::new(tokio::sync::Semaphore::new(settings.server.max_concurrent_parses)),

@@ -258,3 +258,7 @@ impl Scripts {
         &self.scripts[op as usize]
     }
 }
+
+#[cfg(test)]
+#[path = "scripts_tests.rs"]
+mod tests;

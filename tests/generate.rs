@@ -87,6 +87,14 @@ fn dpm_solver_and_no_guidance_run() {
     let p = GenerationParams { scheduler: SamplerKind::DpmSolverPp, guidance_scale: 1.0, ..params() };
     let out = generator().generate(&p, &[alone_req()], &NoProgress).unwrap();
     assert!(out[0].latents.data.iter().all(|v| v.is_finite()));
+    // (Its steps match diffusers in generate_parity.rs.) Seeded: the same run is bit-equal; and
+    // guidance 1.0 really is the unguided path, not the default scale.
+    let again = generator().generate(&p, &[alone_req()], &NoProgress).unwrap();
+    assert_eq!(again[0].latents.data, out[0].latents.data);
+    let guided = GenerationParams { scheduler: SamplerKind::DpmSolverPp, ..params() };
+    assert_ne!(guided.guidance_scale, 1.0);
+    let g = generator().generate(&guided, &[alone_req()], &NoProgress).unwrap();
+    assert_ne!(g[0].latents.data, out[0].latents.data, "guidance changes the result");
 }
 
 #[test]

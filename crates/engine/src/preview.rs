@@ -145,10 +145,13 @@ mod tests {
         assert!(has(SOURCE) && has(TARGET));
         // Without a camera it still draws (principal-axis views).
         let png = render_preview(
-            &PointCloud::from_points(plane.clone()),
             &PointCloud::from_points(plane),
+            &PointCloud::from_points(target.points.clone()),
             &Transform::identity(),
         );
-        assert!(image::load_from_memory(&png).is_ok());
+        let img = image::load_from_memory(&png).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), (PANEL_W * 2 + 8, PANEL_H));
+        let has = |c: [u8; 3]| img.pixels().any(|p| p.0 == c);
+        assert!(has(SOURCE) && has(TARGET), "both clouds drawn in the principal-axis views");
     }
 }

@@ -272,9 +272,31 @@ fn family(ext: &'static str) -> impl Strategy<Value = (&'static str, Vec<u8>, us
     prop::sample::select(picks)
 }
 
+/// Garbage may parse or not, but never panic; what parses keeps the reader's promises, and what
+/// does not is a parse error naming the file.
 fn must_not_panic(name: &str, bytes: &[u8], color: Option<Vec<u8>>) {
-    // Only a panic fails the test; both Ok and Err are fine answers to garbage.
-    let _ = parse_cloud(name, bytes, &fuzz_opts(color));
+    let opts = fuzz_opts(color);
+    let footprint = parse_footprint(name, bytes, &opts);
+    match parse_cloud(name, bytes, &opts) {
+        Ok((c, report)) => {
+            let n = c.len();
+            assert!(n >= 1 && n <= opts.max_points, "{name}: {n} points");
+            assert!(c.points.iter().flatten().all(|v| v.is_finite()), "{name}: a non-finite point kept");
+            assert!(c.normals.as_ref().is_none_or(|v| v.len() == n), "{name}: normals do not match points");
+            assert!(c.colors.as_ref().is_none_or(|v| v.len() == n), "{name}: colours do not match points");
+            assert_eq!(report.sanitize.points_out, n);
+            assert_eq!((report.has_normals, report.has_colors), (c.normals.is_some(), c.colors.is_some()));
+            // The header-only estimate a server reserves covers what was made.
+            let reserved = footprint.expect("a file that parses has a readable size");
+            assert!(reserved >= n as u64 * 27, "{name}: footprint {reserved} B for {n} points");
+        }
+        Err(e) => {
+            use crate::error::ErrorCode::*;
+            let parse_codes = [InvalidPointCloud, UnsupportedFormat, PayloadTooLarge, InvalidArgument];
+            assert!(parse_codes.contains(&e.code), "{name}: {:?} {}", e.code, e.message);
+            assert!(!e.message.is_empty());
+        }
+    }
 }
 
 macro_rules! fuzz_family {

@@ -105,7 +105,7 @@ fn broken_inputs_give_coded_errors_naming_the_file() {
 }
 
 #[test]
-fn a_registration_the_verdict_does_not_trust_exits_with_8() {
+fn exit_codes_8_for_an_untrusted_result_and_7_for_a_failed_write() {
     // The synthetic room against a flat floor tile: it runs, and no pose is trusted.
     let dir = tempfile::tempdir().unwrap();
     let pair = gpcr::synth::sample_pair(6, false);
@@ -137,6 +137,21 @@ fn a_registration_the_verdict_does_not_trust_exits_with_8() {
     std::fs::write(&partner, pair.depth_png(gpcr::synth::View::Target)).unwrap();
     let out = gpcr().args(["register", "--intrinsics", &k]).arg(&room).arg(&partner).output().unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stdout));
+    // The aligned clouds cannot be written (a file stands where the folder should be):
+    // io_error, exit 7, the path named.
+    std::fs::write(dir.path().join("a-file"), b"").unwrap();
+    let nowhere = dir.path().join("a-file/aligned.ply");
+    let out = gpcr()
+        .args(["register", "--intrinsics", &k])
+        .arg(&room)
+        .arg(&partner)
+        .arg("--write-aligned")
+        .arg(&nowhere)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(7), "{}", String::from_utf8_lossy(&out.stderr));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("io_error") && err.contains("a-file/aligned.ply"), "{err}");
 }
 
 /// A pairs folder in the layout of shared/bench/rgbd_pairs.py, built from real frames.

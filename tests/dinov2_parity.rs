@@ -1,5 +1,5 @@
 //! Parity of gpcr's DINOv2 (its CPU forward, `features::vit`) with transformers 5.27 `Dinov2Model`
-//! (PyTorch 2.15, f32, CPU) on the tiny random model of tests/fixtures/dinov2 (made once by
+//! (PyTorch 2.16, f32, CPU) on the tiny random model of tests/fixtures/dinov2 (made once by
 //! make.py; torch is never needed here).
 //!
 //! Tolerance: relative L2 error (||ours - ref|| / ||ref||) of the patch tokens below 1e-5. Both
@@ -83,10 +83,10 @@ fn reference_metadata(key: &str) -> f64 {
 
 #[test]
 fn an_erf_gelu_checkpoint_runs_the_erf_gelu() {
-    // What facebook/dinov2-* say (hidden_act "gelu"). The CPU forward computes the exact erf
-    // GELU, so against the tanh reference it must be off by what transformers' own erf model is
-    // (`gelu_erf_vs_tanh_rel_l2`, 5.3e-5): the tanh GELU would give ~4e-7 here, a wrong GELU far
-    // more. Our erf-vs-transformers error (< 1e-6) is what separates the two figures.
+    // What facebook/dinov2-* say (hidden_act "gelu"): the CPU forward computes the exact erf
+    // GELU, checked against transformers' own erf model on the same weights. The two GELUs
+    // differ by 5.3e-5 here (`gelu_erf_vs_tanh_rel_l2`), five times the tolerance: a tanh GELU
+    // in the erf model's place fails.
     let dir = tempfile::tempdir().unwrap();
     std::fs::copy(fixture("tiny/model.safetensors"), dir.path().join("model.safetensors")).unwrap();
     let mut config: serde_json::Value =
@@ -97,10 +97,13 @@ fn an_erf_gelu_checkpoint_runs_the_erf_gelu() {
     assert_eq!(erf.arch().gelu, Gelu::Erf);
     let grid = erf.patch_features(&image()).unwrap();
     let ours = Tensor::from_vec(grid.data, (37 * 37, 32), &Device::Cpu).unwrap();
-    let e = rel_l2(&ours, &reference("last_hidden_state").i(1..).unwrap());
+    let e = rel_l2(&ours, &reference("last_hidden_state_erf").i(1..).unwrap());
+    eprintln!("erf GELU vs transformers' erf model: {e:.3e}");
+    assert!(e < TOL, "erf model vs transformers {e:.3e}");
+    // The fixture itself: its two references differ by what its metadata says.
+    let apart = rel_l2(&reference("last_hidden_state"), &reference("last_hidden_state_erf"));
     let want = reference_metadata("gelu_erf_vs_tanh_rel_l2");
-    eprintln!("erf GELU vs the tanh reference: {e:.3e} (transformers: {want:.3e})");
-    assert!((e - want).abs() < 0.1 * want, "erf model vs tanh reference {e:.3e}, transformers {want:.3e}");
+    assert!((apart - want).abs() < 0.01 * want && want > 5.0 * TOL, "{apart:.3e} vs {want:.3e}");
 }
 
 /// A view of `image` with a pinhole camera on its grid and an empty z-buffer (the backend only

@@ -16,10 +16,22 @@ pub struct ErrorBody {
 #[derive(Serialize, ToSchema)]
 pub struct ErrorDetail {
     /// Stable snake_case code (see the README's error table).
+    #[schema(schema_with = error_code_schema)]
     pub code: String,
     pub message: String,
     #[schema(value_type = Object)]
     pub details: serde_json::Map<String, serde_json::Value>,
+}
+
+/// The error table's codes as a string enum, so generated clients can match on them.
+fn error_code_schema() -> utoipa::openapi::Object {
+    use utoipa::openapi::{ObjectBuilder, Type};
+    ObjectBuilder::new()
+        .schema_type(Type::String)
+        .enum_values(Some(ErrorCode::ALL.iter().map(|c| c.as_str())))
+        .description(Some("Stable snake_case code (see the README's error table)"))
+        .examples([serde_json::json!("invalid_point_cloud")])
+        .build()
 }
 
 /// An [`Error`] on its way out of a handler.

@@ -47,16 +47,16 @@ async fn batch_view(state: &AppState, id: &str, jobs: Vec<String>) -> Result<Bat
 /// Submit many pairs: parts `source_0`, `target_0`, `source_1`, ... (optional `options` for all,
 /// `options_K` per pair, `source_color_K`/`target_color_K`). All are queued or none is.
 #[utoipa::path(
-    post, path = "/v1/batches", tag = "batches",
+    post, path = "/v1/batches", tag = "batches", operation_id = "submitBatch",
     request_body(content_type = "multipart/form-data", description = "Parts source_K and target_K for K = 0, 1, ...; optional options (shared) and options_K."),
     responses(
         (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
         (status = 202, description = "All pairs queued", body = BatchView, headers(("Location" = String, description = "The batch's URL"))),
-        (status = 400, body = ErrorBody),
-        (status = 413, body = ErrorBody),
-        (status = 415, body = ErrorBody),
-        (status = 422, body = ErrorBody),
-        (status = 503, body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
+        (status = 400, description = "A pair's cloud or the multipart body is unreadable (the pair is named; nothing is queued)", body = ErrorBody),
+        (status = 413, description = "Body, a cloud or the number of pairs too large", body = ErrorBody),
+        (status = 415, description = "Not multipart, or an unknown cloud format", body = ErrorBody),
+        (status = 422, description = "No pairs, a missing part or invalid options", body = ErrorBody),
+        (status = 503, description = "Queue full or shutting down", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
     )
 )]
 pub async fn submit(State(state): State<AppState>, req: Request) -> ApiResult<Response> {
@@ -117,10 +117,13 @@ pub async fn submit(State(state): State<AppState>, req: Request) -> ApiResult<Re
 
 /// How the batch's jobs stand.
 #[utoipa::path(
-    get, path = "/v1/batches/{id}", tag = "batches",
+    get, path = "/v1/batches/{id}", tag = "batches", operation_id = "getBatch",
     params(("id" = String, Path, description = "Batch id")),
     responses(
-        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),(status = 200, body = BatchView), (status = 404, body = ErrorBody), (status = 410, body = ErrorBody))
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
+        (status = 200, description = "How the batch's jobs stand", body = BatchView),
+        (status = 404, description = "Unknown id", body = ErrorBody),
+        (status = 410, description = "Results evicted", body = ErrorBody))
 )]
 pub async fn get(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<BatchView>> {
     let jobs = state.engine.batch(&id).await?;

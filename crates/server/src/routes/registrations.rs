@@ -82,7 +82,7 @@ fn wait_seconds(state: &AppState, wait: Option<f64>) -> Result<Option<f64>, Erro
 
 /// Submit one pair.
 #[utoipa::path(
-    post, path = "/v1/registrations", tag = "registrations",
+    post, path = "/v1/registrations", tag = "registrations", operation_id = "submitRegistration",
     params(SubmitQuery),
     request_body(content_type = "multipart/form-data", description = "Parts `source` and `target` (PLY, PCD, XYZ/CSV, NPY or 16-bit depth PNG), optional `source_color`/`target_color` images and an `options` JSON part (RequestOptions)."),
     responses(
@@ -127,12 +127,12 @@ pub async fn submit(
 
 /// A job's status, progress and (once done) result.
 #[utoipa::path(
-    get, path = "/v1/registrations/{id}", tag = "registrations",
+    get, path = "/v1/registrations/{id}", tag = "registrations", operation_id = "getRegistration",
     params(("id" = String, Path, description = "Job id"), ViewQuery),
     responses(
         (status = 400, description = "Invalid query parameters", body = ErrorBody),
         (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
-        (status = 200, body = JobView),
+        (status = 200, description = "The job: status, progress, and the result once it succeeded", body = JobView),
         (status = 404, description = "Unknown id", body = ErrorBody),
         (status = 410, description = "Result evicted", body = ErrorBody),
     )
@@ -147,13 +147,13 @@ pub async fn get(
 
 /// Cancel: a queued job is removed, a running one stops at its next step.
 #[utoipa::path(
-    delete, path = "/v1/registrations/{id}", tag = "registrations",
+    delete, path = "/v1/registrations/{id}", tag = "registrations", operation_id = "cancelRegistration",
     params(("id" = String, Path, description = "Job id")),
     responses(
         (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
         (status = 200, description = "The job after the request (finished jobs are unchanged)", body = JobView),
-        (status = 404, body = ErrorBody),
-        (status = 410, body = ErrorBody),
+        (status = 404, description = "Unknown id", body = ErrorBody),
+        (status = 410, description = "Result evicted", body = ErrorBody),
     )
 )]
 pub async fn cancel(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
@@ -163,13 +163,13 @@ pub async fn cancel(State(state): State<AppState>, Path(id): Path<String>) -> Ap
 
 /// Server-Sent Events: a `progress` event on every change, then `done` with the final view.
 #[utoipa::path(
-    get, path = "/v1/registrations/{id}/events", tag = "registrations",
+    get, path = "/v1/registrations/{id}/events", tag = "registrations", operation_id = "streamRegistrationEvents",
     params(("id" = String, Path, description = "Job id")),
     responses(
         (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
         (status = 200, description = "text/event-stream of `progress` events (JobView without correspondences) ending with one `done` event", content_type = "text/event-stream", body = String),
-        (status = 404, body = ErrorBody),
-        (status = 410, body = ErrorBody),
+        (status = 404, description = "Unknown id", body = ErrorBody),
+        (status = 410, description = "Result evicted", body = ErrorBody),
     )
 )]
 pub async fn events(
@@ -207,14 +207,14 @@ pub async fn events(
 /// A PNG image of a finished job: `preview` always; `condition`, `source`, `target`, `canvas`
 /// when generation ran.
 #[utoipa::path(
-    get, path = "/v1/registrations/{id}/images/{file}", tag = "registrations",
+    get, path = "/v1/registrations/{id}/images/{file}", tag = "registrations", operation_id = "getRegistrationImage",
     params(("id" = String, Path, description = "Job id"), ("file" = String, Path, description = "`preview.png`, `condition.png`, `source.png`, `target.png` or `canvas.png`")),
     responses(
         (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
         (status = 200, description = "PNG image", content_type = "image/png", body = Vec<u8>),
         (status = 404, description = "Unknown job or image", body = ErrorBody),
         (status = 409, description = "The job has not succeeded", body = ErrorBody),
-        (status = 410, body = ErrorBody),
+        (status = 410, description = "Result evicted", body = ErrorBody),
     )
 )]
 pub async fn image(
@@ -264,14 +264,14 @@ fn not_finished(id: &str, status: JobStatus) -> ApiError {
 
 /// Both clouds in the target frame as one binary PLY (source orange, target blue).
 #[utoipa::path(
-    get, path = "/v1/registrations/{id}/aligned.ply", tag = "registrations",
+    get, path = "/v1/registrations/{id}/aligned.ply", tag = "registrations", operation_id = "getRegistrationAlignedPly",
     params(("id" = String, Path, description = "Job id")),
     responses(
         (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
         (status = 200, description = "Binary little-endian PLY", content_type = "application/octet-stream", body = Vec<u8>),
-        (status = 404, body = ErrorBody),
-        (status = 409, body = ErrorBody),
-        (status = 410, body = ErrorBody),
+        (status = 404, description = "Unknown id", body = ErrorBody),
+        (status = 409, description = "The job has not succeeded", body = ErrorBody),
+        (status = 410, description = "Result evicted", body = ErrorBody),
     )
 )]
 pub async fn aligned_ply(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {

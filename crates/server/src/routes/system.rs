@@ -30,7 +30,7 @@ pub struct Readiness {
 }
 
 /// Liveness: answers while the process runs (no authentication).
-#[utoipa::path(get, path = "/healthz", tag = "system", responses((status = 200, body = Health)))]
+#[utoipa::path(get, path = "/healthz", tag = "system", operation_id = "getHealth", responses((status = 200, description = "The process is up", body = Health)))]
 pub async fn healthz() -> Json<Health> {
     Json(Health { status: "ok".into(), version: env!("CARGO_PKG_VERSION").into() })
 }
@@ -38,8 +38,8 @@ pub async fn healthz() -> Json<Health> {
 /// Readiness: 200 when jobs are accepted; says what the loaded models allow (generation on or
 /// off, and why).
 #[utoipa::path(
-    get, path = "/readyz", tag = "system",
-    responses((status = 200, body = Readiness), (status = 503, description = "Starting or shutting down", body = Readiness))
+    get, path = "/readyz", tag = "system", operation_id = "getReadiness",
+    responses((status = 200, description = "Ready to take jobs", body = Readiness), (status = 503, description = "Starting or shutting down", body = Readiness))
 )]
 pub async fn readyz(State(state): State<AppState>) -> Response {
     let started = state.ready.load(Ordering::Acquire) && state.engine.accepting();
@@ -63,14 +63,17 @@ pub async fn readyz(State(state): State<AppState>) -> Response {
 }
 
 /// The models this server holds and what they allow.
-#[utoipa::path(get, path = "/v1/models", tag = "system", responses((status = 200, body = CapabilitiesView), (status = 401, body = ErrorBody)))]
+#[utoipa::path(get, path = "/v1/models", tag = "system", operation_id = "listModels", responses(
+        (status = 200, description = "The loaded models and what the server can do", body = CapabilitiesView),
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody)))]
 pub async fn models(State(state): State<AppState>) -> Json<CapabilitiesView> {
     Json(CapabilitiesView::of(&state.engine.capabilities(), &state.settings.registration))
 }
 
 /// Prometheus metrics (text exposition format).
-#[utoipa::path(get, path = "/metrics", tag = "system", responses(
-        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),(status = 200, content_type = "text/plain", body = String)))]
+#[utoipa::path(get, path = "/metrics", tag = "system", operation_id = "getMetrics", responses(
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
+        (status = 200, description = "Prometheus text exposition", content_type = "text/plain", body = String)))]
 pub async fn metrics(State(state): State<AppState>) -> Response {
     let m = &state.metrics;
     // Shared gauges (queue depth, store memory) are left as they were when the store does
@@ -89,8 +92,10 @@ pub async fn metrics(State(state): State<AppState>) -> Response {
 }
 
 /// This document.
-#[utoipa::path(get, path = "/openapi.json", tag = "system", responses(
-        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),(status = 200, content_type = "application/json", body = Object)))]
-pub async fn openapi() -> Response {
-    ([(header::CONTENT_TYPE, "application/json")], crate::openapi::document()).into_response()
+#[utoipa::path(get, path = "/openapi.json", tag = "system", operation_id = "getOpenApi", responses(
+        (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
+        (status = 200, description = "This OpenAPI 3.1 document", content_type = "application/json", body = Object)))]
+pub async fn openapi(State(state): State<AppState>) -> Response {
+    let secured = !state.settings.server.auth_token.is_empty();
+    ([(header::CONTENT_TYPE, "application/json")], crate::openapi::served_document(secured)).into_response()
 }

@@ -5,6 +5,7 @@
 
 pub mod api_error;
 pub mod app;
+pub mod forms;
 pub mod metrics;
 pub mod openapi;
 pub mod options;

@@ -48,7 +48,7 @@ async fn batch_view(state: &AppState, id: &str, jobs: Vec<String>) -> Result<Bat
 /// `options_K` per pair, `source_color_K`/`target_color_K`). All are queued or none is.
 #[utoipa::path(
     post, path = "/v1/batches", tag = "batches", operation_id = "submitBatch",
-    request_body(content_type = "multipart/form-data", description = "Parts source_K and target_K for K = 0, 1, ...; optional options (shared) and options_K."),
+    request_body(content = crate::forms::BatchUpload, content_type = "multipart/form-data", description = "Parts source_K and target_K for K = 0, 1, ...; optional options (shared) and options_K."),
     responses(
         (status = 401, description = "Missing or wrong bearer token (when server.auth_token is set)", body = ErrorBody),
         (status = 202, description = "All pairs queued", body = BatchView, headers(("Location" = String, description = "The batch's URL"))),

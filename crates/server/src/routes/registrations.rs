@@ -84,7 +84,7 @@ fn wait_seconds(state: &AppState, wait: Option<f64>) -> Result<Option<f64>, Erro
 #[utoipa::path(
     post, path = "/v1/registrations", tag = "registrations", operation_id = "submitRegistration",
     params(SubmitQuery),
-    request_body(content_type = "multipart/form-data", description = "Parts `source` and `target` (PLY, PCD, XYZ/CSV, NPY or 16-bit depth PNG), optional `source_color`/`target_color` images and an `options` JSON part (RequestOptions)."),
+    request_body(content = crate::forms::RegistrationUpload, content_type = "multipart/form-data", description = "Parts `source` and `target` (PLY, PCD, XYZ/CSV, NPY or 16-bit depth PNG), optional `source_color`/`target_color` images and an `options` JSON part (RequestOptions)."),
     responses(
         (status = 202, description = "Queued (or still running after ?wait)", body = JobView, headers(("Location" = String, description = "The job's URL"))),
         (status = 200, description = "Finished within ?wait", body = JobView),

@@ -9,6 +9,7 @@ use utoipa::ToSchema;
 
 /// The error body, as the OpenAPI document describes it.
 #[derive(Serialize, ToSchema)]
+#[schema(examples(json!({"error": {"code": "invalid_argument", "message": "part source: source.png: a depth image needs camera intrinsics: pass --intrinsics fx,fy,cx,cy", "details": {"file": "source.png", "field": "intrinsics", "part": "source"}}})))]
 pub struct ErrorBody {
     pub error: ErrorDetail,
 }

@@ -5,6 +5,7 @@ use utoipa::ToSchema;
 
 /// `POST /v1/registrations`: one pair.
 #[derive(ToSchema)]
+#[schema(examples(json!({"source": "(frame-000100.depth.png bytes)", "target": "(frame-000150.depth.png bytes)", "options": "{\"intrinsics\": [585, 585, 320, 240], \"depth_scale\": 1000}"})))]
 #[allow(dead_code)]
 pub struct RegistrationUpload {
     /// The source cloud: PLY, PCD, XYZ/CSV/PTS, NPY or a 16-bit depth PNG (with `intrinsics`).
@@ -27,6 +28,7 @@ pub struct RegistrationUpload {
 /// `POST /v1/batches`: pairs `source_K` / `target_K` for K = 0, 1, ... (optional
 /// `source_color_K`, `target_color_K`, `options_K`), and one shared `options`.
 #[derive(ToSchema)]
+#[schema(examples(json!({"source_0": "(a.ply bytes)", "target_0": "(b.ply bytes)", "source_1": "(c.pcd bytes)", "target_1": "(d.pcd bytes)", "options": "{\"seed\": 1}"})))]
 #[allow(dead_code)]
 pub struct BatchUpload {
     /// The first pair's source cloud (the others follow as `source_1`, `source_2`, ...).

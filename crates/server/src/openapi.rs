@@ -103,6 +103,29 @@ mod tests {
     }
 
     #[test]
+    fn every_request_and_response_body_has_an_example() {
+        let doc: Value = serde_json::from_str(&super::document()).unwrap();
+        let schemas = &doc["components"]["schemas"];
+        let mut missing = Vec::new();
+        for (path, item) in doc["paths"].as_object().unwrap() {
+            for (method, op) in item.as_object().unwrap() {
+                let mut bodies: Vec<&Value> = op["responses"].as_object().unwrap().values().collect();
+                bodies.push(&op["requestBody"]);
+                for content in bodies.iter().filter_map(|b| b["content"].as_object()) {
+                    for (kind, media) in content {
+                        let Some(name) = media["schema"]["$ref"].as_str() else { continue };
+                        let name = name.trim_start_matches("#/components/schemas/");
+                        if schemas[name]["examples"].as_array().is_none_or(|e| e.is_empty()) {
+                            missing.push(format!("{method} {path} {kind}: {name}"));
+                        }
+                    }
+                }
+            }
+        }
+        assert!(missing.is_empty(), "bodies without an example: {missing:?}");
+    }
+
+    #[test]
     fn error_codes_are_an_enum_and_a_token_is_declared() {
         let doc: Value = serde_json::from_str(&super::document()).unwrap();
         let code = &doc["components"]["schemas"]["ErrorDetail"]["properties"]["code"];

@@ -11,6 +11,7 @@ use utoipa::ToSchema;
 
 #[derive(Debug, Clone, Default, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
+#[schema(examples(json!({"intrinsics": [585, 585, 320, 240], "depth_scale": 1000, "seed": 3})))]
 pub struct RequestOptions {
     /// Voxel size in the clouds' units (0 or absent: automatic).
     pub voxel: Option<f32>,

@@ -127,6 +127,7 @@ pub struct ModelView {
 /// What the loaded models allow.
 #[derive(Serialize, ToSchema)]
 #[schema(as = Capabilities)]
+#[schema(examples(json!({"generation": false, "generation_reason": "no diffusion weights configured: set models.sd and models.controlnet", "image_features": ["color", "keypoints"], "models": [{"name": "fpfh-kcore-ransac-gicp", "kind": "geometric registration", "loaded": true}], "defaults": {"method": "auto", "refine": "auto", "voxel": 0.0, "seed": 0, "correspondences": 1000}})))]
 pub struct CapabilitiesView {
     pub generation: bool,
     /// Why generation is off, when it is.
@@ -191,6 +192,7 @@ pub struct Links {
 }
 
 #[derive(Serialize, ToSchema)]
+#[schema(examples(json!({"id": "823af17c-1cc0-48a2-bf1b-8923ed8e2094", "status": "queued", "created_at": "2026-12-20T22:58:22.502Z", "progress": {"stage": "queued", "step": 0, "total": 7, "percent": 0.0, "queue_position": 0}, "queued_seconds": 0.00005, "running_seconds": 0.0, "generation": {"available": false, "requested": false, "ran": false, "reason": "no diffusion weights configured"}, "source": {"name": "source (source.depth.png)", "load": {"format": "depth_png", "has_normals": false, "has_colors": false, "sanitize": {"points_in": 307063, "dropped_non_finite": 0, "points_out": 307063, "normals_dropped": false}}}, "attempts": 0, "links": {"self": "/v1/registrations/823af17c-1cc0-48a2-bf1b-8923ed8e2094", "events": "/v1/registrations/823af17c-1cc0-48a2-bf1b-8923ed8e2094/events", "images": {}}})))]
 pub struct JobView {
     pub id: String,
     pub status: StatusView,
@@ -223,6 +225,7 @@ pub struct JobView {
 }
 
 #[derive(Serialize, ToSchema)]
+#[schema(examples(json!({"id": "5d0c3f0e-8f7a-4d8e-9a51-2f1f5b0c9e11", "jobs": ["a1", "b2"], "counts": {"queued": 1, "running": 1}, "done": false, "links": {"self": "/v1/batches/5d0c3f0e-8f7a-4d8e-9a51-2f1f5b0c9e11", "jobs": ["/v1/registrations/a1", "/v1/registrations/b2"]}})))]
 pub struct BatchView {
     pub id: String,
     pub jobs: Vec<String>,

@@ -189,8 +189,9 @@ async fn every_error_code_is_reachable() {
             break;
         }
     }
-    let (s, c, _) = answered.expect("the oversized upload got an answer");
+    let (s, c, body) = answered.expect("the oversized upload got an answer");
     assert_eq!((s, c.as_str()), (413, "payload_too_large"));
+    assert_eq!(body["error"]["details"]["limit_mib"], 1, "the setting to raise: {body}");
 
     // Missing part, bad options JSON, unknown option, wrong content type, unknown route/method.
     let form = Form::new()

@@ -74,8 +74,9 @@ pub struct Part {
     pub bytes: Vec<u8>,
 }
 
-/// Read every part into memory (the body limit layer bounds the total).
-pub async fn collect_parts(mut mp: Multipart) -> Result<BTreeMap<String, Part>> {
+/// Read every part into memory (the body limit layer bounds the total at `body_limit_mib`).
+pub async fn collect_parts(mut mp: Multipart, body_limit_mib: u64) -> Result<BTreeMap<String, Part>> {
+    let multipart_error = |e| multipart_error(e, body_limit_mib);
     let mut parts = BTreeMap::new();
     loop {
         let field = match mp.next_field().await {
@@ -99,10 +100,14 @@ pub async fn collect_parts(mut mp: Multipart) -> Result<BTreeMap<String, Part>> 
     Ok(parts)
 }
 
-fn multipart_error(e: axum::extract::multipart::MultipartError) -> Error {
+fn multipart_error(e: axum::extract::multipart::MultipartError, body_limit_mib: u64) -> Error {
     let status = e.status();
     if status == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
-        return Error::new(ErrorCode::PayloadTooLarge, format!("request body too large: {}", e.body_text()));
+        return Error::new(
+            ErrorCode::PayloadTooLarge,
+            format!("request body over server.body_limit_mib = {body_limit_mib} MiB: {}", e.body_text()),
+        )
+        .with("limit_mib", body_limit_mib);
     }
     // The body-timeout layer ends a slow upload by failing the body stream; multipart then
     // reports a read failure. Say what happened: the upload took too long.

@@ -28,7 +28,7 @@ pub async fn read_upload(state: &AppState, req: Request) -> Result<BTreeMap<Stri
             format!("malformed multipart body: {}", e.body_text()),
         ))
     })?;
-    Ok(collect_parts(mp).await?)
+    Ok(collect_parts(mp, state.settings.server.body_limit_mib).await?)
 }
 
 /// Uploads must be multipart/form-data; anything else is 415 with what to send instead.

@@ -32,7 +32,7 @@ fn scratch(name: &str) -> PathBuf {
 /// The frame's points as a depth camera tool exports them: camera coordinates, no intrinsics.
 fn bare(i: usize) -> PointCloud {
     let c = frame_cloud(i);
-    PointCloud { points: c.points, normals: None, colors: None, camera: None }
+    PointCloud { points: c.points, normals: None, colors: None, camera: None, viewpoint: None }
 }
 
 fn read(path: &Path) -> PointCloud {
@@ -77,7 +77,7 @@ fn moved(c: &PointCloud, m: &Transform) -> PointCloud {
             [v.x as f32, v.y as f32, v.z as f32]
         })
         .collect();
-    PointCloud { points, normals: None, colors: None, camera: None }
+    PointCloud { points, normals: None, colors: None, camera: None, viewpoint: None }
 }
 
 /// Register and check against `gt`: within 5 deg / 15 cm and called a success.
@@ -238,4 +238,102 @@ fn frame_cloud_with_normals(c: &PointCloud) -> PointCloud {
     let index = SpatialIndex::new(&c.points);
     let normals = estimate_normals(&c.points, &index, 0.05, 30, [0.0; 3]);
     PointCloud { normals: Some(normals), ..c.clone() }
+}
+
+/// A cloud as a PCD that states where its sensor stood (`VIEWPOINT`, the pose's translation
+/// and rotation as PCL writes them).
+fn pcd_with_viewpoint(c: &PointCloud, m: &Transform) -> Vec<u8> {
+    let q = nalgebra::UnitQuaternion::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
+    let mut f = format!(
+        "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\n\
+         VIEWPOINT {} {} {} {} {} {} {}\nPOINTS {n}\nDATA ascii\n",
+        m[(0, 3)],
+        m[(1, 3)],
+        m[(2, 3)],
+        q.w,
+        q.i,
+        q.j,
+        q.k,
+        n = c.points.len()
+    );
+    for p in &c.points {
+        f.push_str(&format!("{} {} {}\n", p[0], p[1], p[2]));
+    }
+    f.into_bytes()
+}
+
+#[test]
+fn a_pcd_viewpoint_is_the_sensor_it_states() {
+    // gpcr sample's synthetic pair (no data needed), each view moved into a world frame and
+    // written as PCD with its sensor pose in VIEWPOINT: the free-space checks look from there.
+    // (Seed 11 shows issue 20's form spread: the PNGs' 36 inliers waive a weak translation
+    // constraint, these 26 do not.)
+    use gpcr::synth::{View, sample_pair};
+    let pair = sample_pair(3, false);
+    let k = pair.intrinsics;
+    let depth_scale = pair.info()["depth_scale"].as_f64().unwrap();
+    let camera_frame = |view| {
+        let opts = ReadOptions { intrinsics: Some(k), depth_scale, ..Default::default() };
+        let (c, _) = gpcr::cloud::io::parse_cloud("v.png", &pair.depth_png(view), &opts).unwrap();
+        PointCloud { camera: None, ..c }
+    };
+    let (p, q) = (pose([0.3, -0.8, 0.2], [2.0, -1.0, 0.5]), pose([-0.5, 0.4, 0.9], [-1.5, 3.0, 1.2]));
+    let dir = scratch("viewpoint");
+    let (sp, tp) = (dir.join("source.pcd"), dir.join("target.pcd"));
+    std::fs::write(&sp, pcd_with_viewpoint(&moved(&camera_frame(View::Source), &p), &p)).unwrap();
+    std::fs::write(&tp, pcd_with_viewpoint(&moved(&camera_frame(View::Target), &q), &q)).unwrap();
+    let (s, t) = (read(&sp), read(&tp));
+    assert_eq!(s.viewpoint, Some([2.0, -1.0, 0.5]));
+    let r = register(&s, &t, &RegistrationParams::default(), &Quiet).unwrap();
+    for (sensed, m) in [(&r.refinement.source_sensor, p), (&r.refinement.target_sensor, q)] {
+        assert_eq!(sensed.evidence, SensorEvidence::Stated, "{sensed:?}");
+        let o = sensed.origin.expect("a stated sensor has a position");
+        assert!((0..3).all(|i| (o[i] - m[(i, 3)]).abs() < 1e-5), "{o:?}");
+        assert!(sensed.hidden.is_some_and(|h| h < 0.04), "seen from its sensor, nothing hides: {sensed:?}");
+    }
+    // The answer in the moved frames: Q T P^-1.
+    let gt =
+        q * as_matrix(
+            &pair.info()["transform"]
+                .as_array()
+                .map(|rows| {
+                    let mut m = [[0.0; 4]; 4];
+                    for (i, row) in rows.iter().enumerate() {
+                        for (j, v) in row.as_array().unwrap().iter().enumerate() {
+                            m[i][j] = v.as_f64().unwrap();
+                        }
+                    }
+                    m
+                })
+                .unwrap(),
+        ) * p.try_inverse().unwrap();
+    let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
+    assert!(re < 5.0 && te < 0.15, "{re:.2} deg {te:.3} m");
+    assert!(r.visibility.is_some(), "the free-space check ran from the stated sensors");
+    // The same verdict as the depth PNGs with their intrinsics.
+    let png = register(
+        &gpcr::cloud::io::parse_cloud(
+            "s.png",
+            &pair.depth_png(View::Source),
+            &ReadOptions { intrinsics: Some(k), depth_scale, ..Default::default() },
+        )
+        .unwrap()
+        .0,
+        &gpcr::cloud::io::parse_cloud(
+            "t.png",
+            &pair.depth_png(View::Target),
+            &ReadOptions { intrinsics: Some(k), depth_scale, ..Default::default() },
+        )
+        .unwrap()
+        .0,
+        &RegistrationParams::default(),
+        &Quiet,
+    )
+    .unwrap();
+    assert!(png.success, "{:?}", png.reason);
+    assert_eq!(
+        r.success, png.success,
+        "PCD with VIEWPOINT: {:?} {} inliers {:?}; depth PNG: {:?} {} inliers {:?}",
+        r.reason, r.inliers, r.refinement.effect, png.reason, png.inliers, png.refinement.effect
+    );
 }

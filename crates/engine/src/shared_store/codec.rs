@@ -23,6 +23,9 @@ struct CloudHeader {
     points: usize,
     normals: bool,
     colors: bool,
+    /// The file's stated sensor position (absent in requests stored by older versions).
+    #[serde(default)]
+    viewpoint: Option<[f32; 3]>,
     /// Kept as its uploaded file instead of the arrays.
     upload: Option<UploadHeader>,
 }
@@ -64,6 +67,7 @@ fn header_of(c: &CloudInput) -> CloudHeader {
         points: c.cloud.points.len(),
         normals: c.cloud.normals.is_some(),
         colors: c.cloud.colors.is_some(),
+        viewpoint: c.cloud.viewpoint,
         upload: c.upload.as_ref().map(|u| UploadHeader {
             file_name: u.file_name.clone(),
             bytes: u.bytes.len(),
@@ -205,7 +209,7 @@ impl<'a> Reader<'a> {
         } else {
             None
         };
-        Ok(PointCloud { points, normals, colors, camera: h.camera })
+        Ok(PointCloud { points, normals, colors, camera: h.camera, viewpoint: h.viewpoint })
     }
 
     fn image(
@@ -276,6 +280,8 @@ mod tests {
                     width: 640,
                     height: 480,
                 }),
+                // A PCD's stated sensor travels with the arrays.
+                viewpoint: Some([0.5, -1.0, 2.0]),
                 points,
             },
             upload: None,
@@ -303,6 +309,7 @@ mod tests {
         assert_eq!(back.source.cloud.colors, r.source.cloud.colors);
         assert_eq!(back.target.cloud.colors, None);
         assert_eq!(back.source.cloud.camera, r.source.cloud.camera);
+        assert_eq!(back.source.cloud.viewpoint, Some([0.5, -1.0, 2.0]));
         assert_eq!(back.source_image, r.source_image);
         assert_eq!((back.source.name.as_str(), back.target.name.as_str()), ("a.ply", "b.ply"));
         assert_eq!(

@@ -24,6 +24,9 @@ pub struct PointCloud {
     pub colors: Option<Vec<[u8; 3]>>,
     /// The camera the points were seen from, when known (depth images, or given by the caller).
     pub camera: Option<Intrinsics>,
+    /// Where the sensor stood, in the points' frame, when the file says so (a PCD's VIEWPOINT
+    /// other than the origin).
+    pub viewpoint: Option<[f32; 3]>,
 }
 
 /// The mean of `points` (the origin for none), summed in f64: clouds of a million points at

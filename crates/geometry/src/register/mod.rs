@@ -46,5 +46,11 @@ pub fn aligned_cloud(
     points.extend_from_slice(&target.points);
     let mut colors = vec![[255u8, 140, 0]; source.len()];
     colors.extend(std::iter::repeat_n([0u8, 110, 255], target.len()));
-    crate::cloud::PointCloud { points, normals: None, colors: Some(colors), camera: target.camera }
+    crate::cloud::PointCloud {
+        points,
+        normals: None,
+        colors: Some(colors),
+        camera: target.camera,
+        viewpoint: None,
+    }
 }

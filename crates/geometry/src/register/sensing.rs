@@ -178,8 +178,10 @@ fn sense_one(
         let c = CloudSensing { evidence, origin: Some(origin.map(f64::from)), hidden: None, gaps: None };
         (c, origin, view)
     };
+    // The request's statement first, then the file's (a PCD's VIEWPOINT).
+    let viewpoint = p.viewpoint.or(cloud.viewpoint);
     if p.sensor == Sensor::Spherical {
-        let origin = p.viewpoint.unwrap_or([0.0; 3]);
+        let origin = viewpoint.unwrap_or([0.0; 3]);
         return stated(SensorEvidence::Spherical, origin, View::Sensor(Viewer::Spherical { origin }));
     }
     if let Some(k) = cloud.camera {
@@ -209,7 +211,7 @@ fn sense_one(
         hidden: Some(seen.hidden),
         gaps: Some(seen.gaps),
     };
-    if let Some(origin) = p.viewpoint {
+    if let Some(origin) = viewpoint {
         let o = origin.map(f64::from);
         return match viewpoint::self_occlusion(fine, &normals, o, spacing) {
             Some(seen) => {

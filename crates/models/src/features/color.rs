@@ -214,7 +214,11 @@ mod tests {
             let base = [[200.0, 60.0, 40.0], [40.0, 160.0, 60.0], [90.0, 90.0, 200.0]][stripe as usize];
             image::Rgb([0, 1, 2].map(|c| (base[c] * gain * cast[c]).clamp(0.0, 255.0) as u8))
         });
-        View::new(&PointCloud { points, normals: None, colors: None, camera: Some(k) }, Some(&img)).unwrap()
+        View::new(
+            &PointCloud { points, normals: None, colors: None, camera: Some(k), viewpoint: None },
+            Some(&img),
+        )
+        .unwrap()
     }
 
     fn at(map: &FeatureMap, view: &View, p: [f32; 3]) -> Vec<f32> {

@@ -205,7 +205,11 @@ mod tests {
         let k =
             Intrinsics { fx: 150.0, fy: 150.0, cx: w as f64 / 2.0, cy: h as f64 / 2.0, width: w, height: h };
         let points = (0..h).flat_map(|v| (0..w).map(move |u| k.unproject(u as f64, v as f64, 2.0))).collect();
-        View::new(&PointCloud { points, normals: None, colors: None, camera: Some(k) }, Some(&img)).unwrap()
+        View::new(
+            &PointCloud { points, normals: None, colors: None, camera: Some(k), viewpoint: None },
+            Some(&img),
+        )
+        .unwrap()
     }
 
     fn texture(w: u32, h: u32) -> RgbImage {

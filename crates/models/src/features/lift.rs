@@ -324,7 +324,7 @@ mod tests {
                 colors.push([(u * 4) as u8, 100, 200]);
             }
         }
-        PointCloud { points, normals: None, colors: Some(colors), camera: Some(k) }
+        PointCloud { points, normals: None, colors: Some(colors), camera: Some(k), viewpoint: None }
     }
 
     #[test]

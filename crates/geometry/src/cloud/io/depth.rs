@@ -164,7 +164,7 @@ pub(super) fn parse(
             out.push(img.get_pixel_checked(cu, cv).map_or([0; 3], |px| px.0));
         }
     }
-    Ok(PointCloud { points, normals: None, colors, camera: Some(k.with_size(w, h)) })
+    Ok(PointCloud { points, normals: None, colors, camera: Some(k.with_size(w, h)), viewpoint: None })
 }
 
 /// The source index whose pixel covers the centre of target pixel `i` (of `n`) in a row of `m`.

@@ -274,7 +274,7 @@ pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<Point
         let raw: Vec<[f64; 3]> = (0..n).map(|r| [3, 4, 5].map(|c| value(r, c))).collect();
         colors_from_numbers(&raw)
     });
-    Ok(PointCloud { points, normals: None, colors, camera: None })
+    Ok(PointCloud { points, normals: None, colors, camera: None, viewpoint: None })
 }
 
 #[cfg(test)]

@@ -1,7 +1,8 @@
 //! PCD (Point Cloud Library) reader: DATA ascii, binary and binary_compressed (LZF).
 //!
-//! VIEWPOINT is read past but not applied: PCL itself leaves points in the sensor frame and only
-//! records the pose, which is what gpcr wants as input.
+//! VIEWPOINT (tx ty tz qw qx qy qz) is the sensor's pose in the points' frame; the points are
+//! not moved by it (PCL does not either). A translation other than zero becomes the cloud's
+//! stated sensor position (`PointCloud::viewpoint`): the free-space checks look from there.
 
 use super::common::{
     ExpectedFound, Scalar, as_text, at_column, at_line, at_offset, check_declared, column_of, numbered_lines,
@@ -38,6 +39,8 @@ enum Role {
 struct Header {
     fields: Vec<Field>,
     points: u64,
+    /// The VIEWPOINT translation, when not the origin.
+    viewpoint: Option<[f32; 3]>,
     data: Data,
     body: usize,
     body_line: usize,
@@ -63,6 +66,7 @@ fn parse_header(file: &str, bytes: &[u8]) -> Result<Header> {
     let mut pos = 0usize;
     let mut line_no = 0usize;
     let (mut names, mut sizes, mut types, mut counts) = (None, None, None, None);
+    let mut viewpoint = None;
     let (mut width, mut height, mut points) = (None, None, None);
     let mut list_line = 0usize;
     let data = loop {
@@ -93,7 +97,14 @@ fn parse_header(file: &str, bytes: &[u8]) -> Result<Header> {
         match key {
             "" => {}
             k if k.starts_with('#') => {}
-            "VERSION" | "VIEWPOINT" => {}
+            "VERSION" => {}
+            "VIEWPOINT" => {
+                let v: Vec<f64> = args.iter().filter_map(|a| a.parse::<f64>().ok()).collect();
+                if v.len() != 7 || args.len() != 7 || v.iter().any(|x| !x.is_finite()) {
+                    return Err(bad("VIEWPOINT tx ty tz qw qx qy qz (7 finite numbers)"));
+                }
+                viewpoint = (v[..3] != [0.0; 3]).then(|| [v[0] as f32, v[1] as f32, v[2] as f32]);
+            }
             "FIELDS" => {
                 names = Some(args.iter().map(|s| s.to_string()).collect::<Vec<_>>());
                 list_line = line_no;
@@ -181,7 +192,7 @@ fn parse_header(file: &str, bytes: &[u8]) -> Result<Header> {
         fields.push(Field { name, ty: scalar, count, offset });
         offset = offset.checked_add(len).ok_or_else(|| at_line(file, list_line, "record size overflows"))?;
     }
-    Ok(Header { fields, points, data, body: pos, body_line: line_no + 1 })
+    Ok(Header { fields, points, viewpoint, data, body: pos, body_line: line_no + 1 })
 }
 
 fn roles(file: &str, fields: &[Field], line: usize) -> Result<Vec<Role>> {
@@ -221,6 +232,7 @@ impl Sink {
             normals: has_normals.then(|| Vec::with_capacity(capacity)),
             colors: has_rgb.then(|| Vec::with_capacity(capacity)),
             camera: None,
+            viewpoint: None,
         };
         Sink { roles, has_normals, cloud }
     }
@@ -270,7 +282,7 @@ pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<Point
     let count = check_declared(file, h.points, max_points)?;
     let stride: usize = h.fields.iter().map(|f| f.ty.size() * f.count).sum();
     let body = bytes.get(h.body..).unwrap_or_default();
-    match h.data {
+    let read = match h.data {
         Data::Ascii => read_ascii(file, body, h.body_line, &h.fields, roles, count),
         Data::Binary => {
             let need = count.checked_mul(stride).filter(|&n| n <= body.len());
@@ -316,7 +328,8 @@ pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<Point
             }
             Ok(sink.cloud)
         }
-    }
+    };
+    read.map(|cloud| PointCloud { viewpoint: h.viewpoint, ..cloud })
 }
 
 fn read_ascii(

@@ -155,3 +155,23 @@ fn reads_open3d_binary_compressed() {
     }
     assert!(c.normals.unwrap().iter().all(|n| *n == [0.0, 0.0, 1.0]));
 }
+
+#[test]
+fn a_viewpoint_other_than_the_origin_is_the_stated_sensor() {
+    let pcd = |vp: &str| {
+        format!(
+            "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\n\
+             VIEWPOINT {vp}\nPOINTS 1\nDATA ascii\n1 2 3\n"
+        )
+    };
+    let c = parse("a.pcd", pcd("0.5 -1 2 0.7071068 0 0.7071068 0").as_bytes(), MAX).unwrap();
+    assert_eq!(c.viewpoint, Some([0.5, -1.0, 2.0]));
+    // PCL's default (and a rotation alone) says the sensor is at the origin: nothing stated.
+    assert_eq!(parse("a.pcd", pcd("0 0 0 1 0 0 0").as_bytes(), MAX).unwrap().viewpoint, None);
+    assert_eq!(parse("a.pcd", pcd("0 0 0 0 1 0 0").as_bytes(), MAX).unwrap().viewpoint, None);
+    for bad in ["1 2 3", "1 2 3 1 0 0 0 9", "1 nan 3 1 0 0 0", "a b c d e f g"] {
+        let e = parse("a.pcd", pcd(bad).as_bytes(), MAX).unwrap_err();
+        assert_eq!(e.code, ErrorCode::InvalidPointCloud, "{bad}");
+        assert!(e.message.contains("VIEWPOINT") && e.message.contains("line 9"), "{bad}: {}", e.message);
+    }
+}

@@ -232,6 +232,7 @@ impl<'c> Sink<'c> {
             normals: cols.normals.map(|_| Vec::with_capacity(capacity)),
             colors: cols.colors.map(|_| Vec::with_capacity(capacity)),
             camera: None,
+            viewpoint: None,
         };
         Sink { cols, types, cloud }
     }

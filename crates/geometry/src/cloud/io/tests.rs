@@ -94,6 +94,7 @@ fn encode_ply_round_trips() {
         normals: Some(vec![[0.0, 0.0, 1.0], [0.6, 0.8, 0.0]]),
         colors: Some(vec![[255, 0, 7], [1, 2, 3]]),
         camera: None,
+        viewpoint: None,
     };
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("c.ply");
@@ -171,6 +172,7 @@ static SEEDS: LazyLock<Vec<(&'static str, Vec<u8>, usize)>> = LazyLock::new(|| {
         normals: Some(vec![[0.0, 0.0, 1.0]; 3]),
         colors: Some(vec![[1, 2, 3]; 3]),
         camera: None,
+        viewpoint: None,
     };
     let bin = encode_ply(&cloud);
     let h = bin.windows(11).position(|w| w == b"end_header\n").unwrap_or(0) + 11;

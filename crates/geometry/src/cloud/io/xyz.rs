@@ -147,6 +147,7 @@ pub(super) fn parse(file: &str, bytes: &[u8], max_points: usize) -> Result<Point
         normals: has_normals.then_some(normals),
         colors: has_colors.then(|| colors_from_numbers(&raw_colors)),
         camera: None,
+        viewpoint: None,
     })
 }
 

@@ -290,3 +290,28 @@ fn sample_writes_a_pair_that_registers_to_its_ground_truth() {
     let (re, te) = pose_errors(&as_matrix(&rows), &as_matrix(&gt));
     assert!(re < 2.0 && te < 0.05, "sample pair registered {re} deg {te} m from its ground truth");
 }
+
+#[test]
+fn a_voxel_that_keeps_too_many_descriptor_points_is_refused_before_matching() {
+    // 5 mm on a 640 x 480 frame kept ~270 000 points: matching them took 393 s and 6.5 GB.
+    let dir = tempfile::tempdir().unwrap();
+    let pair = gpcr::synth::sample_pair(6, false);
+    let (s, t) = (dir.path().join("s.png"), dir.path().join("t.png"));
+    std::fs::write(&s, pair.depth_png(gpcr::synth::View::Source)).unwrap();
+    std::fs::write(&t, pair.depth_png(gpcr::synth::View::Target)).unwrap();
+    let k = pair.info()["intrinsics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.to_string())
+        .collect::<Vec<_>>()
+        .join(",");
+    let out =
+        gpcr().args(["register", "--intrinsics", &k, "--voxel", "0.005"]).arg(&s).arg(&t).output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("max_descriptor_points = 60000") && err.contains("use a voxel of at least"),
+        "{err}"
+    );
+}

@@ -41,6 +41,10 @@ pub struct RegistrationParams {
     pub voxel: Option<f32>,
     /// Downsampled point count the automatic voxel size aims at.
     pub auto_voxel_points: usize,
+    /// Descriptor-resolution points a cloud may keep: a given voxel that keeps more is refused
+    /// before matching, whose cost grows faster than the points (a 640 x 480 frame at 5 mm kept
+    /// ~300 000: 393 s and 6.5 GB).
+    pub max_descriptor_points: usize,
     pub method: Method,
     pub seed: u64,
     /// Normals: radius = factor x voxel, at most `normal_max_nn` neighbours (Open3D: 2, 30).
@@ -132,6 +136,7 @@ impl Default for RegistrationParams {
         RegistrationParams {
             voxel: None,
             auto_voxel_points: 2500,
+            max_descriptor_points: 60_000,
             method: Method::Auto,
             seed: 0,
             normal_radius_factor: 2.0,

@@ -99,6 +99,9 @@ pub fn validate(p: &RegistrationParams) -> Result<()> {
     {
         return Err(Error::invalid_argument("voxel", v, "must be a positive number"));
     }
+    if p.max_descriptor_points == 0 {
+        return Err(Error::invalid_argument("max_descriptor_points", 0, "must be at least 1"));
+    }
     let factors = [
         ("normal_radius_factor", p.normal_radius_factor as f64),
         ("fpfh_radius_factor", p.fpfh_radius_factor as f64),
@@ -207,6 +210,28 @@ pub fn register(
     Ok(finish(source, target, pair, vec![set], p, obs, true)?.0)
 }
 
+/// A voxel that leaves a cloud more descriptor points than `max_descriptor_points` is refused,
+/// with the voxel that would fit (a surface's points scale as 1 / voxel^2).
+fn too_many_descriptor_points(role: &str, n: usize, voxel: f32, p: &RegistrationParams) -> Result<()> {
+    let max = p.max_descriptor_points;
+    if n <= max {
+        return Ok(());
+    }
+    let fits = voxel as f64 * (n as f64 / max as f64).sqrt();
+    Err(Error::new(
+        ErrorCode::ValidationFailed,
+        format!(
+            "voxel {voxel} keeps {n} {role} points for the descriptors, more than max_descriptor_points = {max}: \
+             use a voxel of at least {fits:.3} (or 0, automatic)"
+        ),
+    )
+    .with("field", "voxel")
+    .with("value", voxel)
+    .with("points", n)
+    .with("limit", max)
+    .with("suggested_voxel", fits))
+}
+
 /// Downsample, estimate normals and compute FPFH for both clouds.
 pub fn prepare(
     source: &PointCloud,
@@ -235,6 +260,9 @@ pub fn prepare(
         rayon::join(|| both(source), || both(target))
     });
     check_canceled(obs)?;
+    for (role, d) in [("source", &ds), ("target", &dt)] {
+        too_many_descriptor_points(role, d.cloud.points.len(), v, p)?;
+    }
 
     obs.stage(Stage::Normals);
     let sensing = timed(&mut tm.normals, || {

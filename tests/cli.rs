@@ -5,11 +5,22 @@ mod common;
 use common::*;
 use gpcr::cloud::io::encode_ply;
 use gpcr::eval::pose_errors;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn gpcr() -> Command {
     Command::new(env!("CARGO_BIN_EXE_gpcr"))
+}
+
+/// Synthetic pair `seed`'s depth PNGs written into `dir`, and its intrinsics as `--intrinsics`
+/// takes them.
+fn sample_pngs(dir: &Path, seed: u64) -> (PathBuf, PathBuf, String) {
+    let pair = gpcr::synth::sample_pair(seed, false);
+    let (s, t) = (dir.join("s.png"), dir.join("t.png"));
+    std::fs::write(&s, pair.depth_png(gpcr::synth::View::Source)).unwrap();
+    std::fs::write(&t, pair.depth_png(gpcr::synth::View::Target)).unwrap();
+    let k = pair.info()["intrinsics"].as_array().unwrap().iter().map(|v| v.to_string()).collect::<Vec<_>>();
+    (s, t, k.join(","))
 }
 
 #[test]
@@ -87,10 +98,7 @@ fn broken_inputs_give_coded_errors_naming_the_file() {
     assert_eq!(out.status.code(), Some(4), "not_found exits with 4");
 
     // A depth PNG without intrinsics says what is missing: invalid_argument exits with 2.
-    let pair = gpcr::synth::sample_pair(5, false);
-    let (s, t) = (dir.path().join("s.png"), dir.path().join("t.png"));
-    std::fs::write(&s, pair.depth_png(gpcr::synth::View::Source)).unwrap();
-    std::fs::write(&t, pair.depth_png(gpcr::synth::View::Target)).unwrap();
+    let (s, t, _) = sample_pngs(dir.path(), 5);
     let out = gpcr().arg("register").arg(&s).arg(&t).output().unwrap();
     assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(
@@ -108,20 +116,11 @@ fn broken_inputs_give_coded_errors_naming_the_file() {
 fn exit_codes_8_for_an_untrusted_result_and_7_for_a_failed_write() {
     // The synthetic room against a flat floor tile: it runs, and no pose is trusted.
     let dir = tempfile::tempdir().unwrap();
-    let pair = gpcr::synth::sample_pair(6, false);
-    let room = dir.path().join("room.png");
-    std::fs::write(&room, pair.depth_png(gpcr::synth::View::Source)).unwrap();
+    let (room, partner, k) = sample_pngs(dir.path(), 6);
     let floor: Vec<[f32; 3]> =
         (0..4000).map(|i| [(i % 80) as f32 * 0.02, (i / 80) as f32 * 0.02, 1.5]).collect();
     let tile = dir.path().join("floor.ply");
     std::fs::write(&tile, encode_ply(&gpcr::cloud::PointCloud::from_points(floor))).unwrap();
-    let k = pair.info()["intrinsics"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.to_string())
-        .collect::<Vec<_>>()
-        .join(",");
     let out = gpcr()
         .args(["register", "--format", "json", "--intrinsics", &k])
         .arg(&room)
@@ -133,8 +132,6 @@ fn exit_codes_8_for_an_untrusted_result_and_7_for_a_failed_write() {
     assert_eq!(doc["result"]["success"], false);
     assert!(doc["result"]["reason"].as_str().is_some_and(|r| !r.is_empty()), "{doc}");
     // The same room against its partner view: trusted, exit 0.
-    let partner = dir.path().join("partner.png");
-    std::fs::write(&partner, pair.depth_png(gpcr::synth::View::Target)).unwrap();
     let out = gpcr().args(["register", "--intrinsics", &k]).arg(&room).arg(&partner).output().unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stdout));
     // The aligned clouds cannot be written (a file stands where the folder should be):
@@ -295,17 +292,7 @@ fn sample_writes_a_pair_that_registers_to_its_ground_truth() {
 fn a_voxel_that_keeps_too_many_descriptor_points_is_refused_before_matching() {
     // 5 mm on a 640 x 480 frame kept ~270 000 points: matching them took 393 s and 6.5 GB.
     let dir = tempfile::tempdir().unwrap();
-    let pair = gpcr::synth::sample_pair(6, false);
-    let (s, t) = (dir.path().join("s.png"), dir.path().join("t.png"));
-    std::fs::write(&s, pair.depth_png(gpcr::synth::View::Source)).unwrap();
-    std::fs::write(&t, pair.depth_png(gpcr::synth::View::Target)).unwrap();
-    let k = pair.info()["intrinsics"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.to_string())
-        .collect::<Vec<_>>()
-        .join(",");
+    let (s, t, k) = sample_pngs(dir.path(), 6);
     let out =
         gpcr().args(["register", "--intrinsics", &k, "--voxel", "0.005"]).arg(&s).arg(&t).output().unwrap();
     assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));

@@ -272,11 +272,11 @@ fn a_pcd_viewpoint_is_the_sensor_it_states() {
     let pair = sample_pair(3, false);
     let k = pair.intrinsics;
     let depth_scale = pair.info()["depth_scale"].as_f64().unwrap();
-    let camera_frame = |view| {
+    let depth_frame = |view| {
         let opts = ReadOptions { intrinsics: Some(k), depth_scale, ..Default::default() };
-        let (c, _) = gpcr::cloud::io::parse_cloud("v.png", &pair.depth_png(view), &opts).unwrap();
-        PointCloud { camera: None, ..c }
+        gpcr::cloud::io::parse_cloud("v.png", &pair.depth_png(view), &opts).unwrap().0
     };
+    let camera_frame = |view| PointCloud { camera: None, ..depth_frame(view) };
     let (p, q) = (pose([0.3, -0.8, 0.2], [2.0, -1.0, 0.5]), pose([-0.5, 0.4, 0.9], [-1.5, 3.0, 1.2]));
     let dir = scratch("viewpoint");
     let (sp, tp) = (dir.join("source.pcd"), dir.join("target.pcd"));
@@ -292,40 +292,14 @@ fn a_pcd_viewpoint_is_the_sensor_it_states() {
         assert!(sensed.hidden.is_some_and(|h| h < 0.04), "seen from its sensor, nothing hides: {sensed:?}");
     }
     // The answer in the moved frames: Q T P^-1.
-    let gt =
-        q * as_matrix(
-            &pair.info()["transform"]
-                .as_array()
-                .map(|rows| {
-                    let mut m = [[0.0; 4]; 4];
-                    for (i, row) in rows.iter().enumerate() {
-                        for (j, v) in row.as_array().unwrap().iter().enumerate() {
-                            m[i][j] = v.as_f64().unwrap();
-                        }
-                    }
-                    m
-                })
-                .unwrap(),
-        ) * p.try_inverse().unwrap();
+    let gt = q * pair.transform * p.try_inverse().unwrap();
     let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
     assert!(re < 5.0 && te < 0.15, "{re:.2} deg {te:.3} m");
     assert!(r.visibility.is_some(), "the free-space check ran from the stated sensors");
     // The same verdict as the depth PNGs with their intrinsics.
     let png = register(
-        &gpcr::cloud::io::parse_cloud(
-            "s.png",
-            &pair.depth_png(View::Source),
-            &ReadOptions { intrinsics: Some(k), depth_scale, ..Default::default() },
-        )
-        .unwrap()
-        .0,
-        &gpcr::cloud::io::parse_cloud(
-            "t.png",
-            &pair.depth_png(View::Target),
-            &ReadOptions { intrinsics: Some(k), depth_scale, ..Default::default() },
-        )
-        .unwrap()
-        .0,
+        &depth_frame(View::Source),
+        &depth_frame(View::Target),
         &RegistrationParams::default(),
         &Quiet,
     )

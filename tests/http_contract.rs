@@ -15,21 +15,10 @@ fn sample_form(seed: u64) -> Form {
     synthetic_form(seed, &synthetic_options(seed))
 }
 
-/// The same pairs as one batch upload (`source_k`, `target_k`, one shared options part).
-fn sample_batch(seeds: &[u64], broken: Option<usize>) -> Form {
-    let mut form = Form::new();
-    let mut options = Value::Null;
-    for (k, &seed) in seeds.iter().enumerate() {
-        let pair = sample_pair(seed, false);
-        let info = pair.info();
-        options = serde_json::json!({"intrinsics": info["intrinsics"], "depth_scale": info["depth_scale"]});
-        let source = if broken == Some(k) { b"ply\nbroken".to_vec() } else { pair.depth_png(View::Source) };
-        form = form.part(format!("source_{k}"), Part::bytes(source).file_name(format!("s{k}.png"))).part(
-            format!("target_{k}"),
-            Part::bytes(pair.depth_png(View::Target)).file_name(format!("t{k}.png")),
-        );
-    }
-    form.text("options", options.to_string())
+/// Submit synthetic pair `seed` with `?wait=60`: the job's view when it ends.
+async fn register_waiting(http: &reqwest::Client, srv: &TestServer, seed: u64) -> Value {
+    let resp = http.post(srv.url("/v1/registrations?wait=60")).multipart(sample_form(seed)).send().await;
+    resp.unwrap().json().await.unwrap()
 }
 
 async fn answer(resp: reqwest::Response) -> (u16, String, Value) {
@@ -98,7 +87,7 @@ async fn request_errors_carry_their_exact_status_code_and_detail() {
 
     // A batch over limits.max_batch_pairs: 413 with the limit, nothing queued.
     let resp =
-        http.post(srv.url("/v1/batches")).multipart(sample_batch(&[1, 2, 3], None)).send().await.unwrap();
+        http.post(srv.url("/v1/batches")).multipart(synthetic_batch(&[1, 2, 3], None)).send().await.unwrap();
     let (s, c, body) = answer(resp).await;
     assert_eq!(
         (s, c.as_str(), &body["error"]["details"]["limit"]),
@@ -109,7 +98,7 @@ async fn request_errors_carry_their_exact_status_code_and_detail() {
     // A batch with one broken pair is refused whole: the pair named, no job made.
     let before = metric(&http, &srv, "gpcr_jobs_total").await;
     let resp =
-        http.post(srv.url("/v1/batches")).multipart(sample_batch(&[1, 2], Some(1))).send().await.unwrap();
+        http.post(srv.url("/v1/batches")).multipart(synthetic_batch(&[1, 2], Some(1))).send().await.unwrap();
     let (s, c, body) = answer(resp).await;
     assert_eq!((s, c.as_str()), (400, "invalid_point_cloud"), "{body}");
     assert_eq!(
@@ -209,15 +198,7 @@ async fn cors_answers_preflight_for_listed_origins_only() {
 async fn a_finished_job_expires_after_its_ttl_with_410() {
     let srv = TestServer::start(&[("GPCR_RESULTS__TTL_S", "1")]).await;
     let http = reqwest::Client::new();
-    let view: Value = http
-        .post(srv.url("/v1/registrations?wait=60"))
-        .multipart(sample_form(2))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let view = register_waiting(&http, &srv, 2).await;
     assert_eq!(view["status"], "succeeded", "{view}");
     let id = view["id"].as_str().unwrap().to_string();
     let mut seen = None;
@@ -239,16 +220,16 @@ async fn sigterm_turns_readiness_and_new_jobs_away_while_the_running_job_finishe
     let mut srv = ServeProcess::start(&[("GPCR_SERVER__SHUTDOWN_GRACE_S", "60")]);
     let http = reqwest::Client::new();
     assert_eq!(http.get(srv.url("/readyz")).send().await.unwrap().status().as_u16(), 200);
-    // A job of a few seconds (a fine voxel on the synthetic pair), running when the signal comes.
-    let info = sample_pair(3, false).info();
-    let slow = serde_json::json!({"intrinsics": info["intrinsics"], "depth_scale": info["depth_scale"], "voxel": 0.03});
-    let pair = sample_pair(3, false);
-    let form = Form::new()
-        .part("source", Part::bytes(pair.depth_png(View::Source)).file_name("source.png"))
-        .part("target", Part::bytes(pair.depth_png(View::Target)).file_name("target.png"))
-        .text("options", slow.to_string());
-    let view: Value =
-        http.post(srv.url("/v1/registrations")).multipart(form).send().await.unwrap().json().await.unwrap();
+    // A job of a few seconds, running when the signal comes.
+    let view: Value = http
+        .post(srv.url("/v1/registrations"))
+        .multipart(slow_synthetic_form(3))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     let job = srv.url(&format!("/v1/registrations/{}", view["id"].as_str().unwrap()));
     loop {
         let v: Value = http.get(&job).send().await.unwrap().json().await.unwrap();
@@ -323,15 +304,7 @@ async fn a_panicking_job_fails_alone_with_internal_and_the_server_lives_on() {
         (409, "not_ready", Some("failed"))
     );
     // The same server, the next job: registered.
-    let v: Value = http
-        .post(srv.url("/v1/registrations?wait=60"))
-        .multipart(sample_form(9))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let v = register_waiting(&http, &srv, 9).await;
     assert_eq!(v["status"], "succeeded", "{v}");
     assert_eq!(metric(&http, &srv, "gpcr_jobs_total{outcome=\"failed\"").await, 1.0);
     srv.stop().await;

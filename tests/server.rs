@@ -31,24 +31,6 @@ fn batch_form(pairs: [(usize, usize); 2]) -> Form {
     form
 }
 
-/// Two synthetic pairs as one batch upload (`source_K`/`target_K` parts), one options part
-/// (the sample pairs share their camera).
-fn synthetic_batch(seeds: [u64; 2]) -> Form {
-    let mut form = Form::new().text("options", synthetic_options(seeds[0]));
-    for (k, seed) in seeds.into_iter().enumerate() {
-        form = form
-            .part(
-                format!("source_{k}"),
-                Part::bytes(synthetic_png(seed, View::Source)).file_name(format!("s{seed}.png")),
-            )
-            .part(
-                format!("target_{k}"),
-                Part::bytes(synthetic_png(seed, View::Target)).file_name(format!("t{seed}.png")),
-            );
-    }
-    form
-}
-
 const KINECT: &str = r#"{"intrinsics": [585, 585, 320, 240], "depth_scale": 1000}"#;
 
 /// Poll a batch until every job is finished (at most a minute); its last view.
@@ -299,7 +281,8 @@ async fn events_stream_progress_until_done_and_batches_summarise() {
     assert_eq!(done["status"], "succeeded");
 
     // A batch of two pairs, one shared options part.
-    let resp = http.post(srv.url("/v1/batches")).multipart(synthetic_batch([3, 4])).send().await.unwrap();
+    let resp =
+        http.post(srv.url("/v1/batches")).multipart(synthetic_batch(&[3, 4], None)).send().await.unwrap();
     assert_eq!(resp.status().as_u16(), 202);
     let batch: Value = resp.json().await.unwrap();
     assert_eq!(batch["jobs"].as_array().unwrap().len(), 2);

@@ -203,13 +203,6 @@ fn skip_without_redis_server() -> bool {
     !have_program("redis-server")
 }
 
-/// Synthetic pair `seed` at a fine voxel: a job of a few seconds on this machine.
-fn slow_synthetic(seed: u64) -> Form {
-    let mut o: Value = serde_json::from_str(&synthetic_options(seed)).unwrap();
-    o["voxel"] = 0.03.into();
-    synthetic_form(seed, &o.to_string())
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_api_replica_answers_for_what_a_worker_ran() {
     if skip_without_redis() {
@@ -489,7 +482,7 @@ async fn a_job_whose_workers_die_max_attempts_times_fails_with_worker_lost() {
     let api = Gpcr::start("api", &redis, &once);
     let w1 = Gpcr::start("worker", &redis, &once);
     let http = reqwest::Client::new();
-    let (status, j) = submit(&http, &api, slow_synthetic(7)).await;
+    let (status, j) = submit(&http, &api, slow_synthetic_form(7)).await;
     assert_eq!(status, 202, "{j}");
     let id = j["id"].as_str().unwrap().to_string();
     wait_view(&http, &api, &id, 60, |v| v["status"] == "running").await;

@@ -237,3 +237,28 @@ pub fn synthetic_form(seed: u64, options: &str) -> reqwest::multipart::Form {
         )
         .text("options", options.to_string())
 }
+
+/// Synthetic pair `seed` at a fine voxel (3 cm): a job of a few seconds on a 2-core machine,
+/// for tests that need one still running.
+pub fn slow_synthetic_form(seed: u64) -> reqwest::multipart::Form {
+    let mut o: serde_json::Value = serde_json::from_str(&synthetic_options(seed)).unwrap();
+    o["voxel"] = 0.03.into();
+    synthetic_form(seed, &o.to_string())
+}
+
+/// Synthetic pairs `seeds` as one batch upload (`source_K` / `target_K`, one shared options
+/// part: the sample pairs share their camera); the source of pair `broken` is a broken file.
+pub fn synthetic_batch(seeds: &[u64], broken: Option<usize>) -> reqwest::multipart::Form {
+    use gpcr::synth::View;
+    use reqwest::multipart::{Form, Part};
+    let mut form = Form::new().text("options", synthetic_options(seeds[0]));
+    for (k, &seed) in seeds.iter().enumerate() {
+        let source =
+            if broken == Some(k) { b"ply\nbroken".to_vec() } else { synthetic_png(seed, View::Source) };
+        form = form.part(format!("source_{k}"), Part::bytes(source).file_name(format!("s{k}.png"))).part(
+            format!("target_{k}"),
+            Part::bytes(synthetic_png(seed, View::Target)).file_name(format!("t{k}.png")),
+        );
+    }
+    form
+}

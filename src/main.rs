@@ -20,6 +20,8 @@ enum Command {
     Register(Box<cli::register::RegisterArgs>),
     /// Register every pair of a benchmark folder and write results.jsonl.
     Eval(Box<cli::eval::EvalArgs>),
+    /// Register a folder of pairs on a running server (resumable; results as `eval` writes them).
+    Submit(Box<cli::submit::SubmitArgs>),
     /// Run the HTTP inference server (embedded default configuration; see config/default.toml).
     Serve(cli::serve::ServeArgs),
     /// Exit 0 when a local server answers /healthz (for container health checks).
@@ -50,6 +52,7 @@ fn main() {
     let outcome = match args.command {
         Command::Register(a) => cli::register::run(*a),
         Command::Eval(a) => cli::eval::run(*a),
+        Command::Submit(a) => cli::submit::run(*a),
         Command::Serve(a) => cli::serve::run(a),
         Command::Healthcheck { url } => cli::healthcheck::run(&url),
         Command::Generate(a) => cli::generate::run(*a),

@@ -256,6 +256,7 @@ fn sample_writes_a_pair_that_registers_to_its_ground_truth() {
         "source.color.png",
         "target.color.png",
         "intrinsics.txt",
+        "camera.json",
         "gt.txt",
         "sample.json",
     ] {

@@ -4,6 +4,7 @@
 use super::args::RegistrationFlags;
 use super::fusion_args::FusionFlags;
 use super::generation_args::{GenerationFlags, register_request};
+use super::result_line;
 use clap::Args;
 use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::LoadReport;
@@ -62,26 +63,8 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs, registrar: &Registrar) -> Result<Out
     let images = a.generation.write_images.as_ref().map(|d| d.join(&pair.id));
     let (_, outcome) = register_request(registrar, request, images.as_deref())?;
     let r = &outcome.result;
-    let line = serde_json::json!({
-        "id": pair.id,
-        "transform": r.transform,
-        "seconds": r.timings.total,
-        "success": r.success,
-        "reason": r.reason,
-        "estimator": r.estimator,
-        "match_set": r.match_set,
-        "fusion": r.fusion,
-        "inliers": r.inliers,
-        "fitness": r.fitness,
-        "visibility": r.visibility,
-        "best_view_visibility": r.best_view_visibility,
-        "voxel": r.voxel.voxel,
-        "refinement": r.refinement,
-        "seed": r.seed,
-        "timings": r.timings,
-        "candidates": r.candidates,
-        "generation": outcome.generation,
-    });
+    let generation = serde_json::to_value(&outcome.generation).unwrap_or_default();
+    let line = result_line::registered(&pair.id, r, generation);
     Ok(Outcome {
         line,
         transform: Some(Transform::from_fn(|i, j| r.transform[i][j])),
@@ -112,7 +95,7 @@ pub fn run(a: EvalArgs) -> Result<i32> {
     for pair in &pairs {
         bar.set_message(pair.id.clone());
         let outcome = run_pair(pair, &a, &registrar).unwrap_or_else(|e| Outcome {
-            line: serde_json::json!({"id": pair.id, "error": e.to_string()}),
+            line: result_line::failed(&pair.id, e.code.as_str(), &e.to_string()),
             transform: None,
             seconds: None,
         });
@@ -128,24 +111,30 @@ pub fn run(a: EvalArgs) -> Result<i32> {
     }
     bar.finish_and_clear();
     if a.summary {
-        if !errors.is_empty() {
-            if errors.len() < pairs.len() {
-                println!("scoring {} of {} pairs: the others have no gt.txt", errors.len(), pairs.len());
-            }
-            let s = score(&errors, &seconds);
-            println!("pairs {}  failed {}", s.pairs, s.failed);
-            println!(
-                "Rot@5/10/45    {:5.1} {:5.1} {:5.1}   median {:.2} deg",
-                s.rot5, s.rot10, s.rot45, s.rot_median_deg
-            );
-            println!(
-                "Trans@5/10/25  {:5.1} {:5.1} {:5.1}   median {:.2} cm",
-                s.trans5, s.trans10, s.trans25, s.trans_median_cm
-            );
-            println!("RR(15deg,30cm) {:5.1}   seconds/pair median {:.3}", s.rr, s.seconds_median);
-        } else {
-            println!("no summary: none of the {} pairs has a gt.txt", pairs.len());
-        }
+        print_scores(&errors, &seconds, pairs.len());
     }
     Ok(0)
+}
+
+/// The protocol's scores of `errors` (one per pair with a `gt.txt`, `None` for a failed pair)
+/// and the registration `seconds`, as `score.py` prints them.
+pub fn print_scores(errors: &[Option<(f64, f64)>], seconds: &[f64], pairs: usize) {
+    if errors.is_empty() {
+        println!("no summary: none of the {pairs} pairs has a gt.txt");
+        return;
+    }
+    if errors.len() < pairs {
+        println!("scoring {} of {pairs} pairs: the others have no gt.txt", errors.len());
+    }
+    let s = score(errors, seconds);
+    println!("pairs {}  failed {}", s.pairs, s.failed);
+    println!(
+        "Rot@5/10/45    {:5.1} {:5.1} {:5.1}   median {:.2} deg",
+        s.rot5, s.rot10, s.rot45, s.rot_median_deg
+    );
+    println!(
+        "Trans@5/10/25  {:5.1} {:5.1} {:5.1}   median {:.2} cm",
+        s.trans5, s.trans10, s.trans25, s.trans_median_cm
+    );
+    println!("RR(15deg,30cm) {:5.1}   seconds/pair median {:.3}", s.rr, s.seconds_median);
 }

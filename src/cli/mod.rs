@@ -10,5 +10,7 @@ pub mod generation_args;
 pub mod healthcheck;
 pub mod models;
 pub mod register;
+pub mod result_line;
 pub mod sample;
 pub mod serve;
+pub mod submit;

@@ -11,7 +11,11 @@ pub struct ServeProcess {
 
 impl ServeProcess {
     pub fn start(env: &[(&str, &str)]) -> ServeProcess {
-        let port = super::free_port();
+        ServeProcess::start_on(super::free_port(), env)
+    }
+
+    /// On a given port (a restart where clients expect the server).
+    pub fn start_on(port: u16, env: &[(&str, &str)]) -> ServeProcess {
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_gpcr"));
         cmd.args(["serve", "--bind", &format!("127.0.0.1:{port}")])
             .stdout(Stdio::null())
@@ -39,6 +43,11 @@ impl ServeProcess {
 
     pub fn url(&self, path: &str) -> String {
         format!("{}{path}", self.base)
+    }
+
+    /// The port it listens on.
+    pub fn port(&self) -> u16 {
+        self.base.rsplit(':').next().and_then(|p| p.parse().ok()).expect("base ends with the port")
     }
 
     /// Send SIGTERM, as an orchestrator stopping the server does.

@@ -57,13 +57,12 @@ impl PairEntry {
     /// The colour image next to a cloud (`source.color.jpg` or `.png`, `role` = source or
     /// target), if there is one.
     pub fn color_image(&self, role: &str) -> Result<Option<image::RgbImage>> {
-        for ext in ["jpg", "png"] {
-            let p = self.dir.join(format!("{role}.color.{ext}"));
-            if p.exists() {
-                return read_rgb(&p).map(Some);
-            }
-        }
-        Ok(None)
+        self.color_file(role).map(|p| read_rgb(&p)).transpose()
+    }
+
+    /// The file of [`PairEntry::color_image`], if there is one.
+    pub fn color_file(&self, role: &str) -> Option<PathBuf> {
+        ["jpg", "png"].iter().map(|ext| self.dir.join(format!("{role}.color.{ext}"))).find(|p| p.exists())
     }
 }
 

@@ -476,7 +476,8 @@ impl SamplePair {
         if self.source.color.is_some() {
             names.extend(["source.color.png".to_string(), "target.color.png".to_string()]);
         }
-        names.extend(["intrinsics.txt".to_string(), "gt.txt".to_string(), "sample.json".to_string()]);
+        names
+            .extend(["intrinsics.txt", "camera.json", "gt.txt", "sample.json"].into_iter().map(String::from));
         names
     }
 
@@ -522,6 +523,12 @@ impl SamplePair {
             }
         }
         files.push(("intrinsics.txt".into(), format!("{},{},{},{}\n", k.fx, k.fy, k.cx, k.cy).into_bytes()));
+        // The pair-folder convention of `gpcr eval` and `gpcr submit` (as `rgbd_pairs.py` writes it).
+        let camera = serde_json::json!({
+            "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy,
+            "width": k.width, "height": k.height, "depth_scale": DEPTH_SCALE,
+        });
+        files.push(("camera.json".into(), camera.to_string().into_bytes()));
         files.push(("gt.txt".into(), self.transform_text().into_bytes()));
         let json = serde_json::to_vec_pretty(&self.info()).map_err(|e| Error::internal(e.to_string()))?;
         files.push(("sample.json".into(), json));

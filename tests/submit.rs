@@ -266,3 +266,31 @@ fn a_server_that_starts_late_and_restarts_midway_loses_no_pair() {
     assert!((1..4).contains(&sent_again), "only what the first server had not finished: {sent_again}");
     assert!(!stderr.contains(" 0 reconnections"), "{stderr}");
 }
+
+#[test]
+fn a_server_stopped_gracefully_midway_has_its_canceled_jobs_sent_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let suite = sample_suite(dir.path(), &[1, 2, 3, 4]);
+    let mut server = ServeProcess::start(&[]);
+    let port = server.port();
+    let out = dir.path().join("r.jsonl");
+    let client = submit(&server.base, &out, &["--concurrency", "4", "--options", SLOW], &suite)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_lines(&out, 1, Duration::from_secs(180));
+    // SIGTERM, as an orchestrator rolling the server: the running job may finish, the queued
+    // ones are canceled with `shutting_down`, new uploads get 503 until the process is gone.
+    server.terminate();
+    assert!(server.wait_exit(Duration::from_secs(120)).is_some(), "the server did not stop");
+    let _restarted = ServeProcess::start_on(port, &[]);
+    let run = finish(client);
+    let stderr = text(&run.stderr);
+    assert!(run.status.success(), "{stderr}");
+    let all = by_id(&lines(&out));
+    assert_eq!(all.len(), 4, "{stderr}");
+    assert_near_truth(&suite, &all);
+    assert!(retried(&all, "resubmits") >= 1, "the jobs the shutdown canceled were sent again: {stderr}");
+    assert!(all.values().all(|l| l.get("error").is_none()), "no pair failed for the restart");
+}

@@ -37,7 +37,7 @@ if [ ! -e "$stamp" ]; then
     done
     # The driver stub: every cu* function cudarc's driver bindings declare, doing nothing
     # (never run: the real driver's libcuda.so.1 is loaded at run time).
-    cudarc="$(cargo metadata --format-version 1 --locked 2>/dev/null |
+    cudarc="$(cargo metadata --format-version 1 --locked --features cuda 2>/dev/null |
         python3 -c 'import json,sys; print(next(p["manifest_path"] for p in json.load(sys.stdin)["packages"] if p["name"] == "cudarc"))')"
     mkdir -p "$root/lib/stubs"
     grep -oE '^\s+fn cu[A-Za-z0-9_]+\(' "$(dirname "$cudarc")/src/driver/sys/mod.rs" |

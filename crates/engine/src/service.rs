@@ -460,7 +460,7 @@ impl Engine {
         }
         flag.store(true, Ordering::Release);
         if queue.remove(id) || status == JobStatus::Queued {
-            store.update(id, |r| mark_canceled(r, reason))?;
+            store.update(id, |r| mark_canceled(r, ErrorCode::Canceled, reason))?;
             return Ok(JobStatus::Canceled);
         }
         Ok(status)

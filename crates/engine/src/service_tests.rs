@@ -109,6 +109,13 @@ fn all_or_nothing_and_shutdown_cancels_queued_with_a_reason() {
         ids.iter().filter_map(|id| now(e.job(id)).unwrap().error.map(|x| x.message)).collect();
     assert!(canceled.iter().all(|m| m.contains("shutting down")), "{canceled:?}");
     assert!(statuses.contains(&JobStatus::Canceled), "queued jobs were canceled: {statuses:?}");
+    // Canceled by the shutdown, not by a client: the code tells clients to send them again.
+    for id in &ids {
+        let r = now(e.job(id)).unwrap();
+        if r.status == JobStatus::Canceled {
+            assert_eq!(r.error.unwrap().code, ErrorCode::ShuttingDown, "{id}");
+        }
+    }
     assert_eq!(submit(&e, 10, 1).unwrap_err().code, ErrorCode::ShuttingDown);
 }
 

@@ -147,12 +147,14 @@ impl JobStore {
         }
     }
 
-    /// Cancel every job matching `pred` (shutdown).
+    /// Cancel every job matching `pred` (shutdown): their error is `shutting_down`, which
+    /// tells clients the job itself was fine and can be sent again (to this server once it is
+    /// back, or to another).
     pub fn cancel_where(&self, pred: impl Fn(&JobRecord) -> bool, reason: &str) {
         let mut st = self.lock();
         for e in st.jobs.values_mut() {
             if pred(&e.record) {
-                mark_canceled(&mut e.record, reason);
+                mark_canceled(&mut e.record, ErrorCode::ShuttingDown, reason);
                 e.record.version += 1;
                 let _ = e.changed.send(e.record.version);
             }
@@ -209,15 +211,16 @@ impl JobStore {
     }
 }
 
-/// Cancel a job that has not finished: status, time, reason, and the flag a running job polls.
-pub fn mark_canceled(r: &mut JobRecord, reason: &str) {
+/// Cancel a job that has not finished: status, time, the error (`code` says by whom: the
+/// client, `canceled`, or the server's shutdown), and the flag a running job polls.
+pub fn mark_canceled(r: &mut JobRecord, code: ErrorCode, reason: &str) {
     if r.status.is_terminal() {
         return;
     }
     r.cancel.store(true, std::sync::atomic::Ordering::Release);
     r.status = JobStatus::Canceled;
     r.finished = Some(SystemTime::now());
-    r.error = Some(Error::new(ErrorCode::Canceled, format!("canceled: {reason}")));
+    r.error = Some(Error::new(code, format!("canceled: {reason}")));
     r.progress.stage = JobStage::Canceled;
 }
 
@@ -277,7 +280,7 @@ impl JobBook for MemoryBook {
         self.store
             .update(id, |r| {
                 match ending {
-                    Ending::Canceled(why) => mark_canceled(r, &why),
+                    Ending::Canceled(why) => mark_canceled(r, ErrorCode::Canceled, &why),
                     _ if r.status.is_terminal() => {}
                     Ending::Failed(e) => {
                         r.finished = Some(SystemTime::now());

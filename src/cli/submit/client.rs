@@ -177,7 +177,8 @@ impl Upload {
 
 /// How a followed job ended, when it did not end with a view.
 pub enum Unfollowed {
-    /// The server no longer knows the job (404 after a restart, 410 evicted): send it again.
+    /// The server no longer knows the job (404 after a restart, 410 evicted) or its shutdown
+    /// canceled it: send it again.
     Lost,
     Failed(Failure),
 }
@@ -352,7 +353,7 @@ impl Server {
                         let Ok(view) = serde_json::from_str::<Value>(&event.data) else { continue };
                         progress(view["progress"]["percent"].as_f64().unwrap_or(0.0));
                         if event.event == "done" {
-                            return Ok(view);
+                            return ended(view);
                         }
                     }
                     // The stream broke off before `done`: ask for the job itself below.
@@ -374,7 +375,7 @@ impl Server {
                     continue;
                 }
                 Ok(resp) => match answer(resp).await {
-                    Answer::Ok(view) if is_finished(&view) => return Ok(view),
+                    Answer::Ok(view) if is_finished(&view) => return ended(view),
                     Answer::Ok(_) => {}
                     Answer::Gone(_) => return Err(Unfollowed::Lost),
                     Answer::Refused(f) => return Err(Unfollowed::Failed(f)),
@@ -385,6 +386,15 @@ impl Server {
             tokio::time::sleep(backoff(down.max(1))).await;
         }
     }
+}
+
+/// A final view, unless the server's shutdown canceled the job (its error is `shutting_down`):
+/// nothing was wrong with it, so it is sent again like a job the server lost.
+fn ended(view: Value) -> Result<Value, Unfollowed> {
+    if view["status"] == "canceled" && view["error"]["code"] == "shutting_down" {
+        return Err(Unfollowed::Lost);
+    }
+    Ok(view)
 }
 
 /// Whether a job view is final.

@@ -10,7 +10,9 @@
 #
 #   tools/cuda/build.sh [cargo build args...]     e.g. tools/cuda/build.sh --release
 #   GPCR_CUDA_CACHE   toolchain cache (default ~/.cache/gpcr-cuda-13.0)
-#   GPCR_CUDA_TARGET  cargo target folder (default target/cuda: its own, so CPU builds stay warm)
+#   GPCR_CUDA_TARGET  cargo target folder (default: in the cache, shared by every clone on this
+#                     machine, so CI's fresh clones rebuild only the workspace's own crates, not
+#                     candle's kernels: ~20 min cold on 2 cores, most of it nvcc)
 #   CUDA_COMPUTE_CAP  GPU architecture of the kernels (default 90: H100/H200)
 #   GPCR_CUDA_ONLY_TOOLCHAIN=1  install the toolchain and print its environment, build nothing
 set -euo pipefail
@@ -57,4 +59,4 @@ if [ "${GPCR_CUDA_ONLY_TOOLCHAIN:-0}" = 1 ]; then
     exit 0
 fi
 nvcc --version | tail -1 >&2
-exec cargo build --locked --features cuda -p gpcr --target-dir "${GPCR_CUDA_TARGET:-target/cuda}" "$@"
+exec cargo build --locked --features cuda -p gpcr --target-dir "${GPCR_CUDA_TARGET:-$cache/target}" "$@"

@@ -15,8 +15,12 @@ COPY . .
 # The workspace (crates/ + the top package); only the binary is built.
 RUN cargo build --release --locked -p gpcr && strip target/release/gpcr
 
-FROM nvidia/cuda:12.4.1-devel-ubuntu22.04 AS build-cuda
+# CUDA 13.0, as tools/cuda/build.sh pins: driver 580 and newer run it (PTX from a newer nvcc is
+# refused by an older driver). No GPU at build time: the kernels' architecture is given.
+FROM nvidia/cuda:13.0.0-devel-ubuntu24.04 AS build-cuda
 ARG RUST_VERSION
+ARG CUDA_COMPUTE_CAP=90
+ENV CUDA_COMPUTE_CAP=${CUDA_COMPUTE_CAP}
 RUN apt-get update && apt-get install -y --no-install-recommends curl ca-certificates build-essential pkg-config \
     && rm -rf /var/lib/apt/lists/* \
     && curl -sSf https://sh.rustup.rs | sh -s -- -y --profile minimal --default-toolchain ${RUST_VERSION}
@@ -28,7 +32,7 @@ RUN cargo build --release --locked -p gpcr --features cuda && strip target/relea
 FROM build-${VARIANT} AS build
 
 FROM debian:bookworm-slim AS runtime-cpu
-FROM nvidia/cuda:12.4.1-runtime-ubuntu22.04 AS runtime-cuda
+FROM nvidia/cuda:13.0.0-runtime-ubuntu24.04 AS runtime-cuda
 
 FROM runtime-${VARIANT}
 RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin gpcr \

@@ -232,6 +232,24 @@ fn a_server_behind_a_token_takes_gpcr_server_token() {
     assert!(right.status.success(), "{}", text(&right.stderr));
     // A single pair folder's id is its folder's name.
     assert_near_truth(&suite, &by_id(&lines(&out)));
+    // Explicit files: the options carry what a folder's camera.json would.
+    let (s, t) = (pair.join("source.depth.png"), pair.join("target.depth.png"));
+    let files = dir.path().join("files.jsonl");
+    let run = gpcr()
+        .args(["submit", "--server", &server.base, "--out"])
+        .arg(&files)
+        .arg("--pair")
+        .args([&s, &t])
+        .args(["--options", &synthetic_options(5)])
+        .env("GPCR_SERVER_TOKEN", "s3cret")
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let line = &lines(&files)[0];
+    assert_eq!(line["id"].as_str(), Some(format!("{} -> {}", s.display(), t.display()).as_str()));
+    let rows: [[f64; 4]; 4] = serde_json::from_value(line["transform"].clone()).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&rows), &read_matrix(&pair.join("gt.txt")).unwrap());
+    assert!(re < 2.0 && te < 0.05, "explicit files: {re} deg, {te} m");
 }
 
 #[test]

@@ -6,5 +6,5 @@
 
 pub use gpcr_engine::{self as engine, config};
 pub use gpcr_geometry::{Error, ErrorCode, Result, camera, cloud, error, eval, register, synth};
-pub use gpcr_models::{features, generate};
+pub use gpcr_models::{device, features, generate};
 pub use gpcr_server as server;

@@ -303,3 +303,38 @@ fn a_voxel_that_keeps_too_many_descriptor_points_is_refused_before_matching() {
         "{err}"
     );
 }
+
+/// A GPU asked of a binary built without CUDA stops the start (server) or the run (CLI) with a
+/// message naming the setting and how to get a CUDA build; an unknown device names the choices.
+#[test]
+fn a_device_this_build_cannot_drive_stops_the_start_naming_it() {
+    if gpcr::device::HAS_CUDA {
+        return loud_skip("a CUDA build may have the GPU this test asks for");
+    }
+    let serve =
+        gpcr().args(["serve", "--bind", "127.0.0.1:0"]).env("GPCR_MODELS__DEVICE", "cuda").output().unwrap();
+    let err = String::from_utf8_lossy(&serve.stderr);
+    assert_eq!(serve.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("device cuda:0")
+            && err.contains("built without CUDA")
+            && err.contains("--features cuda"),
+        "{err}"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let (s, t, k) = sample_pngs(dir.path(), 1);
+    let run =
+        gpcr().args(["register", "--intrinsics", &k, "--device", "cuda:1"]).arg(&s).arg(&t).output().unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(2), "{err}");
+    assert!(err.contains("device cuda:1") && err.contains("built without CUDA"), "{err}");
+    let bad =
+        gpcr().args(["serve", "--bind", "127.0.0.1:0"]).env("GPCR_MODELS__DEVICE", "tpu").output().unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert_eq!(bad.status.code(), Some(2), "{err}");
+    assert!(err.contains("tpu") && err.contains("cuda:N"), "{err}");
+    // The CPU, asked for by name, works.
+    let cpu =
+        gpcr().args(["register", "--intrinsics", &k, "--device", "cpu"]).arg(&s).arg(&t).output().unwrap();
+    assert!(cpu.status.success(), "{}", String::from_utf8_lossy(&cpu.stderr));
+}

@@ -186,7 +186,15 @@ async fn cors_answers_preflight_for_listed_origins_only() {
     // A simple request from the listed origin: the grant and the headers a client reads.
     let resp = http.get(srv.url("/v1/models")).header("origin", "https://app.example").send().await.unwrap();
     assert_eq!(resp.headers()["access-control-allow-origin"], "https://app.example");
-    let exposed = resp.headers()["access-control-expose-headers"].to_str().unwrap().to_ascii_lowercase();
+    let exposed_headers = resp.headers().clone();
+    let models: serde_json::Value = resp.json().await.unwrap();
+    // Where the models run, as `models.device = "auto"` resolved it on this build and machine.
+    if !gpcr::device::HAS_CUDA {
+        assert_eq!((&models["device"], &models["dtype"]), (&"cpu".into(), &"f32".into()), "{models}");
+        assert_eq!(models["models"][0]["device"], "cpu", "{models}");
+    }
+    let resp_headers = exposed_headers;
+    let exposed = resp_headers["access-control-expose-headers"].to_str().unwrap().to_ascii_lowercase();
     assert!(
         exposed.contains("retry-after") && exposed.contains("location") && exposed.contains("x-request-id"),
         "{exposed}"

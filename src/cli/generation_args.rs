@@ -5,6 +5,7 @@
 
 use clap::Args;
 use gpcr::config::Settings;
+use gpcr::engine::choices::DeviceChoice;
 use gpcr::engine::{LoadedModels, ModelConfig, Registrar, RequestDefaults, RequestOptions};
 use gpcr::error::{Error, Result};
 use gpcr::generate::{Precision, SamplerKind};
@@ -73,6 +74,10 @@ pub struct DiffusionFlags {
     /// Compute precision: f32 (default; the fastest on CPUs), f16 or bf16 (for the cuda build).
     #[arg(long, default_value = "f32")]
     pub dtype: Precision,
+    /// Where the models run: auto (a GPU when this build has CUDA and the machine one, else the
+    /// CPU), cpu, cuda or cuda:N.
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
 }
 
 impl DiffusionFlags {
@@ -98,6 +103,7 @@ impl GenerationFlags {
             sd: self.sd.clone(),
             controlnet: self.controlnet.clone(),
             precision: self.diffusion.dtype,
+            device: self.diffusion.device,
             dinov2: self.dinov2.clone(),
             generation_hint: "pass --sd SD_DIR --controlnet CN_DIR with diffusers-layout folders (e.g. from \
                               `gpcr models fetch`), or `gpcr models init-tiny DIR` for a tiny random model"

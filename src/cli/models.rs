@@ -3,7 +3,7 @@
 
 use clap::{Args, Subcommand};
 use gpcr::error::Result;
-use gpcr::generate::{Generator, default_device, tiny};
+use gpcr::generate::{Generator, tiny};
 use std::path::PathBuf;
 
 #[derive(Args, Debug)]
@@ -27,6 +27,9 @@ pub enum ModelsCommand {
         sd: PathBuf,
         #[arg(long)]
         controlnet: PathBuf,
+        /// Where to load them: auto, cpu, cuda or cuda:N.
+        #[arg(long, default_value = "auto")]
+        device: gpcr::engine::choices::DeviceChoice,
     },
     /// Download SD 1.5 and a depth ControlNet from the Hugging Face Hub (needs the `fetch`
     /// feature and a network).
@@ -78,8 +81,8 @@ pub fn run(a: ModelsArgs) -> Result<i32> {
             );
             Ok(0)
         }
-        ModelsCommand::Check { sd, controlnet } => {
-            let g = Generator::load(&sd, &controlnet, &default_device(), candle_core::DType::F32)?;
+        ModelsCommand::Check { sd, controlnet, device } => {
+            let g = Generator::load(&sd, &controlnet, &device.open()?, candle_core::DType::F32)?;
             println!("{}", serde_json::to_string_pretty(&g.info).unwrap_or_default());
             Ok(0)
         }

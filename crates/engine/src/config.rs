@@ -131,6 +131,9 @@ pub struct ModelSettings {
     pub sd: String,
     pub controlnet: String,
     pub dtype: Precision,
+    /// Where the models run: auto, cpu, cuda or cuda:N.
+    #[serde(default)]
+    pub device: crate::device::DeviceChoice,
     pub dinov2: String,
     /// ALIKE weights folder (or one `.pth`) and the size loaded from a folder.
     pub alike: String,

@@ -26,6 +26,7 @@ pub use worker::{Runner, run_plan};
 /// The choices a request names, for the layers above that must not reach the model layer
 /// itself (the server never touches tensors): the plain enums only.
 pub mod choices {
+    pub use crate::device::DeviceChoice;
     pub use crate::features::{FusionStrategy, ImageBackend, ImageSource};
     pub use crate::generate::{Precision, SamplerKind};
     pub use crate::register::params::Method;
@@ -34,4 +35,4 @@ pub mod choices {
 
 // The layers below under their usual names.
 use gpcr_geometry::{camera, cloud, error, register};
-use gpcr_models::{features, generate};
+use gpcr_models::{device, features, generate};

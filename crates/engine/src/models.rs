@@ -1,12 +1,13 @@
 //! The loaded models and what they make possible: loaded once (by the server at start, by
 //! `gpcr register` / `gpcr eval` once per run), then shared by every registration.
 
+use crate::device::{DeviceChoice, device_name};
 use crate::error::{Error, ErrorCode, Result};
 use crate::features::alike::{Alike, AlikeSize};
 use crate::features::dinov2::Dinov2;
 use crate::features::xfeat::Xfeat;
 use crate::features::{FeatureModels, ImageBackend, backend::available};
-use crate::generate::{Generator, Precision, default_device};
+use crate::generate::{Generator, Precision};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -20,6 +21,8 @@ pub struct ModelConfig {
     pub sd: Option<PathBuf>,
     pub controlnet: Option<PathBuf>,
     pub precision: Precision,
+    /// Where the models run: `models.device` / `--device`.
+    pub device: DeviceChoice,
     /// DINOv2 weights folder (transformers or torch-hub layout).
     pub dinov2: Option<PathBuf>,
     /// How to turn generation on, e.g. "set models.sd and models.controlnet".
@@ -49,6 +52,9 @@ pub struct ModelInfo {
     pub licence: Option<String>,
     /// Parameters of the loaded network (tensor elements in its weights).
     pub parameters: Option<usize>,
+    /// Where a loaded model runs (`cpu`, `cuda:N`).
+    #[serde(default)]
+    pub device: Option<String>,
 }
 
 /// What the loaded models allow (worker replicas advertise it to api replicas through the
@@ -66,6 +72,11 @@ pub struct Capabilities {
     /// Image-feature backends these models can run.
     pub image_features: Vec<ImageBackend>,
     pub models: Vec<ModelInfo>,
+    /// The device of `models.device` (`cpu`, `cuda:N`) and the diffusion models' precision.
+    #[serde(default)]
+    pub device: String,
+    #[serde(default)]
+    pub dtype: Precision,
 }
 
 /// The models, loaded, with what they allow.
@@ -92,7 +103,10 @@ impl LoadedModels {
     /// (the caller asked for them), with the loader's message naming the file.
     pub fn load(cfg: &ModelConfig) -> Result<LoadedModels> {
         let t0 = Instant::now();
-        let device = default_device();
+        let device = cfg.device.open()?;
+        let on_device = Some(device_name(&device));
+        // ALIKE and XFeat run on the project's own CPU convolution kernels, whatever the device.
+        let on_cpu = Some("cpu".to_string());
         let mut features = FeatureModels::default();
         let mut models = vec![ModelInfo {
             name: "fpfh-kcore-ransac-gicp".into(),
@@ -102,6 +116,7 @@ impl LoadedModels {
             reason: None,
             licence: None,
             parameters: None,
+            device: on_cpu.clone(),
         }];
         let generation_reason = match (&cfg.sd, &cfg.controlnet) {
             (Some(sd), Some(cn)) => {
@@ -116,6 +131,7 @@ impl LoadedModels {
                     reason: None,
                     licence: None,
                     parameters: None,
+                    device: on_device.clone(),
                 });
                 None
             }
@@ -142,6 +158,7 @@ impl LoadedModels {
                     reason: None,
                     licence: None,
                     parameters: None,
+                    device: on_device.clone(),
                 });
                 None
             }
@@ -163,6 +180,7 @@ impl LoadedModels {
                     reason: None,
                     licence: Some(ALIKE_LICENCE.into()),
                     parameters: Some(m.parameters()),
+                    device: on_cpu.clone(),
                 });
                 features.alike = Some(Arc::new(m));
                 None
@@ -188,6 +206,7 @@ impl LoadedModels {
                     reason: None,
                     licence: Some(XFEAT_LICENCE.into()),
                     parameters: Some(m.parameters()),
+                    device: on_cpu.clone(),
                 });
                 features.xfeat = Some(Arc::new(m));
                 None
@@ -220,6 +239,8 @@ impl LoadedModels {
             xfeat_reason,
             image_features,
             models,
+            device: device_name(&device),
+            dtype: cfg.precision,
         };
         Ok(LoadedModels { features, capabilities, load_seconds: t0.elapsed().as_secs_f64() })
     }
@@ -234,6 +255,7 @@ fn not_loaded(name: &str, kind: &str, why: &str) -> ModelInfo {
         reason: Some(why.to_string()),
         licence: None,
         parameters: None,
+        device: None,
     }
 }
 

@@ -3,6 +3,7 @@
 //! geometric descriptors (`features`: colour, keypoints, DINOv2, SD decoder features).
 //! It sits on `gpcr-geometry` and knows nothing about jobs or HTTP.
 
+pub mod device;
 pub mod features;
 pub mod generate;
 

@@ -81,6 +81,7 @@ fn model_config(s: &Settings) -> ModelConfig {
         sd: dir(&s.models.sd),
         controlnet: dir(&s.models.controlnet),
         precision: s.models.dtype,
+        device: s.models.device,
         dinov2: dir(&s.models.dinov2),
         generation_hint: "set models.sd and models.controlnet (GPCR_MODELS__SD, GPCR_MODELS__CONTROLNET) to \
                           diffusers-layout folders of Stable Diffusion 1.5 and a depth ControlNet"

@@ -122,12 +122,15 @@ pub struct ModelView {
     /// Parameters of the loaded network.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub parameters: Option<usize>,
+    /// Where the loaded model runs: `cpu` or `cuda:N`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
 }
 
 /// What the loaded models allow.
 #[derive(Serialize, ToSchema)]
 #[schema(as = Capabilities)]
-#[schema(examples(json!({"generation": false, "generation_reason": "no diffusion weights configured: set models.sd and models.controlnet", "image_features": ["color", "keypoints"], "models": [{"name": "fpfh-kcore-ransac-gicp", "kind": "geometric registration", "loaded": true}], "defaults": {"method": "auto", "refine": "auto", "voxel": 0.0, "seed": 0, "correspondences": 1000}})))]
+#[schema(examples(json!({"generation": false, "generation_reason": "no diffusion weights configured: set models.sd and models.controlnet", "image_features": ["color", "keypoints"], "models": [{"name": "fpfh-kcore-ransac-gicp", "kind": "geometric registration", "loaded": true, "device": "cpu"}], "device": "cpu", "dtype": "f32", "defaults": {"method": "auto", "refine": "auto", "voxel": 0.0, "seed": 0, "correspondences": 1000}})))]
 pub struct CapabilitiesView {
     pub generation: bool,
     /// Why generation is off, when it is.
@@ -138,6 +141,11 @@ pub struct CapabilitiesView {
     #[schema(value_type = Vec<String>)]
     pub image_features: Vec<crate::engine::choices::ImageBackend>,
     pub models: Vec<ModelView>,
+    /// `models.device` resolved: `cpu` or `cuda:N`.
+    pub device: String,
+    /// Precision of the diffusion models (`models.dtype`).
+    #[schema(value_type = String)]
+    pub dtype: crate::engine::choices::Precision,
     /// What the options a request leaves out become on this server (`[registration]`).
     pub defaults: DefaultsView,
 }
@@ -163,12 +171,15 @@ impl CapabilitiesView {
             reason: m.reason.clone(),
             licence: m.licence.clone(),
             parameters: m.parameters,
+            device: m.device.clone(),
         };
         CapabilitiesView {
             generation: c.generation,
             generation_reason: c.generation_reason.clone(),
             image_features: c.image_features.clone(),
             models: c.models.iter().map(model).collect(),
+            device: c.device.clone(),
+            dtype: c.dtype,
             defaults: DefaultsView {
                 method: d.method,
                 refine: d.refine,

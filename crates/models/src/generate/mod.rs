@@ -97,12 +97,8 @@ impl Precision {
     }
 }
 
-/// The device models run on: the first CUDA GPU when built with the `cuda` feature and one is
-/// present, else the CPU.
+/// The device models run on by default (`models.device = "auto"`): the first CUDA GPU when
+/// built with the `cuda` feature and one is present, else the CPU.
 pub fn default_device() -> candle_core::Device {
-    #[cfg(feature = "cuda")]
-    if let Ok(d) = candle_core::Device::new_cuda(0) {
-        return d;
-    }
-    candle_core::Device::Cpu
+    crate::device::DeviceChoice::Auto.open().unwrap_or(candle_core::Device::Cpu)
 }

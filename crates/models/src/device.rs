@@ -1,0 +1,125 @@
+//! Where the models run (`models.device`, `--device`): one choice, resolved once when the models
+//! are loaded, so that no model picks a device of its own.
+
+use crate::error::{Error, ErrorCode, Result};
+use candle_core::Device;
+
+/// `auto` (the first GPU when this binary has CUDA and the machine one, else the CPU), `cpu`,
+/// `cuda` (GPU 0) or `cuda:N`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum DeviceChoice {
+    #[default]
+    Auto,
+    Cpu,
+    Cuda(usize),
+}
+
+/// Whether this binary was built with the `cuda` feature.
+pub const HAS_CUDA: bool = cfg!(feature = "cuda");
+
+impl std::str::FromStr for DeviceChoice {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let t = s.trim().to_ascii_lowercase();
+        match t.as_str() {
+            "auto" => Ok(DeviceChoice::Auto),
+            "cpu" => Ok(DeviceChoice::Cpu),
+            "cuda" | "gpu" => Ok(DeviceChoice::Cuda(0)),
+            _ => t
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(DeviceChoice::Cuda)
+                .ok_or_else(|| format!("device {s:?}: expected auto, cpu, cuda or cuda:N")),
+        }
+    }
+}
+
+impl std::fmt::Display for DeviceChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DeviceChoice::Auto => f.write_str("auto"),
+            DeviceChoice::Cpu => f.write_str("cpu"),
+            DeviceChoice::Cuda(n) => write!(f, "cuda:{n}"),
+        }
+    }
+}
+
+impl TryFrom<String> for DeviceChoice {
+    type Error = String;
+    fn try_from(s: String) -> std::result::Result<Self, String> {
+        s.parse()
+    }
+}
+
+impl From<DeviceChoice> for String {
+    fn from(d: DeviceChoice) -> String {
+        d.to_string()
+    }
+}
+
+impl DeviceChoice {
+    /// The device itself. Asking for a GPU that this binary cannot drive, or that the machine
+    /// lacks, is an error that says which (never a silent fall-back to the CPU).
+    pub fn open(self) -> Result<Device> {
+        match self {
+            DeviceChoice::Cpu => Ok(Device::Cpu),
+            DeviceChoice::Auto if !HAS_CUDA => Ok(Device::Cpu),
+            DeviceChoice::Auto => Ok(Device::new_cuda(0).unwrap_or(Device::Cpu)),
+            DeviceChoice::Cuda(_) if !HAS_CUDA => Err(Error::new(
+                ErrorCode::InvalidArgument,
+                format!(
+                    "device {self}: this gpcr was built without CUDA: build it with `--features cuda` \
+                     (tools/cuda/build.sh does without a toolkit), or use device cpu"
+                ),
+            )
+            .with("field", "device")
+            .with("value", self.to_string())),
+            DeviceChoice::Cuda(n) => Device::new_cuda(n).map_err(|e| {
+                Error::new(ErrorCode::ModelUnavailable, format!("device {self}: no usable CUDA GPU {n}: {e}"))
+                    .with("field", "device")
+                    .with("value", self.to_string())
+            }),
+        }
+    }
+}
+
+/// How a device is reported (`/v1/models`, logs): `cpu` or `cuda:N`.
+pub fn device_name(d: &Device) -> String {
+    match d.location() {
+        candle_core::DeviceLocation::Cpu => "cpu".into(),
+        candle_core::DeviceLocation::Cuda { gpu_id } => format!("cuda:{gpu_id}"),
+        other => format!("{other:?}").to_lowercase(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn choices_parse_print_and_open_or_say_why_not() {
+        for (text, want) in [
+            ("auto", DeviceChoice::Auto),
+            ("CPU", DeviceChoice::Cpu),
+            ("cuda", DeviceChoice::Cuda(0)),
+            ("cuda:3", DeviceChoice::Cuda(3)),
+        ] {
+            assert_eq!(text.parse::<DeviceChoice>().unwrap(), want);
+            assert_eq!(want.to_string().parse::<DeviceChoice>().unwrap(), want);
+        }
+        let e = "tpu".parse::<DeviceChoice>().unwrap_err();
+        assert!(e.contains("\"tpu\"") && e.contains("cuda:N"), "{e}");
+        assert!("cuda:x".parse::<DeviceChoice>().is_err());
+        assert_eq!(device_name(&DeviceChoice::Cpu.open().unwrap()), "cpu");
+        if !HAS_CUDA {
+            assert!(DeviceChoice::Auto.open().unwrap().is_cpu(), "auto is the CPU without CUDA");
+            let e = DeviceChoice::Cuda(0).open().unwrap_err();
+            assert_eq!(e.code, ErrorCode::InvalidArgument);
+            assert!(
+                e.message.contains("built without CUDA") && e.message.contains("--features cuda"),
+                "{e:?}"
+            );
+        }
+    }
+}

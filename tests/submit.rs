@@ -152,18 +152,23 @@ fn an_interrupted_run_resumes_without_sending_any_pair_twice() {
     let server = ServeProcess::start(&[]);
     let out = dir.path().join("r.jsonl");
     let args = ["--concurrency", "2", "--options", SLOW];
+    let journal = dir.path().join("r.jsonl.jobs");
+    let journaled = || std::fs::read_to_string(&journal).map_or(0, |t| t.lines().count());
     let mut first = submit(&server.base, &out, &args, &suite).stderr(Stdio::null()).spawn().unwrap();
-    wait_for_lines(&out, 1, Duration::from_secs(180));
+    // Interrupted with a pair finished and both places taken by accepted, journaled jobs: not
+    // in the few milliseconds between a 202 and its journal line (a pair accepted there is
+    // sent again on resume: the one duplicate the journal cannot prevent).
+    let deadline = Instant::now() + Duration::from_secs(180);
+    while !(!lines(&out).is_empty() && journaled() == lines(&out).len() + 2) {
+        assert!(Instant::now() < deadline, "the run never had a pair done and two in flight");
+        std::thread::sleep(Duration::from_millis(5));
+    }
     // As a dropped SSH session or a Ctrl-C would: no chance to tidy up.
     first.kill().unwrap();
     first.wait().unwrap();
     let before = lines(&out);
     assert!(before.len() < 4, "the run ended before it could be interrupted");
-    let journal = dir.path().join("r.jsonl.jobs");
-    assert!(
-        std::fs::read_to_string(&journal).unwrap().lines().count() > before.len(),
-        "in-flight jobs journaled"
-    );
+    assert!(journaled() > before.len(), "in-flight jobs journaled");
     let again = submit(&server.base, &out, &args, &suite).output().unwrap();
     let stderr = text(&again.stderr);
     assert!(again.status.success(), "{stderr}");
@@ -279,10 +284,11 @@ fn a_server_that_starts_late_and_restarts_midway_loses_no_pair() {
     assert_eq!(all.len(), 4, "{stderr}");
     assert_near_truth(&suite, &all);
     assert!(retried(&all, "resubmits") >= 1, "the killed server's jobs were sent again: {stderr}");
-    assert!(retried(&all, "reconnects") >= 1, "the client waited for the restart: {stderr}");
+    // The run's reconnections include the wait for the late start (a pair's own may or may not
+    // meet the restart: the new server can be up before it asks again).
     let sent_again = posts(&restarted, 202);
     assert!((1..4).contains(&sent_again), "only what the first server had not finished: {sent_again}");
-    assert!(!stderr.contains(" 0 reconnections"), "{stderr}");
+    assert!(!stderr.contains(" 0 reconnections"), "the client waited for the server: {stderr}");
 }
 
 #[test]

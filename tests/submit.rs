@@ -159,7 +159,14 @@ fn an_interrupted_run_resumes_without_sending_any_pair_twice() {
     // in the few milliseconds between a 202 and its journal line (a pair accepted there is
     // sent again on resume: the one duplicate the journal cannot prevent).
     let deadline = Instant::now() + Duration::from_secs(180);
-    while !(!lines(&out).is_empty() && journaled() == lines(&out).len() + 2) {
+    loop {
+        // The journal first: if it then holds two more than the lines, both places were taken
+        // by accepted jobs when it was read, and no pair has finished since.
+        let accepted = journaled();
+        let done = lines(&out).len();
+        if done >= 1 && accepted == done + 2 {
+            break;
+        }
         assert!(Instant::now() < deadline, "the run never had a pair done and two in flight");
         std::thread::sleep(Duration::from_millis(5));
     }

@@ -338,3 +338,31 @@ fn a_device_this_build_cannot_drive_stops_the_start_naming_it() {
         gpcr().args(["register", "--intrinsics", &k, "--device", "cpu"]).arg(&s).arg(&t).output().unwrap();
     assert!(cpu.status.success(), "{}", String::from_utf8_lossy(&cpu.stderr));
 }
+
+/// `gpcr bench generation` on the tiny model: the JSON names the device and precision it ran
+/// with, and the step took time; f16 runs too (a GPU's precision, slower on a CPU).
+#[test]
+fn bench_generation_reports_its_device_and_precision() {
+    for dtype in ["f32", "f16"] {
+        let out = gpcr()
+            .args([
+                "bench",
+                "generation",
+                "--view",
+                "64",
+                "--tiny",
+                "--json",
+                "--device",
+                "cpu",
+                "--dtype",
+                dtype,
+            ])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let g = &doc["gpcr"];
+        assert_eq!((g["device"].as_str(), g["dtype"].as_str()), (Some("cpu"), Some(dtype)), "{g}");
+        assert!(g["seconds"].as_f64().unwrap() > 0.0, "{g}");
+    }
+}

@@ -62,6 +62,41 @@ pub struct GenerationBench {
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub json: bool,
+    /// Where to run: auto, cpu, cuda or cuda:N (timings wait for the device to finish).
+    #[arg(long, default_value = "auto")]
+    pub device: gpcr::engine::choices::DeviceChoice,
+    /// Precision of the weights and activations: f32, f16 or bf16 (a GPU's).
+    #[arg(long, default_value = "f32")]
+    pub dtype: gpcr::generate::Precision,
+}
+
+/// The bench's device and precision, and a seeded input put there.
+struct Placement {
+    device: Device,
+    dtype: DType,
+}
+
+impl Placement {
+    fn of(b: &GenerationBench) -> Result<Placement> {
+        let device = b.device.open()?;
+        if device.is_cpu() && b.dtype == gpcr::generate::Precision::Bf16 {
+            return Err(Error::invalid_argument(
+                "dtype",
+                "bf16",
+                "candle has no bf16 matrix product on the CPU: use f32 (the fastest on CPUs) or f16",
+            ));
+        }
+        Ok(Placement { device, dtype: b.dtype.dtype() })
+    }
+
+    fn put(&self, t: Tensor) -> Result<Tensor> {
+        t.to_device(&self.device).and_then(|t| t.to_dtype(self.dtype)).map_err(run_err("bench input"))
+    }
+
+    /// Wait for the device's queued work, so that a time taken after it is the work's own.
+    fn sync(&self) -> Result<()> {
+        self.device.synchronize().map_err(run_err("device synchronize"))
+    }
 }
 
 /// (VmRSS, VmHWM) of this process in bytes (Linux; 0 elsewhere).
@@ -109,7 +144,8 @@ fn generation(b: GenerationBench) -> Result<i32> {
     if b.view == 0 || !b.view.is_multiple_of(8) {
         return Err(Error::invalid_argument("view", b.view, "must be a positive multiple of 8"));
     }
-    let dev = Device::Cpu;
+    let at = Placement::of(&b)?;
+    let (dev, dtype) = (at.device.clone(), at.dtype);
     let t_load = Instant::now();
     let real = !b.random_weights && b.sd.is_some() && b.controlnet.is_some();
     if b.vae_only {
@@ -127,11 +163,11 @@ fn generation(b: GenerationBench) -> Result<i32> {
     }
     let (unet, cn): (UNet, Option<ControlNet>) = if real {
         let sd = b.sd.as_ref().map(|p| p.join("unet")).unwrap_or_default();
-        let unet = build_unet(&sd, &dev, DType::F32)?;
+        let unet = build_unet(&sd, &dev, dtype)?;
         let cn = if b.unet_only {
             None
         } else {
-            Some(build_controlnet(b.controlnet.as_ref().unwrap_or(&sd), &dev, DType::F32)?)
+            Some(build_controlnet(b.controlnet.as_ref().unwrap_or(&sd), &dev, dtype)?)
         };
         (unet, cn)
     } else {
@@ -141,12 +177,12 @@ fn generation(b: GenerationBench) -> Result<i32> {
             (tiny::sd15_unet_config(), tiny::sd15_controlnet_config())
         };
         // Plain tensors from a seeded generator (never `Var`s: nothing autograd-related stays alive).
-        let (vb, _) = RandomBackend::var_builder(1, false, &dev, DType::F32);
+        let (vb, _) = RandomBackend::var_builder(1, false, &dev, dtype);
         let unet = UNet::new(vb, parse::<UNetConfig>(ucfg)?).map_err(run_err("random UNet"))?;
         let cn = if b.unet_only {
             None
         } else {
-            let (vb, _) = RandomBackend::var_builder(2, false, &dev, DType::F32);
+            let (vb, _) = RandomBackend::var_builder(2, false, &dev, dtype);
             Some(
                 ControlNet::new(vb, parse::<ControlNetConfig>(ccfg)?)
                     .map_err(run_err("random ControlNet"))?,
@@ -159,9 +195,10 @@ fn generation(b: GenerationBench) -> Result<i32> {
     let cross = unet.config.base.cross_attention_dim;
     let (h, w) = (2 * b.view / 8, b.view / 8);
     // CFG: the unconditional and the conditional row of one pair.
-    let x = randn(&[2, 4, h, w], 3, 1.0)?;
-    let ctx = randn(&[2, 77, cross], 4, 1.0)?;
-    let cond = randn(&[2, 3, 2 * b.view, b.view], 5, 0.5)?.abs().map_err(run_err("cond"))?;
+    let x = at.put(randn(&[2, 4, h, w], 3, 1.0)?)?;
+    let ctx = at.put(randn(&[2, 77, cross], 4, 1.0)?)?;
+    let cond = at.put(randn(&[2, 3, 2 * b.view, b.view], 5, 0.5)?.abs().map_err(run_err("cond"))?)?;
+    at.sync()?;
     profile::enable(true);
 
     let mut best = (f64::INFINITY, 0.0, 0.0);
@@ -174,9 +211,11 @@ fn generation(b: GenerationBench) -> Result<i32> {
             Some(cn) => Some(cn.forward(&x, 501.0, &ctx, &cond, 1.0).map_err(run_err("ControlNet"))?),
             None => None,
         };
+        at.sync()?;
         let t1 = Instant::now();
         let eps = unet.forward(&x, 501.0, &ctx, res.as_ref()).map_err(run_err("UNet"))?;
         let _ = eps.sum_all().map_err(run_err("sum"))?;
+        at.sync()?;
         let (cn_s, unet_s) = ((t1 - t0).as_secs_f64(), t1.elapsed().as_secs_f64());
         best_cpu = best_cpu.min(cpu_seconds() - c0);
         if cn_s + unet_s < best.0 {
@@ -188,6 +227,8 @@ fn generation(b: GenerationBench) -> Result<i32> {
     let (_, peak) = rss();
     let ours = serde_json::json!({
         "impl": "gpcr (candle 0.11.1)",
+        "device": gpcr::device::device_name(&dev),
+        "dtype": b.dtype.to_string(),
         "view": b.view,
         "canvas": [2 * b.view, b.view],
         "model": if b.tiny { "tiny" } else if real { "weights" } else { "sd15-random" },
@@ -282,18 +323,21 @@ fn generation(b: GenerationBench) -> Result<i32> {
 fn time_vae(b: &GenerationBench, real: bool, x: &Tensor) -> Result<f64> {
     use gpcr::generate::config::VaeConfig;
     use gpcr::generate::vae::{Vae, build_vae};
+    let at = Placement::of(b)?;
     let vae = if real {
-        build_vae(&b.sd.as_ref().map(|p| p.join("vae")).unwrap_or_default(), &Device::Cpu, DType::F32)?
+        build_vae(&b.sd.as_ref().map(|p| p.join("vae")).unwrap_or_default(), &at.device, at.dtype)?
     } else {
         let cfg = if b.tiny { tiny::tiny_vae_config() } else { tiny::sd15_vae_config() };
-        let (vb, _) = RandomBackend::var_builder(6, false, &Device::Cpu, DType::F32);
+        let (vb, _) = RandomBackend::var_builder(6, false, &at.device, at.dtype);
         Vae::new(vb, parse::<VaeConfig>(cfg)?).map_err(run_err("random VAE"))?
     };
-    let z = x.narrow(0, 0, 1).map_err(run_err("latents"))?;
+    let z = at.put(x.narrow(0, 0, 1).map_err(run_err("latents"))?)?;
+    at.sync()?;
     profile::reset();
     let t = Instant::now();
     let img = vae.decode(&z).map_err(run_err("VAE decode"))?;
     let _ = img.sum_all().map_err(run_err("sum"))?;
+    at.sync()?;
     let s = t.elapsed().as_secs_f64();
     if !b.json {
         println!("VAE decode profile:");

@@ -18,7 +18,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 
-cache="${GPCR_CUDA_CACHE:-$HOME/.cache/gpcr-cuda-13.0}"
+cache="${GPCR_CUDA_CACHE:-${HOME:-/root}/.cache/gpcr-cuda-13.0}"
 wheels=(
     nvidia-cuda-nvcc==13.0.88 nvidia-nvvm==13.0.88 nvidia-cuda-crt==13.0.88
     nvidia-cuda-runtime==13.0.96 nvidia-cuda-cccl==13.0.85 nvidia-cuda-nvrtc==13.0.88

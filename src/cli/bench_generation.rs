@@ -349,13 +349,23 @@ fn time_vae(b: &GenerationBench, real: bool, x: &Tensor) -> Result<f64> {
 }
 
 fn run_torch(py: &PathBuf, b: &GenerationBench) -> Result<serde_json::Value> {
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("bench/generation/bench_torch.py");
+    // The source tree this binary was built from, else the working directory's (a binary built
+    // on one machine and run from a copy of the tree on another, such as a borrowed GPU's).
+    let relative = PathBuf::from("bench/generation/bench_torch.py");
+    let built = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(&relative);
+    let script = if built.is_file() { built } else { relative };
+    // The same device and precision on both sides (torch names the GPU `cuda:N` too).
+    let device = gpcr::device::device_name(&b.device.open()?);
     let mut cmd = std::process::Command::new(py);
     cmd.arg(&script).args([
         "--view",
         &b.view.to_string(),
         "--threads",
         &rayon::current_num_threads().to_string(),
+        "--device",
+        &device,
+        "--dtype",
+        &b.dtype.to_string(),
     ]);
     if b.tiny {
         cmd.arg("--tiny");

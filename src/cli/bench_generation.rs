@@ -253,12 +253,14 @@ fn generation(b: GenerationBench) -> Result<i32> {
     }
     let gb = |x: u64| x as f64 / (1u64 << 30) as f64;
     println!(
-        "one CFG step (batch 2{}) on a {}x{} canvas, {} weights, {} threads",
+        "one CFG step (batch 2{}) on a {}x{} canvas, {} weights, {} threads, on {} in {}",
         if cn.is_some() { ", ControlNet + UNet" } else { ", UNet only" },
         2 * b.view,
         b.view,
         ours["model"].as_str().unwrap_or(""),
-        rayon::current_num_threads()
+        rayon::current_num_threads(),
+        ours["device"].as_str().unwrap_or(""),
+        b.dtype
     );
     println!(
         "gpcr:    {:>8.2} s wall, {:>7.2} s CPU   (ControlNet {:.2} s, UNet {:.2} s)   peak RSS {:.2} GiB (weights {:.2} GiB)",

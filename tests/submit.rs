@@ -101,8 +101,22 @@ fn wait_for_lines(path: &Path, n: usize, limit: Duration) {
     }
 }
 
-fn finish(child: std::process::Child) -> Output {
-    child.wait_with_output().unwrap()
+/// The end of a run across a server restart: it succeeded, its 4 pairs are near their truth, and
+/// `lost` (the jobs the restart took) were sent again. The lines and the client's stderr.
+fn every_pair_registered_again(
+    client: std::process::Child,
+    suite: &Path,
+    out: &Path,
+    lost: &str,
+) -> (BTreeMap<String, Value>, String) {
+    let run: Output = client.wait_with_output().unwrap();
+    let stderr = text(&run.stderr);
+    assert!(run.status.success(), "{stderr}");
+    let all = by_id(&lines(out));
+    assert_eq!(all.len(), 4, "{stderr}");
+    assert_near_truth(suite, &all);
+    assert!(retried(&all, "resubmits") >= 1, "{lost} were sent again: {stderr}");
+    (all, stderr)
 }
 
 #[test]
@@ -284,13 +298,7 @@ fn a_server_that_starts_late_and_restarts_midway_loses_no_pair() {
     server.child.kill().unwrap();
     server.child.wait().unwrap();
     let restarted = ServeProcess::start_on(port, &[]);
-    let run = finish(client);
-    let stderr = text(&run.stderr);
-    assert!(run.status.success(), "{stderr}");
-    let all = by_id(&lines(&out));
-    assert_eq!(all.len(), 4, "{stderr}");
-    assert_near_truth(&suite, &all);
-    assert!(retried(&all, "resubmits") >= 1, "the killed server's jobs were sent again: {stderr}");
+    let (_, stderr) = every_pair_registered_again(client, &suite, &out, "the killed server's jobs");
     // The run's reconnections include the wait for the late start (a pair's own may or may not
     // meet the restart: the new server can be up before it asks again).
     let sent_again = posts(&restarted, 202);
@@ -316,12 +324,6 @@ fn a_server_stopped_gracefully_midway_has_its_canceled_jobs_sent_again() {
     server.terminate();
     assert!(server.wait_exit(Duration::from_secs(120)).is_some(), "the server did not stop");
     let _restarted = ServeProcess::start_on(port, &[]);
-    let run = finish(client);
-    let stderr = text(&run.stderr);
-    assert!(run.status.success(), "{stderr}");
-    let all = by_id(&lines(&out));
-    assert_eq!(all.len(), 4, "{stderr}");
-    assert_near_truth(&suite, &all);
-    assert!(retried(&all, "resubmits") >= 1, "the jobs the shutdown canceled were sent again: {stderr}");
+    let (all, _) = every_pair_registered_again(client, &suite, &out, "the jobs the shutdown canceled");
     assert!(all.values().all(|l| l.get("error").is_none()), "no pair failed for the restart");
 }

@@ -78,15 +78,9 @@ struct Placement {
 
 impl Placement {
     fn of(b: &GenerationBench) -> Result<Placement> {
-        let device = b.device.open()?;
-        if device.is_cpu() && b.dtype == gpcr::generate::Precision::Bf16 {
-            return Err(Error::invalid_argument(
-                "dtype",
-                "bf16",
-                "candle has no bf16 matrix product on the CPU: use f32 (the fastest on CPUs) or f16",
-            ));
-        }
-        Ok(Placement { device, dtype: b.dtype.dtype() })
+        let (device, dtype) = (b.device.open()?, b.dtype.dtype());
+        gpcr::device::check_precision(&device, dtype)?;
+        Ok(Placement { device, dtype })
     }
 
     fn put(&self, t: Tensor) -> Result<Tensor> {

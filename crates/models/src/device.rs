@@ -84,6 +84,19 @@ impl DeviceChoice {
     }
 }
 
+/// Whether `dtype` can run on `device`: candle has no bf16 matrix product on the CPU, so bf16
+/// there is refused up front (f16 runs, slowly; f32 is the CPU's fastest).
+pub fn check_precision(device: &Device, dtype: candle_core::DType) -> Result<()> {
+    if device.is_cpu() && dtype == candle_core::DType::BF16 {
+        return Err(Error::invalid_argument(
+            "dtype",
+            "bf16",
+            "candle has no bf16 matrix product on the CPU: use f32 (the fastest on CPUs) or f16",
+        ));
+    }
+    Ok(())
+}
+
 /// How a device is reported (`/v1/models`, logs): `cpu` or `cuda:N`.
 pub fn device_name(d: &Device) -> String {
     match d.location() {

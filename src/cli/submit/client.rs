@@ -85,8 +85,8 @@ pub struct Tally {
     resubmits: AtomicU32,
 }
 
-/// Retries of one pair, by cause (written in its line).
-#[derive(Default, Clone, Copy, Debug, PartialEq, Eq)]
+/// Retries of one pair, by cause (written in its line as `retried`).
+#[derive(Default, Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 pub struct Retries {
     /// 503 answers waited out (`Retry-After`).
     pub busy: u32,

@@ -215,7 +215,7 @@ async fn register_pair(
             let mut line = result_line::registered(&pair.id, &r, generation);
             extend(
                 &mut line,
-                json!({"job": job, "wall_seconds": wall, "retries": retries.total(), "retried": retried(retries)}),
+                json!({"job": job, "wall_seconds": wall, "retries": retries.total(), "retried": retries}),
             );
             PairDone { slot, line, failure: None, seconds: Some(r.timings.total), trusted: r.success }
         }
@@ -223,15 +223,11 @@ async fn register_pair(
             let mut line = result_line::failed(&pair.id, &f.code, &f.message);
             extend(
                 &mut line,
-                json!({"status": f.status, "details": f.details, "wall_seconds": wall, "retries": retries.total(), "retried": retried(retries)}),
+                json!({"status": f.status, "details": f.details, "wall_seconds": wall, "retries": retries.total(), "retried": retries}),
             );
             PairDone { slot, line, failure: Some(f), seconds: None, trusted: false }
         }
     }
-}
-
-fn retried(r: Retries) -> Value {
-    json!({"busy": r.busy, "reconnects": r.reconnects, "resubmits": r.resubmits})
 }
 
 fn extend(line: &mut Value, more: Value) {

@@ -55,13 +55,7 @@ impl Generator {
     /// Load `sd_dir` (diffusers layout: `unet/`, `vae/`, `text_encoder/`, `tokenizer/`,
     /// `scheduler/`) and a ControlNet folder.
     pub fn load(sd_dir: &Path, controlnet_dir: &Path, device: &Device, dtype: DType) -> Result<Self> {
-        if device.is_cpu() && dtype == DType::BF16 {
-            return Err(Error::invalid_argument(
-                "dtype",
-                "bf16",
-                "candle has no bf16 matrix product on the CPU: use f32 (the fastest on CPUs) or f16",
-            ));
-        }
+        crate::device::check_precision(device, dtype)?;
         for d in [sd_dir, controlnet_dir] {
             if !d.is_dir() {
                 return Err(missing(d, if d == sd_dir { "Stable Diffusion" } else { "ControlNet" }));

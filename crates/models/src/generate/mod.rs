@@ -10,7 +10,7 @@
 //! use gpcr_models::generate::{self, GenerationParams, Generator, NoProgress, PairRequest};
 //! # fn main() -> gpcr_geometry::Result<()> {
 //! # let (source_cloud, target_cloud) = (gpcr_geometry::cloud::PointCloud::default(), gpcr_geometry::cloud::PointCloud::default());
-//! let device = generate::default_device();
+//! let device = gpcr_models::device::DeviceChoice::Auto.open()?;
 //! let g = Generator::load("sd15".as_ref(), "controlnet-depth".as_ref(), &device, candle_core::DType::F32)?;
 //! let params = GenerationParams { steps: 20, ..Default::default() }; // 512 x 512 views
 //! let (src, src_cam) = generate::render_view(&source_cloud, params.width, params.height)?;
@@ -95,10 +95,4 @@ impl Precision {
             Precision::Bf16 => candle_core::DType::BF16,
         }
     }
-}
-
-/// The device models run on by default (`models.device = "auto"`): the first CUDA GPU when
-/// built with the `cuda` feature and one is present, else the CPU.
-pub fn default_device() -> candle_core::Device {
-    crate::device::DeviceChoice::Auto.open().unwrap_or(candle_core::Device::Cpu)
 }

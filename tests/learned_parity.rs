@@ -9,7 +9,7 @@
 
 mod common;
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use common::{rel_l2, shared_models};
 use gpcr::ErrorCode;
 use gpcr::features::alike::{Alike, AlikeSize};
@@ -19,6 +19,11 @@ use std::path::PathBuf;
 use std::sync::OnceLock;
 
 const TOL: f64 = 2e-5;
+/// Half precision (f16 runs on the CPU too, slowly; a GPU also runs bf16).
+const HALF_TOL: f64 = 2e-2;
+/// On a GPU: f32 (TF32 is off in candle by default) and the half precisions.
+const GPU_PRECISIONS: [(DType, f64); 3] =
+    [(DType::F32, 1e-4), (DType::F16, HALF_TOL), (DType::BF16, HALF_TOL)];
 
 fn fixture(p: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/learned").join(p)
@@ -46,11 +51,10 @@ fn tensor(data: Vec<f32>, shape: &[usize]) -> Tensor {
     Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
 }
 
-#[test]
-fn alike_descriptor_and_score_maps_match_pytorch() {
-    require_test_models!();
+/// Every ALIKE size, placed by `place`, against PyTorch's maps within `tol`.
+fn check_alike(what: &str, tol: f64, place: impl Fn(Alike) -> Alike) {
     for size in AlikeSize::ALL {
-        let m = Alike::load(&shared_models().join("alike"), size).unwrap();
+        let m = place(Alike::load(&shared_models().join("alike"), size).unwrap());
         let (w, h) = match size {
             AlikeSize::T | AlikeSize::L => (64, 48),
             AlikeSize::S | AlikeSize::N => (32, 24),
@@ -65,16 +69,50 @@ fn alike_descriptor_and_score_maps_match_pytorch() {
                 &reference("alike", &format!("{key}/descriptors")),
             );
             let es = rel_l2(&tensor(out.scores, &[h, w]), &reference("alike", &format!("{key}/scores")));
-            eprintln!("{key}: descriptors rel L2 {ed:.2e}, scores {es:.2e}");
-            assert!(ed < TOL && es < TOL, "{key}: descriptors {ed:.3e}, scores {es:.3e} (tolerance {TOL})");
+            eprintln!("{what} {key}: descriptors rel L2 {ed:.2e}, scores {es:.2e}");
+            assert!(
+                ed < tol && es < tol,
+                "{what} {key}: descriptors {ed:.3e}, scores {es:.3e} (tolerance {tol})"
+            );
         }
     }
 }
 
 #[test]
-fn xfeat_dense_maps_match_onnxruntime() {
+fn alike_descriptor_and_score_maps_match_pytorch() {
     require_test_models!();
-    let m = Xfeat::load(&shared_models().join("xfeat/xfeat_2048_640x360.onnx")).unwrap();
+    check_alike("cpu kernels", TOL, |m| {
+        assert_eq!(m.placement(), ("cpu".to_string(), "f32"));
+        m
+    });
+}
+
+#[test]
+fn alike_as_candle_tensors_matches_pytorch_too() {
+    require_test_models!();
+    // What a GPU runs, here on the CPU: same network, candle's ops, f32 and f16.
+    check_alike("tensors on cpu", TOL, |m| m.on_tensors(&Device::Cpu, DType::F32).unwrap());
+    check_alike("f16 tensors on cpu", HALF_TOL, |m| m.on_tensors(&Device::Cpu, DType::F16).unwrap());
+}
+
+#[test]
+fn alike_on_a_cuda_gpu_matches_pytorch_in_every_precision() {
+    let Some(gpu) = common::cuda_device() else {
+        return;
+    };
+    require_test_models!();
+    for (dtype, tol) in GPU_PRECISIONS {
+        check_alike(&format!("{dtype:?} on cuda"), tol, |m| {
+            let m = m.place(&gpu, dtype).unwrap();
+            assert_eq!(m.placement(), ("cuda:0".to_string(), dtype.as_str()));
+            m
+        });
+    }
+}
+
+/// XFeat placed by `place` against onnxruntime's maps within `tol`.
+fn check_xfeat(what: &str, tol: f64, place: impl Fn(Xfeat) -> Xfeat) {
+    let m = place(Xfeat::load(&shared_models().join("xfeat/xfeat_2048_640x360.onnx")).unwrap());
     // The 27 convolutions' weights and biases: the file's 659,294 floats less 12 constants of
     // the keypoint extraction and the input norm.
     assert_eq!(m.parameters(), 659_282);
@@ -89,16 +127,43 @@ fn xfeat_dense_maps_match_onnxruntime() {
         );
         let er =
             rel_l2(&tensor(out.reliability, &[80, 44]), &reference("xfeat", &format!("{key}/reliability")));
-        eprintln!("xfeat {key}: descriptors rel L2 {ed:.2e}, reliability {er:.2e}");
-        assert!(ed < TOL && er < TOL, "{key}: descriptors {ed:.3e}, reliability {er:.3e}");
+        eprintln!("{what} xfeat {key}: descriptors rel L2 {ed:.2e}, reliability {er:.2e}");
+        assert!(ed < tol && er < tol, "{what} {key}: descriptors {ed:.3e}, reliability {er:.3e}");
         if frame == 100 {
             let ek = rel_l2(
                 &tensor(out.keypoint_logits, &[65, 80, 44]),
                 &reference("xfeat", "frame100/keypoint_logits"),
             );
-            eprintln!("xfeat {key}: keypoint logits rel L2 {ek:.2e}");
-            assert!(ek < TOL, "keypoint logits {ek:.3e}");
+            eprintln!("{what} xfeat {key}: keypoint logits rel L2 {ek:.2e}");
+            assert!(ek < tol, "{what}: keypoint logits {ek:.3e}");
         }
+    }
+}
+
+#[test]
+fn xfeat_dense_maps_match_onnxruntime() {
+    require_test_models!();
+    check_xfeat("cpu kernels", TOL, |m| {
+        assert_eq!(m.placement(), ("cpu".to_string(), "f32"));
+        m
+    });
+}
+
+#[test]
+fn xfeat_as_candle_tensors_matches_onnxruntime_too() {
+    require_test_models!();
+    check_xfeat("tensors on cpu", TOL, |m| m.on_tensors(&Device::Cpu, DType::F32).unwrap());
+    check_xfeat("f16 tensors on cpu", HALF_TOL, |m| m.on_tensors(&Device::Cpu, DType::F16).unwrap());
+}
+
+#[test]
+fn xfeat_on_a_cuda_gpu_matches_onnxruntime_in_every_precision() {
+    let Some(gpu) = common::cuda_device() else {
+        return;
+    };
+    require_test_models!();
+    for (dtype, tol) in GPU_PRECISIONS {
+        check_xfeat(&format!("{dtype:?} on cuda"), tol, |m| m.place(&gpu, dtype).unwrap());
     }
 }
 

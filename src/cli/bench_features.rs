@@ -39,6 +39,12 @@ pub struct FeaturesBench {
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub json: bool,
+    /// Where to run: auto, cpu, cuda or cuda:N (the references run on the same device).
+    #[arg(long, default_value = "cpu")]
+    pub device: gpcr::engine::choices::DeviceChoice,
+    /// Precision on a GPU: f32, f16 or bf16 (the CPU runs the project's f32 kernels).
+    #[arg(long, default_value = "f32")]
+    pub dtype: gpcr::generate::Precision,
 }
 
 /// A deterministic textured image (the networks' cost does not depend on the content).
@@ -68,7 +74,7 @@ fn time<T>(repeat: usize, mut f: impl FnMut() -> Result<T>) -> Result<f64> {
 
 /// One reference timing (a JSON line from tools/parity/*_reference.py bench).
 fn reference(py: &Path, script: &str, args: &[String]) -> Result<serde_json::Value> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tools/parity").join(script);
+    let path = super::bench_generation::repo_script(&format!("tools/parity/{script}"));
     let out = std::process::Command::new(py)
         .arg(&path)
         .arg("bench")
@@ -91,14 +97,18 @@ pub fn run(b: FeaturesBench) -> Result<i32> {
         .map_err(|e| Error::internal(format!("thread pool: {e}")))?;
     let mut rows: Vec<serde_json::Value> = Vec::new();
     let rep = b.repeat;
+    let (device, dtype) = (b.device.open()?, b.dtype.dtype());
+    gpcr::device::check_precision(&device, dtype)?;
+    let on = gpcr::device::device_name(&device);
     let common = |extra: &[&str]| -> Vec<String> {
         let mut v = vec!["--threads".to_string(), b.threads.to_string(), "--repeat".into(), rep.to_string()];
+        v.extend(["--device".to_string(), on.clone(), "--dtype".into(), b.dtype.to_string()]);
         v.extend(extra.iter().map(|s| s.to_string()));
         v
     };
     if let Some(dir) = &b.alike {
         for &size in &b.alike_sizes {
-            let m = Alike::load(dir, size)?;
+            let m = Alike::load(dir, size)?.place(&device, dtype)?;
             let img = test_image(640, 480);
             let ours = pool.install(|| time(rep, || m.dense(&img, 1)))?;
             let backend = pool.install(|| time(rep, || m.dense(&img, gpcr::features::alike::CELL_STRIDE)))?;
@@ -118,7 +128,7 @@ pub fn run(b: FeaturesBench) -> Result<i32> {
         }
     }
     if let Some(file) = &b.xfeat {
-        let m = Xfeat::load(file)?;
+        let m = Xfeat::load(file)?.place(&device, dtype)?;
         let img = test_image(640, 480);
         let ours = pool.install(|| time(rep, || m.dense(&img)))?;
         rows.push(serde_json::json!({
@@ -139,7 +149,8 @@ pub fn run(b: FeaturesBench) -> Result<i32> {
         }));
     }
     if let Some(dir) = &b.dinov2 {
-        rows.extend(dinov2_rows(dir, &b, &pool, &common(&["--weights", &dir.display().to_string()]))?);
+        let args = common(&["--weights", &dir.display().to_string()]);
+        rows.extend(dinov2_rows(dir, &b, (&device, dtype), &pool, &args)?);
     }
     if rows.is_empty() {
         return Err(Error::invalid_argument(
@@ -148,11 +159,13 @@ pub fn run(b: FeaturesBench) -> Result<i32> {
             "pass --alike DIR, --xfeat FILE and/or --dinov2 DIR",
         ));
     }
+    let precision = if device.is_cpu() { "f32".to_string() } else { b.dtype.to_string() };
     if b.json {
-        println!("{}", serde_json::json!({"threads": b.threads, "rows": rows}));
+        let out = serde_json::json!({"threads": b.threads, "device": on, "dtype": precision, "rows": rows});
+        println!("{out}");
         return Ok(0);
     }
-    println!("seconds per image, best of {rep} after 2 warm-ups, {} threads", b.threads);
+    println!("seconds per image, best of {rep} after 2 warm-ups, {} threads, {on}, {precision}", b.threads);
     println!(
         "{:<9} {:>8} {:>10} {:>12} {:>7}  reference",
         "model", "input", "gpcr s", "reference s", "ratio"
@@ -199,17 +212,22 @@ pub fn run(b: FeaturesBench) -> Result<i32> {
 fn dinov2_rows(
     dir: &Path,
     b: &FeaturesBench,
+    (device, dtype): (&candle_core::Device, candle_core::DType),
     pool: &rayon::ThreadPool,
     args: &[String],
 ) -> Result<Vec<serde_json::Value>> {
     use candle_core::Device;
     use gpcr::features::dinov2::Dinov2;
-    let m = Dinov2::load(dir, &Device::Cpu)?;
+    let m = Dinov2::load_in(dir, device, dtype)?;
     let stored = dir.join("patch_tokens.safetensors");
     let internal = |e: candle_core::Error| Error::internal(format!("{}: {e}", stored.display()));
     let (pixels, want) = if stored.is_file() {
         let t = candle_core::safetensors::load(&stored, &Device::Cpu).map_err(internal)?;
-        let px = t.get("pixel_values").map(|p| p.unsqueeze(0)).transpose().map_err(internal)?;
+        let px = t
+            .get("pixel_values")
+            .map(|p| p.unsqueeze(0)?.to_device(device)?.to_dtype(dtype))
+            .transpose()
+            .map_err(internal)?;
         (px, t.get("patch_tokens").cloned())
     } else {
         (None, None)
@@ -220,7 +238,7 @@ fn dinov2_rows(
     };
     let rel_l2 = match &want {
         Some(w) => {
-            let ours = m.patch_tokens(&pixels)?;
+            let ours = m.patch_tokens(&pixels)?.to_device(&Device::Cpu).map_err(internal)?;
             let e = |e: candle_core::Error| Error::internal(format!("comparing: {e}"));
             let num = (ours - w).and_then(|d| d.sqr()).and_then(|d| d.sum_all()).map_err(e)?;
             let den = w.sqr().and_then(|d| d.sum_all()).map_err(e)?;
@@ -231,9 +249,13 @@ fn dinov2_rows(
     };
     let ours = pool.install(|| time(b.repeat, || m.patch_tokens(&pixels)))?;
     drop(m);
-    let c = Dinov2::load_candle_blocks(dir, &Device::Cpu)?;
-    let candle = pool.install(|| time(b.repeat.min(3), || c.patch_tokens(&pixels)))?;
-    drop(c);
+    // On the CPU, candle-transformers' blocks too (what a GPU runs); on a GPU that is `ours`.
+    let candle = if device.is_cpu() {
+        let c = Dinov2::load_candle_blocks(dir, &Device::Cpu)?;
+        Some(pool.install(|| time(b.repeat.min(3), || c.patch_tokens(&pixels)))?)
+    } else {
+        None
+    };
     let r = match &b.python {
         Some(py) => Some(reference(py, "dinov2_reference.py", args)?),
         None => None,

@@ -344,12 +344,16 @@ fn time_vae(b: &GenerationBench, real: bool, x: &Tensor) -> Result<f64> {
     Ok(s)
 }
 
+/// A script of the repository: in the source tree this binary was built from, else in the
+/// working directory's (a binary built on one machine and run from a copy of the tree on
+/// another, such as a borrowed GPU's).
+pub fn repo_script(relative: &str) -> PathBuf {
+    let built = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(relative);
+    if built.is_file() { built } else { PathBuf::from(relative) }
+}
+
 fn run_torch(py: &PathBuf, b: &GenerationBench) -> Result<serde_json::Value> {
-    // The source tree this binary was built from, else the working directory's (a binary built
-    // on one machine and run from a copy of the tree on another, such as a borrowed GPU's).
-    let relative = PathBuf::from("bench/generation/bench_torch.py");
-    let built = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(&relative);
-    let script = if built.is_file() { built } else { relative };
+    let script = repo_script("bench/generation/bench_torch.py");
     // The same device and precision on both sides (torch names the GPU `cuda:N` too).
     let device = gpcr::device::device_name(&b.device.open()?);
     let mut cmd = std::process::Command::new(py);

@@ -105,6 +105,25 @@ macro_rules! require_test_models {
     };
 }
 
+/// The first CUDA GPU, for the tests that check the GPU path. Without one (a binary built
+/// without `--features cuda`, or a machine without a GPU) the test says `SKIPPED ...: no CUDA
+/// device` and returns; with `GPCR_REQUIRE_CUDA=1` (bench/gpu/run.sh on a GPU machine) that fails.
+pub fn cuda_device() -> Option<candle_core::Device> {
+    let test = std::thread::current().name().unwrap_or("a test").to_string();
+    let why = if !gpcr::device::HAS_CUDA {
+        "this build has no CUDA (build it with --features cuda, tools/cuda/build.sh)".to_string()
+    } else {
+        match candle_core::Device::new_cuda(0) {
+            Ok(d) => return Some(d),
+            Err(e) => format!("no usable GPU 0 ({e})"),
+        }
+    };
+    let required = std::env::var("GPCR_REQUIRE_CUDA").is_ok_and(|v| v == "1");
+    assert!(!required, "{test}: GPCR_REQUIRE_CUDA=1 but {why}");
+    loud_skip(&format!("{test}: no CUDA device: {why}"));
+    None
+}
+
 pub fn kinect() -> Intrinsics {
     Intrinsics { fx: 585.0, fy: 585.0, cx: 320.0, cy: 240.0, width: 640, height: 480 }
 }

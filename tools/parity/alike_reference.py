@@ -141,10 +141,15 @@ def fixtures(args):
     print(json.dumps({k: list(v.shape) for k, v in tensors.items()}))
 
 
+DTYPES = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}
+
+
 def bench(args):
     torch.set_num_threads(args.threads)
-    m = load(args.size, args.weights)
+    dtype = DTYPES[args.dtype] if args.device != "cpu" else torch.float32
+    m = load(args.size, args.weights).to(args.device, dtype)
     x = torch.rand(1, 3, args.height, args.width, generator=torch.Generator().manual_seed(0))
+    x = x.to(args.device, dtype)
     times = []
     with torch.no_grad():
         for i in range(args.warmup + args.repeat):
@@ -154,6 +159,7 @@ def bench(args):
             if i >= args.warmup:
                 times.append(time.perf_counter() - t0)
     print(json.dumps({"model": f"alike-{args.size}", "impl": f"torch {torch.__version__}",
+                      "device": args.device, "dtype": str(dtype).replace("torch.", ""),
                       "threads": args.threads, "size": [args.width, args.height],
                       "seconds": min(times), "median": float(np.median(times))}))
 
@@ -171,6 +177,8 @@ def main():
     b.add_argument("--height", type=int, default=480)
     b.add_argument("--warmup", type=int, default=2)
     b.add_argument("--repeat", type=int, default=5)
+    b.add_argument("--device", default="cpu")
+    b.add_argument("--dtype", choices=list(DTYPES), default="f32", help="on a GPU (the CPU runs f32)")
     a = ap.parse_args()
     fixtures(a) if a.cmd == "fixtures" else bench(a)
 

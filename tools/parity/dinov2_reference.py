@@ -62,10 +62,14 @@ def save(args):
     print(json.dumps({"dir": args.dir, "parameters": n, "tokens": list(out.shape)}))
 
 
+DTYPES = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}
+
+
 def bench(args):
     torch.set_num_threads(args.threads)
-    model = Dinov2Model.from_pretrained(args.weights).eval()
-    px = pixels()
+    dtype = DTYPES[args.dtype] if args.device != "cpu" else torch.float32
+    model = Dinov2Model.from_pretrained(args.weights).eval().to(args.device, dtype)
+    px = pixels().to(args.device, dtype)
     times = []
     with torch.no_grad():
         for i in range(args.warmup + args.repeat):
@@ -78,6 +82,7 @@ def bench(args):
     print(json.dumps({"model": "dinov2", "impl": f"transformers {transformers.__version__} / torch {torch.__version__}",
                       "config": f"hidden {c.hidden_size}, {c.num_hidden_layers} layers, {c.num_attention_heads} heads, {c.hidden_act}",
                       "attn_implementation": getattr(c, "_attn_implementation", None),
+                      "device": args.device, "dtype": str(dtype).replace("torch.", ""),
                       "threads": args.threads, "size": [SIDE, SIDE],
                       "seconds": min(times), "median": float(np.median(times))}))
 
@@ -94,6 +99,8 @@ def main():
     b.add_argument("--threads", type=int, default=2)
     b.add_argument("--warmup", type=int, default=2)
     b.add_argument("--repeat", type=int, default=5)
+    b.add_argument("--device", default="cpu")
+    b.add_argument("--dtype", choices=list(DTYPES), default="f32", help="on a GPU (the CPU runs f32)")
     a = ap.parse_args()
     save(a) if a.cmd == "save" else bench(a)
 

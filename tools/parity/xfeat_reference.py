@@ -30,14 +30,18 @@ DENSE = {
 ROWS, COLS = 640, 360
 
 
-def session(path, threads, dense=True):
+def session(path, threads, dense=True, device="cpu"):
     m = onnx.load(path)
     if dense:
         for name in DENSE.values():
             m.graph.output.append(onnx.helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, None))
     o = ort.SessionOptions()
     o.intra_op_num_threads, o.inter_op_num_threads = threads, 1
-    return ort.InferenceSession(m.SerializeToString(), o, providers=["CPUExecutionProvider"])
+    # On a GPU, onnxruntime's CUDA provider where this onnxruntime has one (the plain wheel has
+    # only the CPU's: the bench then says which provider ran).
+    gpu = device != "cpu" and "CUDAExecutionProvider" in ort.get_available_providers()
+    providers = ["CUDAExecutionProvider", "CPUExecutionProvider"] if gpu else ["CPUExecutionProvider"]
+    return ort.InferenceSession(m.SerializeToString(), o, providers=providers)
 
 
 def to_input(rgb):
@@ -82,7 +86,7 @@ def fixtures(args):
 
 
 def bench(args):
-    s = session(args.model, args.threads, dense=False)
+    s = session(args.model, args.threads, dense=False, device=args.device)
     x = np.random.default_rng(0).random((1, 3, ROWS, COLS), dtype=np.float32)
     times = []
     for i in range(args.warmup + args.repeat):
@@ -91,6 +95,7 @@ def bench(args):
         if i >= args.warmup:
             times.append(time.perf_counter() - t0)
     print(json.dumps({"model": "xfeat", "impl": f"onnxruntime {ort.__version__}", "threads": args.threads,
+                      "device": args.device, "providers": s.get_providers(),
                       "size": [COLS, ROWS], "seconds": min(times), "median": float(np.median(times))}))
 
 
@@ -105,6 +110,8 @@ def main():
     b.add_argument("--threads", type=int, default=2)
     b.add_argument("--warmup", type=int, default=2)
     b.add_argument("--repeat", type=int, default=5)
+    b.add_argument("--device", default="cpu")
+    b.add_argument("--dtype", default="f32", help="accepted for the bench's sake: the ONNX file is f32")
     a = ap.parse_args()
     fixtures(a) if a.cmd == "fixtures" else bench(a)
 

@@ -55,6 +55,10 @@ pub struct ModelInfo {
     /// Where a loaded model runs (`cpu`, `cuda:N`).
     #[serde(default)]
     pub device: Option<String>,
+    /// The precision it runs in (`f32`, `f16`, `bf16`): the CPU runs the image-feature nets in
+    /// f32 whatever `models.dtype` says.
+    #[serde(default)]
+    pub dtype: Option<String>,
 }
 
 /// What the loaded models allow (worker replicas advertise it to api replicas through the
@@ -104,8 +108,10 @@ impl LoadedModels {
     pub fn load(cfg: &ModelConfig) -> Result<LoadedModels> {
         let t0 = Instant::now();
         let device = cfg.device.open()?;
+        let dtype = cfg.precision.dtype();
+        crate::device::check_precision(&device, dtype)?;
         let on_device = Some(device_name(&device));
-        // ALIKE and XFeat run on the project's own CPU convolution kernels, whatever the device.
+        // Geometry runs on the CPU whatever the device.
         let on_cpu = Some("cpu".to_string());
         let mut features = FeatureModels::default();
         let mut models = vec![ModelInfo {
@@ -117,10 +123,12 @@ impl LoadedModels {
             licence: None,
             parameters: None,
             device: on_cpu.clone(),
+            dtype: Some("f64".into()),
         }];
         let generation_reason = match (&cfg.sd, &cfg.controlnet) {
             (Some(sd), Some(cn)) => {
-                let g = Generator::load(sd, cn, &device, cfg.precision.dtype())?;
+                let g = Generator::load(sd, cn, &device, dtype)?;
+                let on = Some(dtype.as_str().to_string());
                 tracing::info!(sd = %sd.display(), controlnet = %cn.display(), "diffusion models loaded");
                 features.sd = Some(Arc::new(g));
                 models.push(ModelInfo {
@@ -132,6 +140,7 @@ impl LoadedModels {
                     licence: None,
                     parameters: None,
                     device: on_device.clone(),
+                    dtype: on,
                 });
                 None
             }
@@ -149,7 +158,9 @@ impl LoadedModels {
         };
         let dinov2_reason = match &cfg.dinov2 {
             Some(dir) => {
-                features.dinov2 = Some(Arc::new(Dinov2::load(dir, &device)?));
+                let m = Dinov2::load_in(dir, &device, dtype)?;
+                let (on, precision) = m.placement();
+                features.dinov2 = Some(Arc::new(m));
                 models.push(ModelInfo {
                     name: "dinov2".into(),
                     kind: DINOV2_KIND.into(),
@@ -158,7 +169,8 @@ impl LoadedModels {
                     reason: None,
                     licence: None,
                     parameters: None,
-                    device: on_device.clone(),
+                    device: Some(on),
+                    dtype: Some(precision.into()),
                 });
                 None
             }
@@ -170,7 +182,7 @@ impl LoadedModels {
         };
         let alike_reason = match &cfg.alike {
             Some(path) => {
-                let m = Alike::load(path, cfg.alike_size)?;
+                let m = Alike::load(path, cfg.alike_size)?.place(&device, dtype)?;
                 tracing::info!(file = %m.path().display(), size = %cfg.alike_size, "ALIKE loaded");
                 models.push(ModelInfo {
                     name: "alike".into(),
@@ -180,7 +192,8 @@ impl LoadedModels {
                     reason: None,
                     licence: Some(ALIKE_LICENCE.into()),
                     parameters: Some(m.parameters()),
-                    device: on_cpu.clone(),
+                    device: Some(m.placement().0),
+                    dtype: Some(m.placement().1.into()),
                 });
                 features.alike = Some(Arc::new(m));
                 None
@@ -196,7 +209,7 @@ impl LoadedModels {
         };
         let xfeat_reason = match &cfg.xfeat {
             Some(file) => {
-                let m = Xfeat::load(file)?;
+                let m = Xfeat::load(file)?.place(&device, dtype)?;
                 tracing::info!(file = %file.display(), "XFeat loaded");
                 models.push(ModelInfo {
                     name: "xfeat".into(),
@@ -206,7 +219,8 @@ impl LoadedModels {
                     reason: None,
                     licence: Some(XFEAT_LICENCE.into()),
                     parameters: Some(m.parameters()),
-                    device: on_cpu.clone(),
+                    device: Some(m.placement().0),
+                    dtype: Some(m.placement().1.into()),
                 });
                 features.xfeat = Some(Arc::new(m));
                 None
@@ -256,6 +270,7 @@ fn not_loaded(name: &str, kind: &str, why: &str) -> ModelInfo {
         licence: None,
         parameters: None,
         device: None,
+        dtype: None,
     }
 }
 

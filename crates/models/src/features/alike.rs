@@ -15,6 +15,7 @@
 
 use super::backend::DenseBackend;
 use super::cnn::{self, Axis, Conv, Planes, Weights, unavailable};
+use super::cnn_tensors::Placement;
 use super::lift::{FeatureMap, View};
 use crate::error::{Error, Result};
 use crate::generate::cpu::SendPtr;
@@ -22,6 +23,10 @@ use image::RgbImage;
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[path = "alike_tensors.rs"]
+mod tensors;
 
 /// The four published sizes (tiny, small, normal, large).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -134,6 +139,8 @@ pub struct Alike {
     head2: Conv,
     parameters: usize,
     path: PathBuf,
+    /// The network as tensors on a device, when it runs there instead of on the CPU kernels.
+    on_device: Option<Arc<tensors::AlikeTensors>>,
 }
 
 /// A state dict: name -> (shape, f32 values).
@@ -224,6 +231,7 @@ impl Alike {
             head2,
             parameters: 0,
             path: PathBuf::new(),
+            on_device: None,
         })
     }
 
@@ -240,6 +248,30 @@ impl Alike {
         &self.path
     }
 
+    /// Run on `device` in `dtype`: a GPU gets the network as candle tensors; the CPU keeps the
+    /// project's kernels (f32 only: they are the faster path there).
+    pub fn place(self, device: &candle_core::Device, dtype: candle_core::DType) -> Result<Alike> {
+        if device.is_cpu() {
+            return Ok(Alike { on_device: None, ..self });
+        }
+        self.on_tensors(device, dtype)
+    }
+
+    /// The network as candle tensors on any device, the CPU included (what tests and the bench
+    /// compare with the CPU kernels).
+    pub fn on_tensors(self, device: &candle_core::Device, dtype: candle_core::DType) -> Result<Alike> {
+        let t = tensors::AlikeTensors::new(&self, Placement::new(device, dtype)?)?;
+        Ok(Alike { on_device: Some(Arc::new(t)), ..self })
+    }
+
+    /// Where the network runs (`cpu`, `cuda:N`) and in which precision.
+    pub fn placement(&self) -> (String, &'static str) {
+        match &self.on_device {
+            Some(t) => (crate::device::device_name(&t.on.device), t.on.dtype.as_str()),
+            None => ("cpu".into(), "f32"),
+        }
+    }
+
     /// Descriptors and scores at pixels `(x * stride, y * stride)` of `image`.
     pub fn dense(&self, image: &RgbImage, stride: usize) -> Result<DenseMaps> {
         let (w, h) = (image.width() as usize, image.height() as usize);
@@ -254,12 +286,15 @@ impl Alike {
                 x.data[(c * hp + py as usize) * wp + px as usize] = p.0[c] as f32 / 255.0;
             }
         }
+        let ys: Vec<usize> = (0..h).step_by(stride).collect();
+        let xs: Vec<usize> = (0..w).step_by(stride).collect();
+        if let Some(t) = &self.on_device {
+            return t.dense(x, &ys, &xs);
+        }
         let x1 = self.block1.1.forward(&self.block1.0.forward(&x, true)?, true)?;
         let x2 = self.blocks[0].forward(&cnn::pool(&x1, 2, true))?;
         let x3 = self.blocks[1].forward(&cnn::pool(&x2, 4, true))?;
         let x4 = self.blocks[2].forward(&cnn::pool(&x3, 4, true))?;
-        let ys: Vec<usize> = (0..h).step_by(stride).collect();
-        let xs: Vec<usize> = (0..w).step_by(stride).collect();
         // The coarse levels' aggregation convs run at their own resolution; block 1's runs per
         // pixel inside the head.
         let coarse = [

@@ -485,6 +485,7 @@ pub struct Dinov2 {
     model: Net,
     arch: Arch,
     device: Device,
+    dtype: DType,
     path: PathBuf,
 }
 
@@ -497,17 +498,24 @@ impl std::fmt::Debug for Dinov2 {
 impl Dinov2 {
     /// Load a weights folder (transformers or torch-hub layout, see the module note) onto `device`.
     pub fn load(dir: &Path, device: &Device) -> Result<Self> {
-        Self::load_on(dir, device, !device.is_cpu())
+        Self::load_on(dir, device, !device.is_cpu(), DType::F32)
+    }
+
+    /// `load` in a precision: a GPU runs candle-transformers' blocks in `dtype`; the CPU keeps
+    /// the project's f32 forward whatever `dtype` says (it is the faster path there).
+    pub fn load_in(dir: &Path, device: &Device, dtype: DType) -> Result<Self> {
+        crate::device::check_precision(device, dtype)?;
+        Self::load_on(dir, device, !device.is_cpu(), if device.is_cpu() { DType::F32 } else { dtype })
     }
 
     /// `load` with candle-transformers' blocks on any device (what non-CPU devices run; on the
     /// CPU only for comparisons: `gpcr bench features` times both forwards).
     pub fn load_candle_blocks(dir: &Path, device: &Device) -> Result<Self> {
-        Self::load_on(dir, device, true)
+        Self::load_on(dir, device, true, DType::F32)
     }
 
     /// `load`, choosing candle-transformers' forward or the CPU one (tests compare the two).
-    fn load_on(dir: &Path, device: &Device, candle: bool) -> Result<Self> {
+    fn load_on(dir: &Path, device: &Device, candle: bool, dtype: DType) -> Result<Self> {
         if !dir.is_dir() {
             return Err(unavailable(
                 dir,
@@ -542,6 +550,7 @@ impl Dinov2 {
                 model: Net::Cpu(vit),
                 arch,
                 device: device.clone(),
+                dtype: DType::F32,
                 path: dir.to_path_buf(),
             });
         }
@@ -553,14 +562,19 @@ impl Dinov2 {
         }
         let mapped = adapt_to_candle(mapped, &arch)
             .map_err(|e| unavailable(&file, format!("preparing weights: {e}")))?;
-        let vb = VarBuilder::from_tensors(mapped, DType::F32, device);
+        let vb = VarBuilder::from_tensors(mapped, dtype, device);
         let model = DinoVisionTransformer::new(vb, arch.depth, arch.dim, arch.heads)
             .map_err(|e| unavailable(&file, format!("building the DINOv2 model: {e}")))?;
-        Ok(Dinov2 { model: Net::Candle(model), arch, device: device.clone(), path: dir.to_path_buf() })
+        Ok(Dinov2 { model: Net::Candle(model), arch, device: device.clone(), dtype, path: dir.to_path_buf() })
     }
 
     pub fn arch(&self) -> &Arch {
         &self.arch
+    }
+
+    /// Where the network runs (`cpu`, `cuda:N`) and in which precision.
+    pub fn placement(&self) -> (String, &'static str) {
+        (crate::device::device_name(&self.device), self.dtype.as_str())
     }
 
     /// The model input for an image: resized to 518x518 (bicubic; skipped when already that
@@ -588,6 +602,7 @@ impl Dinov2 {
             }
         }
         Tensor::from_vec(data, (1, 3, side as usize, side as usize), &self.device)
+            .and_then(|t| t.to_dtype(self.dtype))
             .map_err(|e| Error::internal(format!("dinov2 input: {e}")))
     }
 
@@ -880,8 +895,8 @@ mod tests {
         c["hidden_size"] = serde_json::json!(d);
         let dir = folder(&w, Some(&c));
         let (cpu, cdl) = (
-            Dinov2::load_on(dir.path(), &Device::Cpu, false).unwrap(),
-            Dinov2::load_on(dir.path(), &Device::Cpu, true).unwrap(),
+            Dinov2::load_on(dir.path(), &Device::Cpu, false, DType::F32).unwrap(),
+            Dinov2::load_on(dir.path(), &Device::Cpu, true, DType::F32).unwrap(),
         );
         assert!(matches!(cpu.model, Net::Cpu(_)) && matches!(cdl.model, Net::Candle(_)));
         let img = RgbImage::from_fn(518, 518, |x, y| {

@@ -15,6 +15,7 @@
 pub mod alike;
 pub mod backend;
 pub mod cnn;
+pub mod cnn_tensors;
 pub mod color;
 pub mod dinov2;
 pub mod fuse;

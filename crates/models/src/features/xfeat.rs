@@ -16,12 +16,17 @@
 
 use super::backend::DenseBackend;
 use super::cnn::{self, Axis, Conv, Planes, Weights, unavailable};
+use super::cnn_tensors::Placement;
 use super::lift::{FeatureMap, View};
 use super::onnx::{NodeProto, OnnxModel};
 use crate::error::{Error, Result};
 use image::RgbImage;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[path = "xfeat_tensors.rs"]
+mod tensors;
 
 /// One convolution of the network: its name in the authors' module, shape, stride, and what it
 /// reads in the graph (see [`signature`]).
@@ -150,6 +155,8 @@ pub struct Xfeat {
     convs: Vec<Conv>,
     eps: f32,
     path: PathBuf,
+    /// The network as tensors on a device, when it runs there instead of on the CPU kernels.
+    on_device: Option<Arc<tensors::XfeatTensors>>,
 }
 
 impl Xfeat {
@@ -200,7 +207,7 @@ impl Xfeat {
         // Every convolution's initializer was taken above; the others are keypoint extraction
         // constants.
         w.finish(|k| !conv_inputs.contains(k))?;
-        Ok(Xfeat { convs: out, eps, path: path.to_path_buf() })
+        Ok(Xfeat { convs: out, eps, path: path.to_path_buf(), on_device: None })
     }
 
     pub fn parameters(&self) -> usize {
@@ -209,6 +216,30 @@ impl Xfeat {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Run on `device` in `dtype`: a GPU gets the network as candle tensors; the CPU keeps the
+    /// project's kernels (f32 only: they are the faster path there).
+    pub fn place(self, device: &candle_core::Device, dtype: candle_core::DType) -> Result<Xfeat> {
+        if device.is_cpu() {
+            return Ok(Xfeat { on_device: None, ..self });
+        }
+        self.on_tensors(device, dtype)
+    }
+
+    /// The network as candle tensors on any device, the CPU included (what tests and the bench
+    /// compare with the CPU kernels).
+    pub fn on_tensors(self, device: &candle_core::Device, dtype: candle_core::DType) -> Result<Xfeat> {
+        let t = tensors::XfeatTensors::new(&self.convs, Placement::new(device, dtype)?)?;
+        Ok(Xfeat { on_device: Some(Arc::new(t)), ..self })
+    }
+
+    /// Where the network runs (`cpu`, `cuda:N`) and in which precision.
+    pub fn placement(&self) -> (String, &'static str) {
+        match &self.on_device {
+            Some(t) => (crate::device::device_name(&t.on.device), t.on.dtype.as_str()),
+            None => ("cpu".into(), "f32"),
+        }
     }
 
     /// The network's input size for an image: each side down to a multiple of 32 (XFeat's own
@@ -249,7 +280,11 @@ impl Xfeat {
     }
 
     pub fn dense(&self, image: &RgbImage) -> Result<XfeatMaps> {
+        // The input (grayscale, resize, instance norm) is one channel: made on the host either way.
         let x = self.input(image)?;
+        if let Some(t) = &self.on_device {
+            return t.dense(x);
+        }
         let c = &self.convs;
         let run = |i: usize, x: &Planes, relu: bool| c[i].forward(x, relu);
         let mut y = run(0, &x, true)?;

@@ -192,6 +192,17 @@ async fn cors_answers_preflight_for_listed_origins_only() {
     if !gpcr::device::HAS_CUDA {
         assert_eq!((&models["device"], &models["dtype"]), (&"cpu".into(), &"f32".into()), "{models}");
         assert_eq!(models["models"][0]["device"], "cpu", "{models}");
+        assert_eq!(models["models"][0]["dtype"], "f64", "the geometry: {models}");
+        // The host's memory, as the kernel counts it.
+        let meminfo = std::fs::read_to_string("/proc/meminfo").unwrap();
+        let total_kib: u64 =
+            meminfo.lines().next().unwrap().split_whitespace().nth(1).unwrap().parse().unwrap();
+        let m = &models["device_memory"];
+        assert_eq!(m["total_bytes"].as_u64(), Some(total_kib * 1024), "{models}");
+        assert!(m["free_bytes"].as_u64().unwrap() <= total_kib * 1024, "{models}");
+        let ready: serde_json::Value =
+            http.get(srv.url("/readyz")).send().await.unwrap().json().await.unwrap();
+        assert_eq!(ready["capabilities"]["device_memory"]["total_bytes"], m["total_bytes"], "{ready}");
     }
     let resp_headers = exposed_headers;
     let exposed = resp_headers["access-control-expose-headers"].to_str().unwrap().to_ascii_lowercase();

@@ -1,7 +1,7 @@
 //! The loaded models and what they make possible: loaded once (by the server at start, by
 //! `gpcr register` / `gpcr eval` once per run), then shared by every registration.
 
-use crate::device::{DeviceChoice, device_name};
+use crate::device::{DeviceChoice, DeviceMemory, device_name};
 use crate::error::{Error, ErrorCode, Result};
 use crate::features::alike::{Alike, AlikeSize};
 use crate::features::dinov2::Dinov2;
@@ -81,6 +81,10 @@ pub struct Capabilities {
     pub device: String,
     #[serde(default)]
     pub dtype: Precision,
+    /// That device's name and memory: when the models had loaded, and (`Engine::capabilities`)
+    /// now, in the process that holds them.
+    #[serde(default)]
+    pub device_memory: Option<DeviceMemory>,
 }
 
 /// The models, loaded, with what they allow.
@@ -91,6 +95,8 @@ pub struct LoadedModels {
     pub capabilities: Capabilities,
     /// Seconds the loading took.
     pub load_seconds: f64,
+    /// The device the models are on (none for capabilities another process advertised).
+    device: Option<crate::device::Device>,
 }
 
 const GENERATOR_KIND: &str = "coupled image generation (SD 1.5 + depth ControlNet)";
@@ -255,8 +261,10 @@ impl LoadedModels {
             models,
             device: device_name(&device),
             dtype: cfg.precision,
+            device_memory: crate::device::memory(&device),
         };
-        Ok(LoadedModels { features, capabilities, load_seconds: t0.elapsed().as_secs_f64() })
+        let load_seconds = t0.elapsed().as_secs_f64();
+        Ok(LoadedModels { features, capabilities, load_seconds, device: Some(device) })
     }
 }
 
@@ -278,6 +286,16 @@ impl LoadedModels {
     /// No models, planning with what others advertise: an api replica plans with the
     /// capabilities its workers reported, and runs nothing itself.
     pub(crate) fn advertised(capabilities: Capabilities) -> LoadedModels {
-        LoadedModels { features: FeatureModels::default(), capabilities, load_seconds: 0.0 }
+        LoadedModels { features: FeatureModels::default(), capabilities, load_seconds: 0.0, device: None }
+    }
+
+    /// The capabilities with the device's memory read now where this process holds the models
+    /// (the load-time reading where another process advertised them).
+    pub fn capabilities_now(&self) -> Capabilities {
+        let mut c = self.capabilities.clone();
+        if let Some(m) = self.device.as_ref().and_then(crate::device::memory) {
+            c.device_memory = Some(m);
+        }
+        c
     }
 }

@@ -29,4 +29,9 @@ impl Registrar {
     pub fn capabilities(&self) -> &Capabilities {
         &self.models.capabilities
     }
+
+    /// [`LoadedModels::capabilities_now`].
+    pub fn capabilities_now(&self) -> Capabilities {
+        self.models.capabilities_now()
+    }
 }

@@ -230,8 +230,9 @@ impl Engine {
     }
 
     /// What this engine can serve: its own models, or (api replicas) what its workers advertise.
+    /// What the loaded models allow, the device's memory read now.
     pub fn capabilities(&self) -> Capabilities {
-        self.registrar().capabilities().clone()
+        self.registrar().capabilities_now()
     }
 
     /// Check and decide a request (see [`Registrar::plan`]): refused requests never queue.

@@ -2,7 +2,7 @@
 //! are loaded, so that no model picks a device of its own.
 
 use crate::error::{Error, ErrorCode, Result};
-use candle_core::Device;
+pub use candle_core::Device;
 
 /// `auto` (the first GPU when this binary has CUDA and the machine one, else the CPU), `cpu`,
 /// `cuda` (GPU 0) or `cuda:N`.
@@ -106,6 +106,47 @@ pub fn device_name(d: &Device) -> String {
     }
 }
 
+/// A device's name and memory, as `/readyz` and `/v1/models` show them.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DeviceMemory {
+    /// `NVIDIA H100 80GB HBM3`, or the CPU's model name.
+    pub name: String,
+    pub total_bytes: u64,
+    /// Free on the GPU (the driver's count, other processes included); available on the host.
+    pub free_bytes: u64,
+}
+
+/// What the device has and has free now (`None` where that cannot be read).
+pub fn memory(d: &Device) -> Option<DeviceMemory> {
+    #[cfg(feature = "cuda")]
+    if let Device::Cuda(c) = d {
+        let ctx = c.cuda_stream().context().clone();
+        let (free, total) = ctx.mem_get_info().ok()?;
+        let name = ctx.name().unwrap_or_else(|_| device_name(d));
+        return Some(DeviceMemory { name, total_bytes: total as u64, free_bytes: free as u64 });
+    }
+    if d.is_cpu() {
+        return host_memory();
+    }
+    None
+}
+
+/// The host's memory (Linux /proc; `None` elsewhere).
+fn host_memory() -> Option<DeviceMemory> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kib = |key: &str| -> Option<u64> {
+        let line = info.lines().find(|l| l.starts_with(key))?;
+        line.split_whitespace().nth(1)?.parse::<u64>().ok().map(|k| k * 1024)
+    };
+    let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let name = cpu
+        .lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.split_once(':'))
+        .map_or("cpu".to_string(), |(_, v)| v.trim().to_string());
+    Some(DeviceMemory { name, total_bytes: kib("MemTotal:")?, free_bytes: kib("MemAvailable:")? })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -125,6 +166,8 @@ mod tests {
         assert!(e.contains("\"tpu\"") && e.contains("cuda:N"), "{e}");
         assert!("cuda:x".parse::<DeviceChoice>().is_err());
         assert_eq!(device_name(&DeviceChoice::Cpu.open().unwrap()), "cpu");
+        let m = memory(&Device::Cpu).expect("this Linux host's memory");
+        assert!(m.total_bytes > 1 << 30 && m.free_bytes <= m.total_bytes && !m.name.is_empty(), "{m:?}");
         if !HAS_CUDA {
             assert!(DeviceChoice::Auto.open().unwrap().is_cpu(), "auto is the CPU without CUDA");
             let e = DeviceChoice::Cuda(0).open().unwrap_err();

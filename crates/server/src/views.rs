@@ -125,12 +125,26 @@ pub struct ModelView {
     /// Where the loaded model runs: `cpu` or `cuda:N`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub device: Option<String>,
+    /// The precision it runs in: `f32`, `f16`, `bf16` (`f64` for the geometry).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dtype: Option<String>,
+}
+
+/// The models' device and its memory.
+#[derive(Serialize, ToSchema)]
+pub struct DeviceMemoryView {
+    /// The GPU's name (`NVIDIA H100 80GB HBM3`) or the CPU's model.
+    pub name: String,
+    pub total_bytes: u64,
+    /// Free on the GPU (every process counted), available on the host; read at each request
+    /// where this process holds the models, at the workers' model load behind an api replica.
+    pub free_bytes: u64,
 }
 
 /// What the loaded models allow.
 #[derive(Serialize, ToSchema)]
 #[schema(as = Capabilities)]
-#[schema(examples(json!({"generation": false, "generation_reason": "no diffusion weights configured: set models.sd and models.controlnet", "image_features": ["color", "keypoints"], "models": [{"name": "fpfh-kcore-ransac-gicp", "kind": "geometric registration", "loaded": true, "device": "cpu"}], "device": "cpu", "dtype": "f32", "defaults": {"method": "auto", "refine": "auto", "voxel": 0.0, "seed": 0, "correspondences": 1000}})))]
+#[schema(examples(json!({"generation": false, "generation_reason": "no diffusion weights configured: set models.sd and models.controlnet", "image_features": ["color", "keypoints"], "models": [{"name": "fpfh-kcore-ransac-gicp", "kind": "geometric registration", "loaded": true, "device": "cpu", "dtype": "f64"}], "device": "cpu", "dtype": "f32", "device_memory": {"name": "AMD EPYC", "total_bytes": 25769803776_i64, "free_bytes": 21474836480_i64}, "defaults": {"method": "auto", "refine": "auto", "voxel": 0.0, "seed": 0, "correspondences": 1000}})))]
 pub struct CapabilitiesView {
     pub generation: bool,
     /// Why generation is off, when it is.
@@ -146,6 +160,9 @@ pub struct CapabilitiesView {
     /// Precision of the diffusion models (`models.dtype`).
     #[schema(value_type = String)]
     pub dtype: crate::engine::choices::Precision,
+    /// The device's name and memory (absent where it cannot be read).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub device_memory: Option<DeviceMemoryView>,
     /// What the options a request leaves out become on this server (`[registration]`).
     pub defaults: DefaultsView,
 }
@@ -172,6 +189,7 @@ impl CapabilitiesView {
             licence: m.licence.clone(),
             parameters: m.parameters,
             device: m.device.clone(),
+            dtype: m.dtype.clone(),
         };
         CapabilitiesView {
             generation: c.generation,
@@ -180,6 +198,11 @@ impl CapabilitiesView {
             models: c.models.iter().map(model).collect(),
             device: c.device.clone(),
             dtype: c.dtype,
+            device_memory: c.device_memory.as_ref().map(|m| DeviceMemoryView {
+                name: m.name.clone(),
+                total_bytes: m.total_bytes,
+                free_bytes: m.free_bytes,
+            }),
             defaults: DefaultsView {
                 method: d.method,
                 refine: d.refine,

@@ -19,7 +19,7 @@ pub struct Health {
 }
 
 #[derive(Serialize, ToSchema)]
-#[schema(examples(json!({"ready": true, "queue_depth": 0, "queue_capacity": 64, "running_jobs": 1, "capabilities": {"generation": false, "generation_reason": "no diffusion weights configured: set models.sd and models.controlnet", "image_features": ["color", "keypoints"], "models": [{"name": "fpfh-kcore-ransac-gicp", "kind": "geometric registration", "loaded": true, "device": "cpu"}], "device": "cpu", "dtype": "f32", "defaults": {"method": "auto", "refine": "auto", "voxel": 0.0, "seed": 0, "correspondences": 1000}}})))]
+#[schema(examples(json!({"ready": true, "queue_depth": 0, "queue_capacity": 64, "running_jobs": 1, "capabilities": {"generation": false, "generation_reason": "no diffusion weights configured: set models.sd and models.controlnet", "image_features": ["color", "keypoints"], "models": [{"name": "fpfh-kcore-ransac-gicp", "kind": "geometric registration", "loaded": true, "device": "cpu", "dtype": "f64"}], "device": "cpu", "dtype": "f32", "device_memory": {"name": "AMD EPYC", "total_bytes": 25769803776_i64, "free_bytes": 21474836480_i64}, "defaults": {"method": "auto", "refine": "auto", "voxel": 0.0, "seed": 0, "correspondences": 1000}}})))]
 pub struct Readiness {
     pub ready: bool,
     /// Why not, when not ready.

@@ -366,3 +366,87 @@ fn bench_generation_reports_its_device_and_precision() {
         assert!(g["seconds"].as_f64().unwrap() > 0.0, "{g}");
     }
 }
+
+/// `gpcr bench parity` (what bench/gpu/run.sh runs first on a GPU) with `device` and `dtypes`:
+/// its JSON report.
+fn parity(device: &str, dtypes: &str, fixtures: Option<&std::path::Path>) -> (i32, serde_json::Value) {
+    let models = common::shared_models();
+    let mut cmd = gpcr();
+    cmd.args(["bench", "parity", "--json", "--device", device, "--dtype", dtypes, "--models"]).arg(&models);
+    if let Some(f) = fixtures {
+        cmd.arg("--fixtures").arg(f);
+    }
+    let out = cmd.output().unwrap();
+    let doc = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stderr)));
+    (out.status.code().unwrap_or(-1), doc)
+}
+
+/// Every check of a parity report within its tolerance: the generator's 4 (DDIM and DPM latents
+/// and images), ALIKE's 16 (4 sizes x 2 frames x descriptors and scores), XFeat's 5, DINOv2's 1,
+/// for each precision.
+fn assert_all_pass(doc: &serde_json::Value, precisions: usize) {
+    let checks = doc["checks"].as_array().unwrap();
+    assert_eq!(checks.len(), 26 * precisions, "{doc}");
+    for c in checks {
+        let (e, tol) = (c["rel_l2"].as_f64().unwrap(), c["tolerance"].as_f64().unwrap());
+        assert!(c["pass"] == true && e < tol, "{c}");
+    }
+    assert_eq!(doc["failed"], 0, "{doc}");
+}
+
+#[test]
+fn bench_parity_reproduces_the_references_on_the_cpu_and_catches_a_wrong_input() {
+    require_test_models!();
+    let (code, doc) = parity("cpu", "f32,f16", None);
+    assert_eq!(code, 0, "{doc}");
+    assert_all_pass(&doc, 2);
+    assert_eq!(doc["device"], "cpu");
+    assert!(doc["device_memory"]["total_bytes"].as_u64().unwrap() > 1 << 30, "{doc}");
+    // Sabotage: the fixtures with ALIKE's two frames swapped fail those checks, and the exit code says so.
+    let tmp = tempfile::tempdir().unwrap();
+    let fixtures = tmp.path().join("fixtures");
+    let src = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    for part in ["generate", "learned", "dinov2"] {
+        copy_tree(&src.join(part), &fixtures.join(part));
+    }
+    let a = fixtures.join("learned/alike");
+    std::fs::rename(a.join("frame100_64x48.png"), a.join("swap.png")).unwrap();
+    std::fs::rename(a.join("frame150_64x48.png"), a.join("frame100_64x48.png")).unwrap();
+    std::fs::rename(a.join("swap.png"), a.join("frame150_64x48.png")).unwrap();
+    let (code, doc) = parity("cpu", "f32", Some(&fixtures));
+    assert_eq!(code, 1, "{doc}");
+    let failed: Vec<&str> = doc["checks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["pass"] == false)
+        .map(|c| c["what"].as_str().unwrap())
+        .collect();
+    assert_eq!(failed.len(), 8, "ALIKE-T and -L, 2 frames, descriptors and scores: {failed:?}");
+    assert!(failed.iter().all(|w| w.starts_with("alike-t/") || w.starts_with("alike-l/")), "{failed:?}");
+}
+
+#[test]
+fn bench_parity_on_a_cuda_gpu_reproduces_the_references_in_every_precision() {
+    if common::cuda_device().is_none() {
+        return;
+    }
+    require_test_models!();
+    let (code, doc) = parity("cuda", "f32,f16,bf16", None);
+    assert_eq!(code, 0, "{doc}");
+    assert_all_pass(&doc, 3);
+    assert_eq!(doc["device"], "cuda:0");
+}
+
+fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_dir() {
+            copy_tree(&e.path(), &to.join(e.file_name()));
+        } else {
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+}

@@ -251,7 +251,7 @@ fn dinov2_rows(
     drop(m);
     // On the CPU, candle-transformers' blocks too (what a GPU runs); on a GPU that is `ours`.
     let candle = if device.is_cpu() {
-        let c = Dinov2::load_candle_blocks(dir, &Device::Cpu)?;
+        let c = Dinov2::load_candle_blocks(dir, &Device::Cpu, candle_core::DType::F32)?;
         Some(pool.install(|| time(b.repeat.min(3), || c.patch_tokens(&pixels)))?)
     } else {
         None

@@ -26,6 +26,8 @@ pub enum BenchWhat {
     Generation(GenerationBench),
     /// Seconds per image of the learned image features (ALIKE, XFeat) vs PyTorch / onnxruntime.
     Features(super::bench_features::FeaturesBench),
+    /// Whether this device reproduces the references (generator, ALIKE, XFeat, DINOv2).
+    Parity(super::bench_parity::ParityBench),
 }
 
 #[derive(Args, Debug)]
@@ -131,6 +133,7 @@ pub fn run(a: BenchArgs) -> Result<i32> {
     match a.what {
         BenchWhat::Generation(b) => generation(b),
         BenchWhat::Features(b) => super::bench_features::run(b),
+        BenchWhat::Parity(b) => super::bench_parity::run(b),
     }
 }
 

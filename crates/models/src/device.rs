@@ -97,6 +97,19 @@ pub fn check_precision(device: &Device, dtype: candle_core::DType) -> Result<()>
     Ok(())
 }
 
+/// A GPU run's intermediate must be on its device: a tensor that landed on the CPU in the middle
+/// is a silent fall-back (slow, and a bug), reported as an internal error naming `what`.
+pub fn ensure_on(t: &candle_core::Tensor, device: &Device, what: &str) -> Result<()> {
+    if t.device().same_device(device) {
+        return Ok(());
+    }
+    Err(Error::internal(format!(
+        "{what} was computed on {} instead of {}: a fall-back off the models' device",
+        device_name(t.device()),
+        device_name(device)
+    )))
+}
+
 /// How a device is reported (`/v1/models`, logs): `cpu` or `cuda:N`.
 pub fn device_name(d: &Device) -> String {
     match d.location() {

@@ -72,7 +72,13 @@ impl AlikeTensors {
         let dim = self.dim;
         let desc = ct::normalise_channels(&out.narrow(1, 0, dim).map_err(run("head"))?)?;
         let score = out.narrow(1, dim, 1).map_err(run("head"))?;
-        let scores = ct::to_host(&score)?.into_iter().map(cnn::sigmoid).collect();
-        Ok(DenseMaps { dim, rows: ys.len(), cols: xs.len(), descriptors: ct::to_host(&desc)?, scores })
+        let scores = ct::to_host(&score, &self.on, "ALIKE scores")?.into_iter().map(cnn::sigmoid).collect();
+        Ok(DenseMaps {
+            dim,
+            rows: ys.len(),
+            cols: xs.len(),
+            descriptors: ct::to_host(&desc, &self.on, "ALIKE descriptors")?,
+            scores,
+        })
     }
 }

@@ -88,8 +88,9 @@ pub fn normalise_channels(x: &Tensor) -> Result<Tensor> {
     f().map_err(run("normalise"))
 }
 
-/// A tensor's values as f32 on the host, row-major.
-pub fn to_host(x: &Tensor) -> Result<Vec<f32>> {
+/// A net's output, checked to be on its device, as f32 values on the host, row-major.
+pub fn to_host(x: &Tensor, on: &Placement, what: &str) -> Result<Vec<f32>> {
+    crate::device::ensure_on(x, &on.device, what)?;
     x.to_dtype(DType::F32)
         .and_then(|t| t.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<f32>())
         .map_err(run("download"))

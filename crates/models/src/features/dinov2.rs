@@ -510,8 +510,9 @@ impl Dinov2 {
 
     /// `load` with candle-transformers' blocks on any device (what non-CPU devices run; on the
     /// CPU only for comparisons: `gpcr bench features` times both forwards).
-    pub fn load_candle_blocks(dir: &Path, device: &Device) -> Result<Self> {
-        Self::load_on(dir, device, true, DType::F32)
+    pub fn load_candle_blocks(dir: &Path, device: &Device, dtype: DType) -> Result<Self> {
+        crate::device::check_precision(device, dtype)?;
+        Self::load_on(dir, device, true, dtype)
     }
 
     /// `load`, choosing candle-transformers' forward or the CPU one (tests compare the two).
@@ -624,6 +625,8 @@ impl Dinov2 {
                     let last = self.arch.depth - 1;
                     // (layers, batch, tokens, dim) with layers = batch = 1.
                     let out = model.get_intermediate_layers(pixels, &[last], false, false, true)?;
+                    crate::device::ensure_on(&out, &self.device, "the DINOv2 patch tokens")
+                        .map_err(|e| candle_core::Error::Msg(e.message))?;
                     out.squeeze(0)?.squeeze(0)?.to_device(&Device::Cpu)?.to_dtype(DType::F32)
                 }
             }

@@ -43,14 +43,15 @@ impl XfeatTensors {
         }
         let feats = c[19].forward(&self.chain(&f, 17..19)?, false)?;
         let heat = c[22].forward(&self.chain(&feats, 20..22)?, false)?;
-        let reliability = ct::to_host(&heat)?.into_iter().map(cnn::sigmoid).collect();
+        let reliability =
+            ct::to_host(&heat, &self.on, "XFeat reliability")?.into_iter().map(cnn::sigmoid).collect();
         let keypoints = c[26].forward(&self.chain(&unshuffle(&x, CELL)?, 23..26)?, false)?;
         Ok(XfeatMaps {
             rows,
             cols,
-            descriptors: ct::to_host(&ct::normalise_channels(&feats)?)?,
+            descriptors: ct::to_host(&ct::normalise_channels(&feats)?, &self.on, "XFeat descriptors")?,
             reliability,
-            keypoint_logits: ct::to_host(&keypoints)?,
+            keypoint_logits: ct::to_host(&keypoints, &self.on, "XFeat keypoint logits")?,
         })
     }
 }

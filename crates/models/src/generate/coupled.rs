@@ -200,6 +200,7 @@ impl Generator {
             let eps = self
                 .predict_noise(&x, t as f64, &ctx, &emb, params)
                 .map_err(run_err(format!("denoising step {}", i + 1)))?;
+            crate::device::ensure_on(&eps, &self.device, "the noise prediction")?;
             x = s.step(&eps, &x).map_err(run_err("sampler step"))?;
             progress.on_step(i + 1, timesteps.len());
         }
@@ -271,6 +272,7 @@ impl Generator {
     /// round to 8 bits).
     pub fn decode(&self, latents: &Tensor) -> Result<RgbImage> {
         let img = self.vae.decode(latents).map_err(run_err("VAE decode"))?;
+        crate::device::ensure_on(&img, &self.device, "the decoded image")?;
         tensor_to_image(&img)
     }
 

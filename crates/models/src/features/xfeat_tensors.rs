@@ -21,7 +21,7 @@ impl XfeatTensors {
 
     /// Convolutions `from..to` in sequence, each followed by a ReLU.
     fn chain(&self, x: &Tensor, layers: std::ops::Range<usize>) -> Result<Tensor> {
-        layers.fold(Ok(x.clone()), |y, i| self.convs[i].forward(&y?, true))
+        layers.into_iter().try_fold(x.clone(), |y, i| self.convs[i].forward(&y, true))
     }
 
     /// The normalised grayscale input `(1, H, W)` to the 1/8 maps.

@@ -2,7 +2,7 @@
 """PyTorch side of `gpcr bench generation`: one classifier-free-guided step (batch 2) of
 diffusers' SD 1.5 UNet + ControlNet with random weights on a coupled canvas (view on top of view),
 on `--device` (cpu with `--threads` threads, or cuda) in `--dtype`. Prints one JSON line: seconds,
-peak RSS (ru_maxrss) and, on a GPU, peak device memory (torch.cuda.max_memory_allocated); GPU
+peak RSS (ru_maxrss) and, on a GPU, peak device memory (torch.cuda.max_memory_reserved); GPU
 times are taken after torch.cuda.synchronize().
 
     /tmp/torch/bin/python bench/generation/bench_torch.py --view 512 --threads 2
@@ -88,7 +88,10 @@ def main():
         "view": a.view, "threads": a.threads, "seconds": best[0], "cpu_seconds": best_cpu, "controlnet_seconds": best[1],
         "unet_seconds": best[2], "vae_decode_seconds": vae_s, "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
         "device": str(dev), "dtype": a.dtype,
-        "peak_device_memory_bytes": torch.cuda.max_memory_allocated(dev) if gpu else None,
+        # Reserved (what the caching allocator took from the driver: what gpcr's driver-side count
+        # compares with); allocated is the tensors' own share of it.
+        "peak_device_memory_bytes": torch.cuda.max_memory_reserved(dev) if gpu else None,
+        "peak_device_allocated_bytes": torch.cuda.max_memory_allocated(dev) if gpu else None,
     }))
 
 

@@ -143,6 +143,8 @@ fn generation(b: GenerationBench) -> Result<i32> {
     }
     let at = Placement::of(&b)?;
     let (dev, dtype) = (at.device.clone(), at.dtype);
+    // On a GPU: what the weights and the step take above the freshly opened device.
+    let watch = gpcr::device::MemoryWatch::start(&dev);
     let t_load = Instant::now();
     let real = !b.random_weights && b.sd.is_some() && b.controlnet.is_some();
     if b.vae_only {
@@ -222,6 +224,10 @@ fn generation(b: GenerationBench) -> Result<i32> {
     let profile = profile::report();
     let vae_s = if b.vae { Some(time_vae(&b, real, &x)?) } else { None };
     let (_, peak) = rss();
+    let peak_device = watch.map(|w| {
+        let start = w.free_at_start;
+        start - w.least_free().min(start)
+    });
     let ours = serde_json::json!({
         "impl": "gpcr (candle 0.11.1)",
         "device": gpcr::device::device_name(&dev),
@@ -238,6 +244,7 @@ fn generation(b: GenerationBench) -> Result<i32> {
         "vae_decode_seconds": vae_s,
         "rss_weights_bytes": rss_weights,
         "peak_rss_bytes": peak,
+        "peak_device_memory_bytes": peak_device,
         "profile": profile,
     });
     let torch = match &b.python {
@@ -287,6 +294,14 @@ fn generation(b: GenerationBench) -> Result<i32> {
             best_cpu / tc,
             peak as f64 / tp.max(1) as f64
         );
+        if let (Some(ours), Some(theirs)) = (peak_device, t["peak_device_memory_bytes"].as_u64()) {
+            println!(
+                "device memory at peak: gpcr {:.2} GiB (driver's count), PyTorch {:.2} GiB (reserved), ratio {:.2}",
+                gb(ours),
+                gb(theirs),
+                ours as f64 / theirs.max(1) as f64
+            );
+        }
     }
     if let Some(v) = vae_s {
         let tv = torch.as_ref().and_then(|t| t["vae_decode_seconds"].as_f64());

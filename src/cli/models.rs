@@ -21,6 +21,19 @@ pub enum ModelsCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Write random-initialised models of other shapes: `--shapes sd15` has SD 1.5's and a depth
+    /// ControlNet's (1.4 G parameters, 2.9 GB in f16), for timing and memory on a GPU where the
+    /// real weights cannot be had. Their images are noise.
+    InitRandom {
+        dir: PathBuf,
+        #[arg(long, default_value = "sd15")]
+        shapes: tiny::RandomShapes,
+        /// Precision of the stored weights: f32, f16 or bf16.
+        #[arg(long, default_value = "f16")]
+        dtype: gpcr::generate::Precision,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Load an SD folder and a ControlNet folder and print what they hold.
     Check {
         #[arg(long)]
@@ -76,6 +89,15 @@ pub fn run(a: ModelsArgs) -> Result<i32> {
             let m = tiny::init_tiny(&dir, seed)?;
             println!(
                 "wrote tiny random models: --sd {} --controlnet {}",
+                m.sd.display(),
+                m.controlnet.display()
+            );
+            Ok(0)
+        }
+        ModelsCommand::InitRandom { dir, shapes, dtype, seed } => {
+            let m = tiny::init_random(&dir, seed, shapes, dtype.dtype())?;
+            println!(
+                "wrote random {shapes} models ({dtype}): --sd {} --controlnet {}",
                 m.sd.display(),
                 m.controlnet.display()
             );

@@ -144,6 +144,44 @@ pub fn memory(d: &Device) -> Option<DeviceMemory> {
     None
 }
 
+/// The most GPU memory taken while a watch ran: a thread polls the driver's free count every
+/// millisecond, so the peak includes every allocation this process (or another on the same GPU)
+/// made, candle's caching allocator included. GPU only; a CPU has no such count.
+pub struct MemoryWatch {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: std::thread::JoinHandle<u64>,
+    /// Free bytes when the watch started.
+    pub free_at_start: u64,
+}
+
+impl MemoryWatch {
+    pub fn start(device: &Device) -> Option<MemoryWatch> {
+        if device.is_cpu() {
+            return None;
+        }
+        let free_at_start = memory(device)?.free_bytes;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (d, flag) = (device.clone(), stop.clone());
+        let thread = std::thread::spawn(move || {
+            let mut least = free_at_start;
+            while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                if let Some(m) = memory(&d) {
+                    least = least.min(m.free_bytes);
+                }
+                std::thread::sleep(std::time::Duration::from_millis(1));
+            }
+            least
+        });
+        Some(MemoryWatch { stop, thread, free_at_start })
+    }
+
+    /// The least free memory seen, in bytes.
+    pub fn least_free(self) -> u64 {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.thread.join().unwrap_or(self.free_at_start)
+    }
+}
+
 /// The host's memory (Linux /proc; `None` elsewhere).
 fn host_memory() -> Option<DeviceMemory> {
     let info = std::fs::read_to_string("/proc/meminfo").ok()?;

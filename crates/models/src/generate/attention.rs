@@ -13,10 +13,15 @@ use candle_nn::VarBuilder;
 
 /// Upper bound on the score matrix of one chunk, in bytes.
 pub const SCORE_BUDGET_BYTES: usize = 64 << 20;
+/// The same bound on a GPU: larger, since each chunk is a kernel launch and a GPU's memory is
+/// tens of GiB (a batch of 8 guided pairs at the first level is 128 heads x 8192 x 8192 scores,
+/// 16 GiB in f16 unchunked; 1 GiB gives 64-query-row chunks there).
+pub const GPU_SCORE_BUDGET_BYTES: usize = 1 << 30;
 
 /// Softmax attention over `(BH, N, d)` queries and `(BH, M, d)` keys/values, queries in chunks.
 pub fn chunked_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
-    chunked_attention_within(q, k, v, scale, SCORE_BUDGET_BYTES)
+    let budget = if q.device().is_cpu() { SCORE_BUDGET_BYTES } else { GPU_SCORE_BUDGET_BYTES };
+    chunked_attention_within(q, k, v, scale, budget)
 }
 
 /// [`chunked_attention`] with an explicit score budget (bytes per chunk).

@@ -89,6 +89,22 @@ pub fn tiny_clip_config(vocab_size: usize) -> Value {
     })
 }
 
+/// SD 1.5's text encoder (CLIP ViT-L/14's text tower) over a vocabulary of `vocab_size`.
+pub fn sd15_clip_config(vocab_size: usize) -> Value {
+    let mut c = tiny_clip_config(vocab_size);
+    let m = c.as_object_mut().expect("object");
+    for (k, v) in [
+        ("hidden_size", 768),
+        ("intermediate_size", 3072),
+        ("num_hidden_layers", 12),
+        ("num_attention_heads", 12),
+        ("projection_dim", 768),
+    ] {
+        m.insert(k.into(), json!(v));
+    }
+    c
+}
+
 /// Stable Diffusion 1.5's scheduler config (a DDIM-compatible schedule).
 pub fn sd15_scheduler_config() -> Value {
     json!({
@@ -216,6 +232,26 @@ pub struct TinyModels {
 /// Write `dir/sd` (unet, vae, text_encoder, tokenizer, scheduler, model_index.json) and
 /// `dir/controlnet`, weights random from `seed`.
 pub fn init_tiny(dir: &Path, seed: u64) -> Result<TinyModels> {
+    init_random(dir, seed, RandomShapes::Tiny, DType::F32)
+}
+
+/// The sizes a random model folder can have.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RandomShapes {
+    /// The tiny test model (seconds on a CPU; noise out).
+    #[default]
+    Tiny,
+    /// Stable Diffusion 1.5's and its depth ControlNet's shapes (1.4 G parameters; what the
+    /// GPU benchmarks load where the real weights cannot be had). The text encoder is CLIP
+    /// ViT-L/14's width and depth over the tiny vocabulary.
+    Sd15,
+}
+
+gpcr_geometry::choice_names!(RandomShapes => "random model shapes");
+
+/// `init_tiny` in other shapes, the weights stored in `dtype`.
+pub fn init_random(dir: &Path, seed: u64, shapes: RandomShapes, dtype: DType) -> Result<TinyModels> {
     let sd = dir.join("sd");
     let cn = dir.join("controlnet");
     for d in ["unet", "vae", "text_encoder", "tokenizer", "scheduler"] {
@@ -229,29 +265,33 @@ pub fn init_tiny(dir: &Path, seed: u64) -> Result<TinyModels> {
             None => Err(Error::internal("random weights were not recorded")),
         }
     };
+    let (unet_cfg, cn_cfg, vae_cfg) = match shapes {
+        RandomShapes::Tiny => (tiny_unet_config(), tiny_controlnet_config(), tiny_vae_config()),
+        RandomShapes::Sd15 => (sd15_unet_config(), sd15_controlnet_config(), sd15_vae_config()),
+    };
     // Each model is built once over a recording random backend; the file then holds exactly
     // the tensors (names and shapes) the loader asks for.
-    let unet_cfg = tiny_unet_config();
-    let (vb, store) = RandomBackend::var_builder(seed, true, &dev, DType::F32);
+    let (vb, store) = RandomBackend::var_builder(seed, true, &dev, dtype);
     UNet::new(vb, parse::<UNetConfig>(&unet_cfg)?).map_err(run_err("tiny UNet"))?;
     write_json(&sd.join("unet/config.json"), &unet_cfg)?;
     save(store, sd.join("unet/diffusion_pytorch_model.safetensors"))?;
 
-    let cn_cfg = tiny_controlnet_config();
-    let (vb, store) = RandomBackend::var_builder(seed.wrapping_add(1), true, &dev, DType::F32);
+    let (vb, store) = RandomBackend::var_builder(seed.wrapping_add(1), true, &dev, dtype);
     ControlNet::new(vb, parse::<ControlNetConfig>(&cn_cfg)?).map_err(run_err("tiny ControlNet"))?;
     write_json(&cn.join("config.json"), &cn_cfg)?;
     save(store, cn.join("diffusion_pytorch_model.safetensors"))?;
 
-    let vae_cfg = tiny_vae_config();
-    let (vb, store) = RandomBackend::var_builder(seed.wrapping_add(2), true, &dev, DType::F32);
+    let (vb, store) = RandomBackend::var_builder(seed.wrapping_add(2), true, &dev, dtype);
     Vae::new(vb, parse::<VaeConfig>(&vae_cfg)?).map_err(run_err("tiny VAE"))?;
     write_json(&sd.join("vae/config.json"), &vae_cfg)?;
     save(store, sd.join("vae/diffusion_pytorch_model.safetensors"))?;
 
     let (vocab, n) = tiny_vocab();
-    let clip_cfg = tiny_clip_config(n);
-    let (vb, store) = RandomBackend::var_builder(seed.wrapping_add(3), true, &dev, DType::F32);
+    let clip_cfg = match shapes {
+        RandomShapes::Tiny => tiny_clip_config(n),
+        RandomShapes::Sd15 => sd15_clip_config(n),
+    };
+    let (vb, store) = RandomBackend::var_builder(seed.wrapping_add(3), true, &dev, dtype);
     ClipText::new(vb, parse::<ClipTextConfig>(&clip_cfg)?).map_err(run_err("tiny text encoder"))?;
     write_json(&sd.join("text_encoder/config.json"), &clip_cfg)?;
     save(store, sd.join("text_encoder/model.safetensors"))?;

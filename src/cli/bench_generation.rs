@@ -28,6 +28,8 @@ pub enum BenchWhat {
     Features(super::bench_features::FeaturesBench),
     /// Whether this device reproduces the references (generator, ALIKE, XFeat, DINOv2).
     Parity(super::bench_parity::ParityBench),
+    /// Batched coupled generation end to end: pairs per second by batch size, vs diffusers.
+    Pipeline(super::bench_pipeline::PipelineBench),
 }
 
 #[derive(Args, Debug)]
@@ -134,6 +136,7 @@ pub fn run(a: BenchArgs) -> Result<i32> {
         BenchWhat::Generation(b) => generation(b),
         BenchWhat::Features(b) => super::bench_features::run(b),
         BenchWhat::Parity(b) => super::bench_parity::run(b),
+        BenchWhat::Pipeline(b) => super::bench_pipeline::run(b),
     }
 }
 

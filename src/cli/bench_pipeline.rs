@@ -116,10 +116,7 @@ pub fn run(b: PipelineBench) -> Result<i32> {
         "model": model, "canvas": [2 * b.view, b.view], "steps": b.steps, "scheduler": "ddim", "guidance_scale": 7.5,
         "load_seconds": load_s, "rows": rows,
     });
-    let torch = match &b.python {
-        Some(py) => Some(run_diffusers(py, &b, &sd, &cn, &device)),
-        None => None,
-    };
+    let torch = b.python.as_ref().map(|py| run_diffusers(py, &b, &sd, &cn, &device));
     let _ = std::fs::remove_dir_all(&tmp);
     let torch = torch.transpose()?;
     if b.json {

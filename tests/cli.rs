@@ -450,3 +450,48 @@ fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
         }
     }
 }
+
+/// bench/gpu/run.sh's CPU dry run (what the GPU machine runs, on the tiny models): every step
+/// completes, the parity checks pass, and the server step's 4 pairs were generated as one batch.
+#[test]
+fn the_gpu_script_dry_run_completes_every_step_on_the_cpu() {
+    require_test_models!();
+    if !have_program("python3") {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("gpu.json");
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let run = Command::new(root.join("bench/gpu/run.sh"))
+        .args(["--dry-run", "--out"])
+        .arg(&out)
+        .env("GPCR_BIN", env!("CARGO_BIN_EXE_gpcr"))
+        .env("GPCR_GPU_MODELS", shared_models())
+        .env("GPCR_GPU_PORT", free_port().to_string())
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{log}");
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    for name in ["parity", "features", "guided_step", "pipeline", "server"] {
+        let s = &doc["steps"][name];
+        assert!(s["rc"] == 0 && s.get("error").is_none() && s["result"].is_object(), "{name}: {s}\n{log}");
+    }
+    let r = |name: &str| &doc["steps"][name]["result"];
+    assert_eq!(r("parity")["failed"], 0);
+    assert_eq!(r("parity")["checks"].as_array().unwrap().len(), 2 * 26, "f32 and f16");
+    assert!(r("guided_step")["gpcr"]["seconds"].as_f64().unwrap() > 0.0);
+    let rows = r("pipeline")["gpcr"]["rows"].as_array().unwrap();
+    assert_eq!(rows.iter().map(|r| r["batch"].as_u64().unwrap()).collect::<Vec<_>>(), vec![1, 2]);
+    let server = r("server");
+    assert_eq!(
+        (server["counts"]["succeeded"].as_u64(), server["generation_ran"].as_u64()),
+        (Some(4), Some(4))
+    );
+    let sum = server["gpcr_batch_size"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|l| l.as_str().unwrap().starts_with("gpcr_batch_size_sum"));
+    assert!(sum.unwrap().as_str().unwrap().ends_with(" 4"), "{server}");
+}

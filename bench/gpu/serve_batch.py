@@ -15,9 +15,11 @@ def get(url):
         return r.status, r.read()
 
 
-def wait_ready(server, seconds):
+def wait_ready(server, seconds, pid):
     end = time.time() + seconds
     while time.time() < end:
+        if pid and not Path(f"/proc/{pid}").exists():
+            sys.exit(f"the server (pid {pid}) exited before it was ready: see its log")
         try:
             if get(f"{server}/readyz")[0] == 200:
                 return
@@ -43,8 +45,9 @@ def main():
     ap.add_argument("--server", required=True)
     ap.add_argument("--pairs", nargs="+", required=True, help="folders written by `gpcr sample`")
     ap.add_argument("--ready-timeout", type=float, default=120)
+    ap.add_argument("--pid", type=int, help="the server's process: stop waiting if it exits")
     a = ap.parse_args()
-    wait_ready(a.server, a.ready_timeout)
+    wait_ready(a.server, a.ready_timeout, a.pid)
     fields = []
     camera = json.loads((Path(a.pairs[0]) / "camera.json").read_text())
     for i, p in enumerate(a.pairs):

@@ -16,11 +16,16 @@ fn color(i: usize) -> image::RgbImage {
 }
 
 fn registrar(models: bool) -> Registrar {
+    registrar_on(models, ModelConfig::default())
+}
+
+/// The registrar with the trained weights (when `models`) loaded as `base` says (device, dtype).
+fn registrar_on(models: bool, base: ModelConfig) -> Registrar {
     let m = shared_models();
     let cfg = ModelConfig {
         alike: models.then(|| m.join("alike")),
         xfeat: models.then(|| m.join("xfeat/xfeat_2048_640x360.onnx")),
-        ..Default::default()
+        ..base
     };
     let defaults = gpcr::engine::RequestDefaults::from_settings(&gpcr::config::Settings::defaults());
     Registrar::new(LoadedModels::load(&cfg).unwrap(), defaults)
@@ -86,6 +91,37 @@ fn alike_and_xfeat_register_a_real_pair_within_5_deg_15_cm() {
                 "{:?}",
                 fusion.sets
             );
+        }
+    }
+}
+
+/// On a GPU (cuda build), in f32 and f16: the models say where they run, and the same pair
+/// registers within 5 deg / 15 cm with each backend.
+#[test]
+fn alike_and_xfeat_on_a_cuda_gpu_register_a_real_pair_in_f32_and_f16() {
+    if common::cuda_device().is_none() {
+        return;
+    }
+    require_test_data!();
+    require_test_models!();
+    use gpcr::engine::choices::{DeviceChoice, Precision};
+    let gt = frame_gt(100, 150);
+    for (precision, name) in [(Precision::F32, "f32"), (Precision::F16, "f16")] {
+        let reg = registrar_on(
+            true,
+            ModelConfig { device: DeviceChoice::Cuda(0), precision, ..Default::default() },
+        );
+        let caps = reg.capabilities();
+        for m in caps.models.iter().filter(|m| m.name == "alike" || m.name == "xfeat") {
+            assert_eq!((m.device.as_deref(), m.dtype.as_deref()), (Some("cuda:0"), Some(name)), "{m:?}");
+        }
+        let memory = caps.device_memory.as_ref().expect("the GPU's memory");
+        assert!(memory.total_bytes > 1 << 30 && memory.name.contains("NVIDIA"), "{memory:?}");
+        for b in [ImageBackend::Alike, ImageBackend::Xfeat] {
+            let r = register(&reg, 100, 150, options(b, FusionStrategy::NoisyAnd)).unwrap();
+            let (re, te) = pose_errors(&common::as_matrix(&r.transform), &gt);
+            eprintln!("{b} on cuda in {name}: {re:.2} deg, {te:.3} m");
+            assert!(r.success && re < 5.0 && te < 0.15, "{b} {name}: {re:.2} deg {te:.3} m");
         }
     }
 }

@@ -106,24 +106,24 @@ EOF
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$work/gpu.txt" 2>/dev/null || echo "no nvidia-smi" > "$work/gpu.txt"
 
 # 1. parity, then the feature nets' time
-step parity 90 "$gpcr" bench parity --json --device "$device" --dtype "$all_dtypes" --models "$models"
+step parity 60 "$gpcr" bench parity --json --device "$device" --dtype "$all_dtypes" --models "$models"
 dino="$work/dinov2-s14"
 [ ${#py_ref[@]} -gt 0 ] && "$python" tools/parity/dinov2_reference.py save "$dino" > /dev/null 2>&1 || rm -rf "$dino"
 feat_args=(--alike "$models/alike" --alike-sizes t --xfeat "$models/xfeat/xfeat_2048_640x360.onnx")
 [ -d "$dino" ] && feat_args+=(--dinov2 "$dino")
-step features 120 "$gpcr" bench features --json --device "$device" --dtype f32 --threads "$threads" \
+step features 60 "$gpcr" bench features --json --device "$device" --dtype f32 --threads "$threads" \
   --repeat "$rep" "${py_ref[@]}" "${feat_args[@]}"
 
 # 2. one guided step at 1024x512 in f16 (random SD 1.5 shapes); the dry run: the tiny model
 if [ "$tiny" = 1 ]; then gen_model=(--tiny); else gen_model=(--random-weights); fi
-step guided_step 150 "$gpcr" bench generation --json --view "$view" "${gen_model[@]}" --device "$device" \
+step guided_step 90 "$gpcr" bench generation --json --view "$view" "${gen_model[@]}" --device "$device" \
   --dtype "$( [ "$dry" = 1 ] && echo f32 || echo "$half")" --repeat 3 --vae "${py_ref[@]}"
 
 # 3. batched pipeline: SD 1.5-shaped random folders (the dry run: tiny ones)
 m="$work/models"
 if [ "$tiny" = 1 ]; then "$gpcr" models init-tiny "$m" > /dev/null; else "$gpcr" models init-random "$m" --shapes sd15 --dtype f16 > /dev/null; fi
 pipe_dtype=$( [ "$dry" = 1 ] && echo f32 || echo "$half")
-step pipeline 240 "$gpcr" bench pipeline --json --sd "$m/sd" --controlnet "$m/controlnet" --view "$view" \
+step pipeline 140 "$gpcr" bench pipeline --json --sd "$m/sd" --controlnet "$m/controlnet" --view "$view" \
   --steps "$steps" --batch "$batches" --device "$device" --dtype "$pipe_dtype" "${py_ref[@]}"
 
 # 4. the server on the device, 16 pairs as one batch
@@ -134,7 +134,7 @@ GPCR_MODELS__DTYPE="$pipe_dtype" GPCR_GENERATION__WIDTH="$view" GPCR_GENERATION_
 GPCR_GENERATION__STEPS="$steps" GPCR_QUEUE__BATCH_MAX_PAIRS=8 GPCR_QUEUE__BATCH_WINDOW_MS=200 \
   "$gpcr" serve --bind "127.0.0.1:$port" > "$work/serve.log" 2>&1 &
 serve=$!
-step server 200 "$python" bench/gpu/serve_batch.py --server "http://127.0.0.1:$port" --pid "$serve" \
+step server 80 "$python" bench/gpu/serve_batch.py --server "http://127.0.0.1:$port" --pid "$serve" \
   --pairs $(for i in $(seq 0 $((pairs - 1))); do echo "$work/pairs/p$i"; done)
 kill "$serve" 2>/dev/null; wait "$serve" 2>/dev/null
 tail -c 3000 "$work/serve.log" > "$work/steps/serve.log"

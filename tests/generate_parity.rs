@@ -12,7 +12,7 @@ use candle_core::{DType, Device, IndexOp, Tensor};
 use common::rel_l2;
 use gpcr::generate::scheduler::{self, Ddim, SamplerKind};
 use gpcr::generate::unet::ControlResiduals;
-use gpcr::generate::{GenerationParams, Generator, Latents, NoProgress, PairRequest};
+use gpcr::generate::{Generator, Latents, NoProgress, PairRequest};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::OnceLock;
@@ -195,16 +195,7 @@ fn pipeline(kind: SamplerKind) -> gpcr::generate::PairOutput {
     let condition = image::RgbImage::from_raw(w as u32, h as u32, bytes).unwrap();
     let init = r("pipe_init");
     let init_latents = Latents { shape: [1, 4, 16, 8], data: init.flatten_all().unwrap().to_vec1().unwrap() };
-    let params = GenerationParams {
-        prompt: prompts()[0].clone(),
-        negative_prompt: String::new(),
-        steps: 4,
-        guidance_scale: 7.5,
-        controlnet_scale: 1.0,
-        scheduler: kind,
-        width: 64,
-        height: 64,
-    };
+    let params = gpcr::generate::tiny::fixture_pipeline_params(prompts()[0].clone(), kind);
     let pair = PairRequest { condition, seed: 0, init_latents: Some(init_latents) };
     generator().generate(&params, &[pair], &NoProgress).unwrap().remove(0)
 }

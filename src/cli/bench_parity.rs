@@ -12,7 +12,7 @@ use gpcr::error::{Error, Result};
 use gpcr::features::alike::{Alike, AlikeSize};
 use gpcr::features::dinov2::Dinov2;
 use gpcr::features::xfeat::Xfeat;
-use gpcr::generate::{GenerationParams, Generator, Latents, NoProgress, PairRequest, SamplerKind};
+use gpcr::generate::{Generator, Latents, NoProgress, PairRequest, SamplerKind, tiny};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -130,16 +130,7 @@ impl Run<'_> {
         let init: Vec<f32> =
             r.get("pipe_init")?.flatten_all().and_then(|t| t.to_vec1()).map_err(internal("fixture"))?;
         for (name, kind) in [("ddim", SamplerKind::Ddim), ("dpm", SamplerKind::DpmSolverPp)] {
-            let params = GenerationParams {
-                prompt: prompts.first().cloned().unwrap_or_default(),
-                negative_prompt: String::new(),
-                steps: 4,
-                guidance_scale: 7.5,
-                controlnet_scale: 1.0,
-                scheduler: kind,
-                width: 64,
-                height: 64,
-            };
+            let params = tiny::fixture_pipeline_params(prompts.first().cloned().unwrap_or_default(), kind);
             let init_latents = Some(Latents { shape: [1, 4, 16, 8], data: init.clone() });
             let pair = PairRequest { condition: condition.clone(), seed: 0, init_latents };
             let out = g.generate(&params, &[pair], &NoProgress)?.remove(0);

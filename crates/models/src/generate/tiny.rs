@@ -222,6 +222,22 @@ fn parse<T: serde::de::DeserializeOwned>(v: &Value) -> Result<T> {
     serde_json::from_value(v.clone()).map_err(|e| Error::internal(format!("tiny config: {e}")))
 }
 
+/// The settings of the coupled-pipeline reference in tests/fixtures/generate (make.py): 4 steps,
+/// guidance 7.5, ControlNet scale 1, 64x64 views, no negative prompt. The parity test and
+/// `gpcr bench parity` both replay it.
+pub fn fixture_pipeline_params(prompt: String, scheduler: super::SamplerKind) -> super::GenerationParams {
+    super::GenerationParams {
+        prompt,
+        negative_prompt: String::new(),
+        steps: 4,
+        guidance_scale: 7.5,
+        controlnet_scale: 1.0,
+        scheduler,
+        width: 64,
+        height: 64,
+    }
+}
+
 /// Where `init_tiny` put the two folders.
 #[derive(Debug, Clone)]
 pub struct TinyModels {

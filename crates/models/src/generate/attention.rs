@@ -43,7 +43,7 @@ fn attention_inner(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, budget: usize
     let kt = k.t()?;
     let q = (q * scale)?;
     if rows == n {
-        let s = candle_nn::ops::softmax_last_dim(&q.matmul(&kt)?)?;
+        let s = nn::softmax_last(&q.matmul(&kt)?)?;
         return s.matmul(v);
     }
     let mut outs = Vec::with_capacity(n.div_ceil(rows));
@@ -51,7 +51,7 @@ fn attention_inner(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, budget: usize
     while start < n {
         let len = rows.min(n - start);
         let qc = q.narrow(1, start, len)?;
-        let s = candle_nn::ops::softmax_last_dim(&qc.matmul(&kt)?)?;
+        let s = nn::softmax_last(&qc.matmul(&kt)?)?;
         outs.push(s.matmul(v)?);
         start += len;
     }

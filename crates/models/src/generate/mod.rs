@@ -45,6 +45,7 @@ pub mod resnet;
 pub mod scheduler;
 pub mod text;
 pub mod tiny;
+pub mod train;
 pub mod unet;
 pub mod vae;
 pub mod weights;

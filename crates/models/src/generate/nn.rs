@@ -6,9 +6,34 @@ use candle_core::{CpuStorage, CustomOp1, D, DType, Layout, Module, Result, Shape
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-/// Whether the CPU kernels of `super::cpu` apply: contiguous-able f32 on the CPU.
+/// Whether the CPU kernels of `super::cpu` apply: contiguous-able f32 on the CPU, outside
+/// [`with_autograd`] (those kernels have no backward).
 pub fn fast(x: &Tensor) -> bool {
-    x.device().is_cpu() && x.dtype() == DType::F32
+    x.device().is_cpu() && x.dtype() == DType::F32 && !autograd()
+}
+
+thread_local! {
+    static AUTOGRAD: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether this thread runs the models through candle's differentiable ops (training).
+pub fn autograd() -> bool {
+    AUTOGRAD.with(|a| a.get())
+}
+
+/// Run `f` with every layer on candle's own ops, which record the graph `backward` needs (the
+/// training path); inference keeps the fast kernels. The same maths either way (tests compare).
+pub fn with_autograd<T>(f: impl FnOnce() -> T) -> T {
+    let before = AUTOGRAD.with(|a| a.replace(true));
+    let out = f();
+    AUTOGRAD.with(|a| a.set(before));
+    out
+}
+
+/// Softmax over the last dimension: candle's fused kernel, or under [`with_autograd`] the
+/// composite one (the fused kernel has no backward).
+pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    if autograd() { candle_nn::ops::softmax(x, D::Minus1) } else { candle_nn::ops::softmax_last_dim(x) }
 }
 
 /// A 2-D convolution with PyTorch's weight layout `(out, in, kh, kw)` and optional bias.
@@ -78,6 +103,9 @@ impl Conv2d {
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight_t: Tensor,
+    /// The weight as loaded: a trained weight is updated in place, so training reads it, not
+    /// the transposed copy made at load.
+    weight: Tensor,
     bias: Option<Tensor>,
 }
 
@@ -85,7 +113,7 @@ pub fn linear(vb: VarBuilder, d_in: usize, d_out: usize, bias: bool) -> Result<L
     let weight = vb.get((d_out, d_in), "weight")?;
     let bias = if bias { Some(vb.get(d_out, "bias")?) } else { None };
     // Stored transposed and contiguous once, so every call is a plain (rows, in) x (in, out) product.
-    Ok(Linear { weight_t: weight.t()?.contiguous()?, bias })
+    Ok(Linear { weight_t: weight.t()?.contiguous()?, weight, bias })
 }
 
 impl Module for Linear {
@@ -109,7 +137,8 @@ impl Linear {
         let dims = x.dims().to_vec();
         let d_in = *dims.last().unwrap_or(&0);
         let rows = x.elem_count() / d_in.max(1);
-        let y = x.reshape((rows, d_in))?.matmul(&self.weight_t)?;
+        let w = if autograd() { self.weight.t()? } else { self.weight_t.clone() };
+        let y = x.reshape((rows, d_in))?.matmul(&w)?;
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
             None => y,
@@ -137,6 +166,17 @@ pub fn layer_norm(vb: VarBuilder, dim: usize, eps: f64) -> Result<LayerNorm> {
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         profile::time(Op::LayerNorm, || {
+            if autograd() {
+                // candle's fused layer norm has no backward: the same maths in plain ops.
+                let dtype = x.dtype();
+                let xf = x.to_dtype(DType::F32)?;
+                let xc = xf.broadcast_sub(&xf.mean_keepdim(D::Minus1)?)?;
+                let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+                let xn = xc.broadcast_div(&(var + self.eps as f64)?.sqrt()?)?;
+                let w = self.weight.to_dtype(DType::F32)?;
+                let b = self.bias.to_dtype(DType::F32)?;
+                return xn.broadcast_mul(&w)?.broadcast_add(&b)?.to_dtype(dtype);
+            }
             candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps)
         })
     }

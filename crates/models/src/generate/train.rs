@@ -1,0 +1,303 @@
+//! Fine-tuning Match-ControlNet (the paper's few-shot consistency training, its Eq. 5): the
+//! ControlNet trains, everything else is frozen; one example is a coupled canvas of two real
+//! colour views (the target), the joint condition canvas of the same two views (the control)
+//! and the coupled prompt; the loss is the noise-prediction MSE on the ONE latent of the canvas
+//! at a timestep drawn uniformly from the training schedule.
+//!
+//! The ControlNet is rebuilt over `Var`s (f32 master weights) so candle's autograd sees it; the
+//! frozen UNet keeps plain tensors (no gradient is computed for it). The forward runs under
+//! [`nn::with_autograd`]: the project's CPU kernels have no backward. The optimizer is AdamW as
+//! `torch.optim.AdamW` computes it, written here because candle_nn's keeps its moments private
+//! and a resumed run needs them.
+
+use super::config::ControlNetConfig;
+use super::controlnet::ControlNet;
+use super::nn;
+use super::noise::SplitMix;
+use super::scheduler::add_noise;
+use super::unet::UNet;
+use super::weights::{WeightFile, model_err, run_err, weight_file};
+use crate::error::{Error, ErrorCode, Result};
+use candle_core::{DType, Device, Shape, Tensor, Var};
+use candle_nn::VarBuilder;
+use candle_nn::var_builder::SimpleBackend;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+/// The weight file a checkpoint's ControlNet is written to (diffusers' name).
+pub const WEIGHTS: &str = "diffusion_pytorch_model.safetensors";
+
+/// A backend that hands out every tensor of a weight file as a fresh `Var` and remembers it.
+struct VarRecorder {
+    file: VarBuilder<'static>,
+    vars: Arc<Mutex<BTreeMap<String, Var>>>,
+}
+
+impl SimpleBackend for VarRecorder {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _h: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let t = self.file.get(s, name)?.to_dtype(dtype)?.to_device(dev)?;
+        let v = Var::from_tensor(&t)?;
+        let out = v.as_tensor().clone();
+        self.vars.lock().map(|mut m| m.insert(name.to_string(), v)).ok();
+        Ok(out)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("a trainable ControlNet asks for {name} without a shape")
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.file.contains_tensor(name)
+    }
+}
+
+/// A ControlNet whose weights are `Var`s (f32), by their diffusers names.
+pub struct TrainableControlNet {
+    pub net: ControlNet,
+    vars: BTreeMap<String, Var>,
+    config_file: PathBuf,
+}
+
+impl TrainableControlNet {
+    /// Load a ControlNet folder for training on `device` (weights as f32 `Var`s).
+    pub fn load(dir: &Path, device: &Device) -> Result<TrainableControlNet> {
+        let config_file = dir.join("config.json");
+        let config = ControlNetConfig::read(&config_file)?;
+        let file = WeightFile::open(&weight_file(dir, "ControlNet")?, device, DType::F32)?;
+        let vars = Arc::new(Mutex::new(BTreeMap::new()));
+        let backend = VarRecorder { file: file.vb.clone(), vars: vars.clone() };
+        let vb = VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone());
+        let net = ControlNet::new(vb, config)
+            .map_err(model_err(format!("{}: loading the ControlNet to train", file.path.display())))?;
+        file.check_all_used()?;
+        let vars = vars.lock().map(|m| m.clone()).map_err(|_| Error::internal("variables poisoned"))?;
+        Ok(TrainableControlNet { net, vars, config_file })
+    }
+
+    pub fn vars(&self) -> &BTreeMap<String, Var> {
+        &self.vars
+    }
+
+    pub fn parameters(&self) -> usize {
+        self.vars.values().map(|v| v.elem_count()).sum()
+    }
+
+    /// Write `dir/config.json` and `dir/diffusion_pytorch_model.safetensors` (the layout
+    /// `gpcr serve` and `gpcr generate` load), each through a temporary file renamed into place,
+    /// so that an interrupted save leaves the previous checkpoint whole.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, &e))?;
+        let config = std::fs::read(&self.config_file).map_err(|e| Error::io(&self.config_file, &e))?;
+        write_atomically(&dir.join("config.json"), |tmp| {
+            std::fs::write(tmp, &config).map_err(|e| Error::io(tmp, &e))
+        })?;
+        let tensors: std::collections::HashMap<String, Tensor> =
+            self.vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+        save_tensors(&tensors, &dir.join(WEIGHTS))
+    }
+}
+
+/// Write `path` through `path.tmp` and a rename.
+pub fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    write(&tmp)?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, &e))
+}
+
+fn save_tensors(tensors: &std::collections::HashMap<String, Tensor>, path: &Path) -> Result<()> {
+    write_atomically(path, |tmp| {
+        candle_core::safetensors::save(tensors, tmp).map_err(|e| {
+            let shown = tmp.display().to_string();
+            Error::new(ErrorCode::Io, format!("{shown}: cannot write: {e}")).with("file", shown)
+        })
+    })
+}
+
+/// One training example, computed once: the coupled canvas's latents, its control image and the
+/// prompt's text embedding.
+#[derive(Debug, Clone)]
+pub struct Example {
+    /// `(1, 4, h, w)`: the VAE's posterior mean of the target canvas, times its scaling factor.
+    pub latents: Tensor,
+    /// `(1, 3, 8h, 8w)` in [0, 1].
+    pub condition: Tensor,
+    /// `(1, 77, d)`.
+    pub context: Tensor,
+}
+
+/// The noise-prediction loss of `example` noised to timestep `t` with `noise`: `mse(eps_hat,
+/// noise)` through the trainable ControlNet and the frozen UNet, recorded for `backward`.
+pub fn loss(
+    unet: &UNet,
+    controlnet: &TrainableControlNet,
+    alphas_cumprod: &[f64],
+    example: &Example,
+    noise: &Tensor,
+    t: usize,
+) -> Result<Tensor> {
+    nn::with_autograd(|| -> candle_core::Result<Tensor> {
+        let noisy = add_noise(alphas_cumprod, &example.latents, noise, t)?;
+        let res = controlnet.net.forward(&noisy, t as f64, &example.context, &example.condition, 1.0)?;
+        let eps = unet.forward(&noisy, t as f64, &example.context, Some(&res))?;
+        candle_nn::loss::mse(&eps.to_dtype(DType::F32)?, &noise.to_dtype(DType::F32)?)
+    })
+    .map_err(run_err("training loss"))
+}
+
+/// AdamW's settings (PyTorch's defaults but the learning rate).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct AdamWParams {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+}
+
+impl Default for AdamWParams {
+    fn default() -> Self {
+        AdamWParams { lr: 1e-5, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 1e-2 }
+    }
+}
+
+/// AdamW as `torch.optim.AdamW` (decoupled weight decay applied first, bias-corrected moments),
+/// its moments by variable name so that they can be saved and resumed.
+pub struct AdamW {
+    pub params: AdamWParams,
+    /// Steps taken.
+    pub step: u64,
+    moments: BTreeMap<String, (Tensor, Tensor)>,
+}
+
+impl AdamW {
+    pub fn new(params: AdamWParams) -> AdamW {
+        AdamW { params, step: 0, moments: BTreeMap::new() }
+    }
+
+    /// One update of every variable with a gradient in `grads` (by name), at learning rate `lr`.
+    pub fn update(
+        &mut self,
+        vars: &BTreeMap<String, Var>,
+        grads: &BTreeMap<String, Tensor>,
+        lr: f64,
+    ) -> Result<()> {
+        self.step += 1;
+        let p = self.params;
+        let (c1, c2) = (1.0 - p.beta1.powi(self.step as i32), 1.0 - p.beta2.powi(self.step as i32));
+        let run = |var: &Var,
+                   g: &Tensor,
+                   prev: Option<&(Tensor, Tensor)>|
+         -> candle_core::Result<(Tensor, Tensor)> {
+            let (m, v) = match prev {
+                Some((m, v)) => (
+                    ((m * p.beta1)? + (g * (1.0 - p.beta1))?)?,
+                    ((v * p.beta2)? + (g.sqr()? * (1.0 - p.beta2))?)?,
+                ),
+                None => ((g * (1.0 - p.beta1))?, (g.sqr()? * (1.0 - p.beta2))?),
+            };
+            let decayed = (var.as_tensor() * (1.0 - lr * p.weight_decay))?;
+            let step = ((&m / c1)? / ((&v / c2)?.sqrt()? + p.eps)?)?;
+            var.set(&(decayed - (step * lr)?)?)?;
+            Ok((m, v))
+        };
+        for (name, var) in vars {
+            let Some(g) = grads.get(name) else { continue };
+            let mv = run(var, g, self.moments.get(name)).map_err(run_err(format!("AdamW on {name}")))?;
+            self.moments.insert(name.clone(), mv);
+        }
+        Ok(())
+    }
+
+    /// The moments as tensors named `m.NAME` / `v.NAME`, and the step (resume).
+    pub fn state(&self) -> (std::collections::HashMap<String, Tensor>, u64) {
+        let mut t = std::collections::HashMap::new();
+        for (k, (m, v)) in &self.moments {
+            t.insert(format!("m.{k}"), m.clone());
+            t.insert(format!("v.{k}"), v.clone());
+        }
+        (t, self.step)
+    }
+
+    /// Restore what [`AdamW::state`] gave.
+    pub fn restore(
+        &mut self,
+        mut tensors: std::collections::HashMap<String, Tensor>,
+        step: u64,
+    ) -> Result<()> {
+        self.step = step;
+        self.moments.clear();
+        let names: Vec<String> =
+            tensors.keys().filter_map(|k| k.strip_prefix("m.").map(str::to_string)).collect();
+        for k in names {
+            let (Some(m), Some(v)) = (tensors.remove(&format!("m.{k}")), tensors.remove(&format!("v.{k}")))
+            else {
+                return Err(Error::internal(format!(
+                    "optimizer state: {k} has a first moment but no second"
+                )));
+            };
+            self.moments.insert(k, (m, v));
+        }
+        Ok(())
+    }
+}
+
+/// Gradients of `loss` for the ControlNet's variables, by name.
+pub fn gradients(loss: &Tensor, controlnet: &TrainableControlNet) -> Result<BTreeMap<String, Tensor>> {
+    let store = loss.backward().map_err(run_err("backward"))?;
+    Ok(controlnet
+        .vars
+        .iter()
+        .filter_map(|(k, v)| store.get(v.as_tensor()).map(|g| (k.clone(), g.clone())))
+        .collect())
+}
+
+/// Scale `grads` so that their global L2 norm is at most `max_norm` (as
+/// `torch.nn.utils.clip_grad_norm_`); returns the norm before clipping.
+pub fn clip_gradients(grads: &mut BTreeMap<String, Tensor>, max_norm: f64) -> Result<f64> {
+    let mut total = 0f64;
+    for g in grads.values() {
+        let s = g
+            .sqr()
+            .and_then(|s| s.sum_all())
+            .and_then(|s| s.to_dtype(DType::F64))
+            .and_then(|s| s.to_scalar::<f64>());
+        total += s.map_err(run_err("gradient norm"))?;
+    }
+    let norm = total.sqrt();
+    if norm > max_norm && norm > 0.0 {
+        let k = max_norm / (norm + 1e-6);
+        for g in grads.values_mut() {
+            *g = (&*g * k).map_err(run_err("clipping"))?;
+        }
+    }
+    Ok(norm)
+}
+
+/// Seeded draws of one step: a timestep in `[0, train_steps)` and standard normal noise shaped
+/// like `latents`, from `(seed, step, example)` alone, so that a resumed run draws the same.
+pub fn draw(
+    seed: u64,
+    step: u64,
+    example: usize,
+    latents: &Tensor,
+    train_steps: usize,
+) -> Result<(usize, Tensor)> {
+    let key = seed
+        ^ step.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        ^ (example as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f);
+    let mut rng = SplitMix::new(key);
+    let t = ((rng.uniform() * train_steps as f64) as usize).min(train_steps - 1);
+    let n = latents.elem_count();
+    let noise = Tensor::from_vec(rng.normals(n), latents.shape(), &Device::Cpu)
+        .and_then(|x| x.to_device(latents.device())?.to_dtype(latents.dtype()))
+        .map_err(run_err("noise"))?;
+    Ok((t, noise))
+}

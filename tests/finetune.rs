@@ -1,0 +1,171 @@
+//! Fine-tuning Match-ControlNet on the tiny random SD + ControlNet of tests/fixtures/generate:
+//! the training forward is the inference forward, gradients make the loss fall, a checkpoint is
+//! a ControlNet folder the generator loads, and a resumed run equals an uninterrupted one.
+
+mod common;
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use common::rel_l2;
+use gpcr::generate::Generator;
+use gpcr::generate::controlnet::build_controlnet;
+use gpcr::generate::scheduler::alphas_cumprod;
+use gpcr::generate::train::{self, AdamW, AdamWParams, Example, TrainableControlNet};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+fn fixture(p: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/generate").join(p)
+}
+
+fn r(name: &str) -> Tensor {
+    static R: OnceLock<HashMap<String, Tensor>> = OnceLock::new();
+    let m = R.get_or_init(|| {
+        candle_core::safetensors::load(fixture("reference.safetensors"), &Device::Cpu).unwrap()
+    });
+    m.get(name).unwrap_or_else(|| panic!("reference has no {name}")).clone()
+}
+
+fn generator() -> &'static Generator {
+    static G: OnceLock<Generator> = OnceLock::new();
+    G.get_or_init(|| {
+        Generator::load(&fixture("tiny/sd"), &fixture("tiny/controlnet"), &Device::Cpu, DType::F32).unwrap()
+    })
+}
+
+fn trainable() -> TrainableControlNet {
+    TrainableControlNet::load(&fixture("tiny/controlnet"), &Device::Cpu).unwrap()
+}
+
+/// The fixture's coupled canvas (its VAE test image) as the target, its control image, a prompt.
+fn example() -> Example {
+    let g = generator();
+    let condition = (r("cn_cond_u8").i(0).unwrap().permute((2, 0, 1)).unwrap().to_dtype(DType::F32).unwrap()
+        / 255.0)
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap();
+    Example {
+        latents: g.vae().encode(&r("vae_image")).unwrap(),
+        condition,
+        context: g.encode_prompt("two views of one room").unwrap(),
+    }
+}
+
+#[test]
+fn the_training_forward_is_the_inference_forward() {
+    let (g, t) = (generator(), trainable());
+    assert_eq!(t.parameters(), t.vars().values().map(|v| v.elem_count()).sum::<usize>());
+    let (x, ctx) = (r("cn_x"), r("cn_context").narrow(0, 0, 2).unwrap());
+    let cond =
+        (r("cn_cond_u8").permute((0, 3, 1, 2)).unwrap().to_dtype(DType::F32).unwrap() / 255.0).unwrap();
+    let fast = g.controlnet().forward(&x, 501.0, &ctx, &cond, 1.0).unwrap();
+    let trained = gpcr::generate::nn::with_autograd(|| t.net.forward(&x, 501.0, &ctx, &cond, 1.0)).unwrap();
+    for (i, (a, b)) in fast.down.iter().zip(&trained.down).enumerate() {
+        let e = rel_l2(b, a);
+        assert!(e < 1e-5, "residual {i}: {e:.2e}");
+    }
+    let e = rel_l2(&trained.mid, &fast.mid);
+    assert!(e < 1e-5, "mid residual: {e:.2e}");
+    let unet_fast = g.unet().forward(&x, 501.0, &ctx, Some(&fast)).unwrap();
+    let unet_grad =
+        gpcr::generate::nn::with_autograd(|| g.unet().forward(&x, 501.0, &ctx, Some(&trained))).unwrap();
+    let e = rel_l2(&unet_grad, &unet_fast);
+    eprintln!("UNet output, autograd path vs fast kernels: relative L2 {e:.2e}");
+    assert!(e < 1e-5, "UNet output: {e:.2e}");
+}
+
+/// `steps` AdamW steps on `examples` from step `from`, each example's noise and timestep drawn
+/// from (seed 7, step, example); returns the mean loss of each step.
+fn run(t: &TrainableControlNet, opt: &mut AdamW, examples: &[Example], from: u64, steps: u64) -> Vec<f64> {
+    let (g, ac) = (generator(), alphas_cumprod(generator().schedule()));
+    let mut losses = Vec::new();
+    for step in from..from + steps {
+        let mut total: Option<std::collections::BTreeMap<String, Tensor>> = None;
+        let mut sum = 0.0;
+        for (i, ex) in examples.iter().enumerate() {
+            let (ts, noise) = train::draw(7, step, i, &ex.latents, ac.len()).unwrap();
+            let loss = train::loss(g.unet(), t, &ac, ex, &noise, ts).unwrap();
+            sum += loss.to_scalar::<f32>().unwrap() as f64;
+            let grads = train::gradients(&(loss / examples.len() as f64).unwrap(), t).unwrap();
+            total = Some(match total {
+                None => grads,
+                Some(mut acc) => {
+                    for (k, g) in grads {
+                        let s = (acc[&k].clone() + g).unwrap();
+                        acc.insert(k, s);
+                    }
+                    acc
+                }
+            });
+        }
+        let mut grads = total.unwrap();
+        train::clip_gradients(&mut grads, 1.0).unwrap();
+        opt.update(t.vars(), &grads, opt.params.lr).unwrap();
+        losses.push(sum / examples.len() as f64);
+    }
+    losses
+}
+
+#[test]
+fn training_lowers_the_loss_of_a_fixed_example() {
+    let t = trainable();
+    let ex = example();
+    let mut opt = AdamW::new(AdamWParams { lr: 2e-3, weight_decay: 0.0, ..Default::default() });
+    // One example, one draw repeated: the same step 0 each time, so only the weights change.
+    let ac = alphas_cumprod(generator().schedule());
+    let (ts, noise) = train::draw(7, 0, 0, &ex.latents, ac.len()).unwrap();
+    let mut losses = Vec::new();
+    for _ in 0..25 {
+        let loss = train::loss(generator().unet(), &t, &ac, &ex, &noise, ts).unwrap();
+        losses.push(loss.to_scalar::<f32>().unwrap() as f64);
+        let grads = train::gradients(&loss, &t).unwrap();
+        let missing: Vec<&String> = t.vars().keys().filter(|k| !grads.contains_key(*k)).collect();
+        assert!(missing.is_empty(), "every ControlNet weight gets a gradient; not: {missing:?}");
+        opt.update(t.vars(), &grads, opt.params.lr).unwrap();
+    }
+    eprintln!("loss at t = {ts}: {:.4} -> {:.4} ({:?})", losses[0], losses[24], &losses[..5]);
+    assert!(losses[24] < 0.8 * losses[0], "{losses:?}");
+}
+
+#[test]
+fn a_checkpoint_is_a_controlnet_folder_the_generator_loads_and_resume_equals_one_run() {
+    let ex = vec![example()];
+    let params = AdamWParams { lr: 1e-3, ..Default::default() };
+    // Uninterrupted: 4 steps.
+    let whole = trainable();
+    let mut opt = AdamW::new(params);
+    run(&whole, &mut opt, &ex, 0, 4);
+    // Interrupted after 2: checkpoint (weights to a folder, optimizer state kept), then a fresh
+    // process's view: the folder loaded again, the state restored, 2 more steps.
+    let half = trainable();
+    let mut opt = AdamW::new(params);
+    run(&half, &mut opt, &ex, 0, 2);
+    let dir = tempfile::tempdir().unwrap();
+    half.save(dir.path()).unwrap();
+    let (state, step) = opt.state();
+    let resumed = TrainableControlNet::load(dir.path(), &Device::Cpu).unwrap();
+    let mut opt = AdamW::new(params);
+    opt.restore(state, step).unwrap();
+    run(&resumed, &mut opt, &ex, 2, 2);
+    for (k, v) in whole.vars() {
+        let a: Vec<f32> = v.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = resumed.vars()[k].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        assert!(a == b, "{k}: a resumed run differs from an uninterrupted one");
+    }
+    // The checkpoint is what `gpcr serve` / `gpcr generate` load: the inference loader reads it
+    // strictly, and the generator runs with it.
+    build_controlnet(dir.path(), &Device::Cpu, DType::F32).unwrap();
+    let g = Generator::load(&fixture("tiny/sd"), dir.path(), &Device::Cpu, DType::F32).unwrap();
+    assert!(
+        g.controlnet().config.base.block_out_channels
+            == generator().controlnet().config.base.block_out_channels
+    );
+    // Training changed the weights.
+    let before = trainable();
+    let moved = before.vars().iter().filter(|(k, v)| {
+        let d = (v.as_tensor() - resumed.vars()[*k].as_tensor()).unwrap().abs().unwrap().max_all().unwrap();
+        d.to_scalar::<f32>().unwrap() > 0.0
+    });
+    assert!(moved.count() > before.vars().len() / 2);
+}

@@ -169,3 +169,48 @@ fn a_checkpoint_is_a_controlnet_folder_the_generator_loads_and_resume_equals_one
     });
     assert!(moved.count() > before.vars().len() / 2);
 }
+
+/// One training step against PyTorch/diffusers (tools/parity/finetune_reference.py: the same
+/// inputs, `F.mse_loss`, `torch.optim.AdamW` lr 1e-3, weight decay 1e-2): the loss, the global
+/// gradient norm, eight named gradients and, after the step, those tensors' change.
+#[test]
+fn one_training_step_matches_pytorch() {
+    let want = candle_core::safetensors::load(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/finetune/reference.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let w = |k: &str| want.get(k).unwrap_or_else(|| panic!("no {k}")).clone();
+    let t = trainable();
+    let ex = Example { latents: r("vae_encoded"), condition: example().condition, context: w("context") };
+    let ac = alphas_cumprod(generator().schedule());
+    let step: i64 = w("timestep").to_vec1::<i64>().unwrap()[0];
+    let loss = train::loss(generator().unet(), &t, &ac, &ex, &w("noise"), step as usize).unwrap();
+    let e = rel_l2(&loss.reshape(1).unwrap(), &w("loss"));
+    eprintln!("loss {:.6}: relative error {e:.2e}", loss.to_scalar::<f32>().unwrap());
+    assert!(e < 1e-4, "loss: {e:.2e}");
+    let mut grads = train::gradients(&loss, &t).unwrap();
+    assert_eq!(grads.len(), t.vars().len(), "every ControlNet tensor has a gradient, as in PyTorch (258)");
+    let norm = train::clip_gradients(&mut grads, f64::INFINITY).unwrap();
+    let want_norm = w("grad_norm").to_vec1::<f32>().unwrap()[0] as f64;
+    eprintln!("gradient norm {norm:.6} vs {want_norm:.6}");
+    assert!((norm - want_norm).abs() / want_norm < 1e-4, "gradient norm {norm} vs {want_norm}");
+    let kept: Vec<String> = want.keys().filter_map(|k| k.strip_prefix("grad/").map(str::to_string)).collect();
+    assert_eq!(kept.len(), 8);
+    let before: HashMap<String, Tensor> =
+        kept.iter().map(|k| (k.clone(), t.vars()[k].as_tensor().copy().unwrap())).collect();
+    for k in &kept {
+        let e = rel_l2(&grads[k], &w(&format!("grad/{k}")));
+        eprintln!("gradient of {k}: relative L2 {e:.2e}");
+        assert!(e < 1e-4, "gradient of {k}: {e:.2e}");
+    }
+    let mut opt = AdamW::new(AdamWParams { lr: 1e-3, weight_decay: 1e-2, ..Default::default() });
+    opt.update(t.vars(), &grads, 1e-3).unwrap();
+    for k in &kept {
+        let ours = (t.vars()[k].as_tensor() - &before[k]).unwrap();
+        let theirs = (w(&format!("after/{k}")) - &before[k]).unwrap();
+        let e = rel_l2(&ours, &theirs);
+        eprintln!("AdamW step of {k}: relative L2 {e:.2e}");
+        assert!(e < 1e-4, "AdamW step of {k}: {e:.2e}");
+    }
+}

@@ -32,6 +32,9 @@ enum Command {
     },
     /// Generate a cross-view consistent image pair (SD 1.5 + depth ControlNet on one canvas).
     Generate(Box<cli::generate::GenerateArgs>),
+    /// Fine-tune the ControlNet on your own RGB-D pairs (the paper's few-shot consistency
+    /// training); checkpoints are ControlNet folders `serve` and `generate` load.
+    Finetune(Box<cli::finetune::FinetuneArgs>),
     /// Tiny random models, model checks and downloads.
     Models(cli::models::ModelsArgs),
     /// Write a synthetic pair (two depth frames of a procedural room, optionally coloured, with
@@ -56,6 +59,7 @@ fn main() {
         Command::Serve(a) => cli::serve::run(a),
         Command::Healthcheck { url } => cli::healthcheck::run(&url),
         Command::Generate(a) => cli::generate::run(*a),
+        Command::Finetune(a) => cli::finetune::run(*a),
         Command::Models(a) => cli::models::run(a),
         Command::Sample(a) => cli::sample::run(a),
         Command::Bench(a) => cli::bench_generation::run(a),

@@ -214,3 +214,133 @@ fn one_training_step_matches_pytorch() {
         assert!(e < 1e-4, "AdamW step of {k}: {e:.2e}");
     }
 }
+
+/// Eight real 7-Scenes pairs (frames i and i + 50) as `rgbd_pairs.py` lays them out: depth PNGs,
+/// colour JPEGs, camera.json.
+fn real_pairs(dir: &std::path::Path) -> Vec<PathBuf> {
+    (0..8)
+        .map(|k| {
+            let (s, t) = (100 * k, 100 * k + 50);
+            let p = dir.join(format!("{k:03}"));
+            std::fs::create_dir_all(&p).unwrap();
+            for (role, i) in [("source", s), ("target", t)] {
+                std::fs::copy(common::frame_path(i, "depth.png"), p.join(format!("{role}.depth.png"))).unwrap();
+                std::fs::copy(common::frame_path(i, "color.jpg"), p.join(format!("{role}.color.jpg"))).unwrap();
+            }
+            std::fs::write(
+                p.join("camera.json"),
+                r#"{"fx": 585.0, "fy": 585.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480, "depth_scale": 1000.0}"#,
+            )
+            .unwrap();
+            p
+        })
+        .collect()
+}
+
+fn finetune_cmd(
+    pairs: &[PathBuf],
+    out: &std::path::Path,
+    steps: u64,
+    extra: &[&str],
+) -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_gpcr"));
+    c.arg("finetune")
+        .args(pairs)
+        .arg("--sd")
+        .arg(fixture("tiny/sd"))
+        .arg("--controlnet")
+        .arg(fixture("tiny/controlnet"));
+    c.arg("--out").arg(out).args([
+        "--steps",
+        &steps.to_string(),
+        "--lr",
+        "1e-3",
+        "--width",
+        "64",
+        "--height",
+        "64",
+    ]);
+    c.args(["--device", "cpu", "--threads", "2"]).args(extra);
+    c
+}
+
+fn report(out: &std::process::Output) -> serde_json::Value {
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn finetune_on_real_pairs_lowers_the_validation_loss_and_its_checkpoint_serves() {
+    require_test_data!();
+    let tmp = tempfile::tempdir().unwrap();
+    let pairs = real_pairs(&tmp.path().join("pairs"));
+    let out = tmp.path().join("run");
+    let r = report(&finetune_cmd(&pairs, &out, 200, &["--val-every", "50"]).output().unwrap());
+    let (first, last) = (r["first_val_loss"].as_f64().unwrap(), r["last_val_loss"].as_f64().unwrap());
+    eprintln!("validation loss {first:.4} -> {last:.4} over 200 steps ({:.1} s)", r["seconds"]);
+    assert_eq!((r["train_pairs"].as_u64(), r["val_pairs"].as_u64()), (Some(6), Some(2)));
+    assert!(last < first * 2.0 / 3.0, "validation loss {first} -> {last}: not down by a third");
+    let log = std::fs::read_to_string(out.join("log.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 200);
+    let png = image::open(out.join("loss.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (640, 360));
+    // The checkpoint is a ControlNet folder: `gpcr models check` and the generator load it.
+    let ckpt = PathBuf::from(r["checkpoint"].as_str().unwrap());
+    assert_eq!(ckpt, out.join("step-000200"));
+    let check = std::process::Command::new(env!("CARGO_BIN_EXE_gpcr"))
+        .args(["models", "check", "--device", "cpu", "--sd"])
+        .arg(fixture("tiny/sd"))
+        .arg("--controlnet")
+        .arg(&ckpt)
+        .output()
+        .unwrap();
+    assert!(check.status.success(), "{}", String::from_utf8_lossy(&check.stderr));
+    let g = Generator::load(&fixture("tiny/sd"), &ckpt, &Device::Cpu, DType::F32).unwrap();
+    let params =
+        gpcr::generate::tiny::fixture_pipeline_params("two views".into(), gpcr::generate::SamplerKind::Ddim);
+    let cond = image::RgbImage::from_pixel(64, 128, image::Rgb([90, 90, 90]));
+    let pair = gpcr::generate::PairRequest { condition: cond, seed: 1, init_latents: None };
+    let img = g.generate(&params, &[pair], &gpcr::generate::NoProgress).unwrap().remove(0);
+    assert_eq!(img.canvas.dimensions(), (64, 128));
+}
+
+#[test]
+fn an_interrupted_finetune_resumes_to_the_same_weights_and_refuses_what_it_cannot_do() {
+    require_test_data!();
+    let tmp = tempfile::tempdir().unwrap();
+    let pairs = real_pairs(&tmp.path().join("pairs"))[..3].to_vec();
+    let whole = tmp.path().join("whole");
+    report(&finetune_cmd(&pairs, &whole, 12, &[]).output().unwrap());
+    // Ctrl-C midway: the step finishes, a checkpoint is written, the exit is clean.
+    let cut = tmp.path().join("cut");
+    let child = finetune_cmd(&pairs, &cut, 12, &[]).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let log = cut.join("log.jsonl");
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(&log).map_or(0, |t| t.lines().count()) < 3 {
+        assert!(t0.elapsed().as_secs() < 120, "no progress");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    let r = report(&child.wait_with_output().unwrap());
+    let at = r["last_step"].as_u64().unwrap();
+    assert!(r["stopped_early"] == true && (3..12).contains(&at), "{r}");
+    assert_eq!(std::fs::read_to_string(cut.join("latest")).unwrap(), format!("step-{at:06}"));
+    // Without --resume the folder is refused; with it the run continues to step 12.
+    let again = finetune_cmd(&pairs, &cut, 12, &[]).output().unwrap();
+    assert!(!again.status.success());
+    assert!(
+        String::from_utf8_lossy(&again.stderr).contains("--resume"),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    let r = report(&finetune_cmd(&pairs, &cut, 12, &["--resume"]).output().unwrap());
+    assert_eq!((r["first_step"].as_u64(), r["last_step"].as_u64()), (Some(at), Some(12)));
+    let a = std::fs::read(whole.join("step-000012").join(train::WEIGHTS)).unwrap();
+    let b = std::fs::read(cut.join("step-000012").join(train::WEIGHTS)).unwrap();
+    assert!(a == b, "the resumed run's weights differ from the uninterrupted run's");
+    // A pair without colour is named in the error.
+    std::fs::remove_file(pairs[1].join("target.color.jpg")).unwrap();
+    let bad = finetune_cmd(&pairs, &tmp.path().join("bad"), 2, &[]).output().unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("target.color") && err.contains("001"), "{err}");
+}

@@ -6,6 +6,7 @@ pub mod bench_generation;
 pub mod bench_parity;
 pub mod bench_pipeline;
 pub mod eval;
+pub mod finetune;
 pub mod fusion_args;
 pub mod generate;
 pub mod generation_args;

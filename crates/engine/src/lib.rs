@@ -5,6 +5,7 @@
 //! request's defaults. No HTTP here and no API description: the server has its own views.
 
 pub mod config;
+pub mod finetune;
 mod generation;
 pub mod job;
 pub mod models;
@@ -34,5 +35,5 @@ pub mod choices {
 }
 
 // The layers below under their usual names.
-use gpcr_geometry::{camera, cloud, error, register};
+use gpcr_geometry::{camera, cloud, error, eval, register};
 use gpcr_models::{device, features, generate};

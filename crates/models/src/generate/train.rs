@@ -133,6 +133,38 @@ pub struct Example {
     pub context: Tensor,
 }
 
+impl super::Generator {
+    /// A training example: `canvas` (the two real colour views, source on top) to latents with
+    /// the frozen VAE, `condition` (the same size, as [`super::condition_image`] makes it) to the
+    /// control tensor, `prompt` through the frozen text encoder.
+    pub fn training_example(
+        &self,
+        canvas: &image::RgbImage,
+        condition: &image::RgbImage,
+        prompt: &str,
+    ) -> Result<Example> {
+        if canvas.dimensions() != condition.dimensions() {
+            let (w, h) = condition.dimensions();
+            return Err(Error::invalid_argument(
+                "canvas",
+                format!("{}x{}", canvas.width(), canvas.height()),
+                format!("must be the control image's size, {w}x{h}"),
+            ));
+        }
+        let pixels = super::coupled::image_to_tensor(canvas, self.device(), DType::F32)?;
+        let pixels = ((pixels * 2.0).and_then(|p| p - 1.0)).map_err(run_err("canvas"))?;
+        let latents = self
+            .vae()
+            .encode(&pixels.to_dtype(self.dtype()).map_err(run_err("canvas"))?)
+            .map_err(run_err("VAE encode"))?;
+        Ok(Example {
+            latents: latents.to_dtype(DType::F32).map_err(run_err("latents"))?,
+            condition: super::coupled::image_to_tensor(condition, self.device(), DType::F32)?,
+            context: self.encode_prompt(prompt)?.to_dtype(DType::F32).map_err(run_err("text"))?,
+        })
+    }
+}
+
 /// The noise-prediction loss of `example` noised to timestep `t` with `noise`: `mse(eps_hat,
 /// noise)` through the trainable ControlNet and the frozen UNet, recorded for `backward`.
 pub fn loss(
@@ -300,4 +332,108 @@ pub fn draw(
         .and_then(|x| x.to_device(latents.device())?.to_dtype(latents.dtype()))
         .map_err(run_err("noise"))?;
     Ok((t, noise))
+}
+
+/// What one optimizer step did.
+#[derive(Debug, Clone, Copy)]
+pub struct StepStats {
+    /// Mean loss over the step's examples.
+    pub loss: f64,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f64,
+}
+
+/// The ControlNet being trained, its optimizer and the schedule's `alphas_cumprod`: everything a
+/// training loop needs besides its data and its policy (which the engine's use case holds).
+pub struct Trainer {
+    pub controlnet: TrainableControlNet,
+    pub optimizer: AdamW,
+    alphas_cumprod: Vec<f64>,
+}
+
+/// The optimizer's file inside a checkpoint folder.
+pub const OPTIMIZER: &str = "optimizer.safetensors";
+
+impl Trainer {
+    /// Start from a ControlNet folder.
+    pub fn new(g: &super::Generator, controlnet: &Path, params: AdamWParams) -> Result<Trainer> {
+        Ok(Trainer {
+            controlnet: TrainableControlNet::load(controlnet, g.device())?,
+            optimizer: AdamW::new(params),
+            alphas_cumprod: super::scheduler::alphas_cumprod(g.schedule()),
+        })
+    }
+
+    /// Resume from a checkpoint folder written by [`Trainer::save`], `step` steps in.
+    pub fn resume(
+        g: &super::Generator,
+        checkpoint: &Path,
+        params: AdamWParams,
+        step: u64,
+    ) -> Result<Trainer> {
+        let mut t = Trainer::new(g, checkpoint, params)?;
+        let file = checkpoint.join(OPTIMIZER);
+        let tensors = candle_core::safetensors::load(&file, g.device()).map_err(|e| {
+            let shown = file.display().to_string();
+            Error::new(ErrorCode::ModelUnavailable, format!("{shown}: cannot read the optimizer state: {e}"))
+                .with("file", shown)
+        })?;
+        t.optimizer.restore(tensors, step)?;
+        Ok(t)
+    }
+
+    /// One optimizer step over `examples` (their gradients averaged), each `(example, index in
+    /// the step)` drawing its noise and timestep from `(seed, step, index)`; gradients clipped to
+    /// `clip`, learning rate `lr`.
+    pub fn step(
+        &mut self,
+        g: &super::Generator,
+        examples: &[&Example],
+        seed: u64,
+        step: u64,
+        clip: Option<f64>,
+        lr: f64,
+    ) -> Result<StepStats> {
+        let n = examples.len().max(1) as f64;
+        let mut total: BTreeMap<String, Tensor> = BTreeMap::new();
+        let mut loss_sum = 0.0;
+        for (i, ex) in examples.iter().enumerate() {
+            let (t, noise) = draw(seed, step, i, &ex.latents, self.alphas_cumprod.len())?;
+            let l = loss(g.unet(), &self.controlnet, &self.alphas_cumprod, ex, &noise, t)?;
+            loss_sum += scalar(&l)?;
+            let grads = gradients(&(l / n).map_err(run_err("loss"))?, &self.controlnet)?;
+            for (k, v) in grads {
+                let sum = match total.remove(&k) {
+                    Some(a) => (a + v).map_err(run_err("gradient accumulation"))?,
+                    None => v,
+                };
+                total.insert(k, sum);
+            }
+        }
+        let grad_norm = clip_gradients(&mut total, clip.unwrap_or(f64::INFINITY))?;
+        self.optimizer.update(self.controlnet.vars(), &total, lr)?;
+        Ok(StepStats { loss: loss_sum / n, grad_norm })
+    }
+
+    /// Mean loss over `examples` with draws that do not depend on the step (comparable from
+    /// one validation to the next).
+    pub fn validation_loss(&self, g: &super::Generator, examples: &[Example], seed: u64) -> Result<f64> {
+        let mut sum = 0.0;
+        for (i, ex) in examples.iter().enumerate() {
+            let (t, noise) = draw(seed ^ 0x7a1, u64::MAX, i, &ex.latents, self.alphas_cumprod.len())?;
+            sum += scalar(&loss(g.unet(), &self.controlnet, &self.alphas_cumprod, ex, &noise, t)?)?;
+        }
+        Ok(sum / examples.len().max(1) as f64)
+    }
+
+    /// The ControlNet folder plus the optimizer's state, each file written atomically.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        self.controlnet.save(dir)?;
+        let (tensors, _) = self.optimizer.state();
+        save_tensors(&tensors, &dir.join(OPTIMIZER))
+    }
+}
+
+fn scalar(t: &Tensor) -> Result<f64> {
+    t.to_dtype(DType::F64).and_then(|t| t.to_scalar::<f64>()).map_err(run_err("loss value"))
 }

@@ -495,3 +495,20 @@ fn the_gpu_script_dry_run_completes_every_step_on_the_cpu() {
         .find(|l| l.as_str().unwrap().starts_with("gpcr_batch_size_sum"));
     assert!(sum.unwrap().as_str().unwrap().ends_with(" 4"), "{server}");
 }
+
+/// `gpcr bench finetune --tiny`: one timed training step, its JSON says what ran.
+#[test]
+fn bench_finetune_times_a_training_step_of_the_tiny_model() {
+    let out = gpcr()
+        .args(["bench", "finetune", "--tiny", "--view", "64", "--repeat", "1", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let g = &doc["gpcr"];
+    assert!(
+        g["seconds"].as_f64().unwrap() > 0.0 && g["trainable_parameters"].as_u64().unwrap() > 100_000,
+        "{g}"
+    );
+    assert_eq!((g["model"].as_str(), g["canvas"][0].as_u64()), (Some("tiny"), Some(128)));
+}

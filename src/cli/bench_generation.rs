@@ -30,6 +30,8 @@ pub enum BenchWhat {
     Parity(super::bench_parity::ParityBench),
     /// Batched coupled generation end to end: pairs per second by batch size, vs diffusers.
     Pipeline(super::bench_pipeline::PipelineBench),
+    /// One fine-tuning step of the ControlNet (forward, backward, AdamW) vs PyTorch.
+    Finetune(super::bench_finetune::FinetuneBench),
 }
 
 #[derive(Args, Debug)]
@@ -137,6 +139,7 @@ pub fn run(a: BenchArgs) -> Result<i32> {
         BenchWhat::Features(b) => super::bench_features::run(b),
         BenchWhat::Parity(b) => super::bench_parity::run(b),
         BenchWhat::Pipeline(b) => super::bench_pipeline::run(b),
+        BenchWhat::Finetune(b) => super::bench_finetune::run(b),
     }
 }
 

@@ -1,0 +1,147 @@
+//! `gpcr bench finetune`: seconds per training step (forward through the trainable ControlNet
+//! and the frozen UNet, backward, clipping, AdamW) at batch 1 on a coupled canvas, with SD
+//! 1.5-shaped random weights (or given folders, or the tiny model), against the same step in
+//! PyTorch/diffusers on the same folders (bench/generation/bench_finetune.py) in the same run.
+
+use clap::Args;
+use gpcr::error::{Error, Result};
+use gpcr::generate::train::{AdamWParams, Trainer};
+use gpcr::generate::{Generator, tiny};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Args, Debug)]
+pub struct FinetuneBench {
+    /// One view's side: the canvas is VIEW wide and 2*VIEW high (512: the paper's 1024x512).
+    #[arg(long, default_value_t = 512)]
+    pub view: u32,
+    /// SD and ControlNet folders; without them SD 1.5-shaped random ones are written to a
+    /// temporary folder (2.9 GB), or the tiny model with --tiny.
+    #[arg(long)]
+    pub sd: Option<PathBuf>,
+    #[arg(long)]
+    pub controlnet: Option<PathBuf>,
+    #[arg(long)]
+    pub tiny: bool,
+    /// Timed steps after one warm-up (the best is reported).
+    #[arg(long, default_value_t = 2)]
+    pub repeat: usize,
+    #[arg(long, default_value = "cpu")]
+    pub device: gpcr::engine::choices::DeviceChoice,
+    /// Python with torch + diffusers: also time PyTorch's step.
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn peak_rss() -> u64 {
+    let text = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    text.lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse::<u64>().ok())
+        .map_or(0, |k| k * 1024)
+}
+
+pub fn run(b: FinetuneBench) -> Result<i32> {
+    if b.view == 0 || !b.view.is_multiple_of(8) {
+        return Err(Error::invalid_argument("view", b.view, "must be a positive multiple of 8"));
+    }
+    let device = b.device.open()?;
+    let tmp = std::env::temp_dir().join(format!("gpcr-bench-finetune-{}", std::process::id()));
+    let (sd, cn, model) = match (&b.sd, &b.controlnet) {
+        (Some(sd), Some(cn)) => (sd.clone(), cn.clone(), "weights from --sd/--controlnet"),
+        (None, None) => {
+            let shapes = if b.tiny { tiny::RandomShapes::Tiny } else { tiny::RandomShapes::Sd15 };
+            let m = tiny::init_random(&tmp, 0, shapes, candle_core::DType::F32)?;
+            (m.sd, m.controlnet, if b.tiny { "tiny" } else { "sd15-random" })
+        }
+        _ => return Err(Error::invalid_argument("sd/controlnet", "one of them", "pass both or neither")),
+    };
+    let result = (|| -> Result<serde_json::Value> {
+        let g = Generator::load(&sd, &cn, &device, candle_core::DType::F32)?;
+        let mut trainer = Trainer::new(&g, &cn, AdamWParams::default())?;
+        let (w, h) = (b.view, 2 * b.view);
+        let canvas =
+            image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, 128]));
+        let cond = image::RgbImage::from_fn(w, h, |x, y| {
+            let v = ((x + y) % 256) as u8;
+            image::Rgb([v, v, v])
+        });
+        let ex = g.training_example(&canvas, &cond, "two views of one room")?;
+        trainer.step(&g, &[&ex], 0, 0, Some(1.0), 1e-5)?;
+        let mut best = f64::INFINITY;
+        for i in 0..b.repeat.max(1) {
+            let t0 = Instant::now();
+            trainer.step(&g, &[&ex], 0, 1 + i as u64, Some(1.0), 1e-5)?;
+            best = best.min(t0.elapsed().as_secs_f64());
+        }
+        Ok(serde_json::json!({
+            "impl": "gpcr (candle 0.11.1)", "device": gpcr::device::device_name(&device), "model": model,
+            "canvas": [h, w], "trainable_parameters": trainer.controlnet.parameters(),
+            "threads": rayon::current_num_threads(), "seconds": best, "peak_rss_bytes": peak_rss(),
+        }))
+    })();
+    let torch = match (&result, &b.python) {
+        (Ok(_), Some(py)) => Some(run_torch(py, &b, &sd, &cn, &device)),
+        _ => None,
+    };
+    let _ = std::fs::remove_dir_all(&tmp);
+    let ours = result?;
+    let torch = torch.transpose()?;
+    if b.json {
+        println!("{}", serde_json::json!({"gpcr": ours, "torch": torch}));
+        return Ok(0);
+    }
+    let gb = |v: &serde_json::Value| v["peak_rss_bytes"].as_f64().unwrap_or(0.0) / (1u64 << 30) as f64;
+    println!(
+        "one training step (batch 1, {}x{} canvas, {model}, {} threads): gpcr {:.2} s, peak RSS {:.2} GiB",
+        2 * b.view,
+        b.view,
+        ours["threads"],
+        ours["seconds"].as_f64().unwrap_or(f64::NAN),
+        gb(&ours)
+    );
+    if let Some(t) = &torch {
+        let (ts, os) =
+            (t["seconds"].as_f64().unwrap_or(f64::NAN), ours["seconds"].as_f64().unwrap_or(f64::NAN));
+        println!(
+            "PyTorch {:.2} s, peak RSS {:.2} GiB  [{}]; ratio gpcr / PyTorch {:.2} (time), {:.2} (memory)",
+            ts,
+            gb(t),
+            t["impl"].as_str().unwrap_or(""),
+            os / ts,
+            gb(&ours) / gb(t).max(1e-9)
+        );
+    }
+    Ok(0)
+}
+
+fn run_torch(
+    py: &PathBuf,
+    b: &FinetuneBench,
+    sd: &std::path::Path,
+    cn: &std::path::Path,
+    device: &candle_core::Device,
+) -> Result<serde_json::Value> {
+    let script = super::bench_generation::repo_script("bench/generation/bench_finetune.py");
+    let out = std::process::Command::new(py)
+        .arg(&script)
+        .arg("--sd")
+        .arg(sd)
+        .arg("--controlnet")
+        .arg(cn)
+        .args(["--view", &b.view.to_string(), "--repeat", &b.repeat.to_string()])
+        .args(["--threads", &rayon::current_num_threads().to_string()])
+        .args(["--device", &gpcr::device::device_name(device)])
+        .output()
+        .map_err(|e| Error::io(py, &e))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        return Err(Error::internal(format!("{} failed: {err}", script.display())));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(text.lines().last().unwrap_or(""))
+        .map_err(|e| Error::internal(format!("{} printed no JSON ({e}): {text}", script.display())))
+}

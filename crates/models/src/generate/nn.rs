@@ -83,6 +83,15 @@ impl Conv2d {
             let op = super::cpu::conv::Conv2dOp { stride: self.stride, padding: self.padding };
             return x.contiguous()?.apply_op3_no_bwd(&self.weight, bias, &op);
         }
+        if let (true, Some(bias)) = (super::frozen::applies(x, &self.weight), &self.bias) {
+            let op = super::frozen::FrozenConv2d {
+                weight: self.weight.clone(),
+                bias: bias.clone(),
+                stride: self.stride,
+                padding: self.padding,
+            };
+            return x.contiguous()?.apply_op1(op);
+        }
         let y = if kh == 1 && kw == 1 && self.stride == 1 && self.padding == 0 {
             // A 1x1 convolution is one matrix product per image: (out, in) x (in, h*w).
             let (b, _, h, w) = x.dims4()?;
@@ -133,6 +142,14 @@ impl Linear {
                 Some(b) => x.apply_op3_no_bwd(&self.weight_t, b, &op),
                 None => x.apply_op2_no_bwd(&self.weight_t, &op),
             };
+        }
+        if super::frozen::applies(x, &self.weight) {
+            let op = super::frozen::FrozenLinear {
+                weight: self.weight.clone(),
+                weight_t: self.weight_t.clone(),
+                bias: self.bias.clone(),
+            };
+            return x.contiguous()?.apply_op1(op);
         }
         let dims = x.dims().to_vec();
         let d_in = *dims.last().unwrap_or(&0);

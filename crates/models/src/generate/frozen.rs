@@ -1,0 +1,91 @@
+//! Layers with frozen weights under autograd (fine-tuning's UNet): the input's gradient only.
+//! candle 0.11's backward computes and keeps a gradient for every input of a recorded op, frozen
+//! weights included (it has no `requires_grad = false`): for SD 1.5's UNet that is 3.4 GB of
+//! f32 gradients nobody reads and half the backward's work. These custom ops run the forward on
+//! the project's CPU kernels and give `backward` the input's gradient alone.
+
+use super::cpu::conv::Conv2dOp;
+use super::cpu::linear::LinearOp;
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Storage, Tensor};
+
+fn cpu<'a>(s: &'a Storage, what: &str) -> Result<&'a CpuStorage> {
+    match s {
+        Storage::Cpu(c) => Ok(c),
+        _ => candle_core::bail!("{what}: a frozen layer's weight must be on the CPU here"),
+    }
+}
+
+/// Whether a layer of weight `w` takes the frozen path for input `x`: under autograd, on the
+/// CPU in f32, with a weight that is not being trained.
+pub fn applies(x: &Tensor, w: &Tensor) -> bool {
+    super::nn::autograd() && x.device().is_cpu() && x.dtype() == candle_core::DType::F32 && !w.track_op()
+}
+
+/// `conv2d(x, weight) + bias` with the gradient for `x` only.
+pub struct FrozenConv2d {
+    pub weight: Tensor,
+    pub bias: Tensor,
+    pub stride: usize,
+    pub padding: usize,
+}
+
+impl CustomOp1 for FrozenConv2d {
+    fn name(&self) -> &'static str {
+        "gpcr-frozen-conv2d"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (ws, wl) = self.weight.storage_and_layout();
+        let (bs, bl) = self.bias.storage_and_layout();
+        let op = Conv2dOp { stride: self.stride, padding: self.padding };
+        op.cpu_fwd(s, l, cpu(&ws, "conv weight")?, wl, cpu(&bs, "conv bias")?, bl)
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let k = self.weight.dim(2)?;
+        let out_size = (grad.dim(2)? - 1) * self.stride + (k - 1) + 1 - 2 * self.padding;
+        let out_padding = arg.dim(2)? - out_size;
+        let g = grad.conv_transpose2d(&self.weight, self.padding, out_padding, self.stride, 1)?;
+        // The transposed convolution covers the output's reach; an input row or column that no
+        // window read (stride 2, even sizes) has zero gradient.
+        let (h, w) = (arg.dim(2)?, arg.dim(3)?);
+        if (g.dim(2)?, g.dim(3)?) == (h, w) {
+            Ok(Some(g))
+        } else {
+            Ok(Some(g.pad_with_zeros(3, 0, w - g.dim(3)?)?))
+        }
+    }
+}
+
+/// `x W^T + b` over the last dimension (`weight_t` = W^T, contiguous) with the gradient for
+/// `x` only.
+pub struct FrozenLinear {
+    pub weight: Tensor,
+    pub weight_t: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+impl CustomOp1 for FrozenLinear {
+    fn name(&self) -> &'static str {
+        "gpcr-frozen-linear"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (ws, wl) = self.weight_t.storage_and_layout();
+        let w = cpu(&ws, "linear weight")?;
+        match &self.bias {
+            Some(b) => {
+                let (bs, bl) = b.storage_and_layout();
+                CustomOp3::cpu_fwd(&LinearOp, s, l, w, wl, cpu(&bs, "linear bias")?, bl)
+            }
+            None => candle_core::CustomOp2::cpu_fwd(&LinearOp, s, l, w, wl),
+        }
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let out = *grad.dims().last().unwrap_or(&0);
+        let rows = grad.elem_count() / out.max(1);
+        let g = grad.reshape((rows, out))?.matmul(&self.weight)?;
+        Ok(Some(g.reshape(arg.shape())?))
+    }
+}

@@ -119,29 +119,21 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
 }
 
 fn run_torch(
-    py: &PathBuf,
+    py: &std::path::Path,
     b: &FinetuneBench,
     sd: &std::path::Path,
     cn: &std::path::Path,
     device: &candle_core::Device,
 ) -> Result<serde_json::Value> {
     let script = super::bench_generation::repo_script("bench/generation/bench_finetune.py");
-    let out = std::process::Command::new(py)
-        .arg(&script)
-        .arg("--sd")
-        .arg(sd)
-        .arg("--controlnet")
-        .arg(cn)
-        .args(["--view", &b.view.to_string(), "--repeat", &b.repeat.to_string()])
-        .args(["--threads", &rayon::current_num_threads().to_string()])
-        .args(["--device", &gpcr::device::device_name(device)])
-        .output()
-        .map_err(|e| Error::io(py, &e))?;
-    if !out.status.success() {
-        let err = String::from_utf8_lossy(&out.stderr);
-        return Err(Error::internal(format!("{} failed: {err}", script.display())));
+    let mut args: Vec<std::ffi::OsString> = vec!["--sd".into(), sd.into(), "--controlnet".into(), cn.into()];
+    for (k, v) in [
+        ("--view", b.view.to_string()),
+        ("--repeat", b.repeat.to_string()),
+        ("--threads", rayon::current_num_threads().to_string()),
+        ("--device", gpcr::device::device_name(device)),
+    ] {
+        args.extend([k.into(), v.into()]);
     }
-    let text = String::from_utf8_lossy(&out.stdout);
-    serde_json::from_str(text.lines().last().unwrap_or(""))
-        .map_err(|e| Error::internal(format!("{} printed no JSON ({e}): {text}", script.display())))
+    super::bench_generation::script_json(py, &script, &args)
 }

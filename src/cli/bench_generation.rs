@@ -376,6 +376,24 @@ pub fn repo_script(relative: &str) -> PathBuf {
     if built.is_file() { built } else { PathBuf::from(relative) }
 }
 
+/// Run `py SCRIPT ARGS...` (a reference side of a bench) and read the JSON object its last
+/// line of output prints; a failure carries the script's stderr.
+pub fn script_json(
+    py: &std::path::Path,
+    script: &std::path::Path,
+    args: &[std::ffi::OsString],
+) -> Result<serde_json::Value> {
+    let out =
+        std::process::Command::new(py).arg(script).args(args).output().map_err(|e| Error::io(py, &e))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        return Err(Error::internal(format!("{} failed: {err}", script.display())));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(text.lines().last().unwrap_or(""))
+        .map_err(|e| Error::internal(format!("{} printed no JSON ({e}): {text}", script.display())))
+}
+
 fn run_torch(py: &PathBuf, b: &GenerationBench) -> Result<serde_json::Value> {
     let script = repo_script("bench/generation/bench_torch.py");
     // The same device and precision on both sides (torch names the GPU `cuda:N` too).

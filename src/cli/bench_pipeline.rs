@@ -152,37 +152,26 @@ pub fn run(b: PipelineBench) -> Result<i32> {
 }
 
 fn run_diffusers(
-    py: &PathBuf,
+    py: &std::path::Path,
     b: &PipelineBench,
     sd: &std::path::Path,
     cn: &std::path::Path,
     device: &candle_core::Device,
 ) -> Result<serde_json::Value> {
     let script = super::bench_generation::repo_script("bench/generation/bench_pipeline.py");
-    let batches: Vec<String> = b.batch.iter().map(|n| n.to_string()).collect();
-    let out = std::process::Command::new(py)
-        .arg(&script)
-        .arg("--sd")
-        .arg(sd)
-        .arg("--controlnet")
-        .arg(cn)
-        .args([
-            "--view",
-            &b.view.to_string(),
-            "--steps",
-            &b.steps.to_string(),
-            "--repeat",
-            &b.repeat.to_string(),
-        ])
-        .args(["--device", &gpcr::device::device_name(device), "--dtype", &b.dtype.to_string(), "--batch"])
-        .args(&batches)
-        .output()
-        .map_err(|e| Error::io(py, &e))?;
-    if !out.status.success() {
-        let err = String::from_utf8_lossy(&out.stderr);
-        return Err(Error::internal(format!("{} failed: {err}", script.display())));
+    let mut args: Vec<std::ffi::OsString> = vec!["--sd".into(), sd.into(), "--controlnet".into(), cn.into()];
+    for (k, v) in
+        [("--view", b.view.to_string()), ("--steps", b.steps.to_string()), ("--repeat", b.repeat.to_string())]
+    {
+        args.extend([k.into(), v.into()]);
     }
-    let text = String::from_utf8_lossy(&out.stdout);
-    serde_json::from_str(text.lines().last().unwrap_or(""))
-        .map_err(|e| Error::internal(format!("{} printed no JSON ({e}): {text}", script.display())))
+    args.extend([
+        "--device".into(),
+        gpcr::device::device_name(device).into(),
+        "--dtype".into(),
+        b.dtype.to_string().into(),
+    ]);
+    args.push("--batch".into());
+    args.extend(b.batch.iter().map(|n| n.to_string().into()));
+    super::bench_generation::script_json(py, &script, &args)
 }

@@ -5,6 +5,6 @@
 //! < `gpcr-engine` (the use case, queue, store, settings) < `gpcr-server` (HTTP).
 
 pub use gpcr_engine::{self as engine, config};
-pub use gpcr_geometry::{Error, ErrorCode, Result, camera, cloud, error, eval, register, synth};
+pub use gpcr_geometry::{Error, ErrorCode, Result, camera, cloud, error, eval, files, register, synth};
 pub use gpcr_models::{device, features, generate};
 pub use gpcr_server as server;

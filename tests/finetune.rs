@@ -9,7 +9,7 @@ use common::rel_l2;
 use gpcr::generate::Generator;
 use gpcr::generate::controlnet::build_controlnet;
 use gpcr::generate::scheduler::alphas_cumprod;
-use gpcr::generate::train::{self, AdamW, AdamWParams, Example, TrainableControlNet};
+use gpcr::generate::train::{self, AdamW, AdamWParams, Example, TrainableControlNet, Trainer};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::OnceLock;
@@ -75,36 +75,12 @@ fn the_training_forward_is_the_inference_forward() {
     assert!(e < 1e-5, "UNet output: {e:.2e}");
 }
 
-/// `steps` AdamW steps on `examples` from step `from`, each example's noise and timestep drawn
-/// from (seed 7, step, example); returns the mean loss of each step.
-fn run(t: &TrainableControlNet, opt: &mut AdamW, examples: &[Example], from: u64, steps: u64) -> Vec<f64> {
-    let (g, ac) = (generator(), alphas_cumprod(generator().schedule()));
-    let mut losses = Vec::new();
+/// `steps` optimizer steps of `t` on `examples` from step `from` (seed 7, gradients clipped to 1).
+fn run(t: &mut Trainer, examples: &[Example], from: u64, steps: u64) {
+    let refs: Vec<&Example> = examples.iter().collect();
     for step in from..from + steps {
-        let mut total: Option<std::collections::BTreeMap<String, Tensor>> = None;
-        let mut sum = 0.0;
-        for (i, ex) in examples.iter().enumerate() {
-            let (ts, noise) = train::draw(7, step, i, &ex.latents, ac.len()).unwrap();
-            let loss = train::loss(g.unet(), t, &ac, ex, &noise, ts).unwrap();
-            sum += loss.to_scalar::<f32>().unwrap() as f64;
-            let grads = train::gradients(&(loss / examples.len() as f64).unwrap(), t).unwrap();
-            total = Some(match total {
-                None => grads,
-                Some(mut acc) => {
-                    for (k, g) in grads {
-                        let s = (acc[&k].clone() + g).unwrap();
-                        acc.insert(k, s);
-                    }
-                    acc
-                }
-            });
-        }
-        let mut grads = total.unwrap();
-        train::clip_gradients(&mut grads, 1.0).unwrap();
-        opt.update(t.vars(), &grads, opt.params.lr).unwrap();
-        losses.push(sum / examples.len() as f64);
+        t.step(generator(), &refs, 7, step, Some(1.0), t.optimizer.params.lr).unwrap();
     }
-    losses
 }
 
 #[test]
@@ -133,21 +109,17 @@ fn a_checkpoint_is_a_controlnet_folder_the_generator_loads_and_resume_equals_one
     let ex = vec![example()];
     let params = AdamWParams { lr: 1e-3, ..Default::default() };
     // Uninterrupted: 4 steps.
-    let whole = trainable();
-    let mut opt = AdamW::new(params);
-    run(&whole, &mut opt, &ex, 0, 4);
-    // Interrupted after 2: checkpoint (weights to a folder, optimizer state kept), then a fresh
-    // process's view: the folder loaded again, the state restored, 2 more steps.
-    let half = trainable();
-    let mut opt = AdamW::new(params);
-    run(&half, &mut opt, &ex, 0, 2);
+    let mut whole = Trainer::new(generator(), &fixture("tiny/controlnet"), params).unwrap();
+    run(&mut whole, &ex, 0, 4);
+    // Interrupted after 2: a checkpoint (weights and optimizer state to a folder), then a fresh
+    // process's view: the folder resumed, 2 more steps.
+    let mut half = Trainer::new(generator(), &fixture("tiny/controlnet"), params).unwrap();
+    run(&mut half, &ex, 0, 2);
     let dir = tempfile::tempdir().unwrap();
     half.save(dir.path()).unwrap();
-    let (state, step) = opt.state();
-    let resumed = TrainableControlNet::load(dir.path(), &Device::Cpu).unwrap();
-    let mut opt = AdamW::new(params);
-    opt.restore(state, step).unwrap();
-    run(&resumed, &mut opt, &ex, 2, 2);
+    let mut resumed = Trainer::resume(generator(), dir.path(), params, 2).unwrap();
+    run(&mut resumed, &ex, 2, 2);
+    let (whole, resumed) = (whole.controlnet, resumed.controlnet);
     for (k, v) in whole.vars() {
         let a: Vec<f32> = v.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
         let b: Vec<f32> = resumed.vars()[k].as_tensor().flatten_all().unwrap().to_vec1().unwrap();

@@ -75,19 +75,9 @@ fn time<T>(repeat: usize, mut f: impl FnMut() -> Result<T>) -> Result<f64> {
 /// One reference timing (a JSON line from tools/parity/*_reference.py bench).
 fn reference(py: &Path, script: &str, args: &[String]) -> Result<serde_json::Value> {
     let path = super::bench_generation::repo_script(&format!("tools/parity/{script}"));
-    let out = std::process::Command::new(py)
-        .arg(&path)
-        .arg("bench")
-        .args(args)
-        .output()
-        .map_err(|e| Error::io(py, &e))?;
-    if !out.status.success() {
-        let err = String::from_utf8_lossy(&out.stderr);
-        return Err(Error::internal(format!("{} failed: {err}", path.display())));
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    serde_json::from_str(text.lines().last().unwrap_or(""))
-        .map_err(|e| Error::internal(format!("{script} printed no JSON ({e}): {text}")))
+    let args: Vec<std::ffi::OsString> =
+        std::iter::once("bench".into()).chain(args.iter().map(Into::into)).collect();
+    super::bench_generation::script_json(py, &path, &args)
 }
 
 pub fn run(b: FeaturesBench) -> Result<i32> {

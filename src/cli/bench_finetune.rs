@@ -35,15 +35,6 @@ pub struct FinetuneBench {
     pub json: bool,
 }
 
-fn peak_rss() -> u64 {
-    let text = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    text.lines()
-        .find(|l| l.starts_with("VmHWM:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|v| v.parse::<u64>().ok())
-        .map_or(0, |k| k * 1024)
-}
-
 pub fn run(b: FinetuneBench) -> Result<i32> {
     if b.view == 0 || !b.view.is_multiple_of(8) {
         return Err(Error::invalid_argument("view", b.view, "must be a positive multiple of 8"));
@@ -80,7 +71,7 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
         Ok(serde_json::json!({
             "impl": "gpcr (candle 0.11.1)", "device": gpcr::device::device_name(&device), "model": model,
             "canvas": [h, w], "trainable_parameters": trainer.controlnet.parameters(),
-            "threads": rayon::current_num_threads(), "seconds": best, "peak_rss_bytes": peak_rss(),
+            "threads": rayon::current_num_threads(), "seconds": best, "peak_rss_bytes": super::bench_generation::rss().1,
         }))
     })();
     let torch = match (&result, &b.python) {

@@ -100,7 +100,7 @@ impl Placement {
 }
 
 /// (VmRSS, VmHWM) of this process in bytes (Linux; 0 elsewhere).
-fn rss() -> (u64, u64) {
+pub fn rss() -> (u64, u64) {
     let text = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     let field = |name: &str| {
         text.lines()
@@ -230,10 +230,7 @@ fn generation(b: GenerationBench) -> Result<i32> {
     let profile = profile::report();
     let vae_s = if b.vae { Some(time_vae(&b, real, &x)?) } else { None };
     let (_, peak) = rss();
-    let peak_device = watch.map(|w| {
-        let start = w.free_at_start;
-        start - w.least_free().min(start)
-    });
+    let peak_device = watch.map(gpcr::device::MemoryWatch::peak_used);
     let ours = serde_json::json!({
         "impl": "gpcr (candle 0.11.1)",
         "device": gpcr::device::device_name(&dev),
@@ -394,41 +391,21 @@ pub fn script_json(
         .map_err(|e| Error::internal(format!("{} printed no JSON ({e}): {text}", script.display())))
 }
 
-fn run_torch(py: &PathBuf, b: &GenerationBench) -> Result<serde_json::Value> {
+fn run_torch(py: &std::path::Path, b: &GenerationBench) -> Result<serde_json::Value> {
     let script = repo_script("bench/generation/bench_torch.py");
     // The same device and precision on both sides (torch names the GPU `cuda:N` too).
     let device = gpcr::device::device_name(&b.device.open()?);
-    let mut cmd = std::process::Command::new(py);
-    cmd.arg(&script).args([
-        "--view",
-        &b.view.to_string(),
-        "--threads",
-        &rayon::current_num_threads().to_string(),
-        "--device",
-        &device,
-        "--dtype",
-        &b.dtype.to_string(),
-    ]);
-    if b.tiny {
-        cmd.arg("--tiny");
+    let mut args: Vec<std::ffi::OsString> = Vec::new();
+    let (threads, repeat) = (rayon::current_num_threads().to_string(), b.repeat.to_string());
+    for (k, v) in [("--view", b.view.to_string()), ("--threads", threads), ("--device", device)] {
+        args.extend([k.into(), v.into()]);
     }
-    if b.unet_only {
-        cmd.arg("--unet-only");
+    args.extend(["--dtype".into(), b.dtype.to_string().into()]);
+    for (flag, on) in [("--tiny", b.tiny), ("--unet-only", b.unet_only), ("--vae", b.vae)] {
+        if on {
+            args.push(flag.into());
+        }
     }
-    if b.vae {
-        cmd.arg("--vae");
-    }
-    cmd.args(["--repeat", &b.repeat.to_string()]);
-    let out = cmd.output().map_err(|e| Error::io(py, &e))?;
-    if !out.status.success() {
-        return Err(Error::internal(format!(
-            "{} failed: {}",
-            script.display(),
-            String::from_utf8_lossy(&out.stderr)
-        )));
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let last = text.lines().last().unwrap_or("");
-    serde_json::from_str(last)
-        .map_err(|e| Error::internal(format!("bench_torch.py printed no JSON ({e}): {text}")))
+    args.extend(["--repeat".into(), repeat.into()]);
+    script_json(py, &script, &args)
 }

@@ -84,15 +84,12 @@ impl Reference {
         })
     }
 
-    /// One string of the file's `__metadata__` (safetensors: an 8-byte length, then a JSON header).
+    /// One string of the file's `__metadata__`.
     fn metadata(&self, key: &str) -> Result<String> {
         let bytes = std::fs::read(&self.file).map_err(|e| Error::io(&self.file, &e))?;
-        let n = bytes.get(..8).map_or(0, |b| u64::from_le_bytes(b.try_into().unwrap_or_default()) as usize);
-        let header: serde_json::Value = bytes
-            .get(8..8 + n)
-            .and_then(|h| serde_json::from_slice(h).ok())
-            .unwrap_or(serde_json::Value::Null);
-        header["__metadata__"][key].as_str().map(str::to_string).ok_or_else(|| {
+        let meta =
+            safetensors::SafeTensors::read_metadata(&bytes).ok().and_then(|(_, m)| m.metadata().clone());
+        meta.and_then(|m| m.get(key).cloned()).ok_or_else(|| {
             Error::invalid_argument("fixtures", self.file.display(), format!("no metadata {key}"))
         })
     }

@@ -102,10 +102,7 @@ pub fn run(b: PipelineBench) -> Result<i32> {
             best = best.min(t.elapsed().as_secs_f64());
             debug_assert_eq!(out.len(), n);
         }
-        let peak = watch.map(|w| {
-            let start = w.free_at_start;
-            start - w.least_free().min(start)
-        });
+        let peak = watch.map(gpcr::device::MemoryWatch::peak_used);
         rows.push(serde_json::json!({
             "batch": n, "seconds": best, "pairs_per_second": n as f64 / best, "latency_seconds": best,
             "peak_device_memory_bytes_above_weights": peak,

@@ -35,5 +35,5 @@ pub mod choices {
 }
 
 // The layers below under their usual names.
-use gpcr_geometry::{camera, cloud, error, eval, register};
+use gpcr_geometry::{camera, cloud, error, eval, files, register};
 use gpcr_models::{device, features, generate};

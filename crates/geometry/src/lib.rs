@@ -8,6 +8,7 @@ pub mod camera;
 pub mod cloud;
 pub mod error;
 pub mod eval;
+pub mod files;
 pub mod names;
 pub mod register;
 pub mod synth;

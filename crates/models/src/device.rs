@@ -180,6 +180,12 @@ impl MemoryWatch {
         self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
         self.thread.join().unwrap_or(self.free_at_start)
     }
+
+    /// Stop watching: the most memory taken above what was free at the start, in bytes.
+    pub fn peak_used(self) -> u64 {
+        let start = self.free_at_start;
+        start - self.least_free().min(start)
+    }
 }
 
 /// The host's memory (Linux /proc; `None` elsewhere).

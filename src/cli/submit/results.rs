@@ -114,14 +114,12 @@ fn kept_lines(path: &Path) -> Result<(Vec<Value>, usize)> {
 
 /// Replace `path` by `lines` through a temporary file and a rename: never half a file.
 fn rewrite(path: &Path, lines: &[Value]) -> Result<()> {
-    let tmp = path.with_extension("jsonl.tmp");
     let mut text = String::new();
     for l in lines {
         text.push_str(&l.to_string());
         text.push('\n');
     }
-    std::fs::write(&tmp, text).map_err(|e| Error::io(&tmp, &e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, &e))
+    gpcr::files::replace_file_bytes(path, text.as_bytes())
 }
 
 /// Pair id -> job id of the journal's entries for `server` (the last entry of a pair wins).

@@ -13,9 +13,7 @@ const MARGIN: f64 = 24.0;
 
 pub fn write(path: &Path, log: &[StepLog]) -> Result<()> {
     let png = crate::preview::encode_png(&draw(log));
-    crate::generate::train::write_atomically(path, |tmp| {
-        std::fs::write(tmp, &png).map_err(|e| crate::error::Error::io(tmp, &e))
-    })
+    crate::files::replace_file_bytes(path, &png)
 }
 
 fn draw(log: &[StepLog]) -> RgbImage {

@@ -37,7 +37,7 @@ pub fn pair_folders(paths: &[std::path::PathBuf]) -> Result<Vec<PairEntry>> {
 pub fn example(g: &Generator, pair: &PairEntry, params: &GenerationParams) -> Result<Example> {
     let [(source, _), (target, _)] = pair.clouds(usize::MAX)?;
     let conditions = crate::generation::conditions(&source, &target, params)?;
-    let colour = |role: &str| -> Result<RgbImage> {
+    let colour = |role: &str, cloud: &crate::cloud::PointCloud| -> Result<RgbImage> {
         let Some(file) = pair.color_file(role) else {
             return Err(Error::new(
                 ErrorCode::InvalidArgument,
@@ -52,7 +52,7 @@ pub fn example(g: &Generator, pair: &PairEntry, params: &GenerationParams) -> Re
         let img = crate::eval::read_rgb(&file)?;
         // The colour must be the depth frame's view: the render's camera is the frame's own,
         // resized, so the image is resized the same way.
-        if let Some(k) = source.camera.filter(|k| k.width > 0 && (k.width, k.height) != img.dimensions()) {
+        if let Some(k) = cloud.camera.filter(|k| k.width > 0 && (k.width, k.height) != img.dimensions()) {
             return Err(Error::invalid_argument(
                 "color",
                 file.display(),
@@ -62,7 +62,7 @@ pub fn example(g: &Generator, pair: &PairEntry, params: &GenerationParams) -> Re
         }
         Ok(image::imageops::resize(&img, params.width, params.height, image::imageops::FilterType::Triangle))
     };
-    let (top, bottom) = (colour("source")?, colour("target")?);
+    let (top, bottom) = (colour("source", &source)?, colour("target", &target)?);
     let mut canvas = RgbImage::new(params.width, 2 * params.height);
     image::imageops::replace(&mut canvas, &top, 0, 0);
     image::imageops::replace(&mut canvas, &bottom, 0, params.height as i64);

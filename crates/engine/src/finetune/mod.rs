@@ -15,6 +15,7 @@ pub use examples::{example, pair_folders};
 
 use crate::device::DeviceChoice;
 use crate::error::{Error, ErrorCode, Result};
+use crate::files::replace_file_bytes;
 use crate::generate::noise::SplitMix;
 use crate::generate::train::{self, AdamWParams, Trainer};
 use crate::generate::{GenerationParams, Generator, SamplerKind};
@@ -212,15 +213,19 @@ pub fn finetune(
     let mut last_dir = resume.as_ref().map(|(d, _)| d.clone());
     let mut step = first;
     let mut stopped = false;
+    let n = train_ex.len() as u64;
+    // The current epoch's order, drawn once per epoch.
+    let mut order: (u64, Vec<usize>) = (u64::MAX, Vec::new());
     while step < cfg.steps {
         let ts = Instant::now();
-        let n = train_ex.len() as u64;
-        let batch: Vec<&train::Example> = (0..cfg.accumulate as u64)
-            .map(|micro| {
-                let pos = step * cfg.accumulate as u64 + micro;
-                &train_ex[epoch_order(train_ex.len(), cfg.seed, pos / n)[(pos % n) as usize]]
-            })
-            .collect();
+        let mut batch: Vec<&train::Example> = Vec::with_capacity(cfg.accumulate);
+        for micro in 0..cfg.accumulate as u64 {
+            let pos = step * cfg.accumulate as u64 + micro;
+            if order.0 != pos / n {
+                order = (pos / n, epoch_order(train_ex.len(), cfg.seed, pos / n));
+            }
+            batch.push(&train_ex[order.1[(pos % n) as usize]]);
+        }
         let lr = cfg.lr_at(step);
         let stats = trainer.step(&g, &batch, cfg.seed, step, cfg.clip, lr)?;
         step += 1;
@@ -284,10 +289,8 @@ fn save_checkpoint(cfg: &FinetuneConfig, trainer: &Trainer, step: u64, log: &[St
     trainer.save(&dir)?;
     let state = State { step, config: cfg.clone(), log: log.to_vec() };
     let json = serde_json::to_vec_pretty(&state).map_err(|e| Error::internal(e.to_string()))?;
-    let state_file = dir.join("state.json");
-    train::write_atomically(&state_file, |tmp| std::fs::write(tmp, &json).map_err(|e| Error::io(tmp, &e)))?;
-    let latest = cfg.out.join(LATEST);
-    train::write_atomically(&latest, |tmp| std::fs::write(tmp, &name).map_err(|e| Error::io(tmp, &e)))?;
+    replace_file_bytes(&dir.join("state.json"), &json)?;
+    replace_file_bytes(&cfg.out.join(LATEST), name.as_bytes())?;
     // Keep this checkpoint and the one before it.
     let mut old: Vec<PathBuf> = std::fs::read_dir(&cfg.out)
         .map_err(|e| Error::io(&cfg.out, &e))?

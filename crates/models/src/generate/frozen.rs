@@ -46,14 +46,17 @@ impl CustomOp1 for FrozenConv2d {
         let out_size = (grad.dim(2)? - 1) * self.stride + (k - 1) + 1 - 2 * self.padding;
         let out_padding = arg.dim(2)? - out_size;
         let g = grad.conv_transpose2d(&self.weight, self.padding, out_padding, self.stride, 1)?;
-        // The transposed convolution covers the output's reach; an input row or column that no
-        // window read (stride 2, even sizes) has zero gradient.
-        let (h, w) = (arg.dim(2)?, arg.dim(3)?);
-        if (g.dim(2)?, g.dim(3)?) == (h, w) {
-            Ok(Some(g))
+        // One output padding serves both axes; where the width's differs, the columns no window
+        // read get zero gradient (or the transposed convolution's extra column is dropped).
+        let (w, gw) = (arg.dim(3)?, g.dim(3)?);
+        let g = if gw < w {
+            g.pad_with_zeros(3, 0, w - gw)?
+        } else if gw > w {
+            g.narrow(3, 0, w)?
         } else {
-            Ok(Some(g.pad_with_zeros(3, 0, w - g.dim(3)?)?))
-        }
+            g
+        };
+        Ok(Some(g))
     }
 }
 

@@ -24,10 +24,15 @@ pub fn autograd() -> bool {
 /// Run `f` with every layer on candle's own ops, which record the graph `backward` needs (the
 /// training path); inference keeps the fast kernels. The same maths either way (tests compare).
 pub fn with_autograd<T>(f: impl FnOnce() -> T) -> T {
-    let before = AUTOGRAD.with(|a| a.replace(true));
-    let out = f();
-    AUTOGRAD.with(|a| a.set(before));
-    out
+    /// Restores the thread's mode however `f` ends (a panic included).
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            AUTOGRAD.with(|a| a.set(self.0));
+        }
+    }
+    let _restore = Restore(AUTOGRAD.with(|a| a.replace(true)));
+    f()
 }
 
 /// Softmax over the last dimension: candle's fused kernel, or under [`with_autograd`] the

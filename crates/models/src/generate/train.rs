@@ -16,11 +16,12 @@ use super::nn;
 use super::noise::SplitMix;
 use super::scheduler::add_noise;
 use super::unet::UNet;
-use super::weights::{WeightFile, model_err, run_err, weight_file};
+use super::weights::{WeightFile, model_err, run_err, save_tensors, weight_file};
 use crate::error::{Error, ErrorCode, Result};
 use candle_core::{DType, Device, Shape, Tensor, Var};
 use candle_nn::VarBuilder;
 use candle_nn::var_builder::SimpleBackend;
+use gpcr_geometry::files::{replace_file, replace_file_bytes};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -96,29 +97,11 @@ impl TrainableControlNet {
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, &e))?;
         let config = std::fs::read(&self.config_file).map_err(|e| Error::io(&self.config_file, &e))?;
-        write_atomically(&dir.join("config.json"), |tmp| {
-            std::fs::write(tmp, &config).map_err(|e| Error::io(tmp, &e))
-        })?;
+        replace_file_bytes(&dir.join("config.json"), &config)?;
         let tensors: std::collections::HashMap<String, Tensor> =
             self.vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
-        save_tensors(&tensors, &dir.join(WEIGHTS))
+        replace_file(&dir.join(WEIGHTS), |tmp| save_tensors(&tensors, tmp))
     }
-}
-
-/// Write `path` through `path.tmp` and a rename.
-pub fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    write(&tmp)?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, &e))
-}
-
-fn save_tensors(tensors: &std::collections::HashMap<String, Tensor>, path: &Path) -> Result<()> {
-    write_atomically(path, |tmp| {
-        candle_core::safetensors::save(tensors, tmp).map_err(|e| {
-            let shown = tmp.display().to_string();
-            Error::new(ErrorCode::Io, format!("{shown}: cannot write: {e}")).with("file", shown)
-        })
-    })
 }
 
 /// One training example, computed once: the coupled canvas's latents, its control image and the
@@ -430,7 +413,7 @@ impl Trainer {
     pub fn save(&self, dir: &Path) -> Result<()> {
         self.controlnet.save(dir)?;
         let (tensors, _) = self.optimizer.state();
-        save_tensors(&tensors, &dir.join(OPTIMIZER))
+        replace_file(&dir.join(OPTIMIZER), |tmp| save_tensors(&tensors, tmp))
     }
 }
 

@@ -246,8 +246,12 @@ impl SimpleBackend for RandomBackend {
 /// Save recorded tensors as a safetensors file (F32, sorted names).
 pub fn save_store(store: &TensorStore, path: &Path) -> Result<()> {
     let map = store.lock().map_err(|_| Error::internal("tensor store poisoned"))?.clone();
-    let map: std::collections::HashMap<String, Tensor> = map.into_iter().collect();
-    candle_core::safetensors::save(&map, path).map_err(|e| {
+    save_tensors(&map.into_iter().collect(), path)
+}
+
+/// Write named tensors as a safetensors file; a failure names the file.
+pub fn save_tensors(tensors: &std::collections::HashMap<String, Tensor>, path: &Path) -> Result<()> {
+    candle_core::safetensors::save(tensors, path).map_err(|e| {
         let shown = path.display().to_string();
         Error::new(ErrorCode::Io, format!("{shown}: cannot write weights: {e}")).with("file", shown)
     })

@@ -67,6 +67,29 @@ fn same_seed_same_result_and_seed_reported() {
 }
 
 #[test]
+fn a_pair_the_first_round_misses_is_found_by_a_later_seeded_round() {
+    require_test_data!();
+    // Frames 735 -> 935: 30.7 degrees and 0.76 m apart, a dozen right FPFH matches among ~500.
+    // The first RANSAC run's trials hold no right pose and the verdict refuses its best; the
+    // rounds after it (their own seeds) find one that the free-space check backs.
+    let (source, target) = (frame_cloud(735), frame_cloud(935));
+    let gt = frame_gt(735, 935);
+    let one = RegistrationParams { estimation_rounds: 1, ..Default::default() };
+    let first = register(&source, &target, &one, &Quiet).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&first.transform), &gt);
+    assert!(!first.success && first.estimation_rounds == 1, "{re:.1} deg, {te:.2} m: {:?}", first.reason);
+    let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
+    let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
+    assert!(r.success, "{re:.1} deg, {te:.2} m after {} rounds: {:?}", r.estimation_rounds, r.reason);
+    assert!(re < 5.0 && te < 0.15, "{re:.1} deg, {te:.2} m");
+    assert!(r.estimation_rounds > 1, "{}", r.estimation_rounds);
+    // Each candidate reports the seed it was drawn with; the later rounds' differ from the first.
+    let seeds: std::collections::BTreeSet<u64> =
+        r.candidates.iter().filter_map(|c| c.stats.get("params")?.get("seed")?.as_u64()).collect();
+    assert!(seeds.len() >= 2 && seeds.contains(&0), "{seeds:?}");
+}
+
+#[test]
 fn non_overlapping_frames_are_not_reported_as_success() {
     require_test_data!();
     // Frames 0 and 400 look at different parts of the kitchen (4% overlap under ground truth).

@@ -24,6 +24,7 @@ pub fn registered(id: &str, r: &RegistrationResult, generation: Value) -> Value 
         "voxel": r.voxel.voxel,
         "refinement": r.refinement,
         "seed": r.seed,
+        "estimation_rounds": r.estimation_rounds,
         "timings": r.timings,
         "candidates": r.candidates,
         "generation": generation,

@@ -32,24 +32,7 @@ pub fn propose(sx: &[[f32; 3]], tx: &[[f32; 3]], voxel: f64, p: &RegistrationPar
             seconds: t0.elapsed().as_secs_f64(),
         }]
     };
-    let ransac = || {
-        let t0 = Instant::now();
-        let rp = RansacParams {
-            max_correspondence_distance: inlier_dist,
-            max_iterations: p.ransac_max_iterations,
-            confidence: p.ransac_confidence,
-            ..RansacParams::for_voxel(voxel, p.seed)
-        };
-        let out = robust::estimate_ransac_top(sx, tx, &rp, p.ransac_hypotheses);
-        let seconds = t0.elapsed().as_secs_f64();
-        match out {
-            Ok(list) => list
-                .into_iter()
-                .map(|e| Proposal { estimator: Estimator::Ransac, outcome: Ok(e), seconds })
-                .collect(),
-            Err(f) => vec![Proposal { estimator: Estimator::Ransac, outcome: Err(f), seconds }],
-        }
-    };
+    let ransac = || ransac_proposals(sx, tx, voxel, p, p.seed);
     let all = match p.method {
         Method::Kcore => kcore(),
         Method::Ransac => ransac(),
@@ -60,21 +43,73 @@ pub fn propose(sx: &[[f32; 3]], tx: &[[f32; 3]], voxel: f64, p: &RegistrationPar
         }
     };
     // The correspondences' source centroid: where the poses are compared.
-    dedupe(all, centroid(sx), inlier_dist)
+    dedupe(all, &[], centroid(sx), inlier_dist)
 }
 
-/// Drop proposals whose pose repeats an earlier one (5 degrees, 3 inlier distances): the
-/// estimators often agree, and refining the same pose twice only costs time.
-fn dedupe(all: Vec<Proposal>, pivot: [f32; 3], inlier_dist: f64) -> Vec<Proposal> {
+/// The seed of estimation round `round` (0: the request's own seed).
+pub fn round_seed(seed: u64, round: usize) -> u64 {
+    seed.wrapping_add((round as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// Estimation round `round` after the first: RANSAC alone with the round's seed (the k-core
+/// estimate does not depend on it), without the poses `known` already holds. Empty when the
+/// method is k-core only.
+pub fn propose_again(
+    sx: &[[f32; 3]],
+    tx: &[[f32; 3]],
+    voxel: f64,
+    p: &RegistrationParams,
+    round: usize,
+    known: &[Transform],
+) -> Vec<Proposal> {
+    if p.method == Method::Kcore {
+        return Vec::new();
+    }
+    let all = ransac_proposals(sx, tx, voxel, p, round_seed(p.seed, round));
+    dedupe(all, known, centroid(sx), p.inlier_factor * voxel)
+}
+
+fn ransac_proposals(
+    sx: &[[f32; 3]],
+    tx: &[[f32; 3]],
+    voxel: f64,
+    p: &RegistrationParams,
+    seed: u64,
+) -> Vec<Proposal> {
+    let t0 = Instant::now();
+    let rp = RansacParams {
+        max_correspondence_distance: p.inlier_factor * voxel,
+        max_iterations: p.ransac_max_iterations,
+        confidence: p.ransac_confidence,
+        ..RansacParams::for_voxel(voxel, seed)
+    };
+    let out = robust::estimate_ransac_top(sx, tx, &rp, p.ransac_hypotheses);
+    let seconds = t0.elapsed().as_secs_f64();
+    match out {
+        Ok(list) => list
+            .into_iter()
+            .map(|e| Proposal { estimator: Estimator::Ransac, outcome: Ok(e), seconds })
+            .collect(),
+        Err(f) => vec![Proposal { estimator: Estimator::Ransac, outcome: Err(f), seconds }],
+    }
+}
+
+/// Drop proposals whose pose repeats an earlier one or one of `known` (5 degrees, 3 inlier
+/// distances): the estimators often agree, and refining the same pose twice only costs time.
+fn dedupe(all: Vec<Proposal>, known: &[Transform], pivot: [f32; 3], inlier_dist: f64) -> Vec<Proposal> {
+    let same = |a: &Transform, b: &Transform| {
+        let (deg, dist) = pose_difference(a, b, pivot);
+        deg < 5.0 && dist < 3.0 * inlier_dist
+    };
     let mut kept: Vec<Proposal> = Vec::with_capacity(all.len());
     for prop in all {
         let repeat = match &prop.outcome {
-            Ok(e) => kept.iter().any(|k| {
-                k.outcome.as_ref().is_ok_and(|ke| {
-                    let (deg, dist) = pose_difference(&ke.transform, &e.transform, pivot);
-                    deg < 5.0 && dist < 3.0 * inlier_dist
-                })
-            }),
+            Ok(e) => {
+                known.iter().any(|k| same(k, &e.transform))
+                    || kept
+                        .iter()
+                        .any(|k| k.outcome.as_ref().is_ok_and(|ke| same(&ke.transform, &e.transform)))
+            }
             Err(_) => false,
         };
         if !repeat {
@@ -166,4 +201,62 @@ pub fn polish_pose(
         transform: matrix_rows(&r.transform),
     };
     (c, r.transform)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::register::robust::synth::random_rotation;
+    use nalgebra::Vector3;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// 300 correspondences over a 4 m room-sized box, 60 of them right under one pose.
+    fn matches() -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Transform) {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let r = random_rotation(&mut rng, 40.0);
+        let t = Vector3::new(0.4, -0.2, 0.3);
+        let mut pose = Transform::identity();
+        pose.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+        pose.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
+        let mut point =
+            || [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0)];
+        let (mut sx, mut tx) = (Vec::new(), Vec::new());
+        for k in 0..300 {
+            let s: [f32; 3] = point();
+            let q = r * Vector3::new(s[0] as f64, s[1] as f64, s[2] as f64) + t;
+            sx.push(s);
+            tx.push(if k % 5 == 0 { [q.x as f32, q.y as f32, q.z as f32] } else { point() });
+        }
+        (sx, tx, pose)
+    }
+
+    #[test]
+    fn later_rounds_draw_their_own_seed_and_skip_poses_already_known() {
+        assert_eq!(round_seed(7, 0), 7);
+        assert_ne!(round_seed(7, 1), round_seed(7, 2));
+        let (sx, tx, pose) = matches();
+        let p = RegistrationParams::default();
+        let first = propose(&sx, &tx, 0.05, &p);
+        let found = |props: &[Proposal]| {
+            props.iter().filter_map(|x| x.outcome.as_ref().ok()).any(|e| {
+                let (deg, dist) = pose_difference(&e.transform, &pose, [0.0; 3]);
+                deg < 1.0 && dist < 0.02
+            })
+        };
+        assert!(found(&first), "the first round finds the planted pose");
+        // Unknown poses: the round runs RANSAC with its own seed and finds the pose again.
+        let again = propose_again(&sx, &tx, 0.05, &p, 1, &[]);
+        assert!(found(&again) && again.iter().all(|x| x.estimator == Estimator::Ransac));
+        let seeds: Vec<u64> = again
+            .iter()
+            .filter_map(|x| x.outcome.as_ref().ok()?.stats.get("params")?.get("seed")?.as_u64())
+            .collect();
+        assert!(!seeds.is_empty() && seeds.iter().all(|&s| s == round_seed(p.seed, 1)), "{seeds:?}");
+        // Known: the round does not offer it a second time.
+        assert!(!found(&propose_again(&sx, &tx, 0.05, &p, 1, &[pose])));
+        // The k-core estimate does not depend on the seed: no second round for it.
+        let kcore = RegistrationParams { method: Method::Kcore, ..p };
+        assert!(propose_again(&sx, &tx, 0.05, &kcore, 1, &[]).is_empty());
+    }
 }

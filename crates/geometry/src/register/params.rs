@@ -59,6 +59,14 @@ pub struct RegistrationParams {
     pub ransac_confidence: f64,
     /// RANSAC keeps this many distinct best poses as candidates (1 = Open3D's behaviour).
     pub ransac_hypotheses: usize,
+    /// Estimation rounds at most (1 = one): while the verdict refuses the pose of a pair whose
+    /// clouds both have a sensor (so the free-space check can back a new pose), RANSAC runs
+    /// again on the same correspondences with the seed of the next round
+    /// ([`round_seed`](super::hypotheses::round_seed)), its candidates join the earlier ones and
+    /// the verdict judges them all. On hard pairs (a dozen right matches among 500) one run's
+    /// trials are a lottery: 3 of 36 gap-100 pairs are right under some seeds and wrong under
+    /// others; on four camera suites a third round won no pair that the second had not.
+    pub estimation_rounds: usize,
     pub matching: MatchParams,
     pub refine: RefineMethod,
     /// Refinement runs on the clouds downsampled at factor x voxel (Open3D's recipe: 0.5).
@@ -147,6 +155,7 @@ impl Default for RegistrationParams {
             ransac_max_iterations: 100_000,
             ransac_confidence: 0.999,
             ransac_hypotheses: 6,
+            estimation_rounds: 2,
             matching: MatchParams::default(),
             refine: RefineMethod::Auto,
             refine_voxel_factor: 0.5,

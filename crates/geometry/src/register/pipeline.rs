@@ -12,7 +12,7 @@ use super::params::RegistrationParams;
 use super::quality::{self, Verdict};
 use super::refine::{RefineTarget, Residual, plane_covariances};
 use super::refine_plan;
-use super::result::{CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
+use super::result::{Candidate, CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
 use super::selection::{self, Fallback, Pool};
 use super::sensing::{self, Sensing};
 use super::sets::MatchSetLabel;
@@ -101,6 +101,9 @@ pub fn validate(p: &RegistrationParams) -> Result<()> {
     }
     if p.max_descriptor_points == 0 {
         return Err(Error::invalid_argument("max_descriptor_points", 0, "must be at least 1"));
+    }
+    if p.estimation_rounds == 0 {
+        return Err(Error::invalid_argument("estimation_rounds", 0, "must be at least 1"));
     }
     let factors = [
         ("normal_radius_factor", p.normal_radius_factor as f64),
@@ -333,7 +336,7 @@ pub fn finish(
     obs.stage(Stage::Refining);
     let (fs, ft) = std::mem::replace(&mut pair.fine, (empty_downsampled(), empty_downsampled()));
     let (src, tgt) = (&pair.source, &pair.target);
-    let (candidates, verdict, fine_counts, set_of, fallback, refinement) =
+    let (candidates, verdict, fine_counts, set_of, fallback, refinement, rounds) =
         timed(&mut pair.timings.refinement, || {
             // Every candidate gets a cheap point-to-plane pass at the descriptor resolution, which
             // is enough to tell a right pose from a wrong one; only the chosen one is polished at the
@@ -356,23 +359,8 @@ pub fn finish(
                 covariances: None,
                 index: &tgt.index,
             };
-            let (set_of, props): (Vec<usize>, Vec<_>) = proposals.into_iter().unzip();
-            let (mut candidates, finals) =
-                hypotheses::polish(props, &src.down.cloud.points, &coarse_target, visibility.as_ref(), v, p);
-            for (c, &k) in candidates.iter_mut().zip(&set_of) {
-                c.match_set = sets[k].label;
-            }
-            let fallback = (sets.len() > 1).then(|| {
-                let pool = common_pool(&src.down.cloud.points, &tgt.down.cloud.points, &sets);
-                selection::fallback(&candidates, &pool, pivot, v, p, fallback_to_geometry)
-            });
-            let mut finals: Vec<Option<Transform>> = match &fallback {
-                Some(f) => finals.into_iter().zip(&f.allowed).map(|(t, ok)| t.filter(|_| *ok)).collect(),
-                None => finals,
-            };
-            let mut set_of = set_of;
-            if let Some((sv, tv)) = viewers.filter(|_| p.free_space_search) {
-                let scene = FreeSpaceScene::new(
+            let scene = viewers.filter(|_| p.free_space_search).map(|(sv, tv)| {
+                FreeSpaceScene::new(
                     &fine_src.points,
                     &fine_tgt.points,
                     (sv.origin(), tv.origin()),
@@ -380,24 +368,8 @@ pub fn finish(
                     2.0 * v,
                     p.free_space_window_voxels,
                     p.free_space_keep_agreement,
-                );
-                let ctx = slide::SearchContext {
-                    scene: &scene,
-                    source: &src.down.cloud.points,
-                    target: &coarse_target,
-                    pivot,
-                };
-                slide::slide_back(
-                    &ctx,
-                    &mut candidates,
-                    &mut finals,
-                    &mut set_of,
-                    &positions,
-                    visibility.as_ref(),
-                    v,
-                    p,
-                );
-            }
+                )
+            });
             // Fused clouds have no sensor to vouch for a pose, but their best viewpoints can still
             // contradict one: for the verdict only, nothing ranks or searches by them.
             let best_view_check =
@@ -424,12 +396,120 @@ pub fn finish(
                 out.best_view_visibility = best_view_check.as_ref().map(|c| c.check(&out.transform));
                 out
             };
-            let sets_xyz: Vec<quality::SetPositions> =
-                set_of.iter().map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice())).collect();
-            let verdict = quality::judge(&candidates, &finals, polish, &sets_xyz, inlier_dist, pivot, v, p);
-            (candidates, verdict, (fine_src.points.len(), fine_tgt.points.len()), set_of, fallback, plan)
+            let mut candidates: Vec<Candidate> = Vec::new();
+            let mut finals: Vec<Option<Transform>> = Vec::new();
+            let mut set_of: Vec<usize> = Vec::new();
+            let mut fallback = None;
+            let mut proposals = proposals;
+            let mut round = 0;
+            let mut again_seconds = 0.0;
+            let mut verdict: Option<Verdict> = None;
+            loop {
+                // One round: polish the new proposals, let the fallback rule and the free-space
+                // search act on every candidate so far, and judge them all.
+                let (new_sets, props): (Vec<usize>, Vec<_>) = proposals.into_iter().unzip();
+                let (mut new, new_finals) = hypotheses::polish(
+                    props,
+                    &src.down.cloud.points,
+                    &coarse_target,
+                    visibility.as_ref(),
+                    v,
+                    p,
+                );
+                for (c, &k) in new.iter_mut().zip(&new_sets) {
+                    c.match_set = sets[k].label;
+                }
+                candidates.extend(new);
+                finals.extend(new_finals);
+                set_of.extend(new_sets);
+                if sets.len() > 1 {
+                    let pool = common_pool(&src.down.cloud.points, &tgt.down.cloud.points, &sets);
+                    let f = selection::fallback(&candidates, &pool, pivot, v, p, fallback_to_geometry);
+                    for (t, ok) in finals.iter_mut().zip(&f.allowed) {
+                        if !ok {
+                            *t = None;
+                        }
+                    }
+                    fallback = Some(f);
+                }
+                // A round whose candidates leave the judged leader first changes nothing: the
+                // leader was searched already and the verdict would be the same.
+                let lead = selection::best(&candidates, |i| finals[i].is_some());
+                let judged = verdict.as_ref().and_then(|v: &Verdict| v.candidate);
+                if verdict.is_none() || lead != judged {
+                    if let Some(scene) = &scene {
+                        let ctx = slide::SearchContext {
+                            scene,
+                            source: &src.down.cloud.points,
+                            target: &coarse_target,
+                            pivot,
+                        };
+                        slide::slide_back(
+                            &ctx,
+                            &mut candidates,
+                            &mut finals,
+                            &mut set_of,
+                            &positions,
+                            visibility.as_ref(),
+                            v,
+                            p,
+                        );
+                    }
+                    let sets_xyz: Vec<quality::SetPositions> = set_of
+                        .iter()
+                        .map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice()))
+                        .collect();
+                    verdict = Some(quality::judge(
+                        &candidates,
+                        &finals,
+                        polish,
+                        &sets_xyz,
+                        inlier_dist,
+                        pivot,
+                        v,
+                        p,
+                    ));
+                }
+                round += 1;
+                // Later rounds only where free space can back what they find: without two
+                // sensors a pose from a lucky draw has only the inlier count that failed already
+                // (3DLoMatch: no pair gained, 37 % more time).
+                let done = verdict.as_ref().is_some_and(|v| v.success)
+                    || round >= p.estimation_rounds
+                    || scene.is_none();
+                if done {
+                    let counts = (fine_src.points.len(), fine_tgt.points.len());
+                    let verdict = verdict.expect("judged in the first round");
+                    return (candidates, verdict, counts, set_of, fallback, plan, (round, again_seconds));
+                }
+                let t0 = Instant::now();
+                let known: Vec<Transform> = candidates
+                    .iter()
+                    .filter(|c| c.ok)
+                    .map(|c| Transform::from_fn(|i, j| c.transform[i][j]))
+                    .collect();
+                proposals = positions
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(k, (sx, tx))| {
+                        hypotheses::propose_again(sx, tx, v, p, round, &known)
+                            .into_iter()
+                            .map(move |prop| (k, prop))
+                    })
+                    .collect();
+                again_seconds += t0.elapsed().as_secs_f64();
+                if proposals.is_empty() {
+                    let counts = (fine_src.points.len(), fine_tgt.points.len());
+                    let verdict = verdict.expect("judged in the first round");
+                    return (candidates, verdict, counts, set_of, fallback, plan, (round, again_seconds));
+                }
+            }
         });
     let verdict: Verdict = verdict;
+    let (rounds, again_seconds) = rounds;
+    // The later rounds' RANSAC ran inside the refinement's clock: it is estimation.
+    pair.timings.estimation += again_seconds;
+    pair.timings.refinement -= again_seconds;
     let mut refinement = refinement;
     refinement.effect = verdict.effect;
     // By index, not label: the correspondences the verdict's inlier indices point into.
@@ -478,6 +558,7 @@ pub fn finish(
             voxel: pair.voxel,
             refinement,
             seed: p.seed,
+            estimation_rounds: rounds,
             threads: rayon::current_num_threads(),
             source: CloudSummary {
                 points: source.len(),

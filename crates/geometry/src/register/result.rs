@@ -114,6 +114,9 @@ pub struct RegistrationResult {
     /// How the final refinement ran (`refine = auto` decides per pair).
     pub refinement: super::refine_plan::RefinePlan,
     pub seed: u64,
+    /// Estimation rounds run: 1 when the first round's pose passed the verdict; each later one
+    /// ran RANSAC again with its own seed (`stats.params.seed` of its candidates).
+    pub estimation_rounds: usize,
     pub threads: usize,
     pub source: CloudSummary,
     pub target: CloudSummary,

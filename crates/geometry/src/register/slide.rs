@@ -42,7 +42,9 @@ pub fn slide_back(
     let mut searched = Vec::new();
     for _ in 0..SEARCH_ROUNDS {
         let Some(lead) = selection::best(candidates, |i| finals[i].is_some()) else { return };
-        if searched.contains(&lead) || candidates[lead].estimator == Estimator::FreeSpace {
+        // A leader searched in an earlier estimation round has made its offer already.
+        let searched_before = candidates[lead].stats.get("free_space_search").is_some();
+        if searched.contains(&lead) || searched_before || candidates[lead].estimator == Estimator::FreeSpace {
             return;
         }
         searched.push(lead);

@@ -20,7 +20,7 @@ mod kabsch;
 mod kcore;
 mod ransac;
 #[cfg(test)]
-mod synth;
+pub(crate) mod synth;
 
 use crate::register::Transform;
 use kabsch::{V3, fit, inliers_of, spread_across_line, to_f64, to_transform};

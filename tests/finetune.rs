@@ -98,6 +98,10 @@ fn training_lowers_the_loss_of_a_fixed_example() {
         let grads = train::gradients(&loss, &t).unwrap();
         let missing: Vec<&String> = t.vars().keys().filter(|k| !grads.contains_key(*k)).collect();
         assert!(missing.is_empty(), "every ControlNet weight gets a gradient; not: {missing:?}");
+        // Detached: a gradient that still recorded its graph kept every step's activations
+        // alive through AdamW's moments (SD 1.5 ran out of 24 GB in its second step).
+        let tracked: Vec<&String> = grads.iter().filter(|(_, g)| g.track_op()).map(|(k, _)| k).collect();
+        assert!(tracked.is_empty(), "gradients holding the step's graph: {tracked:?}");
         opt.update(t.vars(), &grads, opt.params.lr).unwrap();
     }
     eprintln!("loss at t = {ts}: {:.4} -> {:.4} ({:?})", losses[0], losses[24], &losses[..5]);
@@ -133,6 +137,20 @@ fn a_checkpoint_is_a_controlnet_folder_the_generator_loads_and_resume_equals_one
         g.controlnet().config.base.block_out_channels
             == generator().controlnet().config.base.block_out_channels
     );
+    // The trained net handed to a generator runs with its live weights (no copy made at load
+    // goes stale): the same residuals as the checkpoint it saved, on the inference path.
+    let mut live =
+        Generator::load(&fixture("tiny/sd"), &fixture("tiny/controlnet"), &Device::Cpu, DType::F32).unwrap();
+    live.use_controlnet(half.controlnet.net.clone());
+    let (x, ctx) = (r("cn_x"), r("cn_context").narrow(0, 0, 2).unwrap());
+    let cond =
+        (r("cn_cond_u8").permute((0, 3, 1, 2)).unwrap().to_dtype(DType::F32).unwrap() / 255.0).unwrap();
+    let saved = g.controlnet().forward(&x, 501.0, &ctx, &cond, 1.0).unwrap();
+    let trained = live.controlnet().forward(&x, 501.0, &ctx, &cond, 1.0).unwrap();
+    for (i, (a, b)) in saved.down.iter().zip(&trained.down).enumerate() {
+        let e = rel_l2(b, a);
+        assert!(e < 1e-6, "residual {i}: the live trained net differs from its checkpoint by {e:.2e}");
+    }
     // Training changed the weights.
     let before = trainable();
     let moved = before.vars().iter().filter(|(k, v)| {

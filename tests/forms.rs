@@ -310,4 +310,5 @@ fn a_pcd_viewpoint_is_the_sensor_it_states() {
         "PCD with VIEWPOINT: {:?} {} inliers {:?}; depth PNG: {:?} {} inliers {:?}",
         r.reason, r.inliers, r.refinement.effect, png.reason, png.inliers, png.refinement.effect
     );
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -4,14 +4,15 @@ coupled canvas (VIEW wide, 2*VIEW high) with diffusers on the same folders: the 
 same way (VAE posterior mean x scaling of a canvas, CLIP text embedding, the control image),
 then noise at a fixed timestep, ControlNet residuals into the frozen UNet, MSE, backward,
 gradient clipping to 1, torch.optim.AdamW. Prints one JSON line: the best of --repeat steps after
-one warm-up, and peak RSS (ru_maxrss).
+one warm-up, and peak RSS (VmHWM, peak_memory.py).
 """
-import argparse, json, resource, time
+import argparse, json, time
 import numpy as np
 import torch
 import diffusers
 from diffusers import AutoencoderKL, ControlNetModel, DDPMScheduler, UNet2DConditionModel
 from transformers import CLIPTextModel, CLIPTokenizer
+from peak_memory import peak_rss_bytes
 
 
 def main():
@@ -70,7 +71,7 @@ def main():
                       "attention": type(next(iter(unet.attn_processors.values()))).__name__,
                       "device": dev, "canvas": [h, w], "threads": a.threads, "seconds": best,
                       "trainable_parameters": sum(p.numel() for p in cn.parameters()),
-                      "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
+                      "peak_rss_bytes": peak_rss_bytes()}))
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 """PyTorch side of `gpcr bench generation`: one classifier-free-guided step (batch 2) of
 diffusers' SD 1.5 UNet + ControlNet with random weights on a coupled canvas (view on top of view),
 on `--device` (cpu with `--threads` threads, or cuda) in `--dtype`. Prints one JSON line: seconds,
-peak RSS (ru_maxrss) and, on a GPU, peak device memory (torch.cuda.max_memory_reserved); GPU
+peak RSS (VmHWM, peak_memory.py) and, on a GPU, peak device memory (torch.cuda.max_memory_reserved); GPU
 times are taken after torch.cuda.synchronize().
 
     /tmp/torch/bin/python bench/generation/bench_torch.py --view 512 --threads 2
@@ -12,6 +12,7 @@ import argparse, json, resource, time
 import torch
 import diffusers
 from diffusers import AutoencoderKL, ControlNetModel, UNet2DConditionModel
+from peak_memory import peak_rss_bytes
 
 SD15 = dict(attention_head_dim=8, block_out_channels=[320, 640, 1280, 1280], cross_attention_dim=768,
             down_block_types=["CrossAttnDownBlock2D"] * 3 + ["DownBlock2D"], layers_per_block=2,
@@ -86,7 +87,7 @@ def main():
     print(json.dumps({
         "impl": f"PyTorch {torch.__version__}, diffusers {diffusers.__version__}",
         "view": a.view, "threads": a.threads, "seconds": best[0], "cpu_seconds": best_cpu, "controlnet_seconds": best[1],
-        "unet_seconds": best[2], "vae_decode_seconds": vae_s, "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+        "unet_seconds": best[2], "vae_decode_seconds": vae_s, "peak_rss_bytes": peak_rss_bytes(),
         "device": str(dev), "dtype": a.dtype,
         # Reserved (what the caching allocator took from the driver: what gpcr's driver-side count
         # compares with); allocated is the tensors' own share of it.

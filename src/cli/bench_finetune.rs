@@ -51,8 +51,9 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
         _ => return Err(Error::invalid_argument("sd/controlnet", "one of them", "pass both or neither")),
     };
     let result = (|| -> Result<serde_json::Value> {
-        let g = Generator::load(&sd, &cn, &device, candle_core::DType::F32)?;
+        let mut g = Generator::load(&sd, &cn, &device, candle_core::DType::F32)?;
         let mut trainer = Trainer::new(&g, &cn, AdamWParams::default())?;
+        g.use_controlnet(trainer.controlnet.net.clone());
         let (w, h) = (b.view, 2 * b.view);
         let canvas =
             image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, 128]));

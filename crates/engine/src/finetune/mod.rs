@@ -186,13 +186,14 @@ pub fn finetune(
     std::fs::create_dir_all(&cfg.out).map_err(|e| Error::io(&cfg.out, &e))?;
     let resume = read_latest(&cfg.out)?;
     // Training computes in f32 (the master weights' precision).
-    let g = Generator::load(&cfg.sd, &cfg.controlnet, &device, crate::generate::Precision::F32.dtype())?;
+    let mut g = Generator::load(&cfg.sd, &cfg.controlnet, &device, crate::generate::Precision::F32.dtype())?;
     let (mut trainer, first, mut log) = match &resume {
         Some((dir, state)) => {
             (Trainer::resume(&g, dir, cfg.optimizer, state.step)?, state.step, state.log.clone())
         }
         None => (Trainer::new(&g, &cfg.controlnet, cfg.optimizer)?, 0, Vec::new()),
     };
+    g.use_controlnet(trainer.controlnet.net.clone());
     let pairs = pair_folders(&cfg.pairs)?;
     let params = cfg.params();
     let mut train_ex = Vec::new();

@@ -293,6 +293,12 @@ impl Generator {
     pub fn controlnet(&self) -> &ControlNet {
         &self.controlnet
     }
+    /// Run with `net` from now on: a trained ControlNet (whose layers share the trainer's
+    /// variables, so what is trained is what generates), and the loaded one is dropped, so a
+    /// training run holds one ControlNet, not two (1.45 GB in f32 for SD 1.5's).
+    pub fn use_controlnet(&mut self, net: ControlNet) {
+        self.controlnet = net;
+    }
     pub fn vae(&self) -> &Vae {
         &self.vae
     }

@@ -116,9 +116,10 @@ impl Conv2d {
 /// `nn.Linear` (weight `(out, in)`), applied over the last dimension of any-rank input.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    weight_t: Tensor,
-    /// The weight as loaded: a trained weight is updated in place, so training reads it, not
-    /// the transposed copy made at load.
+    /// The weight transposed and contiguous, made once at load for a frozen weight, so every
+    /// call is a plain (rows, in) x (in, out) product. `None` for a weight being trained: it is
+    /// updated in place, and a copy made at load would go stale (and cost its size again).
+    weight_t: Option<Tensor>,
     weight: Tensor,
     bias: Option<Tensor>,
 }
@@ -126,13 +127,23 @@ pub struct Linear {
 pub fn linear(vb: VarBuilder, d_in: usize, d_out: usize, bias: bool) -> Result<Linear> {
     let weight = vb.get((d_out, d_in), "weight")?;
     let bias = if bias { Some(vb.get(d_out, "bias")?) } else { None };
-    // Stored transposed and contiguous once, so every call is a plain (rows, in) x (in, out) product.
-    Ok(Linear { weight_t: weight.t()?.contiguous()?, weight, bias })
+    let weight_t = if weight.is_variable() { None } else { Some(weight.t()?.contiguous()?) };
+    Ok(Linear { weight_t, weight, bias })
+}
+
+impl Linear {
+    /// W^T, contiguous: the load-time copy, or made now from the live weight of a trained one.
+    fn transposed(&self) -> Result<Tensor> {
+        match &self.weight_t {
+            Some(t) => Ok(t.clone()),
+            None => self.weight.t()?.contiguous(),
+        }
+    }
 }
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (_, d_out) = self.weight_t.dims2()?;
+        let d_out = self.weight.dim(0)?;
         profile::flops(Op::Linear, 2 * (x.elem_count() * d_out) as u64);
         profile::time(Op::Linear, || self.run(x))
     }
@@ -143,15 +154,16 @@ impl Linear {
         if fast(x) {
             let x = x.contiguous()?;
             let op = super::cpu::linear::LinearOp;
+            let wt = self.transposed()?;
             return match &self.bias {
-                Some(b) => x.apply_op3_no_bwd(&self.weight_t, b, &op),
-                None => x.apply_op2_no_bwd(&self.weight_t, &op),
+                Some(b) => x.apply_op3_no_bwd(&wt, b, &op),
+                None => x.apply_op2_no_bwd(&wt, &op),
             };
         }
         if super::frozen::applies(x, &self.weight) {
             let op = super::frozen::FrozenLinear {
                 weight: self.weight.clone(),
-                weight_t: self.weight_t.clone(),
+                weight_t: self.transposed()?,
                 bias: self.bias.clone(),
             };
             return x.contiguous()?.apply_op1(op);
@@ -159,7 +171,8 @@ impl Linear {
         let dims = x.dims().to_vec();
         let d_in = *dims.last().unwrap_or(&0);
         let rows = x.elem_count() / d_in.max(1);
-        let w = if autograd() { self.weight.t()? } else { self.weight_t.clone() };
+        // Under autograd the live weight, so the product records its gradient.
+        let w = if autograd() || self.weight_t.is_none() { self.weight.t()? } else { self.transposed()? };
         let y = x.reshape((rows, d_in))?.matmul(&w)?;
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
@@ -167,7 +180,7 @@ impl Linear {
         };
         let mut out = dims;
         if let Some(last) = out.last_mut() {
-            *last = self.weight_t.dim(1)?;
+            *last = self.weight.dim(0)?;
         }
         y.reshape(out)
     }

@@ -264,13 +264,17 @@ impl AdamW {
     }
 }
 
-/// Gradients of `loss` for the ControlNet's variables, by name.
+/// Gradients of `loss` for the ControlNet's variables, by name, detached: candle computes a
+/// variable's gradient from the forward activations, so the gradient as `backward` returns it
+/// still records that graph. Kept (or folded into AdamW's moments, step after step), it held
+/// every step's activations alive: 3 GB more each step of SD 1.5 at a 128x64 canvas, until
+/// the second step ran out of 24 GB.
 pub fn gradients(loss: &Tensor, controlnet: &TrainableControlNet) -> Result<BTreeMap<String, Tensor>> {
     let store = loss.backward().map_err(run_err("backward"))?;
     Ok(controlnet
         .vars
         .iter()
-        .filter_map(|(k, v)| store.get(v.as_tensor()).map(|g| (k.clone(), g.clone())))
+        .filter_map(|(k, v)| store.get(v.as_tensor()).map(|g| (k.clone(), g.detach())))
         .collect())
 }
 

@@ -168,6 +168,23 @@ fn lidar_scan_pair_agrees_with_reference() {
     );
 }
 
+#[test]
+fn a_lidar_sweep_thinned_in_file_order_registers_like_the_whole_sweep() {
+    require_test_data!();
+    // Every 4th point in file order: the sweep interleaves its lasers, so this keeps some rings
+    // only (extent 58 m -> 22 m). Counting occupied voxels alone chose 0.1 m, where rings have too
+    // few neighbours for normals and FPFH; the voxel must come from the surfaces, as for the
+    // whole sweep.
+    let (source, target, reference) = lidar_pair();
+    let thin = |c: &PointCloud| PointCloud::from_points(c.points.iter().step_by(4).copied().collect());
+    let whole = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
+    let r = register(&thin(&source), &thin(&target), &RegistrationParams::default(), &Quiet).unwrap();
+    assert_eq!(r.voxel.voxel, whole.voxel.voxel, "thinned {:?}, whole {:?}", r.voxel, whole.voxel);
+    let (re, te) = pose_errors(&as_matrix(&r.transform), &reference);
+    assert!(r.success, "{re:.2} deg, {te:.3} m: {:?}", r.reason);
+    assert!(re < 1.5 && te < 0.15, "rotation {re:.2} deg, translation {te:.3} m from the reference");
+}
+
 /// A committed pair under tests/fixtures: source.ply, target.ply and gt.txt.
 fn fixture_pair(name: &str) -> (PointCloud, PointCloud, gpcr::register::Transform) {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name);

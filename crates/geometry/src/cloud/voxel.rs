@@ -1,6 +1,7 @@
 //! Voxel-grid downsampling and the automatic choice of a voxel size.
 
 use super::PointCloud;
+use super::index::SpatialIndex;
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
@@ -203,7 +204,9 @@ crate::choice_names!(VoxelSource => "voxel source");
 /// Why a point budget rather than a fraction of the extent: descriptor quality depends on how
 /// many points describe the surface, and run time on how many points there are; both are fixed
 /// by the count, whatever the units or the sensor. For a 640x480 Kinect frame this picks 5 cm,
-/// the size Open3D's tutorials and the peers use on indoor RGB-D data.
+/// the size Open3D's tutorials and the peers use on indoor RGB-D data. A count met by curves
+/// rather than surfaces (too few neighbours within the normal radius) takes the next coarser
+/// size, as long as enough voxels stay occupied.
 pub fn auto_voxel(cloud: &PointCloud, target_points: usize) -> VoxelChoice {
     let (lo, hi) = cloud.bounds();
     let extent = (0..3).map(|a| (hi[a] - lo[a]) as f64).fold(0.0, f64::max).max(1e-6);
@@ -233,7 +236,45 @@ pub fn auto_voxel(cloud: &PointCloud, target_points: usize) -> VoxelChoice {
             best = a - 1;
         }
     }
+    // The count can be met by curves rather than surfaces: a LiDAR sweep's file order
+    // interleaves its lasers, so every 4th point keeps some rings only, and at the count's
+    // voxel (0.1 m, against the whole sweep's 0.5 m) the rings left normals and FPFH too few
+    // neighbours to register. Coarser until the points are surface-like, within a floor.
+    let floor = target / COARSEST_FRACTION;
+    while best + 1 < candidates.len()
+        && !surface_like(&sample, candidates[best] as f32)
+        && occupied_voxels(&sample, candidates[best + 1] as f32) as f64 >= floor
+    {
+        best += 1;
+    }
     VoxelChoice { voxel: candidates[best] as f32, source: VoxelSource::Auto, target_points }
+}
+
+/// Neighbours a downsampled point needs, at the median, within twice the voxel (the default
+/// normal radius) for the cloud to count as surfaces: a plane sampled on a grid of spacing v
+/// has about 12 there, a curve about 4. Measured at each one's automatic voxel: 7-Scenes frames
+/// 14-17 (every 4th point too), the whole LiDAR sweep 10 at 0.5 m, its every-4th-point rings 4
+/// at 0.1 m, 7 at 0.2, 8-9 at 0.25 and 11 at 0.5.
+const SURFACE_NEIGHBOURS: usize = 10;
+
+/// The surface rule never coarsens below `target_points` / this many occupied voxels.
+const COARSEST_FRACTION: f64 = 8.0;
+
+/// Whether `sample` downsampled at `voxel` has [`SURFACE_NEIGHBOURS`] neighbours within 2
+/// voxels at the median point.
+fn surface_like(sample: &PointCloud, voxel: f32) -> bool {
+    let d = downsample(sample, voxel);
+    let points = &d.cloud.points;
+    if points.len() <= SURFACE_NEIGHBOURS {
+        return true;
+    }
+    let index = SpatialIndex::new(points);
+    let mut counts: Vec<usize> = points
+        .par_iter()
+        .map(|q| index.hybrid(q, 2.0 * voxel, SURFACE_NEIGHBOURS + 1).len().saturating_sub(1))
+        .collect();
+    let mid = counts.len() / 2;
+    *counts.select_nth_unstable(mid).1 >= SURFACE_NEIGHBOURS
 }
 
 /// The values 1, 2, 2.5, 5 x 10^k between `lo` and `hi`, ascending (at least one).
@@ -330,5 +371,29 @@ mod tests {
         assert!((millimetres.voxel / metres.voxel - 1000.0).abs() < 1.0, "{metres:?} {millimetres:?}");
         // 2 m x 2 m plane, 2000 cells -> about 4.5 cm, rounded to 5 cm.
         assert!((metres.voxel - 0.05).abs() < 1e-6, "{metres:?}");
+    }
+
+    #[test]
+    fn rings_take_a_coarser_voxel_than_their_count_asks_for() {
+        // 16 circles 0.25 m apart on the ground around a sensor, points 1 cm apart along each (a
+        // LiDAR's rings without the lasers between them): 214 m of curve, so 2000 occupied
+        // voxels ask for 10 cm, where a point has only its own ring's neighbours within 2 voxels.
+        let mut pts = Vec::new();
+        for ring in 1..=16 {
+            let r = ring as f32 * 0.25;
+            let n = (std::f32::consts::TAU * r / 0.01) as usize;
+            pts.extend((0..n).map(|k| {
+                let a = k as f32 / n as f32 * std::f32::consts::TAU;
+                [r * a.cos(), r * a.sin(), 0.0]
+            }));
+        }
+        let rings = PointCloud::from_points(pts);
+        assert!(!surface_like(&rings, 0.1));
+        let v = auto_voxel(&rings, 2000);
+        assert!(v.voxel >= 0.2 && surface_like(&rings, v.voxel), "{v:?}");
+        // A surface keeps the count's choice.
+        let plane: Vec<[f32; 3]> =
+            (0..40_000).map(|i| [(i % 200) as f32 * 0.01, (i / 200) as f32 * 0.01, 0.0]).collect();
+        assert!(surface_like(&PointCloud::from_points(plane), 0.05));
     }
 }

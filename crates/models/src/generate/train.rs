@@ -10,6 +10,7 @@
 //! `torch.optim.AdamW` computes it, written here because candle_nn's keeps its moments private
 //! and a resumed run needs them.
 
+use super::adamw_cpu;
 use super::config::ControlNetConfig;
 use super::controlnet::ControlNet;
 use super::nn;
@@ -223,9 +224,28 @@ impl AdamW {
             var.set(&(decayed - (step * lr)?)?)?;
             Ok((m, v))
         };
+        // On the CPU in place, one pass a variable (`adamw_cpu`); elsewhere tensor ops.
+        let in_place = |var: &Var,
+                        g: &Tensor,
+                        prev: Option<(Tensor, Tensor)>|
+         -> candle_core::Result<(Tensor, Tensor)> {
+            let (m, v) = match prev {
+                Some(mv) => mv,
+                None => (g.zeros_like()?, g.zeros_like()?),
+            };
+            m.inplace_op2(g, &adamw_cpu::Moment { beta: p.beta1, square: false })?;
+            v.inplace_op2(g, &adamw_cpu::Moment { beta: p.beta2, square: true })?;
+            let step = adamw_cpu::Step { lr, weight_decay: p.weight_decay, c1, c2, eps: p.eps };
+            var.as_tensor().inplace_op3(&m, &v, &step)?;
+            Ok((m, v))
+        };
         for (name, var) in vars {
             let Some(g) = grads.get(name) else { continue };
-            let mv = run(var, g, self.moments.get(name)).map_err(run_err(format!("AdamW on {name}")))?;
+            let prev = self.moments.remove(name);
+            let fits = adamw_cpu::applies(&[var.as_tensor(), g])
+                && prev.as_ref().is_none_or(|(m, v)| adamw_cpu::applies(&[m, v]));
+            let mv = if fits { in_place(var, g, prev) } else { run(var, g, prev.as_ref()) };
+            let mv = mv.map_err(run_err(format!("AdamW on {name}")))?;
             self.moments.insert(name.clone(), mv);
         }
         Ok(())
@@ -283,18 +303,25 @@ pub fn gradients(loss: &Tensor, controlnet: &TrainableControlNet) -> Result<BTre
 pub fn clip_gradients(grads: &mut BTreeMap<String, Tensor>, max_norm: f64) -> Result<f64> {
     let mut total = 0f64;
     for g in grads.values() {
-        let s = g
-            .sqr()
-            .and_then(|s| s.sum_all())
-            .and_then(|s| s.to_dtype(DType::F64))
-            .and_then(|s| s.to_scalar::<f64>());
+        let s = if adamw_cpu::applies(&[g]) {
+            adamw_cpu::sum_of_squares(g)
+        } else {
+            g.sqr()
+                .and_then(|s| s.sum_all())
+                .and_then(|s| s.to_dtype(DType::F64))
+                .and_then(|s| s.to_scalar::<f64>())
+        };
         total += s.map_err(run_err("gradient norm"))?;
     }
     let norm = total.sqrt();
     if norm > max_norm && norm > 0.0 {
         let k = max_norm / (norm + 1e-6);
         for g in grads.values_mut() {
-            *g = (&*g * k).map_err(run_err("clipping"))?;
+            if adamw_cpu::applies(&[g]) {
+                g.inplace_op1(&adamw_cpu::Scale(k)).map_err(run_err("clipping"))?;
+            } else {
+                *g = (&*g * k).map_err(run_err("clipping"))?;
+            }
         }
     }
     Ok(norm)

@@ -67,7 +67,7 @@ fn run_pair(pair: &PairEntry, a: &EvalArgs, registrar: &Registrar) -> Result<Out
     let line = result_line::registered(&pair.id, r, generation);
     Ok(Outcome {
         line,
-        transform: Some(Transform::from_fn(|i, j| r.transform[i][j])),
+        transform: Some(gpcr::register::result::from_matrix_rows(&r.transform)),
         seconds: Some(r.timings.total),
     })
 }

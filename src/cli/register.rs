@@ -10,8 +10,8 @@ use gpcr::engine::{CloudInput, Plan, Request, RequestOptions};
 use gpcr::error::Result;
 use gpcr::features::lift::{View, colorize};
 use gpcr::features::{GeneratedView, GeneratedViews};
-use gpcr::register::result::RegistrationResult;
-use gpcr::register::{Transform, aligned_cloud};
+use gpcr::register::aligned_cloud;
+use gpcr::register::result::{RegistrationResult, from_matrix_rows};
 use std::path::PathBuf;
 
 /// Exit code when the registration ran but its verdict is "not trusted" (success: false).
@@ -87,7 +87,7 @@ pub fn run(a: RegisterArgs) -> Result<i32> {
     let (plan, outcome) = register_request(&registrar, request, a.generation.write_images.as_deref())?;
     let result = &outcome.result;
     if let Some(path) = &a.write_aligned {
-        let t = Transform::from_fn(|i, j| result.transform[i][j]);
+        let t = from_matrix_rows(&result.transform);
         let (source, target) = (&plan.source.cloud, &plan.target.cloud);
         let mut merged = aligned_cloud(source, target, &t);
         if a.aligned_colors == AlignedColors::Image {

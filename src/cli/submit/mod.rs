@@ -16,8 +16,7 @@ use client::{Failure, Retries, RetryLog, Server, Tally, Unfollowed, Upload};
 use futures_util::StreamExt;
 use gpcr::error::{Error, ErrorCode, Result};
 use gpcr::eval::{pose_errors, read_matrix};
-use gpcr::register::Transform;
-use gpcr::register::result::RegistrationResult;
+use gpcr::register::result::{RegistrationResult, from_matrix_rows};
 use pairs::{PairFiles, UploadPair};
 use progress::RunProgress;
 use results::ResultsFile;
@@ -364,7 +363,7 @@ fn score_file(a: &SubmitArgs, pairs: &[UploadPair]) -> Result<Vec<Option<(f64, f
             && let (Some(id), Ok(t)) =
                 (v["id"].as_str(), serde_json::from_value::<[[f64; 4]; 4]>(v["transform"].clone()))
         {
-            transforms.insert(id.to_string(), Transform::from_fn(|i, j| t[i][j]));
+            transforms.insert(id.to_string(), from_matrix_rows(&t));
         }
     }
     let mut errors = Vec::new();

@@ -10,9 +10,10 @@ use crate::generate::Progress;
 use crate::generation::{PairConditions, conditions};
 use crate::job::GenerationReport;
 use crate::preview::{encode_png, render_preview};
-use crate::register::Transform;
 use crate::register::pipeline::{Observer, Stage, finish, geometric_matches, prepare};
-use crate::register::result::{FusionChoice, FusionSet, ImageOrigin, ImageSourceUsed, RegistrationResult};
+use crate::register::result::{
+    FusionChoice, FusionSet, ImageOrigin, ImageSourceUsed, RegistrationResult, from_matrix_rows,
+};
 use crate::request::ImageName;
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -189,7 +190,7 @@ impl Registrar {
         });
         if plan.images.contains(&ImageName::Preview) {
             obs.stage(Stage::Rendering);
-            let t = Transform::from_fn(|i, j| result.transform[i][j]);
+            let t = from_matrix_rows(&result.transform);
             images.insert(ImageName::Preview, Arc::new(render_preview(source, target, &t)));
         }
         Ok(Outcome { result, images, generation, generated: views_generated })

@@ -12,7 +12,9 @@ use super::params::RegistrationParams;
 use super::quality::{self, Verdict};
 use super::refine::{RefineTarget, Residual, plane_covariances};
 use super::refine_plan;
-use super::result::{Candidate, CloudSummary, RegistrationResult, SupportingPair, Timings, matrix_rows};
+use super::result::{
+    Candidate, CloudSummary, RegistrationResult, SupportingPair, Timings, from_matrix_rows, matrix_rows,
+};
 use super::selection::{self, Fallback, Pool};
 use super::sensing::{self, Sensing};
 use super::sets::MatchSetLabel;
@@ -478,16 +480,11 @@ pub fn finish(
                     || round >= p.estimation_rounds
                     || scene.is_none();
                 if done {
-                    let counts = (fine_src.points.len(), fine_tgt.points.len());
-                    let verdict = verdict.expect("judged in the first round");
-                    return (candidates, verdict, counts, set_of, fallback, plan, (round, again_seconds));
+                    break;
                 }
                 let t0 = Instant::now();
-                let known: Vec<Transform> = candidates
-                    .iter()
-                    .filter(|c| c.ok)
-                    .map(|c| Transform::from_fn(|i, j| c.transform[i][j]))
-                    .collect();
+                let known: Vec<Transform> =
+                    candidates.iter().filter(|c| c.ok).map(|c| from_matrix_rows(&c.transform)).collect();
                 proposals = positions
                     .iter()
                     .enumerate()
@@ -499,11 +496,12 @@ pub fn finish(
                     .collect();
                 again_seconds += t0.elapsed().as_secs_f64();
                 if proposals.is_empty() {
-                    let counts = (fine_src.points.len(), fine_tgt.points.len());
-                    let verdict = verdict.expect("judged in the first round");
-                    return (candidates, verdict, counts, set_of, fallback, plan, (round, again_seconds));
+                    break;
                 }
             }
+            let counts = (fine_src.points.len(), fine_tgt.points.len());
+            let verdict = verdict.expect("every round judges");
+            (candidates, verdict, counts, set_of, fallback, plan, (round, again_seconds))
         });
     let verdict: Verdict = verdict;
     let (rounds, again_seconds) = rounds;

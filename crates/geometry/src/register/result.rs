@@ -211,6 +211,11 @@ pub struct FusionSet {
     pub stats: serde_json::Value,
 }
 
+/// The 4x4 rows of a result (`transform`, a candidate's) as a transform: [`matrix_rows`] undone.
+pub fn from_matrix_rows(rows: &[[f64; 4]; 4]) -> super::Transform {
+    super::Transform::from_fn(|i, j| rows[i][j])
+}
+
 pub fn matrix_rows(t: &super::Transform) -> [[f64; 4]; 4] {
     let mut m = [[0.0; 4]; 4];
     for (r, row) in m.iter_mut().enumerate() {

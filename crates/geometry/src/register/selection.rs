@@ -10,7 +10,7 @@ use super::Transform;
 use super::freespace::SearchOutcome;
 use super::params::RegistrationParams;
 use super::quality::{inliers_under, pose_difference};
-use super::result::Candidate;
+use super::result::{Candidate, from_matrix_rows};
 use super::sets::MatchSetLabel;
 
 /// How candidates are ranked: by the free-space score when the check ran, else by overlap
@@ -112,8 +112,7 @@ pub fn fallback(
     let Some(geo) = best(c, |i| c[i].ok && c[i].match_set == MatchSetLabel::Geometry) else {
         return stand(format!("only the {label} set produced a pose"));
     };
-    let as_transform = |rows: &[[f64; 4]; 4]| Transform::from_fn(|i, j| rows[i][j]);
-    let (tf, tg) = (as_transform(&c[top].transform), as_transform(&c[geo].transform));
+    let (tf, tg) = (from_matrix_rows(&c[top].transform), from_matrix_rows(&c[geo].transform));
     let (differ, deg, dist) = disagree(&tf, &tg, pivot, voxel, p);
     if !differ {
         return stand(format!(

@@ -39,15 +39,14 @@ pub fn slide_back(
     v: f64,
     p: &RegistrationParams,
 ) {
-    let mut searched = Vec::new();
     for _ in 0..SEARCH_ROUNDS {
         let Some(lead) = selection::best(candidates, |i| finals[i].is_some()) else { return };
-        // A leader searched in an earlier estimation round has made its offer already.
-        let searched_before = candidates[lead].stats.get("free_space_search").is_some();
-        if searched.contains(&lead) || searched_before || candidates[lead].estimator == Estimator::FreeSpace {
+        // A searched candidate carries the search's report (this call's or an earlier
+        // estimation round's): it has made its offer already.
+        let searched = candidates[lead].stats.get("free_space_search").is_some();
+        if searched || candidates[lead].estimator == Estimator::FreeSpace {
             return;
         }
-        searched.push(lead);
         let t0 = Instant::now();
         let pose = finals[lead].expect("admissible candidates have a pose");
         let Some(out) = ctx.scene.search(&pose) else {

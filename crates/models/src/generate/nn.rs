@@ -171,8 +171,12 @@ impl Linear {
         let dims = x.dims().to_vec();
         let d_in = *dims.last().unwrap_or(&0);
         let rows = x.elem_count() / d_in.max(1);
-        // Under autograd the live weight, so the product records its gradient.
-        let w = if autograd() || self.weight_t.is_none() { self.weight.t()? } else { self.transposed()? };
+        // Under autograd (or for a trained weight) the live weight, so the product records its
+        // gradient and sees its updates.
+        let w = match (&self.weight_t, autograd()) {
+            (Some(t), false) => t.clone(),
+            _ => self.weight.t()?,
+        };
         let y = x.reshape((rows, d_in))?.matmul(&w)?;
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,

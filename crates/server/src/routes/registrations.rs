@@ -5,7 +5,8 @@ use crate::api_error::{ApiError, ApiResult, ErrorBody};
 use crate::engine::ImageName;
 use crate::engine::job::JobStatus;
 use crate::error::{Error, ErrorCode};
-use crate::register::{Transform, aligned_cloud};
+use crate::register::aligned_cloud;
+use crate::register::result::from_matrix_rows;
 use crate::state::AppState;
 use crate::upload::{job_from_parts, options_part};
 use crate::views::{JobView, job_view};
@@ -281,7 +282,7 @@ pub async fn aligned_ply(State(state): State<AppState>, Path(id): Path<String>) 
     };
     let (source, target) = state.engine.clouds(&id).await?;
     let bytes = tokio::task::spawn_blocking(move || {
-        let t = Transform::from_fn(|i, j| output.result.transform[i][j]);
+        let t = from_matrix_rows(&output.result.transform);
         crate::cloud::io::encode_ply(&aligned_cloud(&source, &target, &t))
     })
     .await

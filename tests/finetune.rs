@@ -8,6 +8,7 @@ use candle_core::{DType, Device, IndexOp, Tensor};
 use common::rel_l2;
 use gpcr::generate::Generator;
 use gpcr::generate::controlnet::build_controlnet;
+use gpcr::generate::lora::{self, LoraSpec};
 use gpcr::generate::scheduler::alphas_cumprod;
 use gpcr::generate::train::{self, AdamW, AdamWParams, Example, TrainableControlNet, Trainer};
 use std::collections::HashMap;
@@ -294,16 +295,19 @@ fn finetune_on_real_pairs_lowers_the_validation_loss_and_its_checkpoint_serves()
     assert_eq!(img.canvas.dimensions(), (64, 128));
 }
 
+/// Adapters of rank 2 on the UNet and min-SNR weighting, beside the ControlNet.
+const LORA: &[&str] = &["--lora-rank", "2", "--snr-gamma", "5"];
+
 #[test]
 fn an_interrupted_finetune_resumes_to_the_same_weights_and_refuses_what_it_cannot_do() {
     require_test_data!();
     let tmp = tempfile::tempdir().unwrap();
     let pairs = real_pairs(&tmp.path().join("pairs"))[..3].to_vec();
     let whole = tmp.path().join("whole");
-    report(&finetune_cmd(&pairs, &whole, 12, &[]).output().unwrap());
+    report(&finetune_cmd(&pairs, &whole, 12, LORA).output().unwrap());
     // Ctrl-C midway: the step finishes, a checkpoint is written, the exit is clean.
     let cut = tmp.path().join("cut");
-    let child = finetune_cmd(&pairs, &cut, 12, &[]).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let child = finetune_cmd(&pairs, &cut, 12, LORA).stdout(std::process::Stdio::piped()).spawn().unwrap();
     let log = cut.join("log.jsonl");
     let t0 = std::time::Instant::now();
     while std::fs::read_to_string(&log).map_or(0, |t| t.lines().count()) < 3 {
@@ -323,14 +327,175 @@ fn an_interrupted_finetune_resumes_to_the_same_weights_and_refuses_what_it_canno
         "{}",
         String::from_utf8_lossy(&again.stderr)
     );
-    let r = report(&finetune_cmd(&pairs, &cut, 12, &["--resume"]).output().unwrap());
+    // Resumed with other adapters: refused, naming the run's.
+    let other = finetune_cmd(&pairs, &cut, 12, &["--resume", "--lora-rank", "3"]).output().unwrap();
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert!(!other.status.success() && err.contains("rank: 2"), "{err}");
+    let r = report(&finetune_cmd(&pairs, &cut, 12, &[LORA, &["--resume"]].concat()).output().unwrap());
     assert_eq!((r["first_step"].as_u64(), r["last_step"].as_u64()), (Some(at), Some(12)));
     let a = std::fs::read(whole.join("step-000012").join(train::WEIGHTS)).unwrap();
     let b = std::fs::read(cut.join("step-000012").join(train::WEIGHTS)).unwrap();
     assert!(a == b, "the resumed run's weights differ from the uninterrupted run's");
+    let a = std::fs::read(whole.join("step-000012").join(lora::LORA_WEIGHTS)).unwrap();
+    let b = std::fs::read(cut.join("step-000012").join(lora::LORA_WEIGHTS)).unwrap();
+    assert!(a == b, "the resumed run's adapters differ from the uninterrupted run's");
     // A pair without colour is named in the error.
     std::fs::remove_file(pairs[1].join("target.color.jpg")).unwrap();
     let bad = finetune_cmd(&pairs, &tmp.path().join("bad"), 2, &[]).output().unwrap();
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && err.contains("target.color") && err.contains("001"), "{err}");
+}
+
+fn lora_fixture(p: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/finetune/lora").join(p)
+}
+
+/// A generator of its own: training LoRA rebuilds the generator's UNet.
+fn own_generator() -> Generator {
+    Generator::load(&fixture("tiny/sd"), &fixture("tiny/controlnet"), &Device::Cpu, DType::F32).unwrap()
+}
+
+/// The step of `one_training_step_matches_pytorch` with peft's LoRA adapters on the UNet's
+/// attention trained too (tools/parity/lora_reference.py): diffusers' LoRA file read as it is,
+/// the loss, the global gradient norm over the ControlNet and the adapters, eight adapter
+/// gradients and their AdamW step, and the min-SNR weight of the timestep.
+#[test]
+fn a_training_step_with_lora_adapters_matches_peft() {
+    let want = candle_core::safetensors::load(lora_fixture("reference.safetensors"), &Device::Cpu).unwrap();
+    let w = |k: &str| want.get(k).unwrap_or_else(|| panic!("no {k}")).clone();
+    let mut g = own_generator();
+    let params = AdamWParams { lr: 1e-3, weight_decay: 1e-2, ..Default::default() };
+    let mut t = Trainer::new(&g, &fixture("tiny/controlnet"), params).unwrap();
+    let spec = LoraSpec { rank: 4, alpha: 8.0 };
+    t.add_lora(&mut g, spec, 0, Some(&lora_fixture(""))).unwrap();
+    let lora_vars = t.lora.as_ref().unwrap().vars().clone();
+    assert_eq!(lora_vars.len(), 176, "peft adapts 88 attention projections of the tiny UNet");
+    let ex = Example { latents: r("vae_encoded"), condition: example().condition, context: w("context") };
+    let ac = alphas_cumprod(g.schedule());
+    let step = w("timestep").to_vec1::<i64>().unwrap()[0] as usize;
+    let loss = train::loss(g.unet(), &t.controlnet, &ac, &ex, &w("noise"), step).unwrap();
+    let e = rel_l2(&loss.reshape(1).unwrap(), &w("loss"));
+    eprintln!("loss with adapters {:.6}: relative error {e:.2e}", loss.to_scalar::<f32>().unwrap());
+    assert!(e < 1e-4, "loss: {e:.2e}");
+    let mut grads = train::gradients_of(&loss, &t.vars()).unwrap();
+    assert!(lora_vars.keys().all(|k| grads.contains_key(k)), "every adapter gets a gradient");
+    let norm = train::clip_gradients(&mut grads, f64::INFINITY).unwrap();
+    let want_norm = w("grad_norm").to_vec1::<f32>().unwrap()[0] as f64;
+    eprintln!("gradient norm {norm:.6} vs {want_norm:.6}");
+    assert!((norm - want_norm).abs() / want_norm < 1e-4, "gradient norm {norm} vs {want_norm}");
+    let kept: Vec<String> = want.keys().filter_map(|k| k.strip_prefix("grad/").map(str::to_string)).collect();
+    assert_eq!(kept.len(), 8);
+    let before: HashMap<String, Tensor> =
+        kept.iter().map(|k| (k.clone(), lora_vars[k].as_tensor().copy().unwrap())).collect();
+    for k in &kept {
+        let e = rel_l2(&grads[k], &w(&format!("grad/{k}")));
+        eprintln!("gradient of {k}: relative L2 {e:.2e}");
+        assert!(e < 1e-4, "gradient of {k}: {e:.2e}");
+    }
+    t.optimizer.update(&t.vars(), &grads, 1e-3).unwrap();
+    for k in &kept {
+        let ours = (lora_vars[k].as_tensor() - &before[k]).unwrap();
+        let theirs = (w(&format!("after/{k}")) - &before[k]).unwrap();
+        let e = rel_l2(&ours, &theirs);
+        assert!(e < 1e-4, "AdamW step of {k}: {e:.2e}");
+    }
+    let snr = train::min_snr_weight(ac[step], 5.0);
+    let want_snr = w("min_snr_weight").to_vec1::<f32>().unwrap()[0] as f64;
+    assert!((snr - want_snr).abs() < 1e-6, "min-SNR weight {snr} vs diffusers' {want_snr}");
+}
+
+fn unet_out(g: &Generator) -> Tensor {
+    let (x, ctx) = (r("cn_x"), r("cn_context").narrow(0, 0, 2).unwrap());
+    g.unet().forward(&x, 501.0, &ctx, None).unwrap()
+}
+
+#[test]
+fn new_lora_adapters_start_as_the_frozen_unet_train_resume_and_serve() {
+    let plain = unet_out(generator());
+    let spec = LoraSpec { rank: 2, alpha: 4.0 };
+    let params = AdamWParams { lr: 1e-2, ..Default::default() };
+    let ex = [example()];
+    let trainer = |g: &mut Generator, start: Option<&std::path::Path>, step: u64| {
+        let mut t = match start {
+            Some(dir) => Trainer::resume(g, dir, params, step).unwrap(),
+            None => Trainer::new(g, &fixture("tiny/controlnet"), params).unwrap(),
+        };
+        t.add_lora(g, spec, 3, start).unwrap();
+        g.use_controlnet(t.controlnet.net.clone());
+        t.snr_gamma = Some(5.0);
+        t
+    };
+    let steps = |t: &mut Trainer, g: &Generator, from: u64, n: u64| {
+        let refs: Vec<&Example> = ex.iter().collect();
+        for s in from..from + n {
+            t.step(g, &refs, 7, s, Some(1.0), 1e-2).unwrap();
+        }
+    };
+    // Fresh adapters change nothing: up weights are zero.
+    let (mut g1, mut g2) = (own_generator(), own_generator());
+    let mut whole = trainer(&mut g1, None, 0);
+    assert_eq!(rel_l2(&unet_out(&g1), &plain), 0.0, "a new adapter must not move the UNet");
+    steps(&mut whole, &g1, 0, 4);
+    let moved = rel_l2(&unet_out(&g1), &plain);
+    assert!(moved > 1e-4, "four steps at lr 1e-2 left the adapted UNet where it was ({moved:.2e})");
+    // Interrupted after 2, saved, resumed in a fresh generator: the same adapters as one run.
+    let mut half = trainer(&mut g2, None, 0);
+    steps(&mut half, &g2, 0, 2);
+    let dir = tempfile::tempdir().unwrap();
+    half.save(dir.path()).unwrap();
+    let mut g3 = own_generator();
+    let mut resumed = trainer(&mut g3, Some(dir.path()), 2);
+    steps(&mut resumed, &g3, 2, 2);
+    for (k, v) in whole.lora.as_ref().unwrap().vars() {
+        let a: Vec<f32> = v.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> =
+            resumed.lora.as_ref().unwrap().vars()[k].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        assert!(a == b, "{k}: a resumed run differs from an uninterrupted one");
+    }
+    // The checkpoint serves: its LoRA file loads beside its ControlNet, and the served UNet is
+    // the trained one.
+    let out = tempfile::tempdir().unwrap();
+    whole.save(out.path()).unwrap();
+    let served = Generator::load_with_lora(
+        &fixture("tiny/sd"),
+        out.path(),
+        Some(out.path()),
+        &Device::Cpu,
+        DType::F32,
+    )
+    .unwrap();
+    assert_eq!(served.info.unet_lora.as_deref(), Some(out.path().join(lora::LORA_WEIGHTS).as_path()));
+    let e = rel_l2(&unet_out(&served), &unet_out(&g1));
+    assert!(e < 1e-6, "the served adapters differ from the trained ones by {e:.2e}");
+}
+
+#[test]
+fn a_lora_file_that_does_not_fit_the_unet_is_refused_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join(lora::LORA_WEIGHTS);
+    let down = Tensor::zeros((4, 32), DType::F32, &Device::Cpu).unwrap();
+    let up = Tensor::zeros((32, 4), DType::F32, &Device::Cpu).unwrap();
+    let stray = "down_blocks.7.attentions.0.transformer_blocks.0.attn1.to_q";
+    let tensors = [(lora::key(stray, "down"), down), (lora::key(stray, "up"), up)].into_iter().collect();
+    lora::save(&tensors, LoraSpec { rank: 4, alpha: 4.0 }, &file).unwrap();
+    let load = || {
+        Generator::load_with_lora(
+            &fixture("tiny/sd"),
+            &fixture("tiny/controlnet"),
+            Some(dir.path()),
+            &Device::Cpu,
+            DType::F32,
+        )
+    };
+    let e = load().err().unwrap().to_string();
+    assert!(
+        e.contains(&file.display().to_string()) && e.contains("does not have") && e.contains(stray),
+        "{e}"
+    );
+    std::fs::write(&file, b"not safetensors").unwrap();
+    let e = load().err().unwrap().to_string();
+    assert!(e.contains(&file.display().to_string()) && e.contains("safetensors"), "{e}");
+    std::fs::remove_file(&file).unwrap();
+    let e = load().err().unwrap().to_string();
+    assert!(e.contains("not found"), "{e}");
 }

@@ -330,9 +330,12 @@ async fn configured_generator_batches_pairs_in_lockstep_and_serves_the_images() 
     // weights small enough for CI. Depth uploads without colour: `auto` generates.
     let fixtures = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/generate/tiny");
     let (sd, cn) = (format!("{fixtures}/sd"), format!("{fixtures}/controlnet"));
+    // With LoRA adapters on the UNet, as diffusers/peft wrote them (tools/parity/lora_reference.py).
+    let lora = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/finetune/lora");
     let srv = TestServer::start(&[
         ("GPCR_MODELS__SD", sd.as_str()),
         ("GPCR_MODELS__CONTROLNET", cn.as_str()),
+        ("GPCR_MODELS__UNET_LORA", lora),
         ("GPCR_GENERATION__WIDTH", "64"),
         ("GPCR_GENERATION__HEIGHT", "48"),
         ("GPCR_GENERATION__STEPS", "3"),
@@ -342,6 +345,7 @@ async fn configured_generator_batches_pairs_in_lockstep_and_serves_the_images() 
     let http = reqwest::Client::new();
     let models: Value = http.get(srv.url("/v1/models")).json_value().await;
     assert!(models.to_string().contains("match-controlnet"), "{models}");
+    assert!(models.to_string().contains("+ LoRA") && models.to_string().contains(lora), "{models}");
     assert_eq!(models["generation"], true, "{models}");
 
     let resp = http

@@ -6,6 +6,7 @@ use clap::Args;
 use gpcr::engine::choices::DeviceChoice;
 use gpcr::engine::finetune::{FinetuneConfig, FinetuneProgress, LrSchedule, StepLog, finetune};
 use gpcr::error::{Error, ErrorCode, Result};
+use gpcr::generate::lora::LoraSpec;
 use gpcr::generate::train::AdamWParams;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -72,6 +73,16 @@ pub struct FinetuneArgs {
     /// The coupled prompt (default: [generation] prompt, what inference uses).
     #[arg(long)]
     pub prompt: Option<String>,
+    /// Also train LoRA adapters of this rank on the UNet's attention (written to each
+    /// checkpoint as diffusers' pytorch_lora_weights.safetensors; serve with --lora).
+    #[arg(long)]
+    pub lora_rank: Option<usize>,
+    /// The adapters' alpha (their scale is alpha / rank); default: the rank.
+    #[arg(long, requires = "lora_rank")]
+    pub lora_alpha: Option<f64>,
+    /// Min-SNR loss weighting with this gamma (5 is the usual value); default: plain MSE.
+    #[arg(long)]
+    pub snr_gamma: Option<f64>,
 }
 
 struct Bar(ProgressBar);
@@ -160,6 +171,8 @@ pub fn run(a: FinetuneArgs) -> Result<i32> {
         width: a.width.unwrap_or(g.width),
         height: a.height.unwrap_or(g.height),
         prompt: a.prompt.unwrap_or(g.prompt),
+        lora: a.lora_rank.map(|rank| LoraSpec { rank, alpha: a.lora_alpha.unwrap_or(rank as f64) }),
+        snr_gamma: a.snr_gamma,
     };
     let bar = ProgressBar::with_draw_target(Some(cfg.steps), ProgressDrawTarget::stderr());
     bar.set_style(
@@ -170,8 +183,13 @@ pub fn run(a: FinetuneArgs) -> Result<i32> {
     let report = finetune(&cfg, &Bar(bar.clone()), &stop)?;
     bar.finish_and_clear();
     println!("{}", serde_json::to_string_pretty(&report).unwrap_or_default());
+    let lora = if cfg.lora.is_some() {
+        format!(" GPCR_MODELS__UNET_LORA={}", report.checkpoint.display())
+    } else {
+        String::new()
+    };
     eprintln!(
-        "serve it: GPCR_MODELS__CONTROLNET={} gpcr serve   (loss curve: {})",
+        "serve it: GPCR_MODELS__CONTROLNET={}{lora} gpcr serve   (loss curve: {})",
         report.checkpoint.display(),
         cfg.out.join("loss.png").display()
     );

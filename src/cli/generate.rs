@@ -117,7 +117,13 @@ pub fn run(a: GenerateArgs) -> Result<i32> {
         None => None,
     };
     let t0 = Instant::now();
-    let g = Generator::load(sd, cn, &a.diffusion.device.open()?, a.diffusion.dtype.dtype())?;
+    let g = Generator::load_with_lora(
+        sd,
+        cn,
+        a.diffusion.lora.as_deref(),
+        &a.diffusion.device.open()?,
+        a.diffusion.dtype.dtype(),
+    )?;
     let load_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let pair = PairRequest { condition, seed: a.seed, init_latents };

@@ -78,6 +78,10 @@ pub struct DiffusionFlags {
     /// CPU), cpu, cuda or cuda:N.
     #[arg(long, default_value = "auto")]
     pub device: DeviceChoice,
+    /// LoRA adapters of the UNet: a folder holding pytorch_lora_weights.safetensors (a
+    /// `gpcr finetune --lora-rank` checkpoint, or diffusers' LoRA output) or the file itself.
+    #[arg(long)]
+    pub lora: Option<PathBuf>,
 }
 
 impl DiffusionFlags {
@@ -102,6 +106,7 @@ impl GenerationFlags {
         let cfg = ModelConfig {
             sd: self.sd.clone(),
             controlnet: self.controlnet.clone(),
+            unet_lora: self.diffusion.lora.clone(),
             precision: self.diffusion.dtype,
             device: self.diffusion.device,
             dinov2: self.dinov2.clone(),

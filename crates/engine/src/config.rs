@@ -130,6 +130,10 @@ pub enum LogFormat {
 pub struct ModelSettings {
     pub sd: String,
     pub controlnet: String,
+    /// LoRA adapters of the UNet (a folder with pytorch_lora_weights.safetensors or the
+    /// file); empty = none.
+    #[serde(default)]
+    pub unet_lora: String,
     pub dtype: Precision,
     /// Where the models run: auto, cpu, cuda or cuda:N.
     #[serde(default)]
@@ -331,7 +335,17 @@ impl Settings {
                 )));
             }
         }
-        for (name, path) in [("models.alike", &self.models.alike), ("models.xfeat", &self.models.xfeat)] {
+        if !self.models.unet_lora.is_empty() && self.models.sd.is_empty() {
+            return Err(config_error(format!(
+                "models.unet_lora = {:?} adapts the Stable Diffusion UNet, but models.sd is empty",
+                self.models.unet_lora
+            )));
+        }
+        for (name, path) in [
+            ("models.alike", &self.models.alike),
+            ("models.xfeat", &self.models.xfeat),
+            ("models.unet_lora", &self.models.unet_lora),
+        ] {
             if !path.is_empty() && !Path::new(path).exists() {
                 return Err(config_error(format!(
                     "{name} = {path:?}: no such file or folder (see `gpcr models` for where the weights come from, or leave it empty)"
@@ -448,6 +462,9 @@ mod tests {
         let e = Settings::load(None, env(&[("GPCR_MODELS__SD", "/no/such/dir")]), &FlagOverrides::default())
             .unwrap_err();
         assert!(e.message.contains("models.sd"), "{}", e.message);
+        let e = Settings::load(None, env(&[("GPCR_MODELS__UNET_LORA", "/tmp")]), &FlagOverrides::default())
+            .unwrap_err();
+        assert!(e.message.contains("models.unet_lora") && e.message.contains("models.sd"), "{}", e.message);
         let e =
             Settings::load(None, env(&[("GPCR_REGISTRATION__REFINE", "gicpp")]), &FlagOverrides::default())
                 .unwrap_err();

@@ -20,6 +20,8 @@ pub struct ModelConfig {
     /// Diffusers-layout Stable Diffusion 1.5 folder and a depth ControlNet folder; both or none.
     pub sd: Option<PathBuf>,
     pub controlnet: Option<PathBuf>,
+    /// LoRA adapters of the UNet (`generate::lora`), when set.
+    pub unet_lora: Option<PathBuf>,
     pub precision: Precision,
     /// Where the models run: `models.device` / `--device`.
     pub device: DeviceChoice,
@@ -133,15 +135,16 @@ impl LoadedModels {
         }];
         let generation_reason = match (&cfg.sd, &cfg.controlnet) {
             (Some(sd), Some(cn)) => {
-                let g = Generator::load(sd, cn, &device, dtype)?;
+                let g = Generator::load_with_lora(sd, cn, cfg.unet_lora.as_deref(), &device, dtype)?;
                 let on = Some(dtype.as_str().to_string());
-                tracing::info!(sd = %sd.display(), controlnet = %cn.display(), "diffusion models loaded");
+                let lora = g.info.unet_lora.as_ref().map(|p| format!(" + LoRA {}", p.display()));
+                tracing::info!(sd = %sd.display(), controlnet = %cn.display(), lora = lora.as_deref().unwrap_or(""), "diffusion models loaded");
                 features.sd = Some(Arc::new(g));
                 models.push(ModelInfo {
                     name: "match-controlnet".into(),
                     kind: GENERATOR_KIND.into(),
                     loaded: true,
-                    path: Some(format!("{} + {}", sd.display(), cn.display())),
+                    path: Some(format!("{} + {}{}", sd.display(), cn.display(), lora.unwrap_or_default())),
                     reason: None,
                     licence: None,
                     parameters: None,

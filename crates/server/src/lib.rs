@@ -80,6 +80,7 @@ fn model_config(s: &Settings) -> ModelConfig {
     ModelConfig {
         sd: dir(&s.models.sd),
         controlnet: dir(&s.models.controlnet),
+        unet_lora: dir(&s.models.unet_lora),
         precision: s.models.dtype,
         device: s.models.device,
         dinov2: dir(&s.models.dinov2),

@@ -16,6 +16,7 @@ pub use examples::{example, pair_folders};
 use crate::device::DeviceChoice;
 use crate::error::{Error, ErrorCode, Result};
 use crate::files::replace_file_bytes;
+use crate::generate::lora::LoraSpec;
 use crate::generate::noise::SplitMix;
 use crate::generate::train::{self, AdamWParams, Trainer};
 use crate::generate::{GenerationParams, Generator, SamplerKind};
@@ -60,6 +61,14 @@ pub struct FinetuneConfig {
     pub width: u32,
     pub height: u32,
     pub prompt: String,
+    /// Also train LoRA adapters of this rank and alpha on the UNet's attention (saved beside
+    /// each checkpoint's ControlNet as diffusers' `pytorch_lora_weights.safetensors`).
+    #[serde(default)]
+    pub lora: Option<LoraSpec>,
+    /// Min-SNR weighting of the loss (`generate::train::min_snr_weight`; diffusers' 5.0 is
+    /// the usual value); none: plain MSE.
+    #[serde(default)]
+    pub snr_gamma: Option<f64>,
 }
 
 /// One optimizer step as reported.
@@ -93,6 +102,9 @@ pub struct FinetuneReport {
     pub train_pairs: usize,
     pub val_pairs: usize,
     pub parameters: usize,
+    /// Of `parameters`, the UNet adapters' (when training LoRA).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lora_parameters: Option<usize>,
     pub first_val_loss: Option<f64>,
     pub last_val_loss: Option<f64>,
     pub seconds: f64,
@@ -148,6 +160,20 @@ impl FinetuneConfig {
         if !(self.optimizer.lr > 0.0 && self.optimizer.lr.is_finite()) {
             return bad("lr", self.optimizer.lr.to_string(), "must be a positive number");
         }
+        if let Some(l) = self.lora
+            && (l.rank == 0 || !(l.alpha > 0.0 && l.alpha.is_finite()))
+        {
+            return bad(
+                "lora",
+                format!("rank {} alpha {}", l.rank, l.alpha),
+                "rank and alpha must be positive",
+            );
+        }
+        if let Some(gamma) = self.snr_gamma
+            && !(gamma > 0.0 && gamma.is_finite())
+        {
+            return bad("snr_gamma", gamma.to_string(), "must be a positive number");
+        }
         if self.width == 0
             || self.height == 0
             || !self.width.is_multiple_of(8)
@@ -193,6 +219,23 @@ pub fn finetune(
         }
         None => (Trainer::new(&g, &cfg.controlnet, cfg.optimizer)?, 0, Vec::new()),
     };
+    if let Some((dir, state)) = &resume
+        && state.config.lora != cfg.lora
+    {
+        return Err(Error::invalid_argument(
+            "lora",
+            format!("{:?}", cfg.lora),
+            format!(
+                "the run in {} trains LoRA {:?}: resume it with the same",
+                dir.display(),
+                state.config.lora
+            ),
+        ));
+    }
+    if let Some(spec) = cfg.lora {
+        trainer.add_lora(&mut g, spec, cfg.seed, resume.as_ref().map(|(d, _)| d.as_path()))?;
+    }
+    trainer.snr_gamma = cfg.snr_gamma;
     g.use_controlnet(trainer.controlnet.net.clone());
     let pairs = pair_folders(&cfg.pairs)?;
     let params = cfg.params();
@@ -263,7 +306,8 @@ pub fn finetune(
         checkpoint,
         train_pairs: train_ex.len(),
         val_pairs: val_ex.len(),
-        parameters: trainer.controlnet.parameters(),
+        parameters: trainer.parameters(),
+        lora_parameters: trainer.lora.as_ref().map(|l| l.parameters()),
         first_val_loss: first_val,
         last_val_loss: log.iter().rev().find_map(|l| l.val_loss),
         seconds: t0.elapsed().as_secs_f64(),
@@ -330,7 +374,7 @@ mod tests {
             "optimizer": {"lr": 1.0, "beta1": 0.9, "beta2": 0.999, "eps": 1e-8, "weight_decay": 0.0},
             "warmup": 2, "schedule": "constant", "accumulate": 1, "clip": null, "val_every": 0,
             "checkpoint_every": 0, "val_stride": 4, "seed": 0, "device": "cpu", "width": 64, "height": 64,
-            "prompt": ""
+            "prompt": "", "lora": {"rank": 4, "alpha": 4.0}, "snr_gamma": 5.0
         }))
         .unwrap();
         assert_eq!((c.lr_at(0), c.lr_at(1), c.lr_at(2), c.lr_at(9)), (0.5, 1.0, 1.0, 1.0));

@@ -23,6 +23,9 @@ use std::path::{Path, PathBuf};
 pub struct ModelInfo {
     pub sd_dir: PathBuf,
     pub controlnet_dir: PathBuf,
+    /// The LoRA file adapting the UNet, when one was loaded.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub unet_lora: Option<PathBuf>,
     pub device: String,
     pub dtype: String,
     pub unet_channels: Vec<usize>,
@@ -55,6 +58,19 @@ impl Generator {
     /// Load `sd_dir` (diffusers layout: `unet/`, `vae/`, `text_encoder/`, `tokenizer/`,
     /// `scheduler/`) and a ControlNet folder.
     pub fn load(sd_dir: &Path, controlnet_dir: &Path, device: &Device, dtype: DType) -> Result<Self> {
+        Self::load_with_lora(sd_dir, controlnet_dir, None, device, dtype)
+    }
+
+    /// [`Generator::load`] with the UNet's attention adapted by a LoRA file or folder
+    /// (`super::lora`: diffusers' `pytorch_lora_weights.safetensors`, as `gpcr finetune
+    /// --lora-rank` writes it).
+    pub fn load_with_lora(
+        sd_dir: &Path,
+        controlnet_dir: &Path,
+        lora: Option<&Path>,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self> {
         crate::device::check_precision(device, dtype)?;
         for d in [sd_dir, controlnet_dir] {
             if !d.is_dir() {
@@ -64,7 +80,15 @@ impl Generator {
         let schedule = SchedulerConfig::read(&sd_dir.join("scheduler").join("scheduler_config.json"))?;
         let text = build_clip(&sd_dir.join("text_encoder"), device, dtype)?;
         let tokenizer = ClipTokenizer::from_dir(&sd_dir.join("tokenizer"), text.max_positions())?;
-        let unet = build_unet(&sd_dir.join("unet"), device, dtype)?;
+        let (unet, unet_lora) = match lora {
+            None => (build_unet(&sd_dir.join("unet"), device, dtype)?, None),
+            Some(path) => {
+                let weights = super::lora::LoraWeights::read(path)?;
+                let adapters = super::lora::Adapters::File(&weights);
+                let unet = super::lora::build_unet(&sd_dir.join("unet"), device, dtype, adapters)?.unet;
+                (unet, Some(weights.path))
+            }
+        };
         let vae = build_vae(&sd_dir.join("vae"), device, dtype)?;
         let controlnet = build_controlnet(controlnet_dir, device, dtype)?;
         let (u, c) = (&unet.config.base, &controlnet.config.base);
@@ -91,6 +115,7 @@ impl Generator {
         let info = ModelInfo {
             sd_dir: sd_dir.to_path_buf(),
             controlnet_dir: controlnet_dir.to_path_buf(),
+            unet_lora,
             device: format!("{device:?}"),
             dtype: format!("{dtype:?}").to_lowercase(),
             unet_channels: u.block_out_channels.clone(),
@@ -298,6 +323,11 @@ impl Generator {
     /// training run holds one ControlNet, not two (1.45 GB in f32 for SD 1.5's).
     pub fn use_controlnet(&mut self, net: ControlNet) {
         self.controlnet = net;
+    }
+    /// Run with `unet` from now on: the same UNet with LoRA adapters being trained (sharing
+    /// the trainer's variables), the loaded one dropped.
+    pub fn use_unet(&mut self, unet: UNet) {
+        self.unet = unet;
     }
     pub fn vae(&self) -> &Vae {
         &self.vae

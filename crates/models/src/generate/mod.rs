@@ -37,6 +37,7 @@ pub mod features;
 #[cfg(feature = "fetch")]
 pub mod fetch;
 pub mod frozen;
+pub mod lora;
 pub mod nn;
 pub mod noise;
 /// Latents in and out as `.npy` files: the geometry layer's one NPY reader and writer.

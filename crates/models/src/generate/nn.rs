@@ -122,13 +122,57 @@ pub struct Linear {
     weight_t: Option<Tensor>,
     weight: Tensor,
     bias: Option<Tensor>,
+    /// A low-rank adapter beside the frozen weight (`generate::lora`), when one was loaded or
+    /// is being trained.
+    lora: Option<LoraAdapter>,
+}
+
+/// `y += scale * up(down(x))`: peft's LoRA layer (no dropout), `down` `(r, in)`, `up` `(out, r)`.
+#[derive(Debug, Clone)]
+pub struct LoraAdapter {
+    down: Tensor,
+    up: Tensor,
+    scale: f64,
+}
+
+impl LoraAdapter {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let d_in = *dims.last().unwrap_or(&0);
+        let rows = x.elem_count() / d_in.max(1);
+        let h = x.reshape((rows, d_in))?.matmul(&self.down.t()?)?;
+        let y = (h.matmul(&self.up.t()?)? * self.scale)?;
+        let mut out = dims;
+        if let Some(last) = out.last_mut() {
+            *last = self.up.dim(0)?;
+        }
+        y.reshape(out)
+    }
 }
 
 pub fn linear(vb: VarBuilder, d_in: usize, d_out: usize, bias: bool) -> Result<Linear> {
     let weight = vb.get((d_out, d_in), "weight")?;
     let bias = if bias { Some(vb.get(d_out, "bias")?) } else { None };
     let weight_t = if weight.is_variable() { None } else { Some(weight.t()?.contiguous()?) };
-    Ok(Linear { weight_t, weight, bias })
+    Ok(Linear { weight_t, weight, bias, lora: lora_adapter(&vb, d_in, d_out)? })
+}
+
+/// The adapter a LoRA-aware backend (`generate::lora`) serves under `lora.down.weight` /
+/// `lora.up.weight` (diffusers' key names) and `alpha` (kohya's), asked for only after the
+/// layer's own weight, so that the backend knows the layer's shape. Other backends hold no
+/// such keys.
+fn lora_adapter(vb: &VarBuilder, d_in: usize, d_out: usize) -> Result<Option<LoraAdapter>> {
+    if !vb.contains_tensor("lora.down.weight") {
+        return Ok(None);
+    }
+    let down = vb.get_unchecked("lora.down.weight")?;
+    let rank = down.dim(0)?;
+    if down.dims() != [rank, d_in] {
+        candle_core::bail!("LoRA down weight {:?}, the layer takes {d_in} inputs", down.dims());
+    }
+    let up = vb.get((d_out, rank), "lora.up.weight")?;
+    let alpha = vb.get_unchecked("alpha")?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+    Ok(Some(LoraAdapter { down, up, scale: alpha / rank as f64 }))
 }
 
 impl Linear {
@@ -145,7 +189,10 @@ impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let d_out = self.weight.dim(0)?;
         profile::flops(Op::Linear, 2 * (x.elem_count() * d_out) as u64);
-        profile::time(Op::Linear, || self.run(x))
+        profile::time(Op::Linear, || match &self.lora {
+            Some(lora) => self.run(x)? + lora.forward(x)?,
+            None => self.run(x),
+        })
     }
 }
 

@@ -13,6 +13,7 @@
 use super::adamw_cpu;
 use super::config::ControlNetConfig;
 use super::controlnet::ControlNet;
+use super::lora::{self, LoraSpec};
 use super::nn;
 use super::noise::SplitMix;
 use super::scheduler::add_noise;
@@ -290,12 +291,43 @@ impl AdamW {
 /// every step's activations alive: 3 GB more each step of SD 1.5 at a 128x64 canvas, until
 /// the second step ran out of 24 GB.
 pub fn gradients(loss: &Tensor, controlnet: &TrainableControlNet) -> Result<BTreeMap<String, Tensor>> {
+    gradients_of(loss, &controlnet.vars)
+}
+
+/// [`gradients`] for any set of variables by name.
+pub fn gradients_of(loss: &Tensor, vars: &BTreeMap<String, Var>) -> Result<BTreeMap<String, Tensor>> {
     let store = loss.backward().map_err(run_err("backward"))?;
-    Ok(controlnet
-        .vars
-        .iter()
-        .filter_map(|(k, v)| store.get(v.as_tensor()).map(|g| (k.clone(), g.detach())))
-        .collect())
+    Ok(vars.iter().filter_map(|(k, v)| store.get(v.as_tensor()).map(|g| (k.clone(), g.detach()))).collect())
+}
+
+/// The min-SNR loss weight of timestep `t` (Hang et al. 2023, as diffusers' `--snr_gamma` for
+/// epsilon prediction): `min(SNR, gamma) / SNR`, SNR = alpha_bar / (1 - alpha_bar). It damps
+/// the low-noise timesteps whose easy targets otherwise dominate the gradient.
+pub fn min_snr_weight(alpha_bar: f64, gamma: f64) -> f64 {
+    let snr = alpha_bar / (1.0 - alpha_bar).max(f64::MIN_POSITIVE);
+    snr.min(gamma) / snr
+}
+
+/// LoRA adapters being trained on the UNet's attention, by file key (`lora::key`).
+pub struct TrainableLora {
+    pub spec: LoraSpec,
+    vars: BTreeMap<String, Var>,
+}
+
+impl TrainableLora {
+    pub fn vars(&self) -> &BTreeMap<String, Var> {
+        &self.vars
+    }
+
+    pub fn parameters(&self) -> usize {
+        self.vars.values().map(|v| v.elem_count()).sum()
+    }
+
+    /// Write diffusers' LoRA file into `dir` (atomically).
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let tensors = self.vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+        lora::save(&tensors, self.spec, &dir.join(lora::LORA_WEIGHTS))
+    }
 }
 
 /// Scale `grads` so that their global L2 norm is at most `max_norm` (as
@@ -361,7 +393,11 @@ pub struct StepStats {
 /// training loop needs besides its data and its policy (which the engine's use case holds).
 pub struct Trainer {
     pub controlnet: TrainableControlNet,
+    /// Adapters on the UNet trained beside the ControlNet ([`Trainer::add_lora`]).
+    pub lora: Option<TrainableLora>,
     pub optimizer: AdamW,
+    /// Min-SNR weighting of the loss's gradient ([`min_snr_weight`]); none: plain MSE.
+    pub snr_gamma: Option<f64>,
     alphas_cumprod: Vec<f64>,
 }
 
@@ -373,9 +409,43 @@ impl Trainer {
     pub fn new(g: &super::Generator, controlnet: &Path, params: AdamWParams) -> Result<Trainer> {
         Ok(Trainer {
             controlnet: TrainableControlNet::load(controlnet, g.device())?,
+            lora: None,
             optimizer: AdamW::new(params),
+            snr_gamma: None,
             alphas_cumprod: super::scheduler::alphas_cumprod(g.schedule()),
         })
+    }
+
+    /// Train LoRA adapters on the UNet's attention too: `g`'s UNet is rebuilt with them (its
+    /// layers share the adapters' variables). New adapters start at zero effect; `start` (a
+    /// checkpoint folder or LoRA file) continues trained ones.
+    pub fn add_lora(
+        &mut self,
+        g: &mut super::Generator,
+        spec: LoraSpec,
+        seed: u64,
+        start: Option<&Path>,
+    ) -> Result<()> {
+        let start = start.map(lora::LoraWeights::read).transpose()?;
+        let adapters = lora::Adapters::Train { spec, seed, start: start.as_ref() };
+        let unet_dir = g.info.sd_dir.join("unet");
+        let adapted = lora::build_unet(&unet_dir, g.device(), DType::F32, adapters)?;
+        g.use_unet(adapted.unet);
+        self.lora = Some(TrainableLora { spec, vars: adapted.vars });
+        Ok(())
+    }
+
+    /// Every variable trained, by name (the ControlNet's and the adapters').
+    pub fn vars(&self) -> BTreeMap<String, Var> {
+        let mut all = self.controlnet.vars.clone();
+        if let Some(l) = &self.lora {
+            all.extend(l.vars.iter().map(|(k, v)| (k.clone(), v.clone())));
+        }
+        all
+    }
+
+    pub fn parameters(&self) -> usize {
+        self.controlnet.parameters() + self.lora.as_ref().map_or(0, TrainableLora::parameters)
     }
 
     /// Resume from a checkpoint folder written by [`Trainer::save`], `step` steps in.
@@ -409,13 +479,17 @@ impl Trainer {
         lr: f64,
     ) -> Result<StepStats> {
         let n = examples.len().max(1) as f64;
+        let vars = self.vars();
         let mut total: BTreeMap<String, Tensor> = BTreeMap::new();
         let mut loss_sum = 0.0;
         for (i, ex) in examples.iter().enumerate() {
             let (t, noise) = draw(seed, step, i, &ex.latents, self.alphas_cumprod.len())?;
             let l = loss(g.unet(), &self.controlnet, &self.alphas_cumprod, ex, &noise, t)?;
+            // The reported loss stays the plain MSE (comparable with the validation loss and
+            // across settings); the weight scales what it teaches.
             loss_sum += scalar(&l)?;
-            let grads = gradients(&(l / n).map_err(run_err("loss"))?, &self.controlnet)?;
+            let w = self.snr_gamma.map_or(1.0, |gamma| min_snr_weight(self.alphas_cumprod[t], gamma));
+            let grads = gradients_of(&(l * (w / n)).map_err(run_err("loss"))?, &vars)?;
             for (k, v) in grads {
                 let sum = match total.remove(&k) {
                     Some(a) => (a + v).map_err(run_err("gradient accumulation"))?,
@@ -425,7 +499,7 @@ impl Trainer {
             }
         }
         let grad_norm = clip_gradients(&mut total, clip.unwrap_or(f64::INFINITY))?;
-        self.optimizer.update(self.controlnet.vars(), &total, lr)?;
+        self.optimizer.update(&vars, &total, lr)?;
         Ok(StepStats { loss: loss_sum / n, grad_norm })
     }
 
@@ -440,9 +514,13 @@ impl Trainer {
         Ok(sum / examples.len().max(1) as f64)
     }
 
-    /// The ControlNet folder plus the optimizer's state, each file written atomically.
+    /// The ControlNet folder, the adapters' LoRA file (when training them) and the optimizer's
+    /// state, each file written atomically.
     pub fn save(&self, dir: &Path) -> Result<()> {
         self.controlnet.save(dir)?;
+        if let Some(l) = &self.lora {
+            l.save(dir)?;
+        }
         let (tensors, _) = self.optimizer.state();
         replace_file(&dir.join(OPTIMIZER), |tmp| save_tensors(&tensors, tmp))
     }

@@ -193,7 +193,7 @@ impl RandomBackend {
     }
 }
 
-fn name_hash(name: &str) -> u64 {
+pub(crate) fn name_hash(name: &str) -> u64 {
     // FNV-1a: stable across runs and platforms (std's hasher is randomly keyed).
     let mut h = 0xcbf2_9ce4_8422_2325u64;
     for b in name.bytes() {

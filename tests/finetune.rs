@@ -499,3 +499,55 @@ fn a_lora_file_that_does_not_fit_the_unet_is_refused_naming_the_file() {
     let e = load().err().unwrap().to_string();
     assert!(e.contains("not found"), "{e}");
 }
+
+/// Mixed precision: the frozen models in f16, the ControlNet cast to f16 for each forward from
+/// its f32 variables, the loss in f32, dynamic loss scaling. On the CPU here (the tiny model);
+/// the same code runs on a GPU, where f16/bf16 pay.
+#[test]
+fn mixed_precision_keeps_f32_master_weights_and_follows_the_f32_step() {
+    let load16 = || {
+        Generator::load(&fixture("tiny/sd"), &fixture("tiny/controlnet"), &Device::Cpu, DType::F16).unwrap()
+    };
+    let mut g16 = load16();
+    let params = AdamWParams { lr: 1e-3, ..Default::default() };
+    let mut t16 = Trainer::new(&g16, &fixture("tiny/controlnet"), params).unwrap();
+    t16.add_lora(&mut g16, LoraSpec { rank: 2, alpha: 2.0 }, 0, None).unwrap();
+    assert_eq!(t16.loss_scale.map(|l| l.scale), Some(train::LossScale::INITIAL));
+    let t32 = Trainer::new(generator(), &fixture("tiny/controlnet"), params).unwrap();
+    assert!(t32.loss_scale.is_none(), "f32 needs no loss scaling");
+    let ex = example();
+    let ac = alphas_cumprod(generator().schedule());
+    let (ts, noise) = train::draw(7, 0, 0, &ex.latents, ac.len()).unwrap();
+    let l32 = train::loss(generator().unet(), &t32.controlnet, &ac, &ex, &noise, ts).unwrap();
+    let l16 = train::loss(g16.unet(), &t16.controlnet, &ac, &ex, &noise, ts).unwrap();
+    assert_eq!(l16.dtype(), DType::F32, "the loss is taken in f32");
+    let e = rel_l2(&l16.reshape(1).unwrap(), &l32.reshape(1).unwrap());
+    eprintln!(
+        "f16 loss {:.5} vs f32 {:.5}: {e:.2e}",
+        l16.to_scalar::<f32>().unwrap(),
+        l32.to_scalar::<f32>().unwrap()
+    );
+    assert!(e < 1e-3, "f16 loss differs from f32's by {e:.2e}");
+    let g32 = train::gradients(&l32, &t32.controlnet).unwrap();
+    let g16s = train::gradients(&l16, &t16.controlnet).unwrap();
+    assert!(g16s.values().all(|g| g.dtype() == DType::F32), "gradients arrive at the f32 master weights");
+    let (n32, n16) = (train::total_norm(&g32).unwrap(), train::total_norm(&g16s).unwrap());
+    eprintln!("gradient norm f16 {n16:.5} vs f32 {n32:.5}");
+    assert!((n16 - n32).abs() / n32 < 5e-3, "gradient norm {n16} vs {n32}");
+    let big = "controlnet_down_blocks.0.weight";
+    let e = rel_l2(&g16s[big], &g32[big]);
+    eprintln!("gradient of {big}: f16 vs f32 {e:.2e}");
+    assert!(e < 1e-2, "{big}: {e:.2e}");
+    // A step: the master weights stay f32, the adapters too.
+    let refs = [&ex];
+    let s = t16.step(&g16, &refs, 7, 0, Some(1.0), 1e-3).unwrap();
+    assert!(!s.skipped, "a scale of 2^16 does not overflow this gradient");
+    assert!(t16.vars().values().all(|v| v.dtype() == DType::F32), "master weights in f32");
+    // An overflowing scale: the update is skipped, the weights stay, the scale halves.
+    t16.loss_scale = Some(train::LossScale { scale: 1e38, good_steps: 5 });
+    let before = t16.controlnet.vars()[big].as_tensor().copy().unwrap();
+    let s = t16.step(&g16, &refs, 7, 1, Some(1.0), 1e-3).unwrap();
+    assert!(s.skipped, "f16 cannot hold a loss scaled by 1e38");
+    assert_eq!(rel_l2(t16.controlnet.vars()[big].as_tensor(), &before), 0.0);
+    assert_eq!(t16.loss_scale, Some(train::LossScale { scale: 5e37, good_steps: 0 }));
+}

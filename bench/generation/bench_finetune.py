@@ -3,7 +3,9 @@
 coupled canvas (VIEW wide, 2*VIEW high) with diffusers on the same folders: the example made the
 same way (VAE posterior mean x scaling of a canvas, CLIP text embedding, the control image),
 then noise at a fixed timestep, ControlNet residuals into the frozen UNet, MSE, backward,
-gradient clipping to 1, torch.optim.AdamW. Prints one JSON line: the best of --repeat steps after
+gradient clipping to 1, torch.optim.AdamW; with --dtype f16/bf16 the frozen models in that
+precision and the step under autocast (f32 master weights, a GradScaler for f16), as diffusers'
+ControlNet training script does with --mixed_precision. Prints one JSON line: the best of --repeat steps after
 one warm-up, and peak RSS (VmHWM, peak_memory.py).
 """
 import argparse, json, time
@@ -23,12 +25,16 @@ def main():
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--dtype", default="f32", choices=["f32", "f16", "bf16"])
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     dev = a.device
-    unet = UNet2DConditionModel.from_pretrained(a.sd, subfolder="unet", torch_dtype=torch.float32).to(dev).eval().requires_grad_(False)
-    vae = AutoencoderKL.from_pretrained(a.sd, subfolder="vae", torch_dtype=torch.float32).to(dev).eval().requires_grad_(False)
-    text = CLIPTextModel.from_pretrained(a.sd, subfolder="text_encoder", torch_dtype=torch.float32).to(dev).eval().requires_grad_(False)
+    wd = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}[a.dtype]
+    mixed = wd != torch.float32
+    scaler = torch.amp.GradScaler(dev.split(":")[0], enabled=wd == torch.float16)
+    unet = UNet2DConditionModel.from_pretrained(a.sd, subfolder="unet", torch_dtype=wd).to(dev).eval().requires_grad_(False)
+    vae = AutoencoderKL.from_pretrained(a.sd, subfolder="vae", torch_dtype=wd).to(dev).eval().requires_grad_(False)
+    text = CLIPTextModel.from_pretrained(a.sd, subfolder="text_encoder", torch_dtype=wd).to(dev).eval().requires_grad_(False)
     tok = CLIPTokenizer.from_pretrained(a.sd, subfolder="tokenizer")
     cn = ControlNetModel.from_pretrained(a.controlnet, torch_dtype=torch.float32).to(dev).train()
     sched = DDPMScheduler.from_pretrained(a.sd, subfolder="scheduler")
@@ -38,10 +44,10 @@ def main():
     v = ((x + y) % 256).astype(np.float32) / 255.0
     cond = torch.from_numpy(np.stack([v, v, v], 0))[None].to(dev)
     with torch.no_grad():
-        x0 = vae.encode(torch.from_numpy(canvas)[None].to(dev) * 2 - 1).latent_dist.mean * vae.config.scaling_factor
+        x0 = vae.encode(torch.from_numpy(canvas)[None].to(dev, wd) * 2 - 1).latent_dist.mean.float() * vae.config.scaling_factor
         ids = tok(["two views of one room"], padding="max_length", max_length=77, truncation=True,
                   return_tensors="pt").input_ids.to(dev)
-        ctx = text(ids)[0]
+        ctx = text(ids)[0].float()
     opt = torch.optim.AdamW(cn.parameters(), lr=1e-5, weight_decay=1e-2)
     gen = torch.Generator().manual_seed(0)
 
@@ -49,14 +55,18 @@ def main():
         noise = torch.randn(x0.shape, generator=gen).to(dev)
         t = torch.tensor([389], device=dev)
         noisy = sched.add_noise(x0, noise, t)
-        down, mid = cn(noisy, t, encoder_hidden_states=ctx, controlnet_cond=cond, return_dict=False)
-        eps = unet(noisy, t, encoder_hidden_states=ctx, down_block_additional_residuals=down,
-                   mid_block_additional_residual=mid).sample
-        loss = torch.nn.functional.mse_loss(eps, noise)
+        with torch.autocast(dev.split(":")[0], dtype=wd, enabled=mixed):
+            down, mid = cn(noisy, t, encoder_hidden_states=ctx, controlnet_cond=cond, return_dict=False)
+            eps = unet(noisy.to(wd), t, encoder_hidden_states=ctx.to(wd),
+                       down_block_additional_residuals=[d.to(wd) for d in down],
+                       mid_block_additional_residual=mid.to(wd)).sample
+        loss = torch.nn.functional.mse_loss(eps.float(), noise)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        scaler.scale(loss).backward()
+        scaler.unscale_(opt)
         torch.nn.utils.clip_grad_norm_(cn.parameters(), 1.0)
-        opt.step()
+        scaler.step(opt)
+        scaler.update()
         if dev != "cpu":
             torch.cuda.synchronize()
         return loss.item()
@@ -69,7 +79,8 @@ def main():
         best = min(best, time.perf_counter() - t0)
     print(json.dumps({"impl": f"diffusers {diffusers.__version__} / torch {torch.__version__}",
                       "attention": type(next(iter(unet.attn_processors.values()))).__name__,
-                      "device": dev, "canvas": [h, w], "threads": a.threads, "seconds": best,
+                      "device": dev, "dtype": a.dtype, "canvas": [h, w], "threads": a.threads, "seconds": best,
+                      "peak_device_bytes": torch.cuda.max_memory_allocated() if dev != "cpu" else None,
                       "trainable_parameters": sum(p.numel() for p in cn.parameters()),
                       "peak_rss_bytes": peak_rss_bytes()}))
 

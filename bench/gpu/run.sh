@@ -8,6 +8,8 @@
 #      in f16, against diffusers on the same GPU (`gpcr bench generation`);
 #   3. batched coupled generation, 20 DDIM steps, batches 1, 2, 4, 8, against diffusers'
 #      pipeline with the same batches (`gpcr bench pipeline`);
+#   3b. one fine-tuning step of that ControlNet (batch 1, 1024x512, bf16 mixed precision)
+#      against diffusers' step under autocast (`gpcr bench finetune`);
 #   4. `gpcr serve` on the device with the SD 1.5-shaped generator, 16 pairs posted as one
 #      batch (bench/gpu/serve_batch.py): jobs per second and `gpcr_batch_size`.
 # A step that fails or runs past its time is recorded with its output's tail; the others run.
@@ -126,6 +128,11 @@ pipe_dtype=$( [ "$dry" = 1 ] && echo f32 || echo "$half")
 step pipeline 140 "$gpcr" bench pipeline --json --sd "$m/sd" --controlnet "$m/controlnet" --view "$view" \
   --steps "$steps" --batch "$batches" --device "$device" --dtype "$pipe_dtype" "${py_ref[@]}"
 
+# 3b. one fine-tuning step of the SD 1.5-shaped ControlNet at 1024x512 in bf16 (mixed precision:
+#     f32 master weights), against diffusers' step under autocast (issue 22)
+step finetune 75 "$gpcr" bench finetune --json --sd "$m/sd" --controlnet "$m/controlnet" --view "$view" \
+  --repeat 1 --device "$device" --dtype "$( [ "$dry" = 1 ] && echo f32 || echo bf16)" "${py_ref[@]}"
+
 # 4. the server on the device, 16 pairs as one batch
 for i in $(seq 0 $((pairs - 1))); do "$gpcr" sample "$work/pairs/p$i" --seed $((i + 1)) > /dev/null 2>&1; done
 port=${GPCR_GPU_PORT:-18090}
@@ -144,7 +151,7 @@ import json, os, sys
 work, out, dry = sys.argv[1], sys.argv[2], sys.argv[3] == "1"
 doc = {"dry_run": dry, "references": sys.argv[4] == "1", "gpu": open(f"{work}/gpu.txt").read().strip(),
        "gpcr": open(f"{work}/version.txt").read().strip(), "load_average": os.getloadavg(), "steps": {}}
-for name in ["parity", "features", "guided_step", "pipeline", "server"]:
+for name in ["parity", "features", "guided_step", "pipeline", "finetune", "server"]:
     p = f"{work}/steps/{name}.json"
     doc["steps"][name] = json.load(open(p)) if os.path.exists(p) else {"error": "did not run"}
 doc["serve_log_tail"] = open(f"{work}/steps/serve.log").read()

@@ -28,6 +28,10 @@ pub struct FinetuneBench {
     pub repeat: usize,
     #[arg(long, default_value = "cpu")]
     pub device: gpcr::engine::choices::DeviceChoice,
+    /// Compute precision: f32, or f16/bf16 with f32 master weights (mixed precision; PyTorch
+    /// runs under autocast, with a GradScaler for f16).
+    #[arg(long, default_value = "f32")]
+    pub dtype: gpcr::generate::Precision,
     /// Python with torch + diffusers: also time PyTorch's step.
     #[arg(long)]
     pub python: Option<PathBuf>,
@@ -51,9 +55,11 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
         _ => return Err(Error::invalid_argument("sd/controlnet", "one of them", "pass both or neither")),
     };
     let result = (|| -> Result<serde_json::Value> {
-        let mut g = Generator::load(&sd, &cn, &device, candle_core::DType::F32)?;
+        let mut g = Generator::load(&sd, &cn, &device, b.dtype.dtype())?;
         let mut trainer = Trainer::new(&g, &cn, AdamWParams::default())?;
-        g.use_controlnet(trainer.controlnet.net.clone());
+        if b.dtype == gpcr::generate::Precision::F32 {
+            g.use_controlnet(trainer.controlnet.net.clone());
+        }
         let (w, h) = (b.view, 2 * b.view);
         let canvas =
             image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, 128]));
@@ -71,6 +77,7 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
         }
         Ok(serde_json::json!({
             "impl": "gpcr (candle 0.11.1)", "device": gpcr::device::device_name(&device), "model": model,
+            "dtype": b.dtype.dtype().as_str(),
             "canvas": [h, w], "trainable_parameters": trainer.controlnet.parameters(),
             "threads": rayon::current_num_threads(), "seconds": best, "peak_rss_bytes": super::bench_generation::rss().1,
         }))
@@ -88,9 +95,10 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
     }
     let gb = |v: &serde_json::Value| v["peak_rss_bytes"].as_f64().unwrap_or(0.0) / (1u64 << 30) as f64;
     println!(
-        "one training step (batch 1, {}x{} canvas, {model}, {} threads): gpcr {:.2} s, peak RSS {:.2} GiB",
+        "one training step (batch 1, {}x{} canvas, {model}, {}, {} threads): gpcr {:.2} s, peak RSS {:.2} GiB",
         2 * b.view,
         b.view,
+        b.dtype.dtype().as_str(),
         ours["threads"],
         ours["seconds"].as_f64().unwrap_or(f64::NAN),
         gb(&ours)
@@ -124,6 +132,7 @@ fn run_torch(
         ("--repeat", b.repeat.to_string()),
         ("--threads", rayon::current_num_threads().to_string()),
         ("--device", gpcr::device::device_name(device)),
+        ("--dtype", b.dtype.dtype().as_str().to_string()),
     ] {
         args.extend([k.into(), v.into()]);
     }

@@ -6,6 +6,7 @@ use clap::Args;
 use gpcr::engine::choices::DeviceChoice;
 use gpcr::engine::finetune::{FinetuneConfig, FinetuneProgress, LrSchedule, StepLog, finetune};
 use gpcr::error::{Error, ErrorCode, Result};
+use gpcr::generate::Precision;
 use gpcr::generate::lora::LoraSpec;
 use gpcr::generate::train::AdamWParams;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -83,6 +84,10 @@ pub struct FinetuneArgs {
     /// Min-SNR loss weighting with this gamma (5 is the usual value); default: plain MSE.
     #[arg(long)]
     pub snr_gamma: Option<f64>,
+    /// Compute precision of the models: f32, or f16/bf16 with f32 master weights (mixed
+    /// precision, for a GPU; f16 with dynamic loss scaling; bf16 is refused on the CPU).
+    #[arg(long, default_value = "f32")]
+    pub dtype: Precision,
 }
 
 struct Bar(ProgressBar);
@@ -173,6 +178,7 @@ pub fn run(a: FinetuneArgs) -> Result<i32> {
         prompt: a.prompt.unwrap_or(g.prompt),
         lora: a.lora_rank.map(|rank| LoraSpec { rank, alpha: a.lora_alpha.unwrap_or(rank as f64) }),
         snr_gamma: a.snr_gamma,
+        dtype: a.dtype,
     };
     let bar = ProgressBar::with_draw_target(Some(cfg.steps), ProgressDrawTarget::stderr());
     bar.set_style(

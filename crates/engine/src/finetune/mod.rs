@@ -19,7 +19,7 @@ use crate::files::replace_file_bytes;
 use crate::generate::lora::LoraSpec;
 use crate::generate::noise::SplitMix;
 use crate::generate::train::{self, AdamWParams, Trainer};
-use crate::generate::{GenerationParams, Generator, SamplerKind};
+use crate::generate::{GenerationParams, Generator, Precision, SamplerKind};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -69,6 +69,10 @@ pub struct FinetuneConfig {
     /// the usual value); none: plain MSE.
     #[serde(default)]
     pub snr_gamma: Option<f64>,
+    /// The precision the models compute in: f32, or f16/bf16 with f32 master weights (mixed
+    /// precision, f16 with dynamic loss scaling); bf16 is refused on the CPU.
+    #[serde(default)]
+    pub dtype: Precision,
 }
 
 /// One optimizer step as reported.
@@ -81,6 +85,12 @@ pub struct StepLog {
     pub seconds: f64,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub val_loss: Option<f64>,
+    /// f16's loss scale for this step (mixed precision).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss_scale: Option<f64>,
+    /// The update was skipped: the scaled f16 gradient overflowed (the scale was halved).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub skipped: bool,
 }
 
 /// What the loop tells its caller as it goes (the CLI's progress bar).
@@ -116,6 +126,9 @@ struct State {
     step: u64,
     config: FinetuneConfig,
     log: Vec<StepLog>,
+    /// f16's loss scaler after `step` (resumed as it was).
+    #[serde(default)]
+    loss_scale: Option<train::LossScale>,
 }
 
 const LATEST: &str = "latest";
@@ -211,8 +224,8 @@ pub fn finetune(
     let device = cfg.device.open()?;
     std::fs::create_dir_all(&cfg.out).map_err(|e| Error::io(&cfg.out, &e))?;
     let resume = read_latest(&cfg.out)?;
-    // Training computes in f32 (the master weights' precision).
-    let mut g = Generator::load(&cfg.sd, &cfg.controlnet, &device, crate::generate::Precision::F32.dtype())?;
+    // The frozen models compute in `dtype`; the trained weights are f32 whatever it is.
+    let mut g = Generator::load(&cfg.sd, &cfg.controlnet, &device, cfg.dtype.dtype())?;
     let (mut trainer, first, mut log) = match &resume {
         Some((dir, state)) => {
             (Trainer::resume(&g, dir, cfg.optimizer, state.step)?, state.step, state.log.clone())
@@ -236,7 +249,15 @@ pub fn finetune(
         trainer.add_lora(&mut g, spec, cfg.seed, resume.as_ref().map(|(d, _)| d.as_path()))?;
     }
     trainer.snr_gamma = cfg.snr_gamma;
-    g.use_controlnet(trainer.controlnet.net.clone());
+    if let Some((_, state)) = &resume
+        && state.loss_scale.is_some()
+    {
+        trainer.loss_scale = state.loss_scale;
+    }
+    if cfg.dtype == Precision::F32 {
+        // The generator runs the trained net itself (in half precision each forward casts it).
+        g.use_controlnet(trainer.controlnet.net.clone());
+    }
     let pairs = pair_folders(&cfg.pairs)?;
     let params = cfg.params();
     let mut train_ex = Vec::new();
@@ -271,6 +292,7 @@ pub fn finetune(
             batch.push(&train_ex[order.1[(pos % n) as usize]]);
         }
         let lr = cfg.lr_at(step);
+        let loss_scale = trainer.loss_scale.map(|l| l.scale);
         let stats = trainer.step(&g, &batch, cfg.seed, step, cfg.clip, lr)?;
         step += 1;
         stopped = stop.load(Ordering::Relaxed) && step < cfg.steps;
@@ -284,6 +306,8 @@ pub fn finetune(
             grad_norm: stats.grad_norm,
             seconds: ts.elapsed().as_secs_f64(),
             val_loss,
+            loss_scale,
+            skipped: stats.skipped,
         };
         append_log(&cfg.out, &entry)?;
         progress.step(&entry);
@@ -332,7 +356,7 @@ fn save_checkpoint(cfg: &FinetuneConfig, trainer: &Trainer, step: u64, log: &[St
     let name = format!("step-{step:06}");
     let dir = cfg.out.join(&name);
     trainer.save(&dir)?;
-    let state = State { step, config: cfg.clone(), log: log.to_vec() };
+    let state = State { step, config: cfg.clone(), log: log.to_vec(), loss_scale: trainer.loss_scale };
     let json = serde_json::to_vec_pretty(&state).map_err(|e| Error::internal(e.to_string()))?;
     replace_file_bytes(&dir.join("state.json"), &json)?;
     replace_file_bytes(&cfg.out.join(LATEST), name.as_bytes())?;

@@ -257,13 +257,13 @@ impl LoraBackend {
         Ok(())
     }
 
-    /// `t` on the model's device and dtype; a `Var` (recorded under `name`) when training.
+    /// `t` on the model's device and dtype; when training, an f32 `Var` (master weights, also
+    /// under a half-precision UNet: the layer casts around it) recorded under `name`.
     fn serve(&self, name: String, t: Tensor, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        let t = t.to_dtype(dtype)?.to_device(dev)?;
         if self.train.is_none() {
-            return Ok(t);
+            return t.to_dtype(dtype)?.to_device(dev);
         }
-        let v = Var::from_tensor(&t)?;
+        let v = Var::from_tensor(&t.to_dtype(DType::F32)?.to_device(dev)?)?;
         let out = v.as_tensor().clone();
         self.vars.lock().map(|mut m| m.insert(name, v)).ok();
         Ok(out)

@@ -68,6 +68,10 @@ impl Conv2d {
     pub fn out_channels(&self) -> usize {
         self.weight.dim(0).unwrap_or(0)
     }
+
+    pub fn dtype(&self) -> DType {
+        self.weight.dtype()
+    }
 }
 
 impl Module for Conv2d {
@@ -136,12 +140,14 @@ pub struct LoraAdapter {
 }
 
 impl LoraAdapter {
+    /// In the adapter's own precision: adapters trained beside a half-precision UNet keep f32
+    /// weights (mixed precision), the layer's input and output are cast around them.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let d_in = *dims.last().unwrap_or(&0);
         let rows = x.elem_count() / d_in.max(1);
-        let h = x.reshape((rows, d_in))?.matmul(&self.down.t()?)?;
-        let y = (h.matmul(&self.up.t()?)? * self.scale)?;
+        let h = x.reshape((rows, d_in))?.to_dtype(self.down.dtype())?.matmul(&self.down.t()?)?;
+        let y = (h.matmul(&self.up.t()?)? * self.scale)?.to_dtype(x.dtype())?;
         let mut out = dims;
         if let Some(last) = out.last_mut() {
             *last = self.up.dim(0)?;

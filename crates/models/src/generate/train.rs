@@ -67,6 +67,38 @@ pub struct TrainableControlNet {
     pub net: ControlNet,
     vars: BTreeMap<String, Var>,
     config_file: PathBuf,
+    config: ControlNetConfig,
+}
+
+/// A backend serving each variable cast to a compute precision, the cast recorded: the
+/// gradient reaches the f32 variable through it (mixed precision).
+struct CastVars {
+    vars: BTreeMap<String, Var>,
+}
+
+impl SimpleBackend for CastVars {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _h: candle_nn::Init,
+        dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let v = self.vars.get(name).ok_or_else(|| candle_core::Error::Msg(format!("no variable {name}")))?;
+        if v.shape() != &s {
+            candle_core::bail!("{name}: variable {:?}, the layer needs {:?}", v.dims(), s.dims());
+        }
+        v.as_tensor().to_dtype(dtype)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("a cast ControlNet asks for {name} without a shape")
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.vars.contains_key(name)
+    }
 }
 
 impl TrainableControlNet {
@@ -82,7 +114,22 @@ impl TrainableControlNet {
             .map_err(model_err(format!("{}: loading the ControlNet to train", file.path.display())))?;
         file.check_all_used()?;
         let vars = vars.lock().map(|m| m.clone()).map_err(|_| Error::internal("variables poisoned"))?;
-        Ok(TrainableControlNet { net, vars, config_file })
+        let config = net.config.clone();
+        Ok(TrainableControlNet { net, vars, config_file, config })
+    }
+
+    /// The ControlNet computing in `dtype` from the variables' current values: made for each
+    /// forward (a cast copy made once would not see the updates). `None` for f32.
+    pub fn cast(&self, dtype: DType) -> Result<Option<ControlNet>> {
+        if dtype == DType::F32 {
+            return Ok(None);
+        }
+        let device = self.vars.values().next().map_or(Device::Cpu, |v| v.device().clone());
+        // The variables are shared handles: cloning the map copies no weights.
+        let vb = VarBuilder::from_backend(Box::new(CastVars { vars: self.vars.clone() }), dtype, device);
+        ControlNet::new(vb, self.config.clone())
+            .map(Some)
+            .map_err(run_err("the ControlNet in half precision"))
     }
 
     pub fn vars(&self) -> &BTreeMap<String, Var> {
@@ -160,10 +207,16 @@ pub fn loss(
     noise: &Tensor,
     t: usize,
 ) -> Result<Tensor> {
+    // Mixed precision: a half-precision UNet gets the ControlNet computing in its precision too,
+    // cast from the f32 variables; the loss is taken in f32.
+    let dtype = unet.dtype();
+    let cast = controlnet.cast(dtype)?;
+    let net = cast.as_ref().unwrap_or(&controlnet.net);
     nn::with_autograd(|| -> candle_core::Result<Tensor> {
-        let noisy = add_noise(alphas_cumprod, &example.latents, noise, t)?;
-        let res = controlnet.net.forward(&noisy, t as f64, &example.context, &example.condition, 1.0)?;
-        let eps = unet.forward(&noisy, t as f64, &example.context, Some(&res))?;
+        let noisy = add_noise(alphas_cumprod, &example.latents, noise, t)?.to_dtype(dtype)?;
+        let (context, condition) = (example.context.to_dtype(dtype)?, example.condition.to_dtype(dtype)?);
+        let res = net.forward(&noisy, t as f64, &context, &condition, 1.0)?;
+        let eps = unet.forward(&noisy, t as f64, &context, Some(&res))?;
         candle_nn::loss::mse(&eps.to_dtype(DType::F32)?, &noise.to_dtype(DType::F32)?)
     })
     .map_err(run_err("training loss"))
@@ -333,6 +386,15 @@ impl TrainableLora {
 /// Scale `grads` so that their global L2 norm is at most `max_norm` (as
 /// `torch.nn.utils.clip_grad_norm_`); returns the norm before clipping.
 pub fn clip_gradients(grads: &mut BTreeMap<String, Tensor>, max_norm: f64) -> Result<f64> {
+    let norm = total_norm(grads)?;
+    if norm > max_norm && norm > 0.0 {
+        scale_gradients(grads, max_norm / (norm + 1e-6))?;
+    }
+    Ok(norm)
+}
+
+/// The global L2 norm of `grads` (accumulated in f64).
+pub fn total_norm(grads: &BTreeMap<String, Tensor>) -> Result<f64> {
     let mut total = 0f64;
     for g in grads.values() {
         let s = if adamw_cpu::applies(&[g]) {
@@ -345,18 +407,19 @@ pub fn clip_gradients(grads: &mut BTreeMap<String, Tensor>, max_norm: f64) -> Re
         };
         total += s.map_err(run_err("gradient norm"))?;
     }
-    let norm = total.sqrt();
-    if norm > max_norm && norm > 0.0 {
-        let k = max_norm / (norm + 1e-6);
-        for g in grads.values_mut() {
-            if adamw_cpu::applies(&[g]) {
-                g.inplace_op1(&adamw_cpu::Scale(k)).map_err(run_err("clipping"))?;
-            } else {
-                *g = (&*g * k).map_err(run_err("clipping"))?;
-            }
+    Ok(total.sqrt())
+}
+
+/// Multiply every gradient by `k` (in place on the CPU).
+fn scale_gradients(grads: &mut BTreeMap<String, Tensor>, k: f64) -> Result<()> {
+    for g in grads.values_mut() {
+        if adamw_cpu::applies(&[g]) {
+            g.inplace_op1(&adamw_cpu::Scale(k)).map_err(run_err("scaling gradients"))?;
+        } else {
+            *g = (&*g * k).map_err(run_err("scaling gradients"))?;
         }
     }
-    Ok(norm)
+    Ok(())
 }
 
 /// Seeded draws of one step: a timestep in `[0, train_steps)` and standard normal noise shaped
@@ -385,8 +448,45 @@ pub fn draw(
 pub struct StepStats {
     /// Mean loss over the step's examples.
     pub loss: f64,
-    /// Global gradient norm before clipping.
+    /// Global gradient norm before clipping (after unscaling).
     pub grad_norm: f64,
+    /// The update was skipped: the scaled f16 gradient overflowed ([`LossScale`]).
+    pub skipped: bool,
+}
+
+/// Dynamic loss scaling for f16 compute, `torch.cuda.amp.GradScaler`'s rule: the loss is
+/// multiplied by `scale` before backward so that small gradients survive f16's range, the f32
+/// gradients are divided by it after; a step whose gradient overflowed is skipped and the scale
+/// halved; after [`LossScale::GROWTH_INTERVAL`] good steps in a row it doubles. bf16 has f32's
+/// range and needs none.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LossScale {
+    pub scale: f64,
+    /// Good steps since the scale last changed.
+    pub good_steps: u64,
+}
+
+impl LossScale {
+    pub const INITIAL: f64 = 65536.0;
+    pub const GROWTH_INTERVAL: u64 = 2000;
+
+    /// The scaler a compute precision needs: f16 only.
+    pub fn for_dtype(dtype: DType) -> Option<LossScale> {
+        (dtype == DType::F16).then_some(LossScale { scale: Self::INITIAL, good_steps: 0 })
+    }
+
+    fn after_step(&mut self, overflowed: bool) {
+        if overflowed {
+            self.scale *= 0.5;
+            self.good_steps = 0;
+        } else {
+            self.good_steps += 1;
+            if self.good_steps == Self::GROWTH_INTERVAL {
+                self.scale *= 2.0;
+                self.good_steps = 0;
+            }
+        }
+    }
 }
 
 /// The ControlNet being trained, its optimizer and the schedule's `alphas_cumprod`: everything a
@@ -398,6 +498,8 @@ pub struct Trainer {
     pub optimizer: AdamW,
     /// Min-SNR weighting of the loss's gradient ([`min_snr_weight`]); none: plain MSE.
     pub snr_gamma: Option<f64>,
+    /// Loss scaling when the models compute in f16 (set from the generator's precision).
+    pub loss_scale: Option<LossScale>,
     alphas_cumprod: Vec<f64>,
 }
 
@@ -412,6 +514,7 @@ impl Trainer {
             lora: None,
             optimizer: AdamW::new(params),
             snr_gamma: None,
+            loss_scale: LossScale::for_dtype(g.dtype()),
             alphas_cumprod: super::scheduler::alphas_cumprod(g.schedule()),
         })
     }
@@ -429,7 +532,7 @@ impl Trainer {
         let start = start.map(lora::LoraWeights::read).transpose()?;
         let adapters = lora::Adapters::Train { spec, seed, start: start.as_ref() };
         let unet_dir = g.info.sd_dir.join("unet");
-        let adapted = lora::build_unet(&unet_dir, g.device(), DType::F32, adapters)?;
+        let adapted = lora::build_unet(&unet_dir, g.device(), g.dtype(), adapters)?;
         g.use_unet(adapted.unet);
         self.lora = Some(TrainableLora { spec, vars: adapted.vars });
         Ok(())
@@ -489,7 +592,8 @@ impl Trainer {
             // across settings); the weight scales what it teaches.
             loss_sum += scalar(&l)?;
             let w = self.snr_gamma.map_or(1.0, |gamma| min_snr_weight(self.alphas_cumprod[t], gamma));
-            let grads = gradients_of(&(l * (w / n)).map_err(run_err("loss"))?, &vars)?;
+            let s = self.loss_scale.map_or(1.0, |l| l.scale);
+            let grads = gradients_of(&(l * (w * s / n)).map_err(run_err("loss"))?, &vars)?;
             for (k, v) in grads {
                 let sum = match total.remove(&k) {
                     Some(a) => (a + v).map_err(run_err("gradient accumulation"))?,
@@ -498,9 +602,18 @@ impl Trainer {
                 total.insert(k, sum);
             }
         }
+        let loss = loss_sum / n;
+        if let Some(scaler) = self.loss_scale.as_mut() {
+            scale_gradients(&mut total, 1.0 / scaler.scale)?;
+            let overflowed = !total_norm(&total)?.is_finite();
+            scaler.after_step(overflowed);
+            if overflowed {
+                return Ok(StepStats { loss, grad_norm: f64::INFINITY, skipped: true });
+            }
+        }
         let grad_norm = clip_gradients(&mut total, clip.unwrap_or(f64::INFINITY))?;
         self.optimizer.update(&vars, &total, lr)?;
-        Ok(StepStats { loss: loss_sum / n, grad_norm })
+        Ok(StepStats { loss, grad_norm, skipped: false })
     }
 
     /// Mean loss over `examples` with draws that do not depend on the step (comparable from

@@ -37,6 +37,11 @@ pub fn build_unet(dir: &Path, device: &Device, dtype: DType) -> Result<UNet> {
 }
 
 impl UNet {
+    /// The precision the UNet computes in.
+    pub fn dtype(&self) -> candle_core::DType {
+        self.conv_out.dtype()
+    }
+
     pub fn new(vb: VarBuilder, config: UNetConfig) -> candle_core::Result<Self> {
         let c = &config.base;
         let down = DownPath::new(vb.clone(), c)?;

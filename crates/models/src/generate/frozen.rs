@@ -4,6 +4,7 @@
 //! f32 gradients nobody reads and half the backward's work. These custom ops run the forward on
 //! the project's CPU kernels and give `backward` the input's gradient alone.
 
+use super::conv_backward::input_gradient;
 use super::cpu::conv::Conv2dOp;
 use super::cpu::linear::LinearOp;
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Storage, Tensor};
@@ -42,21 +43,7 @@ impl CustomOp1 for FrozenConv2d {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let k = self.weight.dim(2)?;
-        let out_size = (grad.dim(2)? - 1) * self.stride + (k - 1) + 1 - 2 * self.padding;
-        let out_padding = arg.dim(2)? - out_size;
-        let g = grad.conv_transpose2d(&self.weight, self.padding, out_padding, self.stride, 1)?;
-        // One output padding serves both axes; where the width's differs, the columns no window
-        // read get zero gradient (or the transposed convolution's extra column is dropped).
-        let (w, gw) = (arg.dim(3)?, g.dim(3)?);
-        let g = if gw < w {
-            g.pad_with_zeros(3, 0, w - gw)?
-        } else if gw > w {
-            g.narrow(3, 0, w)?
-        } else {
-            g
-        };
-        Ok(Some(g))
+        input_gradient(&self.weight, arg.dims(), grad, self.stride, self.padding).map(Some)
     }
 }
 
@@ -90,5 +77,44 @@ impl CustomOp1 for FrozenLinear {
         let rows = grad.elem_count() / out.max(1);
         let g = grad.reshape((rows, out))?.matmul(&self.weight)?;
         Ok(Some(g.reshape(arg.shape())?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// The frozen convolution's input gradient equals candle's own (its `conv2d` backward), for
+    /// the stride-1 kernels that take the flipped-weight path and the stride-2 one that does not
+    /// (square there: candle's own backward takes one output padding for both axes).
+    #[test]
+    fn frozen_convolution_gives_candles_input_gradient() {
+        let dev = Device::Cpu;
+        for (k, stride, padding, h, w) in [(3, 1, 1, 9, 7), (1, 1, 0, 5, 6), (3, 2, 1, 9, 9)] {
+            let weight = Tensor::randn(0f32, 0.3, (6, 4, k, k), &dev).unwrap();
+            let bias = Tensor::randn(0f32, 0.1, 6, &dev).unwrap();
+            let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 4, h, w), &dev).unwrap()).unwrap();
+            let probe = Tensor::randn(
+                0f32,
+                1.0,
+                (2, 6, (h + 2 * padding - k) / stride + 1, (w + 2 * padding - k) / stride + 1),
+                &dev,
+            )
+            .unwrap();
+            let op = FrozenConv2d { weight: weight.clone(), bias: bias.clone(), stride, padding };
+            let ours = x.as_tensor().apply_op1(op).unwrap();
+            let theirs = x
+                .as_tensor()
+                .conv2d(&weight, padding, stride, 1, 1)
+                .unwrap()
+                .broadcast_add(&bias.reshape((1, 6, 1, 1)).unwrap())
+                .unwrap();
+            let g_ours = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let g_theirs = (theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let (a, b) = (g_ours.get(x.as_tensor()).unwrap(), g_theirs.get(x.as_tensor()).unwrap());
+            let err = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(err < 1e-4, "k {k} stride {stride}: input gradient off by {err}");
+        }
     }
 }

@@ -31,6 +31,7 @@ pub mod blocks;
 pub mod condition;
 pub mod config;
 pub mod controlnet;
+pub mod conv_backward;
 pub mod coupled;
 pub mod cpu;
 pub mod features;

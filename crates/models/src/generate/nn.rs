@@ -101,6 +101,10 @@ impl Conv2d {
             };
             return x.contiguous()?.apply_op1(op);
         }
+        if let (true, Some(bias)) = (super::conv_backward::trained_applies(x, &self.weight), &self.bias) {
+            let op = super::conv_backward::TrainedConv2d { stride: self.stride, padding: self.padding };
+            return x.contiguous()?.apply_op3(&self.weight, bias, op);
+        }
         let y = if kh == 1 && kw == 1 && self.stride == 1 && self.padding == 0 {
             // A 1x1 convolution is one matrix product per image: (out, in) x (in, h*w).
             let (b, _, h, w) = x.dims4()?;

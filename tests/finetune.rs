@@ -166,43 +166,76 @@ fn a_checkpoint_is_a_controlnet_folder_the_generator_loads_and_resume_equals_one
 /// gradient norm, eight named gradients and, after the step, those tensors' change.
 #[test]
 fn one_training_step_matches_pytorch() {
-    let want = candle_core::safetensors::load(
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/finetune/reference.safetensors"),
-        &Device::Cpu,
-    )
-    .unwrap();
-    let w = |k: &str| want.get(k).unwrap_or_else(|| panic!("no {k}")).clone();
+    let want = StepReference::load("tests/fixtures/finetune/reference.safetensors");
     let t = trainable();
-    let ex = Example { latents: r("vae_encoded"), condition: example().condition, context: w("context") };
+    let ex =
+        Example { latents: r("vae_encoded"), condition: example().condition, context: want.get("context") };
     let ac = alphas_cumprod(generator().schedule());
-    let step: i64 = w("timestep").to_vec1::<i64>().unwrap()[0];
-    let loss = train::loss(generator().unet(), &t, &ac, &ex, &w("noise"), step as usize).unwrap();
-    let e = rel_l2(&loss.reshape(1).unwrap(), &w("loss"));
-    eprintln!("loss {:.6}: relative error {e:.2e}", loss.to_scalar::<f32>().unwrap());
-    assert!(e < 1e-4, "loss: {e:.2e}");
+    let step = want.get("timestep").to_vec1::<i64>().unwrap()[0] as usize;
+    let loss = train::loss(generator().unet(), &t, &ac, &ex, &want.get("noise"), step).unwrap();
     let mut grads = train::gradients(&loss, &t).unwrap();
     assert_eq!(grads.len(), t.vars().len(), "every ControlNet tensor has a gradient, as in PyTorch (258)");
-    let norm = train::clip_gradients(&mut grads, f64::INFINITY).unwrap();
-    let want_norm = w("grad_norm").to_vec1::<f32>().unwrap()[0] as f64;
-    eprintln!("gradient norm {norm:.6} vs {want_norm:.6}");
-    assert!((norm - want_norm).abs() / want_norm < 1e-4, "gradient norm {norm} vs {want_norm}");
-    let kept: Vec<String> = want.keys().filter_map(|k| k.strip_prefix("grad/").map(str::to_string)).collect();
-    assert_eq!(kept.len(), 8);
-    let before: HashMap<String, Tensor> =
-        kept.iter().map(|k| (k.clone(), t.vars()[k].as_tensor().copy().unwrap())).collect();
-    for k in &kept {
-        let e = rel_l2(&grads[k], &w(&format!("grad/{k}")));
-        eprintln!("gradient of {k}: relative L2 {e:.2e}");
-        assert!(e < 1e-4, "gradient of {k}: {e:.2e}");
-    }
+    let before = want.check_gradients(&loss, &mut grads, t.vars());
     let mut opt = AdamW::new(AdamWParams { lr: 1e-3, weight_decay: 1e-2, ..Default::default() });
     opt.update(t.vars(), &grads, 1e-3).unwrap();
-    for k in &kept {
-        let ours = (t.vars()[k].as_tensor() - &before[k]).unwrap();
-        let theirs = (w(&format!("after/{k}")) - &before[k]).unwrap();
-        let e = rel_l2(&ours, &theirs);
-        eprintln!("AdamW step of {k}: relative L2 {e:.2e}");
-        assert!(e < 1e-4, "AdamW step of {k}: {e:.2e}");
+    want.check_steps(t.vars(), &before, 1e-4);
+}
+
+/// A parity reference of one training step (`tools/parity/*_reference.py`): the inputs, the
+/// loss, the global gradient norm, eight named gradients (`grad/NAME`) and those tensors after
+/// one `torch.optim.AdamW` step (`after/NAME`).
+struct StepReference(HashMap<String, Tensor>);
+
+impl StepReference {
+    fn load(path: &str) -> StepReference {
+        let file = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(path);
+        StepReference(candle_core::safetensors::load(file, &Device::Cpu).unwrap())
+    }
+
+    fn get(&self, k: &str) -> Tensor {
+        self.0.get(k).unwrap_or_else(|| panic!("no {k}")).clone()
+    }
+
+    /// The loss, the norm of `grads` and the kept gradients within 1e-4 relative; returns the
+    /// kept tensors' values before the step.
+    fn check_gradients(
+        &self,
+        loss: &Tensor,
+        grads: &mut std::collections::BTreeMap<String, Tensor>,
+        vars: &std::collections::BTreeMap<String, candle_core::Var>,
+    ) -> HashMap<String, Tensor> {
+        let e = rel_l2(&loss.reshape(1).unwrap(), &self.get("loss"));
+        eprintln!("loss {:.6}: relative error {e:.2e}", loss.to_scalar::<f32>().unwrap());
+        assert!(e < 1e-4, "loss: {e:.2e}");
+        let norm = train::clip_gradients(grads, f64::INFINITY).unwrap();
+        let want_norm = self.get("grad_norm").to_vec1::<f32>().unwrap()[0] as f64;
+        eprintln!("gradient norm {norm:.6} vs {want_norm:.6}");
+        assert!((norm - want_norm).abs() / want_norm < 1e-4, "gradient norm {norm} vs {want_norm}");
+        let kept: Vec<String> =
+            self.0.keys().filter_map(|k| k.strip_prefix("grad/").map(str::to_string)).collect();
+        assert_eq!(kept.len(), 8);
+        for k in &kept {
+            let e = rel_l2(&grads[k], &self.get(&format!("grad/{k}")));
+            eprintln!("gradient of {k}: relative L2 {e:.2e}");
+            assert!(e < 1e-4, "gradient of {k}: {e:.2e}");
+        }
+        kept.iter().map(|k| (k.clone(), vars[k].as_tensor().copy().unwrap())).collect()
+    }
+
+    /// Each kept tensor's change in the step within `bound` relative L2.
+    fn check_steps(
+        &self,
+        vars: &std::collections::BTreeMap<String, candle_core::Var>,
+        before: &HashMap<String, Tensor>,
+        bound: f64,
+    ) {
+        for (k, b) in before {
+            let ours = (vars[k].as_tensor() - b).unwrap();
+            let theirs = (self.get(&format!("after/{k}")) - b).unwrap();
+            let e = rel_l2(&ours, &theirs);
+            eprintln!("AdamW step of {k}: relative L2 {e:.2e}");
+            assert!(e < bound, "AdamW step of {k}: {e:.2e}");
+        }
     }
 }
 
@@ -361,8 +394,7 @@ fn own_generator() -> Generator {
 /// gradients and their AdamW step, and the min-SNR weight of the timestep.
 #[test]
 fn a_training_step_with_lora_adapters_matches_peft() {
-    let want = candle_core::safetensors::load(lora_fixture("reference.safetensors"), &Device::Cpu).unwrap();
-    let w = |k: &str| want.get(k).unwrap_or_else(|| panic!("no {k}")).clone();
+    let want = StepReference::load("tests/fixtures/finetune/lora/reference.safetensors");
     let mut g = own_generator();
     let params = AdamWParams { lr: 1e-3, weight_decay: 1e-2, ..Default::default() };
     let mut t = Trainer::new(&g, &fixture("tiny/controlnet"), params).unwrap();
@@ -370,42 +402,22 @@ fn a_training_step_with_lora_adapters_matches_peft() {
     t.add_lora(&mut g, spec, 0, Some(&lora_fixture(""))).unwrap();
     let lora_vars = t.lora.as_ref().unwrap().vars().clone();
     assert_eq!(lora_vars.len(), 176, "peft adapts 88 attention projections of the tiny UNet");
-    let ex = Example { latents: r("vae_encoded"), condition: example().condition, context: w("context") };
+    let ex =
+        Example { latents: r("vae_encoded"), condition: example().condition, context: want.get("context") };
     let ac = alphas_cumprod(g.schedule());
-    let step = w("timestep").to_vec1::<i64>().unwrap()[0] as usize;
-    let loss = train::loss(g.unet(), &t.controlnet, &ac, &ex, &w("noise"), step).unwrap();
-    let e = rel_l2(&loss.reshape(1).unwrap(), &w("loss"));
-    eprintln!("loss with adapters {:.6}: relative error {e:.2e}", loss.to_scalar::<f32>().unwrap());
-    assert!(e < 1e-4, "loss: {e:.2e}");
+    let step = want.get("timestep").to_vec1::<i64>().unwrap()[0] as usize;
+    let loss = train::loss(g.unet(), &t.controlnet, &ac, &ex, &want.get("noise"), step).unwrap();
     let mut grads = train::gradients_of(&loss, &t.vars()).unwrap();
     assert!(lora_vars.keys().all(|k| grads.contains_key(k)), "every adapter gets a gradient");
-    let norm = train::clip_gradients(&mut grads, f64::INFINITY).unwrap();
-    let want_norm = w("grad_norm").to_vec1::<f32>().unwrap()[0] as f64;
-    eprintln!("gradient norm {norm:.6} vs {want_norm:.6}");
-    assert!((norm - want_norm).abs() / want_norm < 1e-4, "gradient norm {norm} vs {want_norm}");
-    let kept: Vec<String> = want.keys().filter_map(|k| k.strip_prefix("grad/").map(str::to_string)).collect();
-    assert_eq!(kept.len(), 8);
-    let before: HashMap<String, Tensor> =
-        kept.iter().map(|k| (k.clone(), lora_vars[k].as_tensor().copy().unwrap())).collect();
-    for k in &kept {
-        let e = rel_l2(&grads[k], &w(&format!("grad/{k}")));
-        eprintln!("gradient of {k}: relative L2 {e:.2e}");
-        assert!(e < 1e-4, "gradient of {k}: {e:.2e}");
-    }
+    let before = want.check_gradients(&loss, &mut grads, &lora_vars);
     t.optimizer.update(&t.vars(), &grads, 1e-3).unwrap();
     // AdamW's first step is lr * g / (|g| + eps) element by element: an element whose gradient
     // is near eps (the fixture has one of 2.5e-8 in attn2.to_v's down weight) turns a 5e-9
     // gradient difference into a visible one, so the bound is looser than the gradients'
     // (measured 3.5e-4 there, the others at most 4.5e-5).
-    for k in &kept {
-        let ours = (lora_vars[k].as_tensor() - &before[k]).unwrap();
-        let theirs = (w(&format!("after/{k}")) - &before[k]).unwrap();
-        let e = rel_l2(&ours, &theirs);
-        eprintln!("AdamW step of {k}: relative L2 {e:.2e}");
-        assert!(e < 1e-3, "AdamW step of {k}: {e:.2e}");
-    }
+    want.check_steps(&lora_vars, &before, 1e-3);
     let snr = train::min_snr_weight(ac[step], 5.0);
-    let want_snr = w("min_snr_weight").to_vec1::<f32>().unwrap()[0] as f64;
+    let want_snr = want.get("min_snr_weight").to_vec1::<f32>().unwrap()[0] as f64;
     assert!((snr - want_snr).abs() < 1e-6, "min-SNR weight {snr} vs diffusers' {want_snr}");
 }
 

@@ -133,9 +133,12 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    /// All three gradients of the trained convolution equal candle's own `conv2d` backward.
+    /// All three gradients of the trained convolution, and the frozen one's input gradient,
+    /// equal candle's own `conv2d` backward, for the stride-1 kernels that take the
+    /// flipped-weight path and a stride-2 one that does not (square there: candle's own
+    /// backward takes one output padding for both axes).
     #[test]
-    fn trained_convolution_gives_candles_gradients() {
+    fn trained_and_frozen_convolutions_give_candles_gradients() {
         let dev = Device::Cpu;
         for (k, stride, padding, h, w) in [(3, 1, 1, 9, 7), (1, 1, 0, 5, 6), (3, 2, 1, 9, 9)] {
             let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 4, h, w), &dev).unwrap()).unwrap();
@@ -151,8 +154,25 @@ mod tests {
                 .unwrap()
                 .broadcast_add(&b.as_tensor().reshape((1, 6, 1, 1)).unwrap())
                 .unwrap();
+            let frozen = super::super::frozen::FrozenConv2d {
+                weight: wt.as_tensor().detach(),
+                bias: b.as_tensor().detach(),
+                stride,
+                padding,
+            };
+            let frozen = x.as_tensor().apply_op1(frozen).unwrap();
             let ga = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
             let gb = (theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let gf = (frozen * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let err = (gf.get(x.as_tensor()).unwrap() - gb.get(x.as_tensor()).unwrap())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(err < 1e-4, "k {k} stride {stride}: the frozen input gradient off by {err}");
             for (name, v) in [("input", x.as_tensor()), ("weight", wt.as_tensor()), ("bias", b.as_tensor())] {
                 let (a, c) = (ga.get(v).unwrap(), gb.get(v).unwrap());
                 let err = (a - c).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();

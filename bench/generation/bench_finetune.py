@@ -72,14 +72,14 @@ def main():
         return loss.item()
 
     step()
-    best = float("inf")
+    steps = []
     for _ in range(max(1, a.repeat)):
         t0 = time.perf_counter()
         step()
-        best = min(best, time.perf_counter() - t0)
+        steps.append(time.perf_counter() - t0)
     print(json.dumps({"impl": f"diffusers {diffusers.__version__} / torch {torch.__version__}",
                       "attention": type(next(iter(unet.attn_processors.values()))).__name__,
-                      "device": dev, "dtype": a.dtype, "canvas": [h, w], "threads": a.threads, "seconds": best,
+                      "device": dev, "dtype": a.dtype, "canvas": [h, w], "threads": a.threads, "seconds": min(steps), "step_seconds": steps,
                       "peak_device_bytes": torch.cuda.max_memory_allocated() if dev != "cpu" else None,
                       "trainable_parameters": sum(p.numel() for p in cn.parameters()),
                       "peak_rss_bytes": peak_rss_bytes()}))

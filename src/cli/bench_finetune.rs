@@ -43,6 +43,8 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
     if b.view == 0 || !b.view.is_multiple_of(8) {
         return Err(Error::invalid_argument("view", b.view, "must be a positive multiple of 8"));
     }
+    // The heap policy of `gpcr finetune`, on both sides (see `run_torch`).
+    super::heap::keep_freed_memory();
     let device = b.device.open()?;
     let tmp = std::env::temp_dir().join(format!("gpcr-bench-finetune-{}", std::process::id()));
     let (sd, cn, model) = match (&b.sd, &b.controlnet) {
@@ -69,17 +71,18 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
         });
         let ex = g.training_example(&canvas, &cond, "two views of one room")?;
         trainer.step(&g, &[&ex], 0, 0, Some(1.0), 1e-5)?;
-        let mut best = f64::INFINITY;
+        let mut steps = Vec::new();
         for i in 0..b.repeat.max(1) {
             let t0 = Instant::now();
             trainer.step(&g, &[&ex], 0, 1 + i as u64, Some(1.0), 1e-5)?;
-            best = best.min(t0.elapsed().as_secs_f64());
+            steps.push(t0.elapsed().as_secs_f64());
         }
+        let best = steps.iter().copied().fold(f64::INFINITY, f64::min);
         Ok(serde_json::json!({
             "impl": "gpcr (candle 0.11.1)", "device": gpcr::device::device_name(&device), "model": model,
             "dtype": b.dtype.dtype().as_str(),
             "canvas": [h, w], "trainable_parameters": trainer.controlnet.parameters(),
-            "threads": rayon::current_num_threads(), "seconds": best, "peak_rss_bytes": super::bench_generation::rss().1,
+            "threads": rayon::current_num_threads(), "seconds": best, "step_seconds": steps, "peak_rss_bytes": super::bench_generation::rss().1,
         }))
     })();
     let torch = match (&result, &b.python) {
@@ -94,21 +97,31 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
         return Ok(0);
     }
     let gb = |v: &serde_json::Value| v["peak_rss_bytes"].as_f64().unwrap_or(0.0) / (1u64 << 30) as f64;
+    // Every timed step, not only the best: on a VM the spread between steps is the noise.
+    let steps = |v: &serde_json::Value| {
+        let all: Vec<String> = v["step_seconds"]
+            .as_array()
+            .map(|a| a.iter().filter_map(|s| s.as_f64()).map(|s| format!("{s:.2}")).collect())
+            .unwrap_or_default();
+        all.join(", ")
+    };
     println!(
-        "one training step (batch 1, {}x{} canvas, {model}, {}, {} threads): gpcr {:.2} s, peak RSS {:.2} GiB",
+        "one training step (batch 1, {}x{} canvas, {model}, {}, {} threads): gpcr {:.2} s (steps {}), peak RSS {:.2} GiB",
         2 * b.view,
         b.view,
         b.dtype.dtype().as_str(),
         ours["threads"],
         ours["seconds"].as_f64().unwrap_or(f64::NAN),
+        steps(&ours),
         gb(&ours)
     );
     if let Some(t) = &torch {
         let (ts, os) =
             (t["seconds"].as_f64().unwrap_or(f64::NAN), ours["seconds"].as_f64().unwrap_or(f64::NAN));
         println!(
-            "PyTorch {:.2} s, peak RSS {:.2} GiB  [{}]; ratio gpcr / PyTorch {:.2} (time), {:.2} (memory)",
+            "PyTorch {:.2} s (steps {}), peak RSS {:.2} GiB  [{}]; ratio gpcr / PyTorch {:.2} (time), {:.2} (memory)",
             ts,
+            steps(t),
             gb(t),
             t["impl"].as_str().unwrap_or(""),
             os / ts,
@@ -136,5 +149,10 @@ fn run_torch(
     ] {
         args.extend([k.into(), v.into()]);
     }
-    super::bench_generation::script_json(py, &script, &args)
+    super::bench_generation::script_json_with_env(
+        py,
+        &script,
+        &args,
+        &[("GLIBC_TUNABLES", super::heap::PEER_TUNABLES)],
+    )
 }

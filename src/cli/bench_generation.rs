@@ -380,8 +380,22 @@ pub fn script_json(
     script: &std::path::Path,
     args: &[std::ffi::OsString],
 ) -> Result<serde_json::Value> {
-    let out =
-        std::process::Command::new(py).arg(script).args(args).output().map_err(|e| Error::io(py, &e))?;
+    script_json_with_env(py, script, args, &[])
+}
+
+/// [`script_json`] with extra environment variables for the script.
+pub fn script_json_with_env(
+    py: &std::path::Path,
+    script: &std::path::Path,
+    args: &[std::ffi::OsString],
+    env: &[(&str, &str)],
+) -> Result<serde_json::Value> {
+    let out = std::process::Command::new(py)
+        .arg(script)
+        .args(args)
+        .envs(env.iter().copied())
+        .output()
+        .map_err(|e| Error::io(py, &e))?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
         return Err(Error::internal(format!("{} failed: {err}", script.display())));

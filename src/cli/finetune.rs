@@ -132,6 +132,7 @@ fn stop_flag() -> Arc<AtomicBool> {
 }
 
 pub fn run(a: FinetuneArgs) -> Result<i32> {
+    super::heap::keep_freed_memory();
     let has_run = a.out.join("latest").is_file();
     if has_run && !a.resume {
         return Err(Error::new(

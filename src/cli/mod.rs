@@ -12,6 +12,7 @@ pub mod fusion_args;
 pub mod generate;
 pub mod generation_args;
 pub mod healthcheck;
+pub mod heap;
 pub mod models;
 pub mod register;
 pub mod result_line;

@@ -1,0 +1,26 @@
+//! The heap policy of a training process. A fine-tuning step frees and reallocates the same
+//! activations, gradients and scratch buffers, gigabytes of them, every step. glibc's malloc
+//! hands every block over 32 MB (its largest mmap threshold), and a large free top of the heap,
+//! back to the kernel when it is freed, so the next step faults them in again, page by page,
+//! each page zeroed by the kernel: measured at SD 1.5 shapes on a 256x128 canvas, 0.6 M page
+//! faults (2.4 GB) a step and a third of the step's time in the kernel. A training command keeps
+//! what it freed: the peak resident memory is the same (the next step needs it all again), the
+//! re-faulting goes. The server and inference commands keep glibc's defaults: their memory
+//! should shrink between jobs.
+
+/// glibc's `GLIBC_TUNABLES` for the same policy in another process (a peer in a benchmark, so
+/// both sides run under one allocator policy).
+pub const PEER_TUNABLES: &str = "glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=1099511627776";
+
+/// Keep freed memory mapped for the rest of this process: no block gets its own mapping (so
+/// none is unmapped on free), and the heap's top is never trimmed.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes malloc's tuning parameters; called before the training
+    // allocations, it does not touch a live block.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        // -1: never trim (mallopt(3)); the largest positive int would still trim above 2 GB.
+        libc::mallopt(libc::M_TRIM_THRESHOLD, -1);
+    }
+}

@@ -24,3 +24,30 @@ pub fn keep_freed_memory() {
         libc::mallopt(libc::M_TRIM_THRESHOLD, -1);
     }
 }
+
+#[cfg(all(test, target_os = "linux", target_env = "gnu"))]
+mod tests {
+    /// Minor page faults of this thread so far (`/proc/thread-self/stat`, field 10: other
+    /// tests' threads do not count).
+    fn minor_faults() -> u64 {
+        let stat = std::fs::read_to_string("/proc/thread-self/stat").expect("/proc/thread-self/stat");
+        // The command name (field 2) may hold spaces: count the fields after its parenthesis.
+        let rest = &stat[stat.rfind(')').expect("a stat line") + 2..];
+        rest.split(' ').nth(7).and_then(|f| f.parse().ok()).expect("minflt")
+    }
+
+    #[test]
+    fn a_freed_large_block_is_reused_without_being_faulted_in_again() {
+        super::keep_freed_memory();
+        // 40 MB: over glibc's largest mmap threshold (32 MB), so by default a mapping of its
+        // own, unmapped on free and faulted in again page by page when reallocated.
+        let n = 40 << 20;
+        drop(std::hint::black_box(vec![1u8; n]));
+        let before = minor_faults();
+        let again = std::hint::black_box(vec![2u8; n]);
+        let faults = minor_faults() - before;
+        drop(again);
+        let pages = (n / 4096) as u64;
+        assert!(faults < pages / 10, "{faults} page faults reallocating a freed block of {pages} pages");
+    }
+}

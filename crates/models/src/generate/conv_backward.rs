@@ -8,16 +8,9 @@
 //! ControlNet's 3x3 convolutions ([`TrainedConv2d`]).
 
 use super::cpu::conv::Conv2dOp;
-use super::cpu::slice;
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
+use super::cpu::{cpu_storage, slice};
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
-
-fn cpu<'a>(s: &'a Storage, what: &str) -> Result<&'a CpuStorage> {
-    match s {
-        Storage::Cpu(c) => Ok(c),
-        _ => candle_core::bail!("{what}: a CPU training kernel got a tensor on another device"),
-    }
-}
 
 /// The gradient for the input of `conv2d(x, weight)` (`x` shaped `x_dims`) from the output's
 /// gradient `grad`.
@@ -54,7 +47,7 @@ fn input_gradient_stride1(weight: &Tensor, grad: &Tensor, padding: usize) -> Res
     let w = weight.contiguous()?;
     let flipped = {
         let (ws, wl) = w.storage_and_layout();
-        let src = slice(cpu(&ws, "conv weight")?, wl, "conv weight")?;
+        let src = slice(cpu_storage(&ws, "conv weight")?, wl, "conv weight")?;
         let kk = k * k;
         let mut dst = vec![0f32; src.len()];
         // dst[i][o][y][x] = src[o][i][k-1-y][k-1-x]
@@ -117,8 +110,8 @@ impl CustomOp3 for TrainedConv2d {
         let gw = {
             let (xs, xl) = x.storage_and_layout();
             let (gs, gl) = grad.storage_and_layout();
-            let xv = slice(cpu(&xs, "conv input")?, xl, "conv input")?;
-            let gv = slice(cpu(&gs, "conv gradient")?, gl, "conv gradient")?;
+            let xv = slice(cpu_storage(&xs, "conv input")?, xl, "conv input")?;
+            let gv = slice(cpu_storage(&gs, "conv gradient")?, gl, "conv gradient")?;
             let op = Conv2dOp { stride: self.stride, padding: self.padding };
             op.weight_gradient(xv, x.dims4()?, gv, (c_out, kh, kw))?
         };

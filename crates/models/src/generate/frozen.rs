@@ -6,15 +6,9 @@
 
 use super::conv_backward::input_gradient;
 use super::cpu::conv::Conv2dOp;
+use super::cpu::cpu_storage;
 use super::cpu::linear::LinearOp;
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Storage, Tensor};
-
-fn cpu<'a>(s: &'a Storage, what: &str) -> Result<&'a CpuStorage> {
-    match s {
-        Storage::Cpu(c) => Ok(c),
-        _ => candle_core::bail!("{what}: a frozen layer's weight must be on the CPU here"),
-    }
-}
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 
 /// Whether a layer of weight `w` takes the frozen path for input `x`: under autograd, on the
 /// CPU in f32, with a weight that is not being trained.
@@ -39,7 +33,7 @@ impl CustomOp1 for FrozenConv2d {
         let (ws, wl) = self.weight.storage_and_layout();
         let (bs, bl) = self.bias.storage_and_layout();
         let op = Conv2dOp { stride: self.stride, padding: self.padding };
-        op.cpu_fwd(s, l, cpu(&ws, "conv weight")?, wl, cpu(&bs, "conv bias")?, bl)
+        op.cpu_fwd(s, l, cpu_storage(&ws, "conv weight")?, wl, cpu_storage(&bs, "conv bias")?, bl)
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -62,11 +56,11 @@ impl CustomOp1 for FrozenLinear {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (ws, wl) = self.weight_t.storage_and_layout();
-        let w = cpu(&ws, "linear weight")?;
+        let w = cpu_storage(&ws, "linear weight")?;
         match &self.bias {
             Some(b) => {
                 let (bs, bl) = b.storage_and_layout();
-                CustomOp3::cpu_fwd(&LinearOp, s, l, w, wl, cpu(&bs, "linear bias")?, bl)
+                CustomOp3::cpu_fwd(&LinearOp, s, l, w, wl, cpu_storage(&bs, "linear bias")?, bl)
             }
             None => candle_core::CustomOp2::cpu_fwd(&LinearOp, s, l, w, wl),
         }

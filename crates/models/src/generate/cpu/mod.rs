@@ -10,7 +10,16 @@ pub mod direct;
 pub mod linear;
 pub mod math;
 
-use candle_core::{CpuStorage, Layout, Result};
+use candle_core::{CpuStorage, Layout, Result, Storage};
+
+/// The CPU storage of a tensor a CPU kernel was handed (the training kernels read their weights
+/// through it).
+pub(crate) fn cpu_storage<'a>(s: &'a Storage, what: &str) -> Result<&'a CpuStorage> {
+    match s {
+        Storage::Cpu(c) => Ok(c),
+        _ => candle_core::bail!("{what}: a CPU kernel got a tensor on another device"),
+    }
+}
 
 /// The f32 data of a contiguous tensor.
 pub(crate) fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {

@@ -104,8 +104,14 @@ pub fn validate(p: &RegistrationParams) -> Result<()> {
     if p.max_descriptor_points == 0 {
         return Err(Error::invalid_argument("max_descriptor_points", 0, "must be at least 1"));
     }
-    if p.estimation_rounds == 0 {
-        return Err(Error::invalid_argument("estimation_rounds", 0, "must be at least 1"));
+    for (name, n) in [
+        ("estimation_rounds", p.estimation_rounds),
+        ("seed_clique_hypotheses", p.seed_clique_hypotheses),
+        ("seed_clique_max_seeds", p.seed_clique_max_seeds),
+    ] {
+        if n == 0 {
+            return Err(Error::invalid_argument(name, 0, "must be at least 1"));
+        }
     }
     let factors = [
         ("normal_radius_factor", p.normal_radius_factor as f64),
@@ -436,7 +442,7 @@ pub fn finish(
                 }
                 // A round whose candidates leave the judged leader first changes nothing: the
                 // leader was searched already and the verdict would be the same.
-                let lead = selection::best(&candidates, |i| finals[i].is_some());
+                let lead = selection::best(&candidates, p, |i| finals[i].is_some());
                 let judged = verdict.as_ref().and_then(|v: &Verdict| v.candidate);
                 if verdict.is_none() || lead != judged {
                     if let Some(scene) = &scene {

@@ -5,7 +5,7 @@ use super::constraint::TranslationConstraint;
 use super::params::RegistrationParams;
 use super::refine_plan::RefineEffect;
 use super::result::{Candidate, Estimator};
-use super::selection::{best, disagree, rank_key};
+use super::selection::{best, disagree, rank_key, reaches_floor};
 use super::visibility::Visibility;
 use super::{Transform, transform_point};
 use crate::cloud::normals::covariance;
@@ -50,6 +50,16 @@ pub fn inliers_under(t: &Transform, sx: &[[f32; 3]], tx: &[[f32; 3]], dist: f64)
         .collect()
 }
 
+/// Supporting matches a pose needs to be called a success: fewer when the free-space check
+/// agrees strongly (independent evidence; low-overlap pairs rarely keep a dozen right matches).
+pub fn inlier_floor(visibility: Option<&Visibility>, p: &RegistrationParams) -> usize {
+    if visibility.is_some_and(|v| v.ratio >= p.strong_visibility_ratio) {
+        p.min_inliers_with_visibility
+    } else {
+        p.min_inliers
+    }
+}
+
 /// One match set's correspondences as positions: source points, target points.
 pub type SetPositions<'a> = (&'a [[f32; 3]], &'a [[f32; 3]]);
 
@@ -65,7 +75,7 @@ pub fn judge(
     voxel: f64,
     p: &RegistrationParams,
 ) -> Verdict {
-    let Some(best) = best(candidates, |i| finals[i].is_some()) else {
+    let Some(best) = best(candidates, p, |i| finals[i].is_some()) else {
         let why: Vec<String> = candidates
             .iter()
             .map(|c| format!("{}: {}", c.estimator, c.error.as_deref().unwrap_or("failed")))
@@ -103,7 +113,7 @@ pub fn judge(
     // Strong free-space agreement is independent evidence: it lets a pose through with fewer
     // supporting matches (low-overlap pairs rarely keep a dozen correct FPFH matches).
     let vis_strong = fin.visibility.is_some_and(|v| v.ratio >= p.strong_visibility_ratio);
-    let needed = if vis_strong { p.min_inliers_with_visibility } else { p.min_inliers };
+    let needed = inlier_floor(fin.visibility.as_ref(), p);
     let reason = if inliers.len() < needed {
         fail(format!(
             "too few inliers: {} correspondences support the transform, {} needed",
@@ -257,9 +267,14 @@ fn disagreement(
 ) -> Option<String> {
     let tb = finals[best]?;
     let kb = rank_key(&candidates[best]).0;
+    let floor_b = reaches_floor(&candidates[best], p);
     for (i, f) in finals.iter().enumerate() {
         let Some(ti) = f else { continue };
         if i == best {
+            continue;
+        }
+        // A rival the floor keeps out of the ranking is no rival here either.
+        if floor_b && !reaches_floor(&candidates[i], p) {
             continue;
         }
         let (differ, deg, dist) = disagree(&tb, ti, pivot, voxel, p);
@@ -413,6 +428,44 @@ mod tests {
         assert!(tucked.reason.as_deref().is_some_and(|r| r.contains("sees little")), "{:?}", tucked.reason);
         // Right poses hide up to 0.45 points per agreeing one.
         assert!(judge_seen(&src, &tgt, 0.0, None, Some(seen(1093, 3, 490)), None).success);
+    }
+
+    #[test]
+    fn a_slide_with_too_few_matches_neither_leads_nor_rivals_a_supported_pose() {
+        // 7-Scenes gap-100 pair 030: the right pose (20 matches, free-space ratio 0.81, score
+        // 164) and a slide of large planes over each other 1 m away (8 matches, ratio 0.80,
+        // score 1240) that the seed cliques proposed.
+        let (src, tgt) = correspondences();
+        let p = RegistrationParams::default();
+        let right = Candidate { inliers: 20, visibility: Some(seen(318, 77, 100)), ..estimate() };
+        let mut moved = Transform::identity();
+        moved[(0, 3)] = 1.0;
+        let slide = Candidate {
+            estimator: Estimator::SeedCliques,
+            inliers: 8,
+            visibility: Some(seen(2480, 620, 300)),
+            transform: crate::register::result::matrix_rows(&moved),
+            ..estimate()
+        };
+        let run = |slide_inliers: usize| {
+            let polish = |start: &Transform| Polished {
+                transform: *start,
+                fitness: 0.6,
+                inlier_rmse: 0.01,
+                visibility: Some(seen(318, 77, 100)),
+                constraint: None,
+                best_view_visibility: None,
+            };
+            let c = [right.clone(), Candidate { inliers: slide_inliers, ..slide.clone() }];
+            let positions: [SetPositions; 2] = [(&src, &tgt), (&src, &tgt)];
+            let finals = [Some(Transform::identity()), Some(moved)];
+            judge(&c, &finals, polish, &positions, p.inlier_factor * VOXEL, [1.0, 1.0, 1.5], VOXEL, &p)
+        };
+        let v = run(8);
+        assert_eq!(v.candidate, Some(0));
+        assert!(v.success, "{:?}", v.reason);
+        // With the floor's 12 matches the slide is a real rival: it leads on its score.
+        assert_eq!(run(12).candidate, Some(1));
     }
 
     #[test]

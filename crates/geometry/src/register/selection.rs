@@ -9,8 +9,8 @@
 use super::Transform;
 use super::freespace::SearchOutcome;
 use super::params::RegistrationParams;
-use super::quality::{inliers_under, pose_difference};
-use super::result::{Candidate, from_matrix_rows};
+use super::quality::{inlier_floor, inliers_under, pose_difference};
+use super::result::{Candidate, Estimator, from_matrix_rows};
 use super::sets::MatchSetLabel;
 
 /// How candidates are ranked: by the free-space score when the check ran, else by overlap
@@ -29,11 +29,29 @@ pub fn rank_key(c: &Candidate) -> (f64, f64, usize) {
     }
 }
 
-/// The best of the candidates `admissible` admits; ties go to the earlier candidate.
-pub fn best(c: &[Candidate], admissible: impl Fn(usize) -> bool) -> Option<usize> {
+/// Whether a candidate's own support reaches the inlier floor the verdict would apply to it
+/// ([`inlier_floor`]). Only where free space ranks: there a slide of large planes over each
+/// other can score far above the right pose with a handful of matches (gap-100 030: 8 matches,
+/// free-space score 1240, against the right pose's 20 and 165), and would only be refused.
+/// A free-space search candidate carries no estimator support of its own and stays eligible.
+pub fn reaches_floor(c: &Candidate, p: &RegistrationParams) -> bool {
+    match &c.visibility {
+        Some(v) if c.estimator != Estimator::FreeSpace => c.inliers >= inlier_floor(Some(v), p),
+        _ => true,
+    }
+}
+
+/// The best of the candidates `admissible` admits: those that reach the inlier floor first,
+/// then by [`rank_key`]; ties go to the earlier candidate.
+pub fn best(c: &[Candidate], p: &RegistrationParams, admissible: impl Fn(usize) -> bool) -> Option<usize> {
     (0..c.len()).filter(|&i| admissible(i)).max_by(|&a, &b| {
         let (ka, kb) = (rank_key(&c[a]), rank_key(&c[b]));
-        ka.0.total_cmp(&kb.0).then(ka.1.total_cmp(&kb.1)).then(ka.2.cmp(&kb.2)).then(b.cmp(&a))
+        let (fa, fb) = (reaches_floor(&c[a], p), reaches_floor(&c[b], p));
+        fa.cmp(&fb)
+            .then(ka.0.total_cmp(&kb.0))
+            .then(ka.1.total_cmp(&kb.1))
+            .then(ka.2.cmp(&kb.2))
+            .then(b.cmp(&a))
     })
 }
 
@@ -102,14 +120,14 @@ pub fn fallback(
     enabled: bool,
 ) -> Fallback {
     let stand = |why: String| Fallback { allowed: vec![true; c.len()], applied: false, why };
-    let Some(top) = best(c, |i| c[i].ok) else {
+    let Some(top) = best(c, p, |i| c[i].ok) else {
         return stand("no estimator produced a pose".into());
     };
     let label = c[top].match_set;
     if label == MatchSetLabel::Geometry {
         return stand("the geometry-only estimate ranked first".into());
     }
-    let Some(geo) = best(c, |i| c[i].ok && c[i].match_set == MatchSetLabel::Geometry) else {
+    let Some(geo) = best(c, p, |i| c[i].ok && c[i].match_set == MatchSetLabel::Geometry) else {
         return stand(format!("only the {label} set produced a pose"));
     };
     let (tf, tg) = (from_matrix_rows(&c[top].transform), from_matrix_rows(&c[geo].transform));
@@ -229,6 +247,28 @@ mod tests {
         let (allowed, applied, why) = rule(&c, true);
         assert_eq!((allowed, applied), (vec![true, true], false));
         assert!(why.contains("free-space check rejects"), "{why}");
+    }
+
+    #[test]
+    fn candidates_under_the_verdicts_inlier_floor_rank_after_those_that_reach_it() {
+        let p = RegistrationParams::default();
+        let geo = MatchSetLabel::Geometry;
+        // 10 matches: under the floor of 12 unless free space agrees strongly (ratio 0.85: 6).
+        let slide = candidate(geo, 1.0, 1240.0, 0.80);
+        let supported = Candidate { inliers: 20, ..candidate(geo, 0.0, 165.0, 0.80) };
+        assert_eq!(best(&[slide.clone(), supported.clone()], &p, |_| true), Some(1));
+        assert!(!reaches_floor(&slide, &p) && reaches_floor(&supported, &p));
+        // Strong agreement lowers the floor to 6: the higher score leads again.
+        let strong = candidate(geo, 1.0, 1240.0, 0.90);
+        assert_eq!(best(&[strong, supported.clone()], &p, |_| true), Some(0));
+        // The free-space search's candidate has no estimator support of its own: not held back.
+        let searched = Candidate { estimator: Estimator::FreeSpace, inliers: 0, ..slide.clone() };
+        assert_eq!(best(&[searched, supported.clone()], &p, |_| true), Some(0));
+        // Without a free-space check nothing changes: fitness x sqrt(inliers) decides.
+        let blind = |c: Candidate, fitness: f64| Candidate { visibility: None, fitness, ..c };
+        let (a, b) = (blind(slide, 0.9), blind(supported, 0.3));
+        assert!(reaches_floor(&a, &p));
+        assert_eq!(best(&[a, b], &p, |_| true), Some(0));
     }
 
     #[test]

@@ -40,7 +40,7 @@ pub fn slide_back(
     p: &RegistrationParams,
 ) {
     for _ in 0..SEARCH_ROUNDS {
-        let Some(lead) = selection::best(candidates, |i| finals[i].is_some()) else { return };
+        let Some(lead) = selection::best(candidates, p, |i| finals[i].is_some()) else { return };
         // A searched candidate carries the search's report (this call's or an earlier
         // estimation round's): it has made its offer already.
         let searched = candidates[lead].stats.get("free_space_search").is_some();

@@ -15,7 +15,8 @@ pub struct RegistrationFlags {
     /// Voxel size in the clouds' units (default: chosen from extent and density, and reported).
     #[arg(long)]
     pub voxel: Option<f32>,
-    /// Robust estimator: kcore, ransac, or auto (both; keep the better after refinement).
+    /// Robust estimator: kcore, ransac, seed_cliques, or auto (k-core and seed cliques, RANSAC in
+    /// later rounds; the verdict chooses among every candidate).
     #[arg(long)]
     pub method: Option<Method>,
     /// Seed for every random choice (reported in the result).

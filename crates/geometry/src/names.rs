@@ -48,12 +48,12 @@ mod tests {
 
     #[test]
     fn names_round_trip_and_errors_list_the_choices() {
-        for m in [Method::Auto, Method::Kcore, Method::Ransac] {
+        for m in [Method::Auto, Method::Kcore, Method::Ransac, Method::SeedCliques] {
             assert_eq!(m.to_string().parse::<Method>().unwrap(), m);
         }
         assert_eq!("point-to-plane".parse::<RefineMethod>().unwrap(), RefineMethod::PointToPlane);
         assert_eq!(RefineMethod::PointToPlane.to_string(), "point_to_plane");
         let e = "magic".parse::<Method>().unwrap_err();
-        assert!(e.contains("\"magic\"") && e.contains("kcore, ransac, auto"), "{e}");
+        assert!(e.contains("\"magic\"") && e.contains("kcore, ransac, seed_cliques, auto"), "{e}");
     }
 }

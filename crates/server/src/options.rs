@@ -15,7 +15,7 @@ use utoipa::ToSchema;
 pub struct RequestOptions {
     /// Voxel size in the clouds' units (0 or absent: automatic).
     pub voxel: Option<f32>,
-    /// "auto", "kcore" or "ransac".
+    /// "auto", "kcore", "ransac" or "seed_cliques".
     #[schema(value_type = Option<String>)]
     pub method: Option<Method>,
     /// "gicp", "point_to_plane" or "none".

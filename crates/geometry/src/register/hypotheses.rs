@@ -32,12 +32,13 @@ pub fn propose(sx: &[[f32; 3]], tx: &[[f32; 3]], voxel: f64, p: &RegistrationPar
             seconds: t0.elapsed().as_secs_f64(),
         }]
     };
-    let ransac = || ransac_proposals(sx, tx, voxel, p, p.seed);
+    let seeds = || seed_clique_proposals(sx, tx, inlier_dist, p);
     let all = match p.method {
         Method::Kcore => kcore(),
-        Method::Ransac => ransac(),
+        Method::Ransac => ransac_proposals(sx, tx, voxel, p, p.seed),
+        Method::SeedCliques => seeds(),
         Method::Auto => {
-            let (mut a, b) = rayon::join(kcore, ransac);
+            let (mut a, b) = rayon::join(kcore, seeds);
             a.extend(b);
             a
         }
@@ -51,9 +52,9 @@ pub fn round_seed(seed: u64, round: usize) -> u64 {
     seed.wrapping_add((round as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
-/// Estimation round `round` after the first: RANSAC alone with the round's seed (the k-core
-/// estimate does not depend on it), without the poses `known` already holds. Empty when the
-/// method is k-core only.
+/// Estimation round `round` after the first: RANSAC alone with the round's seed, without the
+/// poses `known` already holds. Empty when the method has no random choice to make again
+/// (k-core, seed cliques: the same correspondences give the same poses).
 pub fn propose_again(
     sx: &[[f32; 3]],
     tx: &[[f32; 3]],
@@ -62,7 +63,7 @@ pub fn propose_again(
     round: usize,
     known: &[Transform],
 ) -> Vec<Proposal> {
-    if p.method == Method::Kcore {
+    if matches!(p.method, Method::Kcore | Method::SeedCliques) {
         return Vec::new();
     }
     let all = ransac_proposals(sx, tx, voxel, p, round_seed(p.seed, round));
@@ -91,6 +92,25 @@ fn ransac_proposals(
             .map(|e| Proposal { estimator: Estimator::Ransac, outcome: Ok(e), seconds })
             .collect(),
         Err(f) => vec![Proposal { estimator: Estimator::Ransac, outcome: Err(f), seconds }],
+    }
+}
+
+fn seed_clique_proposals(
+    sx: &[[f32; 3]],
+    tx: &[[f32; 3]],
+    inlier_dist: f64,
+    p: &RegistrationParams,
+) -> Vec<Proposal> {
+    let t0 = Instant::now();
+    let sp = robust::SeedCliqueParams { noise_bound: inlier_dist, max_seeds: p.seed_clique_max_seeds };
+    let out = robust::estimate_seed_cliques(sx, tx, &sp, p.seed_clique_hypotheses);
+    let seconds = t0.elapsed().as_secs_f64();
+    match out {
+        Ok(list) => list
+            .into_iter()
+            .map(|e| Proposal { estimator: Estimator::SeedCliques, outcome: Ok(e), seconds })
+            .collect(),
+        Err(f) => vec![Proposal { estimator: Estimator::SeedCliques, outcome: Err(f), seconds }],
     }
 }
 
@@ -238,6 +258,13 @@ mod tests {
         let (sx, tx, pose) = matches();
         let p = RegistrationParams::default();
         let first = propose(&sx, &tx, 0.05, &p);
+        // The first round of `auto` draws nothing at random: the same poses for every seed.
+        assert!(first.iter().all(|x| x.estimator != Estimator::Ransac));
+        let other = propose(&sx, &tx, 0.05, &RegistrationParams { seed: 99, ..p.clone() });
+        let poses = |props: &[Proposal]| -> Vec<Transform> {
+            props.iter().filter_map(|x| Some(x.outcome.as_ref().ok()?.transform)).collect()
+        };
+        assert_eq!(poses(&first), poses(&other));
         let found = |props: &[Proposal]| {
             props.iter().filter_map(|x| x.outcome.as_ref().ok()).any(|e| {
                 let (deg, dist) = pose_difference(&e.transform, &pose, [0.0; 3]);
@@ -255,8 +282,10 @@ mod tests {
         assert!(!seeds.is_empty() && seeds.iter().all(|&s| s == round_seed(p.seed, 1)), "{seeds:?}");
         // Known: the round does not offer it a second time.
         assert!(!found(&propose_again(&sx, &tx, 0.05, &p, 1, &[pose])));
-        // The k-core estimate does not depend on the seed: no second round for it.
-        let kcore = RegistrationParams { method: Method::Kcore, ..p };
-        assert!(propose_again(&sx, &tx, 0.05, &kcore, 1, &[]).is_empty());
+        // k-core and seed cliques draw nothing at random: no second round for them.
+        for method in [Method::Kcore, Method::SeedCliques] {
+            let q = RegistrationParams { method, ..p.clone() };
+            assert!(propose_again(&sx, &tx, 0.05, &q, 1, &[]).is_empty(), "{method:?}");
+        }
     }
 }

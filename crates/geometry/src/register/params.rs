@@ -14,7 +14,12 @@ pub enum Method {
     Kcore,
     /// Open3D-style RANSAC with edge-length and distance checkers.
     Ransac,
-    /// Both, keeping the estimate that explains the data better after refinement.
+    /// A local clique grown from every well-connected correspondence, its best distinct poses.
+    SeedCliques,
+    /// k-core and seed cliques; later estimation rounds add RANSAC. Every candidate is refined
+    /// and the verdict chooses. The first round draws nothing at random (k-core samples its
+    /// pair measurements only when its clique passes ~200 matches, `max_tims`), so on hard
+    /// pairs its poses do not depend on the seed the way RANSAC's draws do.
     Auto,
 }
 
@@ -59,13 +64,17 @@ pub struct RegistrationParams {
     pub ransac_confidence: f64,
     /// RANSAC keeps this many distinct best poses as candidates (1 = Open3D's behaviour).
     pub ransac_hypotheses: usize,
+    /// Seed cliques keep this many distinct best poses as candidates.
+    pub seed_clique_hypotheses: usize,
+    /// Seeds the seed-clique estimator tries at most, best-connected first.
+    pub seed_clique_max_seeds: usize,
     /// Estimation rounds at most (1 = one): while the verdict refuses the pose of a pair whose
     /// clouds both have a sensor (so the free-space check can back a new pose), RANSAC runs
-    /// again on the same correspondences with the seed of the next round
+    /// on the same correspondences with the seed of the next round
     /// ([`round_seed`](super::hypotheses::round_seed)), its candidates join the earlier ones and
-    /// the verdict judges them all. On hard pairs (a dozen right matches among 500) one run's
-    /// trials are a lottery: 3 of 36 gap-100 pairs are right under some seeds and wrong under
-    /// others; on four camera suites a third round won no pair that the second had not.
+    /// the verdict judges them all. RANSAC's draws are what can offer something new on the
+    /// same correspondences; with `auto` the first round has none, so on hard pairs the seed
+    /// matters only for those that reach a second round.
     pub estimation_rounds: usize,
     pub matching: MatchParams,
     pub refine: RefineMethod,
@@ -155,6 +164,8 @@ impl Default for RegistrationParams {
             ransac_max_iterations: 100_000,
             ransac_confidence: 0.999,
             ransac_hypotheses: 6,
+            seed_clique_hypotheses: 6,
+            seed_clique_max_seeds: 1000,
             estimation_rounds: 2,
             matching: MatchParams::default(),
             refine: RefineMethod::Auto,

@@ -12,6 +12,8 @@ use serde::Serialize;
 pub enum Estimator {
     Kcore,
     Ransac,
+    /// A local clique grown from one seed correspondence (no random choice).
+    SeedCliques,
     /// The free-space translation search: another candidate's rotation with the translation
     /// that the views' free space favours (`stats.replaces` names that candidate).
     FreeSpace,

@@ -45,7 +45,8 @@ fn count(b: &[u64]) -> usize {
     b.iter().map(|w| w.count_ones() as usize).sum()
 }
 
-fn ones(b: &[u64]) -> impl Iterator<Item = usize> + '_ {
+/// Indices of the set bits, ascending.
+pub(crate) fn ones(b: &[u64]) -> impl Iterator<Item = usize> + '_ {
     b.iter().enumerate().flat_map(|(k, &w)| {
         let mut w = w;
         std::iter::from_fn(move || {

@@ -9,6 +9,9 @@
 //!   measurements, TLS voting for the translation, one least-squares refit.
 //! - [`estimate_ransac`]: Open3D style 3-point RANSAC with edge-length and distance checks and
 //!   the confidence stopping rule, parallel yet deterministic for a seed.
+//! - [`estimate_seed_cliques`]: a local clique grown from every well-connected correspondence,
+//!   ranked by second-order consistency; no random choice at all, so its candidates are the
+//!   same for every seed (see `seeds.rs` for why that matters on hard pairs).
 //!
 //! Neither gives up on data that holds no true matches: they return the best hypothesis, whose
 //! `inliers` is then a handful of chance agreements. Judging that (minimum inlier count or
@@ -19,6 +22,7 @@ mod gnc;
 mod kabsch;
 mod kcore;
 mod ransac;
+mod seeds;
 #[cfg(test)]
 pub(crate) mod synth;
 
@@ -177,6 +181,27 @@ impl RansacParams {
         }
         if self.max_iterations == 0 {
             return bad("max_iterations must be at least 1");
+        }
+        Ok(())
+    }
+}
+
+/// Parameters of [`estimate_seed_cliques`].
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedCliqueParams {
+    /// Largest residual |T src - tgt| of a true match (input units); also the inlier threshold.
+    pub noise_bound: f64,
+    /// Seeds tried at most, best-connected first.
+    pub max_seeds: usize,
+}
+
+impl SeedCliqueParams {
+    fn validate(&self) -> Result<(), Failure> {
+        if !(self.noise_bound > 0.0 && self.noise_bound.is_finite()) {
+            return Err(Failure::InvalidParameters("noise_bound must be a positive number".into()));
+        }
+        if self.max_seeds == 0 {
+            return Err(Failure::InvalidParameters("max_seeds must be at least 1".into()));
         }
         Ok(())
     }
@@ -377,6 +402,76 @@ pub fn estimate_ransac_top(
     match (estimates.is_empty(), first_failure) {
         (true, Some(f)) => Err(f),
         (true, None) => Err(ransac::no_hypothesis(&out)),
+        _ => Ok(estimates),
+    }
+}
+
+/// Up to `keep` distinct poses (rotation 5 degrees or translation 3 noise bounds apart), best
+/// first by inlier count, each grown from one seed correspondence and refit on its inliers.
+/// The same for any seed and thread count. Never an empty vector.
+///
+/// # Panics
+/// When `src` and `tgt` differ in length.
+pub fn estimate_seed_cliques(
+    src: &[[f32; 3]],
+    tgt: &[[f32; 3]],
+    p: &SeedCliqueParams,
+    keep: usize,
+) -> Result<Vec<Estimate>, Failure> {
+    check_input(src, tgt)?;
+    p.validate()?;
+    let (s, g) = (to_f64(src), to_f64(tgt));
+    let nb = p.noise_bound;
+    // The k-core estimator's graph: two true matches change a length by at most 2 nb.
+    let graph = kcore::Graph::build(&s, &g, 2.0 * nb);
+    let out = seeds::search(&s, &g, &graph, nb, keep.max(1), p.max_seeds);
+    if out.top.list.is_empty() && out.collinear > 0 {
+        return Err(Failure::Degenerate(format!(
+            "all {} mutually consistent sets of correspondences lie along a line; the rotation about it \
+             cannot be determined",
+            out.collinear
+        )));
+    }
+    if out.top.list.is_empty() {
+        return Err(Failure::NoConsensus(format!(
+            "no three of the {} correspondences are mutually consistent within {:.3e}",
+            s.len(),
+            2.0 * nb
+        )));
+    }
+    let mut estimates = Vec::new();
+    let mut first_failure = None;
+    for (rank, h) in out.top.list.iter().enumerate() {
+        let fin = refine(&s, &g, h.r, h.t, nb);
+        if let Err(f) = check_spread(&s, &fin.inliers, nb) {
+            first_failure.get_or_insert(f);
+            continue;
+        }
+        let stats = json!({
+            "estimator": "seed_cliques",
+            "rank": rank,
+            "correspondences": s.len(),
+            "edges": graph.edges(),
+            "graph_vertices": out.vertices,
+            "seeds": out.seeds,
+            "seeds_grown": out.grown,
+            "seeds_collinear": out.collinear,
+            "best_seed_inliers": h.count,
+            "inliers_before_refit": fin.inliers_before_refit,
+            "inliers": fin.inliers.len(),
+            "params": p,
+        });
+        estimates.push(Estimate {
+            transform: to_transform(&fin.r, &fin.t),
+            inliers: fin.inliers,
+            rmse: fin.rmse,
+            iterations: out.seeds,
+            stats,
+        });
+    }
+    match (estimates.is_empty(), first_failure) {
+        (true, Some(f)) => Err(f),
+        (true, None) => Err(Failure::NoConsensus("no seed clique gave a usable pose".into())),
         _ => Ok(estimates),
     }
 }

@@ -67,18 +67,41 @@ fn same_seed_same_result_and_seed_reported() {
 }
 
 #[test]
-fn a_pair_the_first_round_misses_is_found_by_a_later_seeded_round() {
+fn a_hard_pair_is_found_by_the_first_round_whatever_the_seed() {
     require_test_data!();
     // Frames 735 -> 935: 30.7 degrees and 0.76 m apart, a dozen right FPFH matches among ~500.
-    // The first RANSAC run's trials hold no right pose and the verdict refuses its best; the
-    // rounds after it (their own seeds) find one that the free-space check backs.
+    // RANSAC's 100 000 draws held no right pose for seed 0; the seed cliques try every
+    // well-connected match as a seed and find it, the same for every seed.
     let (source, target) = (frame_cloud(735), frame_cloud(935));
     let gt = frame_gt(735, 935);
-    let one = RegistrationParams { estimation_rounds: 1, ..Default::default() };
+    let runs: Vec<_> = [0, 5]
+        .into_iter()
+        .map(|seed| {
+            let p = RegistrationParams { seed, estimation_rounds: 1, ..Default::default() };
+            register(&source, &target, &p, &Quiet).unwrap()
+        })
+        .collect();
+    let (re, te) = pose_errors(&as_matrix(&runs[0].transform), &gt);
+    assert!(runs[0].success, "{re:.1} deg, {te:.2} m: {:?}", runs[0].reason);
+    assert!(re < 5.0 && te < 0.15, "{re:.1} deg, {te:.2} m");
+    assert_eq!(runs[0].transform, runs[1].transform, "the first round depends on the seed");
+    assert_eq!(runs[1].seed, 5);
+}
+
+#[test]
+fn a_pair_ransac_misses_is_found_by_a_later_seeded_round() {
+    require_test_data!();
+    // The same pair with RANSAC alone: the first run's trials hold no right pose and the
+    // verdict refuses its best; the rounds after it (their own seeds) find one that the
+    // free-space check backs.
+    let (source, target) = (frame_cloud(735), frame_cloud(935));
+    let gt = frame_gt(735, 935);
+    let ransac = RegistrationParams { method: Method::Ransac, ..Default::default() };
+    let one = RegistrationParams { estimation_rounds: 1, ..ransac.clone() };
     let first = register(&source, &target, &one, &Quiet).unwrap();
     let (re, te) = pose_errors(&as_matrix(&first.transform), &gt);
     assert!(!first.success && first.estimation_rounds == 1, "{re:.1} deg, {te:.2} m: {:?}", first.reason);
-    let r = register(&source, &target, &RegistrationParams::default(), &Quiet).unwrap();
+    let r = register(&source, &target, &ransac, &Quiet).unwrap();
     let (re, te) = pose_errors(&as_matrix(&r.transform), &gt);
     assert!(r.success, "{re:.1} deg, {te:.2} m after {} rounds: {:?}", r.estimation_rounds, r.reason);
     assert!(re < 5.0 && te < 0.15, "{re:.1} deg, {te:.2} m");

@@ -85,13 +85,15 @@ fn ransac_proposals(
         ..RansacParams::for_voxel(voxel, seed)
     };
     let out = robust::estimate_ransac_top(sx, tx, &rp, p.ransac_hypotheses);
+    as_proposals(Estimator::Ransac, out, t0)
+}
+
+/// An estimator's poses (or its failure) as proposals, with the seconds since `t0`.
+fn as_proposals(estimator: Estimator, out: Result<Vec<Estimate>, Failure>, t0: Instant) -> Vec<Proposal> {
     let seconds = t0.elapsed().as_secs_f64();
     match out {
-        Ok(list) => list
-            .into_iter()
-            .map(|e| Proposal { estimator: Estimator::Ransac, outcome: Ok(e), seconds })
-            .collect(),
-        Err(f) => vec![Proposal { estimator: Estimator::Ransac, outcome: Err(f), seconds }],
+        Ok(list) => list.into_iter().map(|e| Proposal { estimator, outcome: Ok(e), seconds }).collect(),
+        Err(f) => vec![Proposal { estimator, outcome: Err(f), seconds }],
     }
 }
 
@@ -103,15 +105,11 @@ fn seed_clique_proposals(
 ) -> Vec<Proposal> {
     let t0 = Instant::now();
     let sp = robust::SeedCliqueParams { noise_bound: inlier_dist, max_seeds: p.seed_clique_max_seeds };
-    let out = robust::estimate_seed_cliques(sx, tx, &sp, p.seed_clique_hypotheses);
-    let seconds = t0.elapsed().as_secs_f64();
-    match out {
-        Ok(list) => list
-            .into_iter()
-            .map(|e| Proposal { estimator: Estimator::SeedCliques, outcome: Ok(e), seconds })
-            .collect(),
-        Err(f) => vec![Proposal { estimator: Estimator::SeedCliques, outcome: Err(f), seconds }],
-    }
+    as_proposals(
+        Estimator::SeedCliques,
+        robust::estimate_seed_cliques(sx, tx, &sp, p.seed_clique_hypotheses),
+        t0,
+    )
 }
 
 /// Drop proposals whose pose repeats an earlier one or one of `known` (5 degrees, 3 inlier

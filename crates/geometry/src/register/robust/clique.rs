@@ -29,14 +29,34 @@ pub(crate) struct Clique {
     pub greedy_size: usize,
 }
 
-/// Adjacency rows over the candidate vertices, one bitset each.
-struct Bits {
-    words: usize,
+/// Adjacency rows over a subset of the vertices, one bitset each, in the subset's order.
+pub(crate) struct Bits {
+    pub(crate) words: usize,
     rows: Vec<u64>,
 }
 
 impl Bits {
-    fn row(&self, v: usize) -> &[u64] {
+    /// The subgraph of `g` induced on `verts`: local vertex k is `verts[k]`.
+    pub(crate) fn induced(g: &Graph, verts: &[u32]) -> Bits {
+        let m = verts.len();
+        let mut local = vec![u32::MAX; g.len()];
+        for (k, &v) in verts.iter().enumerate() {
+            local[v as usize] = k as u32;
+        }
+        let words = m.div_ceil(64).max(1);
+        let mut rows = vec![0u64; m * words];
+        for (k, &v) in verts.iter().enumerate() {
+            for &u in g.neighbors(v as usize) {
+                let l = local[u as usize];
+                if l != u32::MAX {
+                    rows[k * words + l as usize / 64] |= 1 << (l % 64);
+                }
+            }
+        }
+        Bits { words, rows }
+    }
+
+    pub(crate) fn row(&self, v: usize) -> &[u64] {
         &self.rows[v * self.words..(v + 1) * self.words]
     }
 }
@@ -71,21 +91,7 @@ pub(crate) fn max_clique(g: &Graph, core: &[u32]) -> Clique {
     if m == 0 {
         return Clique { members: Vec::new(), exact: true, candidates: 0, greedy_size: 0 };
     }
-    let mut local = vec![u32::MAX; g.len()];
-    for (k, &v) in cand.iter().enumerate() {
-        local[v as usize] = k as u32;
-    }
-    let words = m.div_ceil(64);
-    let mut rows = vec![0u64; m * words];
-    for (k, &v) in cand.iter().enumerate() {
-        for &u in g.neighbors(v as usize) {
-            let l = local[u as usize];
-            if l != u32::MAX {
-                rows[k * words + l as usize / 64] |= 1 << (l % 64);
-            }
-        }
-    }
-    let bits = Bits { words, rows };
+    let bits = Bits::induced(g, &cand);
     let lcore: Vec<u32> = cand.iter().map(|&v| core[v as usize]).collect();
     // prefix(s) = number of local vertices with core >= s.
     let prefix = |s: usize| lcore.partition_point(|&c| c as usize >= s);

@@ -252,6 +252,36 @@ fn refine(src: &[V3], tgt: &[V3], r: Matrix3<f64>, t: V3, thr: f64) -> Refined {
     Refined { r, t, inliers, rmse, inliers_before_refit: before }
 }
 
+/// Each hypothesis refit on its inliers ([`refine`]), with the stats `stats` writes for it;
+/// those whose inliers lie along a line are dropped, the first such failure returned beside.
+fn refit_each(
+    s: &[V3],
+    g: &[V3],
+    list: &[ransac::Hypothesis],
+    thr: f64,
+    iterations: usize,
+    stats: impl Fn(usize, &ransac::Hypothesis, &Refined) -> serde_json::Value,
+) -> (Vec<Estimate>, Option<Failure>) {
+    let mut estimates = Vec::new();
+    let mut first_failure = None;
+    for (rank, h) in list.iter().enumerate() {
+        let fin = refine(s, g, h.r, h.t, thr);
+        if let Err(f) = check_spread(s, &fin.inliers, thr) {
+            first_failure.get_or_insert(f);
+            continue;
+        }
+        let stats = stats(rank, h, &fin);
+        estimates.push(Estimate {
+            transform: to_transform(&fin.r, &fin.t),
+            inliers: fin.inliers,
+            rmse: fin.rmse,
+            iterations,
+            stats,
+        });
+    }
+    (estimates, first_failure)
+}
+
 /// TEASER++ / KISS-Matcher style estimate; see the module docs for the pipeline.
 ///
 /// # Panics
@@ -366,15 +396,8 @@ pub fn estimate_ransac_top(
         return Err(ransac::no_hypothesis(&out));
     }
     let n = s.len() as f64;
-    let mut estimates = Vec::new();
-    let mut first_failure = None;
-    for (rank, best) in out.top.list.iter().enumerate() {
-        let fin = refine(&s, &g, best.r, best.t, thr);
-        if let Err(f) = check_spread(&s, &fin.inliers, thr) {
-            first_failure.get_or_insert(f);
-            continue;
-        }
-        let stats = json!({
+    let (estimates, first_failure) = refit_each(&s, &g, &out.top.list, thr, out.trials, |rank, best, fin| {
+        json!({
             "estimator": "ransac",
             "rank": rank,
             "correspondences": s.len(),
@@ -390,15 +413,8 @@ pub fn estimate_ransac_top(
             "inliers": fin.inliers.len(),
             "fitness": fin.inliers.len() as f64 / n,
             "params": p,
-        });
-        estimates.push(Estimate {
-            transform: to_transform(&fin.r, &fin.t),
-            inliers: fin.inliers,
-            rmse: fin.rmse,
-            iterations: out.trials,
-            stats,
-        });
-    }
+        })
+    });
     match (estimates.is_empty(), first_failure) {
         (true, Some(f)) => Err(f),
         (true, None) => Err(ransac::no_hypothesis(&out)),
@@ -439,15 +455,8 @@ pub fn estimate_seed_cliques(
             2.0 * nb
         )));
     }
-    let mut estimates = Vec::new();
-    let mut first_failure = None;
-    for (rank, h) in out.top.list.iter().enumerate() {
-        let fin = refine(&s, &g, h.r, h.t, nb);
-        if let Err(f) = check_spread(&s, &fin.inliers, nb) {
-            first_failure.get_or_insert(f);
-            continue;
-        }
-        let stats = json!({
+    let (estimates, first_failure) = refit_each(&s, &g, &out.top.list, nb, out.seeds, |rank, h, fin| {
+        json!({
             "estimator": "seed_cliques",
             "rank": rank,
             "correspondences": s.len(),
@@ -460,15 +469,8 @@ pub fn estimate_seed_cliques(
             "inliers_before_refit": fin.inliers_before_refit,
             "inliers": fin.inliers.len(),
             "params": p,
-        });
-        estimates.push(Estimate {
-            transform: to_transform(&fin.r, &fin.t),
-            inliers: fin.inliers,
-            rmse: fin.rmse,
-            iterations: out.seeds,
-            stats,
-        });
-    }
+        })
+    });
     match (estimates.is_empty(), first_failure) {
         (true, Some(f)) => Err(f),
         (true, None) => Err(Failure::NoConsensus("no seed clique gave a usable pose".into())),

@@ -12,7 +12,7 @@
 //! while they stay consistent with every member so far: a local clique. Its least-squares pose
 //! is scored by inlier count over all correspondences, and the best distinct poses are kept.
 
-use super::clique::ones;
+use super::clique::{Bits, ones};
 use super::kabsch::{V3, fit};
 use super::kcore::Graph;
 use super::ransac::{Hypothesis, Top};
@@ -41,25 +41,9 @@ enum Grown {
     Pose(Hypothesis),
 }
 
-/// Adjacency over the kept vertices, one bitset row each.
-struct Rows {
-    words: usize,
-    bits: Vec<u64>,
-}
-
-impl Rows {
-    fn row(&self, v: usize) -> &[u64] {
-        &self.bits[v * self.words..(v + 1) * self.words]
-    }
-
-    fn has(&self, v: usize, u: usize) -> bool {
-        self.bits[v * self.words + u / 64] >> (u % 64) & 1 == 1
-    }
-
-    /// Neighbours shared by v and u.
-    fn shared(&self, v: usize, u: usize) -> u32 {
-        self.row(v).iter().zip(self.row(u)).map(|(a, b)| (a & b).count_ones()).sum()
-    }
+/// Neighbours shared by local vertices v and u.
+fn shared(rows: &Bits, v: usize, u: usize) -> u32 {
+    rows.row(v).iter().zip(rows.row(u)).map(|(a, b)| (a & b).count_ones()).sum()
 }
 
 /// Hypotheses from at most `max_seeds` seeds (best-connected first), the best `keep` distinct
@@ -80,27 +64,14 @@ pub(crate) fn search(
         verts.sort_unstable();
     }
     let m = verts.len();
-    let mut local = vec![u32::MAX; graph.len()];
-    for (k, &v) in verts.iter().enumerate() {
-        local[v as usize] = k as u32;
-    }
-    let words = m.div_ceil(64).max(1);
-    let mut bits = vec![0u64; m * words];
-    for (k, &v) in verts.iter().enumerate() {
-        for &u in graph.neighbors(v as usize) {
-            let l = local[u as usize];
-            if l != u32::MAX {
-                bits[k * words + l as usize / 64] |= 1 << (l % 64);
-            }
-        }
-    }
-    let rows = Rows { words, bits };
+    let rows = Bits::induced(graph, &verts);
 
     // Each vertex's neighbours with their shared counts, and its total: the seed order.
     let ranked: Vec<(u64, Vec<(u32, u32)>)> = (0..m)
         .into_par_iter()
         .map(|v| {
-            let mut nb: Vec<(u32, u32)> = ones(rows.row(v)).map(|u| (u as u32, rows.shared(v, u))).collect();
+            let mut nb: Vec<(u32, u32)> =
+                ones(rows.row(v)).map(|u| (u as u32, shared(&rows, v, u))).collect();
             let total = nb.iter().map(|&(_, s)| s as u64).sum();
             nb.sort_unstable_by_key(|&(u, s)| (std::cmp::Reverse(s), u));
             (total, nb)
@@ -152,7 +123,7 @@ pub(crate) fn search(
 
 /// Grow a clique from `seed`: its neighbours in decreasing shared count, each taken while it is
 /// consistent with every member so far. Local indices.
-fn local_clique(rows: &Rows, seed: usize, ranked: &[(u32, u32)]) -> Vec<usize> {
+fn local_clique(rows: &Bits, seed: usize, ranked: &[(u32, u32)]) -> Vec<usize> {
     let mut members = vec![seed];
     let mut open: Vec<u64> = rows.row(seed).to_vec();
     for &(u, _) in ranked {
@@ -160,7 +131,6 @@ fn local_clique(rows: &Rows, seed: usize, ranked: &[(u32, u32)]) -> Vec<usize> {
         if open[u / 64] >> (u % 64) & 1 == 0 {
             continue;
         }
-        debug_assert!(members.iter().all(|&m| rows.has(m, u)));
         members.push(u);
         if members.len() >= MAX_MEMBERS {
             break;

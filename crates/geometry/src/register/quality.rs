@@ -53,11 +53,12 @@ pub fn inliers_under(t: &Transform, sx: &[[f32; 3]], tx: &[[f32; 3]], dist: f64)
 /// Supporting matches a pose needs to be called a success: fewer when the free-space check
 /// agrees strongly (independent evidence; low-overlap pairs rarely keep a dozen right matches).
 pub fn inlier_floor(visibility: Option<&Visibility>, p: &RegistrationParams) -> usize {
-    if visibility.is_some_and(|v| v.ratio >= p.strong_visibility_ratio) {
-        p.min_inliers_with_visibility
-    } else {
-        p.min_inliers
-    }
+    if agrees_strongly(visibility, p) { p.min_inliers_with_visibility } else { p.min_inliers }
+}
+
+/// Whether the free-space check agrees strongly enough to count as independent evidence.
+fn agrees_strongly(visibility: Option<&Visibility>, p: &RegistrationParams) -> bool {
+    visibility.is_some_and(|v| v.ratio >= p.strong_visibility_ratio)
 }
 
 /// One match set's correspondences as positions: source points, target points.
@@ -112,7 +113,7 @@ pub fn judge(
     let fail = |reason: String| Some(reason);
     // Strong free-space agreement is independent evidence: it lets a pose through with fewer
     // supporting matches (low-overlap pairs rarely keep a dozen correct FPFH matches).
-    let vis_strong = fin.visibility.is_some_and(|v| v.ratio >= p.strong_visibility_ratio);
+    let vis_strong = agrees_strongly(fin.visibility.as_ref(), p);
     let needed = inlier_floor(fin.visibility.as_ref(), p);
     let reason = if inliers.len() < needed {
         fail(format!(

@@ -112,7 +112,14 @@ fn edges_similar(s: &[V3; 3], g: &[V3; 3], ratio: f64) -> bool {
 
 /// Score (R, t) on all correspondences. `bar` is the count that must still be reachable to
 /// matter: once even all remaining correspondences could not reach it, give up (None).
-fn score(r: &Matrix3<f64>, t: &V3, src: &[V3], tgt: &[V3], thr2: f64, bar: usize) -> Option<(usize, f64)> {
+pub(crate) fn score(
+    r: &Matrix3<f64>,
+    t: &V3,
+    src: &[V3],
+    tgt: &[V3],
+    thr2: f64,
+    bar: usize,
+) -> Option<(usize, f64)> {
     let n = src.len();
     let (mut count, mut sum) = (0usize, 0.0);
     for (i, (s, g)) in src.iter().zip(tgt).enumerate() {

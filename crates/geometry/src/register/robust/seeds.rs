@@ -15,7 +15,7 @@
 use super::clique::{Bits, ones};
 use super::kabsch::{V3, fit};
 use super::kcore::Graph;
-use super::ransac::{Hypothesis, Top};
+use super::ransac::{Hypothesis, Top, score};
 use rayon::prelude::*;
 
 /// Vertices kept for the bitset rows (8 MiB at most); the most connected ones when there are more.
@@ -93,15 +93,8 @@ pub(crate) fn search(
             let Some((r, t)) = fit(src, tgt, None, Some(&idx)) else {
                 return Grown::Collinear;
             };
-            let (mut count, mut sum) = (0usize, 0.0);
-            for (s, g) in src.iter().zip(tgt) {
-                let d2 = (r * s + t - g).norm_squared();
-                if d2 <= thr2 {
-                    count += 1;
-                    sum += d2;
-                }
-            }
-            let rmse = if count > 0 { (sum / count as f64).sqrt() } else { 0.0 };
+            // RANSAC's scoring, with no bar to give up at: every seed's pose is counted in full.
+            let (count, rmse) = score(&r, &t, src, tgt, thr2, 0).expect("a bar of 0 is always reachable");
             Grown::Pose(Hypothesis { r, t, count, rmse })
         })
         .collect();

@@ -1,9 +1,10 @@
 //! Timings of the geometry's inner pieces on fixed synthetic inputs (what the removed
-//! timing-only tests printed): binary PLY parsing, voxel downsampling and the two robust
-//! estimators. `cargo bench --bench geometry_kernels`. Whole registrations against the peers,
+//! timing-only tests printed): binary PLY parsing, voxel downsampling, the neighbour searches of
+//! the refinement and the two robust estimators. `cargo bench --bench geometry_kernels`. Whole registrations against the peers,
 //! side by side, are `bench/registration.sh`; the diffusion kernels are `gpcr bench generation`.
 
 use gpcr::cloud::PointCloud;
+use gpcr::cloud::index::SpatialIndex;
 use gpcr::cloud::io::{ReadOptions, encode_ply, parse_cloud};
 use gpcr::cloud::voxel::downsample;
 use gpcr::register::robust::{KcoreParams, RansacParams, estimate_kcore, estimate_ransac};
@@ -69,6 +70,7 @@ fn main() {
         });
         println!("downsample {} points at {voxel} m: {ms:.2} ms", cloud.len());
     }
+    neighbour_searches(&cloud);
     for (n, inliers) in [(500, 0.05), (3000, 0.05), (3000, 0.01), (5000, 0.5)] {
         let (s, t) = correspondences(n, inliers, 7);
         let p = KcoreParams { noise_bound: 0.05, ..KcoreParams::for_voxel(0.03, 7) };
@@ -85,4 +87,36 @@ fn main() {
         });
         println!("RANSAC, {n} correspondences, {:.0}% inliers: {ms:.1} ms", inliers * 100.0);
     }
+}
+
+/// The refinement's searches on the frame at its refinement resolution (2.5 cm): the nearest
+/// target point within the ICP stages' distances, for a source offset by 1.3 cm, and the 20
+/// neighbours of the GICP covariances, plainly and by the ball of three spacings.
+fn neighbour_searches(cloud: &PointCloud) {
+    let spacing = 0.025f32;
+    let target = downsample(cloud, spacing).cloud.points;
+    let index = SpatialIndex::new(&target);
+    let source: Vec<[f32; 3]> =
+        target.iter().step_by(2).map(|p| [p[0] + 0.013, p[1], p[2] - 0.004]).collect();
+    for voxels in [0.5f32, 1.0, 2.0] {
+        let r = voxels * 2.0 * spacing;
+        let ms = best_ms(5, || {
+            black_box(source.iter().filter_map(|q| index.nearest_within(q, r)).count());
+        });
+        println!(
+            "nearest within {voxels} voxels, {} queries in {} points: {ms:.2} ms",
+            source.len(),
+            target.len()
+        );
+    }
+    let plain = best_ms(5, || {
+        black_box(target.iter().map(|q| index.knn(q, 20).len()).sum::<usize>());
+    });
+    let ball = best_ms(5, || {
+        black_box(target.iter().map(|q| index.knn_near(q, 20, 3.0 * spacing).len()).sum::<usize>());
+    });
+    println!(
+        "20 nearest of each of {} points: {plain:.2} ms plainly, {ball:.2} ms by a ball first",
+        target.len()
+    );
 }

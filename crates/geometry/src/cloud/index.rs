@@ -3,6 +3,7 @@
 //! All radii are plain distances in metres here; the squared-distance convention of the
 //! underlying tree stays inside this file.
 
+use kiddo::NearestNeighbour;
 use kiddo::SquaredEuclidean;
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use std::num::NonZero;
@@ -48,13 +49,15 @@ impl SpatialIndex {
         if self.len == 0 {
             return None;
         }
-        // A radius query (a handful of points at the refinement's distances) and its minimum:
-        // cheaper than the tree's bounded n-nearest search with its heap, and unlike the
-        // unbounded nearest-one search it never leaves the radius for far queries.
+        // The tree's bounded search for one item prunes by the best distance found so far as
+        // well as by the radius; a plain radius query collects every point in the ball first
+        // (measured 2.2x slower at the refinement's widest stage, 2 voxels, and 1.2x at half a
+        // voxel; equal for queries far from every point, where nearest-one search is 50x slower).
+        let one = NonZero::new(1).expect("1 is not zero");
         self.tree
-            .within_unsorted::<SquaredEuclidean>(q, radius * radius)
+            .nearest_n_within::<SquaredEuclidean>(q, radius * radius, one, false)
             .into_iter()
-            .min_by(|a, b| a.distance.total_cmp(&b.distance).then(a.item.cmp(&b.item)))
+            .next()
             .map(|n| Neighbour { index: n.item, dist2: n.distance })
     }
 
@@ -114,6 +117,31 @@ impl SpatialIndex {
             .map(|n| Neighbour { index: n.item, dist2: n.distance })
             .collect()
     }
+
+    /// The `k` nearest points, nearest first (ties by index), found first by a radius
+    /// query of `likely_radius`: when the ball holds `k` points they are the nearest, and
+    /// collecting a ball of a few dozen beats the tree's k-nearest search (1.3-1.8x at 20
+    /// neighbours in three point spacings, `benches/geometry_kernels`). Sparser places fall back
+    /// to the plain search; the radius only sets the cost.
+    pub fn knn_near(&self, q: &[f32; 3], k: usize, likely_radius: f32) -> Vec<Neighbour> {
+        let k = k.min(self.len);
+        if k == 0 {
+            return Vec::new();
+        }
+        let mut v = self.tree.within_unsorted::<SquaredEuclidean>(q, likely_radius * likely_radius);
+        if v.len() < k {
+            return self.knn(q, k);
+        }
+        let order = |a: &NearestNeighbour<f32, u32>, b: &NearestNeighbour<f32, u32>| {
+            a.distance.total_cmp(&b.distance).then(a.item.cmp(&b.item))
+        };
+        if v.len() > k {
+            v.select_nth_unstable_by(k - 1, order);
+            v.truncate(k);
+        }
+        v.sort_unstable_by(order);
+        v.into_iter().map(|n| Neighbour { index: n.item, dist2: n.distance }).collect()
+    }
 }
 
 #[cfg(test)]
@@ -143,5 +171,42 @@ mod tests {
         assert_eq!(idx.hybrid(&q, 0.25, 3).len(), 3);
         assert_eq!(idx.nearest(&[0.0, 0.0, 0.0]).unwrap().index, 0);
         assert!(SpatialIndex::new(&[]).nearest(&q).is_none());
+    }
+
+    /// Irregular points, so that distances rarely tie and the brute-force order is the answer.
+    fn scattered(n: usize) -> Vec<[f32; 3]> {
+        (0..n)
+            .map(|i| {
+                let t = i as f32;
+                [(t * 0.618).fract(), (t * 0.414).fract(), (t * 0.732).fract() * 0.5]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_nearest_within_a_radius_is_the_brute_force_nearest() {
+        let pts = scattered(800);
+        let idx = SpatialIndex::new(&pts);
+        for (i, q) in [[0.3, 0.7, 0.2], [0.05, 0.95, 0.4], [2.0, 2.0, 2.0]].iter().enumerate() {
+            for r in [0.01f32, 0.05, 0.2, 1.0] {
+                let want = brute(&pts, q, r).first().copied();
+                assert_eq!(idx.nearest_within(q, r).map(|n| n.index), want, "query {i}, radius {r}");
+            }
+        }
+    }
+
+    #[test]
+    fn knn_near_finds_the_k_nearest_whatever_the_radius() {
+        let pts = scattered(800);
+        let idx = SpatialIndex::new(&pts);
+        let q = [0.41, 0.52, 0.23];
+        let want: Vec<u32> = brute(&pts, &q, 10.0).into_iter().take(20).collect();
+        // A ball too small (the fallback), about right, and far too large.
+        for r in [0.001f32, 0.12, 5.0] {
+            let got: Vec<u32> = idx.knn_near(&q, 20, r).iter().map(|n| n.index).collect();
+            assert_eq!(got, want, "radius {r}");
+        }
+        assert_eq!(idx.knn_near(&q, 2000, 0.1).len(), 800);
+        assert!(SpatialIndex::new(&[]).knn_near(&q, 5, 0.1).is_empty());
     }
 }

@@ -611,11 +611,15 @@ fn prepare_fine(
 ) -> (Fine, Fine) {
     let build = |d: Downsampled, is_target: bool| {
         let mut points = d.cloud.points;
+        let fine_voxel = (v as f32 * p.refine_voxel_factor).min(v as f32);
+        let mut spacing = fine_voxel;
         // The source side only feeds residuals: a regular subsample bounds the cost without
         // losing the target's density, which is what sets the precision.
         if !is_target && points.len() > p.refine_max_points {
             let step = points.len().div_ceil(p.refine_max_points.max(1));
             points = points.into_iter().step_by(step).collect();
+            // Every step-th point of a surface: step times fewer per area.
+            spacing *= (step as f32).sqrt();
         }
         let index = SpatialIndex::new(&points);
         // Normals from the refinement resolution's own neighbourhood (the descriptor rule's
@@ -630,7 +634,8 @@ fn prepare_fine(
                 target_anchor,
             )
         });
-        let covariances = (residual == Some(Residual::Gicp)).then(|| plane_covariances(&points, &index, 20));
+        let covariances =
+            (residual == Some(Residual::Gicp)).then(|| plane_covariances(&points, &index, 20, spacing));
         Fine { points, index, normals, covariances }
     };
     rayon::join(|| build(fs, false), || build(ft, true))

@@ -72,11 +72,19 @@ pub struct IcpResult {
 /// Regularised plane covariances for GICP (Segal et al.; small_gicp's "plane" rule):
 /// eigenvalues replaced by (1e-3, 1, 1), so every point is a thin disc along its surface. With
 /// orthonormal eigenvectors that is I - (1 - 1e-3) n n^T: only the normal is needed.
-pub fn plane_covariances(points: &[[f32; 3]], index: &SpatialIndex, k: usize) -> Vec<Matrix3<f64>> {
+/// `spacing` is the points' typical distance to their neighbours: it only sets the cost.
+pub fn plane_covariances(
+    points: &[[f32; 3]],
+    index: &SpatialIndex,
+    k: usize,
+    spacing: f32,
+) -> Vec<Matrix3<f64>> {
+    // On a surface sampled at `spacing`, 20 neighbours lie within about 2.5 spacings.
+    let likely = KNN_BALL_SPACINGS * spacing;
     points
         .par_iter()
         .map(|p| {
-            let nb = index.knn(p, k);
+            let nb = index.knn_near(p, k, likely);
             let (cov, n) = crate::cloud::normals::covariance(nb.iter().map(|n| points[n.index as usize]));
             if n < 3 {
                 return Matrix3::identity();
@@ -86,6 +94,10 @@ pub fn plane_covariances(points: &[[f32; 3]], index: &SpatialIndex, k: usize) ->
         })
         .collect()
 }
+
+/// The first ball tried for the covariances' neighbours, in point spacings (on a synthetic room
+/// corner 3 left 3 % of the points to the fallback for 20 neighbours, and cost less than 2.5 or 4).
+const KNN_BALL_SPACINGS: f32 = 3.0;
 
 fn v3(p: [f32; 3]) -> Vector3<f64> {
     Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
@@ -304,9 +316,9 @@ mod tests {
         let source: Vec<[f32; 3]> = target.iter().map(|p| transform_point(&inv, *p)).collect();
         let index = SpatialIndex::new(&target);
         let normals = estimate_normals(&target, &index, 0.06, 30, [1.0, 1.0, 1.0]);
-        let tc = plane_covariances(&target, &index, 20);
+        let tc = plane_covariances(&target, &index, 20, 0.025);
         let sidx = SpatialIndex::new(&source);
-        let sc = plane_covariances(&source, &sidx, 20);
+        let sc = plane_covariances(&source, &sidx, 20, 0.025);
         let tgt =
             RefineTarget { points: &target, normals: Some(&normals), covariances: Some(&tc), index: &index };
         for method in [Residual::PointToPlane, Residual::Gicp] {

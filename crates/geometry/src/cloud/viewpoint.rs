@@ -12,6 +12,7 @@
 
 use super::normals::covariance;
 use nalgebra::{SymmetricEigen, Vector3};
+use rayon::prelude::*;
 
 /// A pinhole view has all its bearings within this angle of their mean (depth cameras: 30-60
 /// degrees half-diagonal); farther spreads are no single pinhole view from there.
@@ -284,21 +285,24 @@ fn search(
     // edges, corners) at three distances. Axis-only starts missed sensors that look along a
     // diagonal of the room (28 of 72 7-Scenes frames under random poses).
     let axes = &frame.axes;
-    let mut starts: Vec<(Vector3<f64>, Occlusion)> = Vec::new();
-    for (a, b, c) in cube_directions() {
-        let dir = (axes[0] * a + axes[1] * b + axes[2] * c).normalize();
-        for f in [0.4, 0.8, 1.5] {
-            let o = frame.centroid + dir * (f * frame.extent);
-            if let Some(s) = score(&o) {
-                starts.push((o, s));
-            }
-        }
-    }
+    let origins: Vec<Vector3<f64>> = cube_directions()
+        .flat_map(|(a, b, c)| {
+            let dir = (axes[0] * a + axes[1] * b + axes[2] * c).normalize();
+            [0.4, 0.8, 1.5].map(|f| frame.centroid + dir * (f * frame.extent))
+        })
+        .collect();
+    // In parallel, in a fixed order: the two clouds of a pair search side by side, and a
+    // smaller one no longer leaves a core idle while the larger finishes.
+    let mut starts: Vec<(Vector3<f64>, Occlusion)> =
+        origins.into_par_iter().filter_map(|o| score(&o).map(|s| (o, s))).collect();
     starts.sort_by(|a, b| a.1.cost().total_cmp(&b.1.cost()));
     starts.truncate(4);
+    let refined: Vec<(Vector3<f64>, Occlusion)> = starts
+        .into_par_iter()
+        .map(|(o, s)| pattern_search(&score, axes, o, s, 0.25 * frame.extent, spacing, 120))
+        .collect();
     let mut best: Option<(Vector3<f64>, Occlusion)> = None;
-    for (o, s) in starts {
-        let (o, s) = pattern_search(&score, axes, o, s, 0.25 * frame.extent, spacing, 120);
+    for (o, s) in refined {
         if best.as_ref().is_none_or(|b| s.cost() < b.1.cost()) {
             best = Some((o, s));
         }
@@ -318,15 +322,24 @@ fn pattern_search(
     evaluations: usize,
 ) -> (Vector3<f64>, Occlusion) {
     let mut spent = 0;
+    // The point the search last moved away from: a step back lands on it again, and it cost
+    // more than where the search stands (it moved only to lower the cost), so it is not
+    // rendered again (13 % of the pattern searches' renderings on 3DMatch fragments); the same
+    // path and result.
+    let mut left: Option<Vector3<f64>> = None;
     while step >= min_step && spent < evaluations {
         let mut moved = false;
         for axis in axes {
             for sign in [1.0, -1.0] {
                 let q = o + axis * (sign * step);
                 spent += 1;
+                if left.is_some_and(|l| (l - q).norm() <= 1e-9 * step) {
+                    continue;
+                }
                 if let Some(t) = score(&q)
                     && t.cost() < s.cost()
                 {
+                    left = Some(o);
                     (o, s, moved) = (q, t, true);
                 }
             }

@@ -1,7 +1,8 @@
 //! Timings of the geometry's inner pieces on fixed synthetic inputs (what the removed
 //! timing-only tests printed): binary PLY parsing, voxel downsampling, the neighbour searches of
-//! the refinement and the two robust estimators. `cargo bench --bench geometry_kernels`. Whole registrations against the peers,
-//! side by side, are `bench/registration.sh`; the diffusion kernels are `gpcr bench generation`.
+//! the refinement and the two robust estimators. `cargo bench --bench geometry_kernels`. Whole
+//! registrations against the peers, side by side, are `bench/registration.sh`; the diffusion
+//! kernels are `gpcr bench generation`.
 
 use gpcr::cloud::PointCloud;
 use gpcr::cloud::index::SpatialIndex;

@@ -3,7 +3,7 @@
 
 use super::Transform;
 use super::params::{Method, RegistrationParams};
-use super::quality::pose_difference;
+use super::poses::pose_difference;
 use super::refine::{IcpParams, RefineMethod, RefineTarget, Residual, refine};
 use super::result::{Candidate, Estimator, matrix_rows};
 use super::robust::{self, Estimate, Failure, KcoreParams, RansacParams};

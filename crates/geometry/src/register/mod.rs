@@ -8,6 +8,7 @@ pub mod hypotheses;
 pub mod matching;
 pub mod params;
 pub mod pipeline;
+pub mod poses;
 pub mod quality;
 pub mod refine;
 pub mod refine_plan;

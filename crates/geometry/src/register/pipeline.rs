@@ -9,13 +9,14 @@ use super::freespace::FreeSpaceScene;
 use super::hypotheses;
 use super::matching::{Features, Match, nearest_table, select_matches};
 use super::params::RegistrationParams;
+use super::poses::Positions;
 use super::quality::{self, Verdict};
 use super::refine::{RefineTarget, Residual, plane_covariances};
 use super::refine_plan;
 use super::result::{
     Candidate, CloudSummary, RegistrationResult, SupportingPair, Timings, from_matrix_rows, matrix_rows,
 };
-use super::selection::{self, Fallback, Pool};
+use super::selection::{self, Fallback};
 use super::sensing::{self, Sensing};
 use super::sets::MatchSetLabel;
 use super::slide;
@@ -194,11 +195,8 @@ pub struct MatchSet {
     pub matches: Vec<Match>,
 }
 
-/// A match set's correspondences as positions: source points, target points.
-pub(crate) type OwnedPositions = (Vec<[f32; 3]>, Vec<[f32; 3]>);
-
 impl MatchSet {
-    fn positions(&self, pair: &PreparedPair) -> OwnedPositions {
+    fn positions(&self, pair: &PreparedPair) -> Positions {
         let s = &pair.source.down.cloud.points;
         let t = &pair.target.down.cloud.points;
         (
@@ -329,7 +327,7 @@ pub fn finish(
 ) -> Result<(RegistrationResult, Option<Fallback>)> {
     let v = pair.voxel.voxel as f64;
     let inlier_dist = p.inlier_factor * v;
-    let positions: Vec<OwnedPositions> = sets.iter().map(|s| s.positions(&pair)).collect();
+    let positions: Vec<Positions> = sets.iter().map(|s| s.positions(&pair)).collect();
 
     obs.stage(Stage::Estimating);
     let proposals = timed(&mut pair.timings.estimation, || {
@@ -463,10 +461,7 @@ pub fn finish(
                             p,
                         );
                     }
-                    let sets_xyz: Vec<quality::SetPositions> = set_of
-                        .iter()
-                        .map(|&k| (positions[k].0.as_slice(), positions[k].1.as_slice()))
-                        .collect();
+                    let sets_xyz: Vec<&Positions> = set_of.iter().map(|&k| &positions[k]).collect();
                     verdict = Some(quality::judge(
                         &candidates,
                         &finals,
@@ -584,7 +579,7 @@ pub fn finish(
 
 /// Every set's correspondences as positions (pairs repeated across sets kept once): the common
 /// evidence the fallback rule counts inliers on.
-fn common_pool(s: &[[f32; 3]], t: &[[f32; 3]], sets: &[MatchSet]) -> Pool {
+fn common_pool(s: &[[f32; 3]], t: &[[f32; 3]], sets: &[MatchSet]) -> Positions {
     let mut seen = rustc_hash::FxHashSet::default();
     let mut out = (Vec::new(), Vec::new());
     for m in sets.iter().flat_map(|set| &set.matches) {

@@ -1,15 +1,16 @@
 //! The verdict: pick the best candidate and decide, with a reason, whether to trust it.
 //! A failed registration still returns the best transform found, but never as a success.
 
+use super::Transform;
 use super::constraint::TranslationConstraint;
 use super::params::RegistrationParams;
+use super::poses::{Positions, inliers_under};
 use super::refine_plan::RefineEffect;
 use super::result::{Candidate, Estimator};
-use super::selection::{best, disagree, rank_key, reaches_floor};
+use super::selection::{agrees_strongly, best, disagree, inlier_floor, rank_key, reaches_floor};
 use super::visibility::Visibility;
-use super::{Transform, transform_point};
 use crate::cloud::normals::covariance;
-use nalgebra::{Rotation3, SymmetricEigen};
+use nalgebra::SymmetricEigen;
 
 pub struct Verdict {
     /// Index of the chosen candidate (None when no estimator produced one).
@@ -27,50 +28,13 @@ pub struct Verdict {
     pub effect: Option<RefineEffect>,
 }
 
-/// Rotation angle (degrees) between two transforms and how far apart they put `pivot`, a
-/// physical point of the source's scene (where its sensor stood: [`super::sensing::Sensing::anchor`]),
-/// not its coordinate origin: the same two poses then differ by the same distance in whatever
-/// frame the clouds come (with an origin 5 m away, 1 degree alone would read as 8.7 cm).
-pub fn pose_difference(a: &Transform, b: &Transform, pivot: [f32; 3]) -> (f64, f64) {
-    let d = a.try_inverse().unwrap_or_else(Transform::identity) * b;
-    let r = Rotation3::from_matrix(&d.fixed_view::<3, 3>(0, 0).into_owned());
-    let (qa, qb) = (transform_point(a, pivot), transform_point(b, pivot));
-    let t = ((qa[0] - qb[0]).powi(2) + (qa[1] - qb[1]).powi(2) + (qa[2] - qb[2]).powi(2)).sqrt();
-    (r.angle().to_degrees(), t as f64)
-}
-
-pub fn inliers_under(t: &Transform, sx: &[[f32; 3]], tx: &[[f32; 3]], dist: f64) -> Vec<usize> {
-    let d2 = (dist * dist) as f32;
-    (0..sx.len())
-        .filter(|&i| {
-            let q = transform_point(t, sx[i]);
-            let b = tx[i];
-            (q[0] - b[0]).powi(2) + (q[1] - b[1]).powi(2) + (q[2] - b[2]).powi(2) <= d2
-        })
-        .collect()
-}
-
-/// Supporting matches a pose needs to be called a success: fewer when the free-space check
-/// agrees strongly (independent evidence; low-overlap pairs rarely keep a dozen right matches).
-pub fn inlier_floor(visibility: Option<&Visibility>, p: &RegistrationParams) -> usize {
-    if agrees_strongly(visibility, p) { p.min_inliers_with_visibility } else { p.min_inliers }
-}
-
-/// Whether the free-space check agrees strongly enough to count as independent evidence.
-fn agrees_strongly(visibility: Option<&Visibility>, p: &RegistrationParams) -> bool {
-    visibility.is_some_and(|v| v.ratio >= p.strong_visibility_ratio)
-}
-
-/// One match set's correspondences as positions: source points, target points.
-pub type SetPositions<'a> = (&'a [[f32; 3]], &'a [[f32; 3]]);
-
 /// Choose the best candidate, refine it with `polish`, and decide whether to trust it.
 #[allow(clippy::too_many_arguments)]
 pub fn judge(
     candidates: &[Candidate],
     finals: &[Option<Transform>],
     polish: impl FnOnce(&Transform) -> Polished,
-    positions: &[SetPositions],
+    positions: &[&Positions],
     inlier_dist: f64,
     pivot: [f32; 3],
     voxel: f64,
@@ -96,7 +60,7 @@ pub fn judge(
         };
     };
     let c = &candidates[best];
-    let (sx, tx) = positions[best];
+    let (sx, tx) = (&positions[best].0, &positions[best].1);
     let start = finals[best].expect("filtered above");
     let fin = polish(&start);
     let (moved, moved_deg, moved_dist) = disagree(&start, &fin.transform, pivot, voxel, p);
@@ -357,13 +321,13 @@ mod tests {
                 best_view_visibility,
             }
         };
-        let positions: [SetPositions; 1] = [(src, tgt)];
+        let set: Positions = (src.to_vec(), tgt.to_vec());
         let inlier_dist = p.inlier_factor * VOXEL;
         judge(
             &[estimate()],
             &[Some(Transform::identity())],
             polish,
-            &positions,
+            &[&set],
             inlier_dist,
             [1.0, 1.0, 1.5],
             VOXEL,
@@ -458,9 +422,9 @@ mod tests {
                 best_view_visibility: None,
             };
             let c = [right.clone(), Candidate { inliers: slide_inliers, ..slide.clone() }];
-            let positions: [SetPositions; 2] = [(&src, &tgt), (&src, &tgt)];
+            let set: Positions = (src.clone(), tgt.clone());
             let finals = [Some(Transform::identity()), Some(moved)];
-            judge(&c, &finals, polish, &positions, p.inlier_factor * VOXEL, [1.0, 1.0, 1.5], VOXEL, &p)
+            judge(&c, &finals, polish, &[&set, &set], p.inlier_factor * VOXEL, [1.0, 1.0, 1.5], VOXEL, &p)
         };
         let v = run(8);
         assert_eq!(v.candidate, Some(0));

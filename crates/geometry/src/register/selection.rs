@@ -9,9 +9,22 @@
 use super::Transform;
 use super::freespace::SearchOutcome;
 use super::params::RegistrationParams;
-use super::quality::{inlier_floor, inliers_under, pose_difference};
+use super::poses::{Positions, inliers_under, pose_difference};
 use super::result::{Candidate, Estimator, from_matrix_rows};
 use super::sets::MatchSetLabel;
+use super::visibility::Visibility;
+
+/// Supporting matches a pose needs to be called a success: fewer when the free-space check
+/// agrees strongly (independent evidence; low-overlap pairs rarely keep a dozen right matches).
+/// The verdict's floor, kept with the ranking, which puts candidates below it last.
+pub fn inlier_floor(visibility: Option<&Visibility>, p: &RegistrationParams) -> usize {
+    if agrees_strongly(visibility, p) { p.min_inliers_with_visibility } else { p.min_inliers }
+}
+
+/// Whether the free-space check agrees strongly enough to count as independent evidence.
+pub fn agrees_strongly(visibility: Option<&Visibility>, p: &RegistrationParams) -> bool {
+    visibility.is_some_and(|v| v.ratio >= p.strong_visibility_ratio)
+}
 
 /// How candidates are ranked: by the free-space score when the check ran, else by overlap
 /// weighted by support, fitness x sqrt(estimator inliers) (then fitness, then inliers).
@@ -94,9 +107,6 @@ pub fn withdraw_slid(
     }
 }
 
-/// Correspondences as positions: source points, target points.
-pub type Pool = (Vec<[f32; 3]>, Vec<[f32; 3]>);
-
 /// What the fallback rule decided: which candidates may win, whether it overruled a fused
 /// estimate, and why.
 pub struct Fallback {
@@ -113,7 +123,7 @@ pub struct Fallback {
 /// anyway: the fused estimate stands (measured on the 7-Scenes gap-100 suite).
 pub fn fallback(
     c: &[Candidate],
-    pool: &Pool,
+    pool: &Positions,
     pivot: [f32; 3],
     voxel: f64,
     p: &RegistrationParams,
@@ -172,7 +182,6 @@ mod tests {
     use super::*;
     use crate::register::result::{Estimator, matrix_rows};
     use crate::register::sets::FusionStrategy;
-    use crate::register::visibility::Visibility;
 
     const NOISY_AND: MatchSetLabel =
         MatchSetLabel::Fused { strategy: FusionStrategy::NoisyAnd, backend: None };
@@ -197,7 +206,7 @@ mod tests {
     }
 
     /// A pool of 30 correspondences: 20 explained by the identity, 10 by a 1 m shift in x.
-    fn pool() -> Pool {
+    fn pool() -> Positions {
         let src: Vec<[f32; 3]> = (0..30).map(|i| [i as f32 * 0.1, 0.0, 2.0]).collect();
         let tgt =
             src.iter().enumerate().map(|(i, p)| if i < 20 { *p } else { [p[0] + 1.0, p[1], p[2]] }).collect();

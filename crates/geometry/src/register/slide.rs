@@ -5,8 +5,7 @@ use super::Transform;
 use super::freespace::FreeSpaceScene;
 use super::hypotheses;
 use super::params::RegistrationParams;
-use super::pipeline::OwnedPositions;
-use super::quality;
+use super::poses::{Positions, inliers_under};
 use super::refine::RefineTarget;
 use super::result::{Candidate, Estimator};
 use super::selection;
@@ -18,7 +17,7 @@ pub struct SearchContext<'a> {
     pub scene: &'a FreeSpaceScene,
     pub source: &'a [[f32; 3]],
     pub target: &'a RefineTarget<'a>,
-    /// Where pose differences are measured ([`super::quality::pivot`]).
+    /// Where pose differences are measured ([`super::poses::pose_difference`]).
     pub pivot: [f32; 3],
 }
 
@@ -34,7 +33,7 @@ pub fn slide_back(
     candidates: &mut Vec<Candidate>,
     finals: &mut Vec<Option<Transform>>,
     set_of: &mut Vec<usize>,
-    positions: &[OwnedPositions],
+    positions: &[Positions],
     visibility: Option<&VisibilityCheck>,
     v: f64,
     p: &RegistrationParams,
@@ -81,7 +80,7 @@ pub fn slide_back(
         let icp = hypotheses::coarse_icp(v, p);
         let (c, t) = hypotheses::polish_pose(&moved, ctx.source, ctx.target, visibility, &icp);
         let (sx, tx) = &positions[set_of[lead]];
-        let inliers = quality::inliers_under(&t, sx, tx, p.inlier_factor * v).len();
+        let inliers = inliers_under(&t, sx, tx, p.inlier_factor * v).len();
         let mut stats = report;
         stats["replaces"] = lead.into();
         candidates.push(Candidate {

@@ -18,7 +18,8 @@ pub struct RequestOptions {
     /// "auto", "kcore", "ransac" or "seed_cliques".
     #[schema(value_type = Option<String>)]
     pub method: Option<Method>,
-    /// "gicp", "point_to_plane" or "none".
+    /// "auto" (GICP on sensor frames, point-to-plane on fused clouds), "gicp", "point_to_plane"
+    /// or "none"; absent: the server's default (`capabilities.defaults` in `/readyz`).
     #[schema(value_type = Option<String>)]
     pub refine: Option<RefineMethod>,
     pub seed: Option<u64>,

@@ -258,12 +258,12 @@ pub fn prepare(
     let v = voxel.voxel;
 
     obs.stage(Stage::Downsampling);
-    let fine_voxel = v * p.refine_voxel_factor;
+    let fine_voxel = refinement_voxel(v, p);
     // The descriptor resolution is derived from the refinement resolution (weighted by counts):
     // one pass over the full clouds instead of two.
     let ((ds, fs), (dt, ft)) = timed(&mut tm.downsample, || {
         let both = |c: &PointCloud| {
-            let fine = downsample(c, fine_voxel.min(v));
+            let fine = downsample(c, fine_voxel);
             (downsample_again(&fine, v), fine)
         };
         rayon::join(|| both(source), || both(target))
@@ -275,7 +275,7 @@ pub fn prepare(
 
     obs.stage(Stage::Normals);
     let sensing = timed(&mut tm.normals, || {
-        sensing::sense((source, target), (&fs.cloud.points, &ft.cloud.points), fine_voxel.min(v) as f64, p)
+        sensing::sense((source, target), (&fs.cloud.points, &ft.cloud.points), fine_voxel as f64, p)
     });
     let (sp, tp) = timed(&mut tm.normals, || {
         let idx = |d: &Downsampled| SpatialIndex::new(&d.cloud.points);
@@ -595,6 +595,11 @@ fn empty_downsampled() -> Downsampled {
     Downsampled { cloud: PointCloud::default(), representative: vec![], counts: vec![] }
 }
 
+/// The refinement resolution's voxel for descriptor voxel `v`: never coarser than `v`.
+fn refinement_voxel(v: f32, p: &RegistrationParams) -> f32 {
+    (v * p.refine_voxel_factor).min(v)
+}
+
 /// Refinement-resolution clouds with what the refinement method needs.
 fn prepare_fine(
     fs: Downsampled,
@@ -606,8 +611,7 @@ fn prepare_fine(
 ) -> (Fine, Fine) {
     let build = |d: Downsampled, is_target: bool| {
         let mut points = d.cloud.points;
-        let fine_voxel = (v as f32 * p.refine_voxel_factor).min(v as f32);
-        let mut spacing = fine_voxel;
+        let mut spacing = refinement_voxel(v as f32, p);
         // The source side only feeds residuals: a regular subsample bounds the cost without
         // losing the target's density, which is what sets the precision.
         if !is_target && points.len() > p.refine_max_points {

@@ -10,6 +10,7 @@ use gpcr::features::sets::{dense_sets, keypoint_set};
 use gpcr::features::{FusionOptions, ImageBackend};
 use gpcr::register::params::RegistrationParams;
 use gpcr::register::pipeline::{Quiet, geometric_matches, prepare};
+use gpcr::register::stats::SetStats;
 use gpcr::register::transform_point;
 
 fn main() {
@@ -44,7 +45,7 @@ fn match_set_precision(dir: &str) {
         let mut pp = prepare(&s, &t, &p, &Quiet).unwrap();
         let geo = geometric_matches(&mut pp, &p);
         let (vs, vt) = colour_views(&pair, &s, &t);
-        let mut sets = vec![(geo, serde_json::Value::Null)];
+        let mut sets = vec![(geo, SetStats::Geometry)];
         for &b in &o.image_features {
             if b == ImageBackend::Keypoints {
                 sets.push(keypoint_set(&pp, &vs, &vt, &o, 0));
@@ -72,7 +73,10 @@ fn match_set_precision(dir: &str) {
                 " {}: {right}/{} {}",
                 set.label,
                 set.matches.len(),
-                if stats.is_null() { String::new() } else { stats.to_string() }
+                match stats {
+                    SetStats::Geometry => String::new(),
+                    other => serde_json::to_string(other).unwrap_or_default(),
+                }
             );
         }
         println!("{line}");
@@ -120,10 +124,10 @@ fn descriptor_ranks(dir: &str) {
                 Some((i, n.index as usize))
             })
             .collect();
-        let (is, it, _, _, _) =
-            lifted_image_features(&pp, &vs, &vt, ImageBackend::Color, &o, &Default::default())
-                .unwrap()
-                .unwrap();
+        let lifted = lifted_image_features(&pp, &vs, &vt, ImageBackend::Color, &o, &Default::default())
+            .unwrap()
+            .unwrap();
+        let (is, it) = (lifted.source, lifted.target);
         let geo = ranks(&pp.source.features, &pp.target.features, &truth);
         let image = ranks(&is, &it, &truth);
         let cat = ranks(&concat(&pp.source.features, &is, w), &concat(&pp.target.features, &it, w), &truth);

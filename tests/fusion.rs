@@ -142,7 +142,7 @@ fn without_colour_auto_is_exactly_geometry() {
     assert!(f.why.contains("no colour for both views"), "{}", f.why);
     assert_eq!(
         (f.winner, serde_json::to_value(&f).unwrap()["strategy"].clone()),
-        (MatchSetLabel::Geometry, "none".into())
+        (MatchSetLabel::Geometry, serde_json::json!([]))
     );
     // Asking for colour explicitly is refused at planning, saying what is missing.
     let o = RequestOptions { image_source: Some(ImageSource::Color), ..Default::default() };
@@ -196,7 +196,7 @@ fn cli_register_takes_fusion_flags_and_reports_them() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let f = &doc["result"]["fusion"];
-    assert_eq!(f["strategy"], "concat");
+    assert_eq!(f["strategy"], serde_json::json!(["concat"]));
     assert_eq!(f["backends"][0], "color");
     assert!(f["sets"].as_array().unwrap().iter().any(|s| s["label"] == "concat"));
     // XYZ-RGB output: the points carry their images' colours, not the two tints.
@@ -256,7 +256,7 @@ fn cli_eval_uses_the_pair_colour_images() {
     for line in std::fs::read_to_string(&results).unwrap().lines() {
         let r: serde_json::Value = serde_json::from_str(line).unwrap();
         assert_eq!(r["fusion"]["source_view"], "uploaded_image", "{line}");
-        assert_eq!(r["fusion"]["strategy"], "noisy_and");
+        assert_eq!(r["fusion"]["strategy"], serde_json::json!(["noisy_and"]), "{line}");
         assert!(r["match_set"].is_string());
     }
 }

@@ -108,7 +108,7 @@ fn a_pair_ransac_misses_is_found_by_a_later_seeded_round() {
     assert!(r.estimation_rounds > 1, "{}", r.estimation_rounds);
     // Each candidate reports the seed it was drawn with; the later rounds' differ from the first.
     let seeds: std::collections::BTreeSet<u64> =
-        r.candidates.iter().filter_map(|c| c.stats.get("params")?.get("seed")?.as_u64()).collect();
+        r.candidates.iter().filter_map(|c| c.stats.estimate.as_ref()?.seed()).collect();
     assert!(seeds.len() >= 2 && seeds.contains(&0), "{seeds:?}");
 }
 

@@ -14,6 +14,7 @@ use crate::register::pipeline::{Observer, Stage, finish, geometric_matches, prep
 use crate::register::result::{
     FusionChoice, FusionSet, ImageOrigin, ImageSourceUsed, RegistrationResult, from_matrix_rows,
 };
+use crate::register::stats::SetStats;
 use crate::request::ImageName;
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -153,7 +154,7 @@ impl Registrar {
         let mut sets_report = vec![FusionSet {
             label: geometry.label,
             matches: geometry.matches.len(),
-            stats: serde_json::Value::Null,
+            stats: SetStats::Geometry,
         }];
         let mut backends = Vec::new();
         let mut sets = vec![geometry];

@@ -2,13 +2,15 @@
 //! point-to-plane pass and scored, so the verdict can choose among them.
 
 use super::Transform;
+use super::contenders::Contender;
 use super::params::{Method, RegistrationParams};
 use super::poses::pose_difference;
 use super::refine::{IcpParams, RefineMethod, RefineTarget, Residual, refine};
-use super::result::{Candidate, Estimator, matrix_rows};
+use super::result::Estimator;
 use super::robust::{self, Estimate, Failure, KcoreParams, RansacParams};
 use super::sets::MatchSetLabel;
-use super::visibility::VisibilityCheck;
+use super::stats::CandidateStats;
+use super::visibility::{Visibility, VisibilityCheck};
 use crate::cloud::centroid;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -138,49 +140,30 @@ fn dedupe(all: Vec<Proposal>, known: &[Transform], pivot: [f32; 3], inlier_dist:
 }
 
 /// Polish every proposal at the descriptor resolution and score it (fitness, and the
-/// free-space check when both clouds have a camera). Returns candidates in proposal order and
-/// the polished transforms (`None` for failed proposals).
-pub fn polish(
-    proposals: Vec<Proposal>,
+/// free-space check when both clouds have a camera): one contender each, in proposal order,
+/// failed proposals kept with their error. `proposals` are tagged with their match set's index
+/// into `labels`.
+pub fn score_all(
+    proposals: Vec<(usize, Proposal)>,
+    labels: &[MatchSetLabel],
     source_points: &[[f32; 3]],
     target: &RefineTarget,
     visibility: Option<&VisibilityCheck>,
     voxel: f64,
     p: &RegistrationParams,
-) -> (Vec<Candidate>, Vec<Option<Transform>>) {
+) -> Vec<Contender> {
     let icp = coarse_icp(voxel, p);
     proposals
         .into_par_iter()
-        .map(|prop| match prop.outcome {
+        .map(|(set, prop)| match prop.outcome {
             Ok(e) => {
-                let (c, t) = polish_pose(&e.transform, source_points, target, visibility, &icp);
-                let c = Candidate {
-                    estimator: prop.estimator,
-                    inliers: e.inliers.len(),
-                    seconds: prop.seconds,
-                    stats: e.stats,
-                    ..c
-                };
-                (c, Some(t))
+                let scored = score_pose(&e.transform, source_points, target, visibility, &icp);
+                let stats = CandidateStats { estimate: Some(e.stats), ..Default::default() };
+                scored.contender(prop.estimator, set, labels[set], e.inliers.len(), prop.seconds, stats)
             }
-            Err(f) => {
-                let c = Candidate {
-                    estimator: prop.estimator,
-                    match_set: MatchSetLabel::Geometry,
-                    ok: false,
-                    error: Some(f.to_string()),
-                    inliers: 0,
-                    fitness: 0.0,
-                    inlier_rmse: 0.0,
-                    visibility: None,
-                    seconds: prop.seconds,
-                    stats: serde_json::Value::Null,
-                    transform: matrix_rows(&Transform::identity()),
-                };
-                (c, None)
-            }
+            Err(f) => Contender::failed(prop.estimator, set, labels[set], f.to_string(), prop.seconds),
         })
-        .unzip()
+        .collect()
 }
 
 /// The per-candidate refinement: a short point-to-plane pass at the descriptor resolution.
@@ -194,31 +177,53 @@ pub fn coarse_icp(voxel: f64, p: &RegistrationParams) -> IcpParams {
     }
 }
 
-/// Polish one pose and score it: a geometry candidate whose estimator fields (estimator,
-/// inliers, seconds, stats) the caller fills in.
-pub fn polish_pose(
+/// One pose after the per-candidate polish, with its scores.
+pub struct Scored {
+    pub pose: Transform,
+    pub fitness: f64,
+    pub inlier_rmse: f64,
+    pub visibility: Option<Visibility>,
+}
+
+impl Scored {
+    /// The competing record of this pose, with what proposed it.
+    pub fn contender(
+        self,
+        estimator: Estimator,
+        set: usize,
+        label: MatchSetLabel,
+        inliers: usize,
+        seconds: f64,
+        stats: CandidateStats,
+    ) -> Contender {
+        Contender {
+            estimator,
+            set,
+            label,
+            pose: Some(self.pose),
+            competing: true,
+            error: None,
+            inliers,
+            fitness: self.fitness,
+            inlier_rmse: self.inlier_rmse,
+            visibility: self.visibility,
+            seconds,
+            stats,
+        }
+    }
+}
+
+/// Polish one pose and score it.
+pub fn score_pose(
     pose: &Transform,
     source_points: &[[f32; 3]],
     target: &RefineTarget,
     visibility: Option<&VisibilityCheck>,
     icp: &IcpParams,
-) -> (Candidate, Transform) {
+) -> Scored {
     let r = refine(source_points, None, target, pose, icp);
-    let vis = visibility.map(|v| v.check(&r.transform));
-    let c = Candidate {
-        estimator: Estimator::None,
-        match_set: MatchSetLabel::Geometry,
-        ok: true,
-        error: None,
-        inliers: 0,
-        fitness: r.fitness,
-        inlier_rmse: r.inlier_rmse,
-        visibility: vis,
-        seconds: 0.0,
-        stats: serde_json::Value::Null,
-        transform: matrix_rows(&r.transform),
-    };
-    (c, r.transform)
+    let visibility = visibility.map(|v| v.check(&r.transform));
+    Scored { pose: r.transform, fitness: r.fitness, inlier_rmse: r.inlier_rmse, visibility }
 }
 
 #[cfg(test)]
@@ -273,10 +278,7 @@ mod tests {
         // Unknown poses: the round runs RANSAC with its own seed and finds the pose again.
         let again = propose_again(&sx, &tx, 0.05, &p, 1, &[]);
         assert!(found(&again) && again.iter().all(|x| x.estimator == Estimator::Ransac));
-        let seeds: Vec<u64> = again
-            .iter()
-            .filter_map(|x| x.outcome.as_ref().ok()?.stats.get("params")?.get("seed")?.as_u64())
-            .collect();
+        let seeds: Vec<u64> = again.iter().filter_map(|x| x.outcome.as_ref().ok()?.stats.seed()).collect();
         assert!(!seeds.is_empty() && seeds.iter().all(|&s| s == round_seed(p.seed, 1)), "{seeds:?}");
         // Known: the round does not offer it a second time.
         assert!(!found(&propose_again(&sx, &tx, 0.05, &p, 1, &[pose])));

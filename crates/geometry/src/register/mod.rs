@@ -1,7 +1,10 @@
 //! Geometric registration: descriptors, matching, robust estimation, refinement, verdict.
 
 pub mod constraint;
+pub mod contenders;
+pub mod contest;
 pub mod final_polish;
+pub mod fine;
 pub mod fpfh;
 pub mod freespace;
 pub mod hypotheses;
@@ -9,15 +12,18 @@ pub mod matching;
 pub mod params;
 pub mod pipeline;
 pub mod poses;
+pub mod prepared;
 pub mod quality;
 pub mod refine;
 pub mod refine_plan;
+pub mod report;
 pub mod result;
 pub mod robust;
 pub mod selection;
 pub mod sensing;
 pub mod sets;
 pub mod slide;
+pub mod stats;
 pub mod visibility;
 
 use nalgebra::Matrix4;

@@ -3,10 +3,11 @@
 
 use super::Transform;
 use super::constraint::TranslationConstraint;
+use super::contenders::Contender;
 use super::params::RegistrationParams;
 use super::poses::{Positions, inliers_under};
 use super::refine_plan::RefineEffect;
-use super::result::{Candidate, Estimator};
+use super::result::Estimator;
 use super::selection::{agrees_strongly, best, disagree, inlier_floor, rank_key, reaches_floor};
 use super::visibility::Visibility;
 use crate::cloud::normals::covariance;
@@ -28,19 +29,19 @@ pub struct Verdict {
     pub effect: Option<RefineEffect>,
 }
 
-/// Choose the best candidate, refine it with `polish`, and decide whether to trust it.
-#[allow(clippy::too_many_arguments)]
+/// Choose the best admissible candidate, refine it with `polish`, and decide whether to trust
+/// it. `sets` holds each match set's correspondences (a candidate's inliers are counted on its
+/// own set's).
 pub fn judge(
-    candidates: &[Candidate],
-    finals: &[Option<Transform>],
+    candidates: &[Contender],
     polish: impl FnOnce(&Transform) -> Polished,
-    positions: &[&Positions],
-    inlier_dist: f64,
+    sets: &[Positions],
     pivot: [f32; 3],
     voxel: f64,
     p: &RegistrationParams,
 ) -> Verdict {
-    let Some(best) = best(candidates, p, |i| finals[i].is_some()) else {
+    let inlier_dist = p.inlier_factor * voxel;
+    let Some(best) = best(candidates, p, |i| candidates[i].admissible().is_some()) else {
         let why: Vec<String> = candidates
             .iter()
             .map(|c| format!("{}: {}", c.estimator, c.error.as_deref().unwrap_or("failed")))
@@ -60,8 +61,8 @@ pub fn judge(
         };
     };
     let c = &candidates[best];
-    let (sx, tx) = (&positions[best].0, &positions[best].1);
-    let start = finals[best].expect("filtered above");
+    let (sx, tx) = (&sets[c.set].0, &sets[c.set].1);
+    let start = *c.admissible().expect("filtered above");
     let fin = polish(&start);
     let (moved, moved_deg, moved_dist) = disagree(&start, &fin.transform, pivot, voxel, p);
     let t = fin.transform;
@@ -154,7 +155,7 @@ pub fn judge(
             p.max_hidden_per_agreeing
         ))
     } else {
-        disagreement(candidates, finals, best, pivot, voxel, p)
+        disagreement(candidates, best, pivot, voxel, p)
     };
     Verdict {
         candidate: Some(best),
@@ -223,18 +224,17 @@ fn degenerate(inliers: &[usize], sx: &[[f32; 3]], voxel: f64) -> Option<String> 
 /// When another candidate with a clearly different pose explains the data about as well as the
 /// chosen one, nothing says which one is right.
 fn disagreement(
-    candidates: &[Candidate],
-    finals: &[Option<Transform>],
+    candidates: &[Contender],
     best: usize,
     pivot: [f32; 3],
     voxel: f64,
     p: &RegistrationParams,
 ) -> Option<String> {
-    let tb = finals[best]?;
+    let tb = *candidates[best].admissible()?;
     let kb = rank_key(&candidates[best]).0;
     let floor_b = reaches_floor(&candidates[best], p);
-    for (i, f) in finals.iter().enumerate() {
-        let Some(ti) = f else { continue };
+    for (i, c) in candidates.iter().enumerate() {
+        let Some(ti) = c.admissible() else { continue };
         if i == best {
             continue;
         }
@@ -274,24 +274,20 @@ mod tests {
         (src, tgt)
     }
 
-    fn estimate() -> Candidate {
-        Candidate {
+    fn estimate() -> Contender {
+        Contender {
             estimator: Estimator::Kcore,
-            match_set: MatchSetLabel::Geometry,
-            ok: true,
+            set: 0,
+            label: MatchSetLabel::Geometry,
+            pose: Some(Transform::identity()),
+            competing: true,
             error: None,
             inliers: 50,
             fitness: 0.5,
             inlier_rmse: 0.02,
             visibility: None,
             seconds: 0.0,
-            stats: serde_json::json!({}),
-            transform: [
-                [1.0, 0.0, 0.0, 0.0],
-                [0.0, 1.0, 0.0, 0.0],
-                [0.0, 0.0, 1.0, 0.0],
-                [0.0, 0.0, 0.0, 1.0],
-            ],
+            stats: Default::default(),
         }
     }
 
@@ -322,17 +318,7 @@ mod tests {
             }
         };
         let set: Positions = (src.to_vec(), tgt.to_vec());
-        let inlier_dist = p.inlier_factor * VOXEL;
-        judge(
-            &[estimate()],
-            &[Some(Transform::identity())],
-            polish,
-            &[&set],
-            inlier_dist,
-            [1.0, 1.0, 1.5],
-            VOXEL,
-            &p,
-        )
+        judge(&[estimate()], polish, &[set], [1.0, 1.0, 1.5], VOXEL, &p)
     }
 
     /// A free-space check's counts, with its ratio and score as the check computes them.
@@ -402,14 +388,14 @@ mod tests {
         // score 1240) that the seed cliques proposed.
         let (src, tgt) = correspondences();
         let p = RegistrationParams::default();
-        let right = Candidate { inliers: 20, visibility: Some(seen(318, 77, 100)), ..estimate() };
+        let right = Contender { inliers: 20, visibility: Some(seen(318, 77, 100)), ..estimate() };
         let mut moved = Transform::identity();
         moved[(0, 3)] = 1.0;
-        let slide = Candidate {
+        let slide = Contender {
             estimator: Estimator::SeedCliques,
             inliers: 8,
             visibility: Some(seen(2480, 620, 300)),
-            transform: crate::register::result::matrix_rows(&moved),
+            pose: Some(moved),
             ..estimate()
         };
         let run = |slide_inliers: usize| {
@@ -421,10 +407,9 @@ mod tests {
                 constraint: None,
                 best_view_visibility: None,
             };
-            let c = [right.clone(), Candidate { inliers: slide_inliers, ..slide.clone() }];
+            let c = [right.clone(), Contender { inliers: slide_inliers, ..slide.clone() }];
             let set: Positions = (src.clone(), tgt.clone());
-            let finals = [Some(Transform::identity()), Some(moved)];
-            judge(&c, &finals, polish, &[&set, &set], p.inlier_factor * VOXEL, [1.0, 1.0, 1.5], VOXEL, &p)
+            judge(&c, polish, &[set], [1.0, 1.0, 1.5], VOXEL, &p)
         };
         let v = run(8);
         assert_eq!(v.candidate, Some(0));

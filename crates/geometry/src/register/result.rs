@@ -2,6 +2,7 @@
 
 use super::params::RegistrationParams;
 use super::sets::{FusionStrategy, ImageBackend, MatchSetLabel};
+use super::stats::{CandidateStats, SetStats};
 use crate::cloud::voxel::VoxelChoice;
 use serde::Serialize;
 
@@ -48,7 +49,8 @@ pub struct Timings {
     pub total: f64,
 }
 
-/// What one estimator proposed, before and after refinement.
+/// What one estimator proposed, before and after refinement (the report of a
+/// [`super::contenders::Contender`]).
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct Candidate {
@@ -67,8 +69,7 @@ pub struct Candidate {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub visibility: Option<super::visibility::Visibility>,
     pub seconds: f64,
-    #[cfg_attr(feature = "schema", schema(value_type = Object))]
-    pub stats: serde_json::Value,
+    pub stats: CandidateStats,
     pub transform: [[f64; 4]; 4],
 }
 
@@ -169,10 +170,7 @@ pub struct FusionChoice {
     pub target_view: Option<ImageOrigin>,
     /// The image feature backends that ran.
     pub backends: Vec<ImageBackend>,
-    /// The dense fusion strategies that made sets, comma-separated ("noisy_and", "concat", or
-    /// "none").
-    #[serde(serialize_with = "joined_strategies", deserialize_with = "split_strategies")]
-    #[cfg_attr(feature = "schema", schema(value_type = String))]
+    /// The dense fusion strategies that made sets, in the order asked for (empty: none).
     pub strategy: Vec<FusionStrategy>,
     /// Every match set that competed, with its size.
     pub sets: Vec<FusionSet>,
@@ -187,21 +185,6 @@ pub struct FusionChoice {
     pub seconds: f64,
 }
 
-fn split_strategies<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<FusionStrategy>, D::Error> {
-    let s = <String as serde::Deserialize>::deserialize(d)?;
-    if s == "none" || s.is_empty() {
-        return Ok(Vec::new());
-    }
-    s.split(',').map(|p| p.parse().map_err(serde::de::Error::custom)).collect()
-}
-
-fn joined_strategies<S: serde::Serializer>(v: &[FusionStrategy], s: S) -> Result<S::Ok, S::Error> {
-    if v.is_empty() {
-        return s.serialize_str("none");
-    }
-    s.collect_str(&v.iter().map(|f| f.to_string()).collect::<Vec<_>>().join(","))
-}
-
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct FusionSet {
@@ -209,8 +192,7 @@ pub struct FusionSet {
     pub label: MatchSetLabel,
     pub matches: usize,
     /// Set-specific numbers (keypoints detected, points with a valid image feature, ...).
-    #[cfg_attr(feature = "schema", schema(value_type = Object))]
-    pub stats: serde_json::Value,
+    pub stats: SetStats,
 }
 
 /// The 4x4 rows of a result (`transform`, a candidate's) as a transform: [`matrix_rows`] undone.

@@ -7,10 +7,11 @@
 //! the same evidence) gives way to geometry.
 
 use super::Transform;
+use super::contenders::Contender;
 use super::freespace::SearchOutcome;
 use super::params::RegistrationParams;
 use super::poses::{Positions, inliers_under, pose_difference};
-use super::result::{Candidate, Estimator, from_matrix_rows};
+use super::result::Estimator;
 use super::sets::MatchSetLabel;
 use super::visibility::Visibility;
 
@@ -35,7 +36,7 @@ pub fn agrees_strongly(visibility: Option<&Visibility>, p: &RegistrationParams) 
 /// inliers from outvoting a clearly larger overlap. On the 3DLoMatch redkitchen pairs this
 /// picks the right candidate in 32 of 42 pairs against fitness's 28, and keeps all 122 of
 /// 3DMatch (bench/RESULTS-registration.md).
-pub fn rank_key(c: &Candidate) -> (f64, f64, usize) {
+pub fn rank_key(c: &Contender) -> (f64, f64, usize) {
     match &c.visibility {
         Some(v) => (v.score, c.fitness, c.inliers),
         None => (c.fitness * (c.inliers as f64).sqrt(), c.fitness, c.inliers),
@@ -47,7 +48,7 @@ pub fn rank_key(c: &Candidate) -> (f64, f64, usize) {
 /// other can score far above the right pose with a handful of matches (gap-100 030: 8 matches,
 /// free-space score 1240, against the right pose's 20 and 165), and would only be refused.
 /// A free-space search candidate carries no estimator support of its own and stays eligible.
-pub fn reaches_floor(c: &Candidate, p: &RegistrationParams) -> bool {
+pub fn reaches_floor(c: &Contender, p: &RegistrationParams) -> bool {
     match &c.visibility {
         Some(v) if c.estimator != Estimator::FreeSpace => c.inliers >= inlier_floor(Some(v), p),
         _ => true,
@@ -56,7 +57,7 @@ pub fn reaches_floor(c: &Candidate, p: &RegistrationParams) -> bool {
 
 /// The best of the candidates `admissible` admits: those that reach the inlier floor first,
 /// then by [`rank_key`]; ties go to the earlier candidate.
-pub fn best(c: &[Candidate], p: &RegistrationParams, admissible: impl Fn(usize) -> bool) -> Option<usize> {
+pub fn best(c: &[Contender], p: &RegistrationParams, admissible: impl Fn(usize) -> bool) -> Option<usize> {
     (0..c.len()).filter(|&i| admissible(i)).max_by(|&a, &b| {
         let (ka, kb) = (rank_key(&c[a]), rank_key(&c[b]));
         let (fa, fb) = (reaches_floor(&c[a], p), reaches_floor(&c[b], p));
@@ -94,15 +95,15 @@ pub fn take_offer(o: &SearchOutcome, voxel: f64, p: &RegistrationParams) -> bool
 /// After the search took its offer, the searched pose and every candidate that agrees with it
 /// (the same slide, found by another estimator or match set) stop competing.
 pub fn withdraw_slid(
-    finals: &mut [Option<Transform>],
+    contenders: &mut [Contender],
     slid: &Transform,
     pivot: [f32; 3],
     voxel: f64,
     p: &RegistrationParams,
 ) {
-    for f in finals.iter_mut() {
-        if f.is_some_and(|other| !disagree(slid, &other, pivot, voxel, p).0) {
-            *f = None;
+    for c in contenders.iter_mut() {
+        if c.admissible().is_some_and(|other| !disagree(slid, other, pivot, voxel, p).0) {
+            c.competing = false;
         }
     }
 }
@@ -122,7 +123,7 @@ pub struct Fallback {
 /// `min_visibility_ratio`) is no reference to fall back to, since the verdict would refuse it
 /// anyway: the fused estimate stands (measured on the 7-Scenes gap-100 suite).
 pub fn fallback(
-    c: &[Candidate],
+    c: &[Contender],
     pool: &Positions,
     pivot: [f32; 3],
     voxel: f64,
@@ -130,17 +131,18 @@ pub fn fallback(
     enabled: bool,
 ) -> Fallback {
     let stand = |why: String| Fallback { allowed: vec![true; c.len()], applied: false, why };
-    let Some(top) = best(c, p, |i| c[i].ok) else {
+    let Some(top) = best(c, p, |i| c[i].ok()) else {
         return stand("no estimator produced a pose".into());
     };
-    let label = c[top].match_set;
+    let label = c[top].label;
     if label == MatchSetLabel::Geometry {
         return stand("the geometry-only estimate ranked first".into());
     }
-    let Some(geo) = best(c, p, |i| c[i].ok && c[i].match_set == MatchSetLabel::Geometry) else {
+    let Some(geo) = best(c, p, |i| c[i].ok() && c[i].label == MatchSetLabel::Geometry) else {
         return stand(format!("only the {label} set produced a pose"));
     };
-    let (tf, tg) = (from_matrix_rows(&c[top].transform), from_matrix_rows(&c[geo].transform));
+    let pose = |i: usize| c[i].pose.expect("best admits only candidates with a pose");
+    let (tf, tg) = (pose(top), pose(geo));
     let (differ, deg, dist) = disagree(&tf, &tg, pivot, voxel, p);
     if !differ {
         return stand(format!(
@@ -168,7 +170,7 @@ pub fn fallback(
         ));
     }
     Fallback {
-        allowed: c.iter().map(|x| x.match_set == MatchSetLabel::Geometry).collect(),
+        allowed: c.iter().map(|x| x.label == MatchSetLabel::Geometry).collect(),
         applied: true,
         why: format!(
             "fallback: the {label} estimate ranked first but differs from geometry's by {deg:.1} deg, {dist:.2} m \
@@ -180,28 +182,29 @@ pub fn fallback(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::register::result::{Estimator, matrix_rows};
+    use crate::register::result::Estimator;
     use crate::register::sets::FusionStrategy;
 
     const NOISY_AND: MatchSetLabel =
         MatchSetLabel::Fused { strategy: FusionStrategy::NoisyAnd, backend: None };
     const CONCAT: MatchSetLabel = MatchSetLabel::Fused { strategy: FusionStrategy::Concat, backend: None };
 
-    fn candidate(set: MatchSetLabel, shift: f64, score: f64, ratio: f64) -> Candidate {
+    fn candidate(set: MatchSetLabel, shift: f64, score: f64, ratio: f64) -> Contender {
         let mut t = Transform::identity();
         t[(0, 3)] = shift;
-        Candidate {
+        Contender {
             estimator: Estimator::Kcore,
-            match_set: set,
-            ok: true,
+            set: 0,
+            label: set,
+            pose: Some(t),
+            competing: true,
             error: None,
             inliers: 10,
             fitness: 0.3,
             inlier_rmse: 0.01,
             visibility: Some(Visibility { agree: 100, violate: 10, occluded: 0, ratio, score }),
             seconds: 0.0,
-            stats: serde_json::Value::Null,
-            transform: matrix_rows(&t),
+            stats: Default::default(),
         }
     }
 
@@ -216,7 +219,7 @@ mod tests {
     /// Voxel 5 cm: inlier distance 7.5 cm, disagreement beyond 10 degrees or 20 cm.
     const VOXEL: f64 = 0.05;
 
-    fn rule(c: &[Candidate], enabled: bool) -> (Vec<bool>, bool, String) {
+    fn rule(c: &[Contender], enabled: bool) -> (Vec<bool>, bool, String) {
         let f = fallback(c, &pool(), [0.0; 3], VOXEL, &RegistrationParams::default(), enabled);
         (f.allowed, f.applied, f.why)
     }
@@ -264,17 +267,17 @@ mod tests {
         let geo = MatchSetLabel::Geometry;
         // 10 matches: under the floor of 12 unless free space agrees strongly (ratio 0.85: 6).
         let slide = candidate(geo, 1.0, 1240.0, 0.80);
-        let supported = Candidate { inliers: 20, ..candidate(geo, 0.0, 165.0, 0.80) };
+        let supported = Contender { inliers: 20, ..candidate(geo, 0.0, 165.0, 0.80) };
         assert_eq!(best(&[slide.clone(), supported.clone()], &p, |_| true), Some(1));
         assert!(!reaches_floor(&slide, &p) && reaches_floor(&supported, &p));
         // Strong agreement lowers the floor to 6: the higher score leads again.
         let strong = candidate(geo, 1.0, 1240.0, 0.90);
         assert_eq!(best(&[strong, supported.clone()], &p, |_| true), Some(0));
         // The free-space search's candidate has no estimator support of its own: not held back.
-        let searched = Candidate { estimator: Estimator::FreeSpace, inliers: 0, ..slide.clone() };
+        let searched = Contender { estimator: Estimator::FreeSpace, inliers: 0, ..slide.clone() };
         assert_eq!(best(&[searched, supported.clone()], &p, |_| true), Some(0));
         // Without a free-space check nothing changes: fitness x sqrt(inliers) decides.
-        let blind = |c: Candidate, fitness: f64| Candidate { visibility: None, fitness, ..c };
+        let blind = |c: Contender, fitness: f64| Contender { visibility: None, fitness, ..c };
         let (a, b) = (blind(slide, 0.9), blind(supported, 0.3));
         assert!(reaches_floor(&a, &p));
         assert_eq!(best(&[a, b], &p, |_| true), Some(0));

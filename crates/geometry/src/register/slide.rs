@@ -1,14 +1,15 @@
 //! Undoing slides: the free-space translation search run on the leading candidates of a
 //! registration, and what its offers do to the candidate list.
 
-use super::Transform;
+use super::contenders::Contender;
 use super::freespace::FreeSpaceScene;
 use super::hypotheses;
 use super::params::RegistrationParams;
 use super::poses::{Positions, inliers_under};
 use super::refine::RefineTarget;
-use super::result::{Candidate, Estimator};
+use super::result::Estimator;
 use super::selection;
+use super::stats::{CandidateStats, FreeSpaceOffer, FreeSpaceSearch};
 use super::visibility::VisibilityCheck;
 use std::time::Instant;
 
@@ -27,73 +28,64 @@ pub struct SearchContext<'a> {
 /// that agrees with the leader's pose (the same slide, found by another estimator or set). Then
 /// the new leader is searched too, up to [`SEARCH_ROUNDS`] leaders. The search's figures go
 /// into each searched candidate's `stats.free_space_search`.
-#[allow(clippy::too_many_arguments)]
 pub fn slide_back(
     ctx: &SearchContext,
-    candidates: &mut Vec<Candidate>,
-    finals: &mut Vec<Option<Transform>>,
-    set_of: &mut Vec<usize>,
-    positions: &[Positions],
+    contenders: &mut Vec<Contender>,
+    sets: &[Positions],
     visibility: Option<&VisibilityCheck>,
     v: f64,
     p: &RegistrationParams,
 ) {
     for _ in 0..SEARCH_ROUNDS {
-        let Some(lead) = selection::best(candidates, p, |i| finals[i].is_some()) else { return };
+        let Some(lead) = selection::best(contenders, p, |i| contenders[i].admissible().is_some()) else {
+            return;
+        };
+        let leader = &mut contenders[lead];
         // A searched candidate carries the search's report (this call's or an earlier
         // estimation round's): it has made its offer already.
-        let searched = candidates[lead].stats.get("free_space_search").is_some();
-        if searched || candidates[lead].estimator == Estimator::FreeSpace {
+        if leader.stats.free_space_search.is_some() || leader.estimator == Estimator::FreeSpace {
             return;
         }
         let t0 = Instant::now();
-        let pose = finals[lead].expect("admissible candidates have a pose");
+        let pose = *leader.admissible().expect("the leader is admissible");
         let Some(out) = ctx.scene.search(&pose) else {
-            if let serde_json::Value::Object(m) = &mut candidates[lead].stats {
-                m.insert(
-                    "free_space_search".into(),
-                    "skipped: the scene needs more grid cells than the search allows".into(),
-                );
-            }
+            leader.stats.free_space_search = Some(FreeSpaceSearch::Skipped(
+                "skipped: the scene needs more grid cells than the search allows".into(),
+            ));
             return;
         };
         let taken = selection::take_offer(&out, v, p);
-        let report = serde_json::json!({
-            "shift": out.shift,
-            "score_here": out.score_here,
-            "score_best": out.score_best,
-            "agree_here": out.agree_here,
-            "agree_best": out.agree_best,
-            "cells": out.cells,
-            "taken": taken,
-        });
-        if let serde_json::Value::Object(m) = &mut candidates[lead].stats {
-            m.insert("free_space_search".into(), report.clone());
-        }
+        let offer = FreeSpaceOffer {
+            shift: out.shift,
+            score_here: out.score_here,
+            score_best: out.score_best,
+            agree_here: out.agree_here,
+            agree_best: out.agree_best,
+            cells: out.cells,
+            taken,
+        };
+        leader.stats.free_space_search = Some(FreeSpaceSearch::Searched(offer));
         if !taken {
             return;
         }
+        let (set, label) = (leader.set, leader.label);
         let mut moved = pose;
         for k in 0..3 {
             moved[(k, 3)] = out.best[k];
         }
         let icp = hypotheses::coarse_icp(v, p);
-        let (c, t) = hypotheses::polish_pose(&moved, ctx.source, ctx.target, visibility, &icp);
-        let (sx, tx) = &positions[set_of[lead]];
-        let inliers = inliers_under(&t, sx, tx, p.inlier_factor * v).len();
-        let mut stats = report;
-        stats["replaces"] = lead.into();
-        candidates.push(Candidate {
-            estimator: Estimator::FreeSpace,
-            match_set: candidates[lead].match_set,
-            inliers,
-            seconds: t0.elapsed().as_secs_f64(),
-            stats,
-            ..c
-        });
-        selection::withdraw_slid(finals, &pose, ctx.pivot, v, p);
-        finals.push(Some(t));
-        set_of.push(set_of[lead]);
+        let scored = hypotheses::score_pose(&moved, ctx.source, ctx.target, visibility, &icp);
+        let (sx, tx) = &sets[set];
+        let inliers = inliers_under(&scored.pose, sx, tx, p.inlier_factor * v).len();
+        let stats = CandidateStats {
+            estimate: None,
+            free_space_search: Some(FreeSpaceSearch::Searched(offer)),
+            replaces: Some(lead),
+        };
+        let found =
+            scored.contender(Estimator::FreeSpace, set, label, inliers, t0.elapsed().as_secs_f64(), stats);
+        selection::withdraw_slid(contenders, &pose, ctx.pivot, v, p);
+        contenders.push(found);
     }
 }
 

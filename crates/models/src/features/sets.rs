@@ -13,6 +13,7 @@ use crate::register::matching::{Features, Match, nearest_table, select_matches};
 use crate::register::params::RegistrationParams;
 use crate::register::pipeline::{MatchSet, PreparedPair};
 use crate::register::sets::MatchSetLabel;
+use crate::register::stats::{DenseSetStats, KeypointSetStats, SetStats};
 use std::time::Instant;
 
 /// Lifted 2-D keypoint matches, snapped to the descriptor-resolution points.
@@ -22,7 +23,7 @@ pub fn keypoint_set(
     vt: &View,
     o: &FusionOptions,
     seed: u64,
-) -> (MatchSet, serde_json::Value) {
+) -> (MatchSet, SetStats) {
     let kp = &o.keypoints;
     let (ks, kt) = rayon::join(|| detect(vs, kp, seed), || detect(vt, kp, seed));
     let raw = match_keypoints(&ks, &kt, kp);
@@ -49,17 +50,25 @@ pub fn keypoint_set(
             });
         }
     }
-    let stats = serde_json::json!({
-        "keypoints": [ks.len(), kt.len()],
-        "matched": raw.len(),
-        "lifted": matches.len(),
+    let stats = SetStats::Keypoints(KeypointSetStats {
+        keypoints: [ks.len(), kt.len()],
+        matched: raw.len(),
+        lifted: matches.len(),
     });
     (MatchSet { label: MatchSetLabel::Keypoints, matches }, stats)
 }
 
 /// A dense backend's image features on both clouds' descriptor-resolution points, reduced by
-/// one PCA fitted on both: (source rows, target rows, source valid, target valid, stats).
-pub type LiftedPair = (Features, Features, Vec<bool>, Vec<bool>, serde_json::Value);
+/// one PCA fitted on both.
+pub struct LiftedPair {
+    pub source: Features,
+    pub target: Features,
+    /// Which points have an image feature (seen by their view, inside its image).
+    pub source_valid: Vec<bool>,
+    pub target_valid: Vec<bool>,
+    /// The set's figures, `match_seconds` still 0.
+    pub stats: DenseSetStats,
+}
 
 pub fn lifted_image_features(
     pair: &PreparedPair,
@@ -85,15 +94,16 @@ pub fn lifted_image_features(
     let Some(pca) = Pca::fit(&[(&ls.features, &ls.valid), (&lt.features, &lt.valid)], o.pca_dims) else {
         return Ok(None);
     };
-    let stats = serde_json::json!({
-        "backend": b,
-        "valid_points": [ls.valid_count(), lt.valid_count()],
-        "points": [ls.valid.len(), lt.valid.len()],
-        "pca_dims": pca.dims(),
-        "feature_seconds": t0.elapsed().as_secs_f64(),
-    });
-    let (is, it) = (pca.project(&ls.features, &ls.valid), pca.project(&lt.features, &lt.valid));
-    Ok(Some((is, it, ls.valid, lt.valid, stats)))
+    let stats = DenseSetStats {
+        backend: b,
+        valid_points: [ls.valid_count(), lt.valid_count()],
+        points: [ls.valid.len(), lt.valid.len()],
+        pca_dims: pca.dims(),
+        feature_seconds: t0.elapsed().as_secs_f64(),
+        match_seconds: 0.0,
+    };
+    let (source, target) = (pca.project(&ls.features, &ls.valid), pca.project(&lt.features, &lt.valid));
+    Ok(Some(LiftedPair { source, target, source_valid: ls.valid, target_valid: lt.valid, stats }))
 }
 
 /// The fused match sets of a dense backend, one per strategy `o.fusion` asks for.
@@ -105,14 +115,15 @@ pub fn dense_sets(
     o: &FusionOptions,
     p: &RegistrationParams,
     models: &FeatureModels,
-) -> Result<Vec<(MatchSet, serde_json::Value)>> {
+) -> Result<Vec<(MatchSet, SetStats)>> {
     let strategies = o.strategies();
     if strategies.is_empty() {
         return Ok(vec![]);
     }
-    let Some((is, it, ls, lt, stats)) = lifted_image_features(pair, vs, vt, b, o, models)? else {
+    let Some(lifted) = lifted_image_features(pair, vs, vt, b, o, models)? else {
         return Ok(vec![]);
     };
+    let LiftedPair { source: is, target: it, source_valid: ls, target_valid: lt, stats } = lifted;
     let (gs, gt) = (&pair.source.features, &pair.target.features);
     let several = o.image_features.iter().filter(|b| **b != ImageBackend::Keypoints).count() > 1;
     let mut out = Vec::new();
@@ -145,9 +156,8 @@ pub fn dense_sets(
             }
             FusionStrategy::None => continue,
         };
-        let mut stats = stats.clone();
-        stats["match_seconds"] = t0.elapsed().as_secs_f64().into();
-        out.push((set, stats));
+        let stats = DenseSetStats { match_seconds: t0.elapsed().as_secs_f64(), ..stats };
+        out.push((set, SetStats::Dense(stats)));
     }
     Ok(out)
 }

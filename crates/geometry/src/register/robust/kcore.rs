@@ -320,7 +320,7 @@ mod tests {
 #[cfg(test)]
 mod estimate_tests {
     use super::super::synth::{errors, line_scene, scene, with_threads};
-    use super::super::{Failure, KcoreParams, estimate_kcore};
+    use super::super::{EstimateStats, Failure, KcoreParams, estimate_kcore};
 
     fn params(seed: u64) -> KcoreParams {
         // sigma = 1 cm per axis: |noise| stays below 5 cm with probability ~0.9999.
@@ -338,7 +338,8 @@ mod estimate_tests {
                 "ratio {ratio}: {dr} deg, {dt} m, recall {recall}"
             );
             assert!(est.inliers.windows(2).all(|w| w[0] < w[1]));
-            assert!(est.stats["clique_size"].as_u64().unwrap() >= 20);
+            let EstimateStats::Kcore(k) = &est.stats else { panic!("k-core stats expected") };
+            assert!(k.clique.expect("max_clique searched").clique_size >= 20);
         }
     }
 
@@ -359,7 +360,8 @@ mod estimate_tests {
         let a = with_threads(1, || estimate_kcore(&sc.src, &sc.tgt, &p).unwrap());
         let b = with_threads(2, || estimate_kcore(&sc.src, &sc.tgt, &p).unwrap());
         let c = estimate_kcore(&sc.src, &sc.tgt, &p).unwrap();
-        assert_eq!(a.stats["tims"], 1000);
+        let EstimateStats::Kcore(k) = &a.stats else { panic!("k-core stats expected") };
+        assert_eq!(k.tims, 1000);
         assert_eq!(a.transform, b.transform);
         assert_eq!(a.transform, c.transform);
         assert_eq!(a.inliers, b.inliers);

@@ -23,14 +23,15 @@ mod kabsch;
 mod kcore;
 mod ransac;
 mod seeds;
+mod stats;
 #[cfg(test)]
 pub(crate) mod synth;
 
 use crate::register::Transform;
 use kabsch::{V3, fit, inliers_of, spread_across_line, to_f64, to_transform};
 use nalgebra::Matrix3;
-use serde::Serialize;
-use serde_json::json;
+use serde::{Deserialize, Serialize};
+pub use stats::{CliqueStats, EstimateStats, KcoreStats, RansacStats, SeedCliqueStats};
 use std::fmt;
 
 /// A robust estimate and the evidence for it.
@@ -46,7 +47,7 @@ pub struct Estimate {
     pub iterations: usize,
     /// Estimator-specific numbers (core size, max core number, clique size, GNC iterations,
     /// RANSAC trials, ...), for logs and reports.
-    pub stats: serde_json::Value,
+    pub stats: EstimateStats,
 }
 
 /// Why no transform could be estimated.
@@ -96,7 +97,7 @@ pub fn kabsch(src: &[[f32; 3]], tgt: &[[f32; 3]], weights: Option<&[f64]>) -> Op
 }
 
 /// Parameters of [`estimate_kcore`].
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct KcoreParams {
     /// Largest residual |T src - tgt| of a true match (input units); also the inlier threshold.
     pub noise_bound: f64,
@@ -143,7 +144,7 @@ impl KcoreParams {
 }
 
 /// Parameters of [`estimate_ransac`].
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RansacParams {
     /// Inlier threshold on |T src - tgt| (input units).
     pub max_correspondence_distance: f64,
@@ -187,7 +188,7 @@ impl RansacParams {
 }
 
 /// Parameters of [`estimate_seed_cliques`].
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SeedCliqueParams {
     /// Largest residual |T src - tgt| of a true match (input units); also the inlier threshold.
     pub noise_bound: f64,
@@ -260,7 +261,7 @@ fn refit_each(
     list: &[ransac::Hypothesis],
     thr: f64,
     iterations: usize,
-    stats: impl Fn(usize, &ransac::Hypothesis, &Refined) -> serde_json::Value,
+    stats: impl Fn(usize, &ransac::Hypothesis, &Refined) -> EstimateStats,
 ) -> (Vec<Estimate>, Option<Failure>) {
     let mut estimates = Vec::new();
     let mut first_failure = None;
@@ -306,11 +307,15 @@ pub fn estimate_kcore(src: &[[f32; 3]], tgt: &[[f32; 3]], p: &KcoreParams) -> Re
     let max_core: Vec<u32> = (0..s.len() as u32).filter(|&v| core[v as usize] == kmax).collect();
     let (consensus, clique_stats) = if p.max_clique {
         let c = clique::max_clique(&graph, &core);
-        let st = json!({"clique_size": c.members.len(), "clique_exact": c.exact,
-                        "clique_greedy_size": c.greedy_size, "clique_candidates": c.candidates});
-        (c.members, st)
+        let st = CliqueStats {
+            clique_size: c.members.len(),
+            clique_exact: c.exact,
+            clique_greedy_size: c.greedy_size,
+            clique_candidates: c.candidates,
+        };
+        (c.members, Some(st))
     } else {
-        (max_core.clone(), json!({}))
+        (max_core.clone(), None)
     };
     if consensus.len() < 3 {
         return Err(Failure::NoConsensus(format!(
@@ -339,25 +344,22 @@ pub fn estimate_kcore(src: &[[f32; 3]], tgt: &[[f32; 3]], p: &KcoreParams) -> Re
             s.len()
         )));
     }
-    let mut stats = json!({
-        "estimator": "kcore",
-        "correspondences": s.len(),
-        "edges": graph.edges(),
-        "max_core_number": kmax,
-        "max_core_size": max_core.len(),
-        "consensus_size": consensus.len(),
-        "tims": pairs.len(),
-        "gnc_iterations": rot.iterations,
-        "gnc_inlier_tims": rot.inlier_tims,
-        "gnc_final_mu": rot.final_mu,
-        "gnc_final_cost": rot.final_cost,
-        "inliers_before_refit": fin.inliers_before_refit,
-        "inliers": fin.inliers.len(),
-        "params": p,
+    let stats = EstimateStats::Kcore(KcoreStats {
+        correspondences: s.len(),
+        edges: graph.edges(),
+        max_core_number: kmax,
+        max_core_size: max_core.len(),
+        consensus_size: consensus.len(),
+        tims: pairs.len(),
+        gnc_iterations: rot.iterations,
+        gnc_inlier_tims: rot.inlier_tims,
+        gnc_final_mu: rot.final_mu,
+        gnc_final_cost: rot.final_cost,
+        inliers_before_refit: fin.inliers_before_refit,
+        inliers: fin.inliers.len(),
+        clique: clique_stats,
+        params: p.clone(),
     });
-    if let (Some(o), Some(c)) = (stats.as_object_mut(), clique_stats.as_object()) {
-        o.extend(c.clone());
-    }
     Ok(Estimate {
         transform: to_transform(&fin.r, &fin.t),
         inliers: fin.inliers,
@@ -397,22 +399,22 @@ pub fn estimate_ransac_top(
     }
     let n = s.len() as f64;
     let (estimates, first_failure) = refit_each(&s, &g, &out.top.list, thr, out.trials, |rank, best, fin| {
-        json!({
-            "estimator": "ransac",
-            "rank": rank,
-            "correspondences": s.len(),
-            "trials": out.trials,
-            "waves": out.waves,
-            "edge_check_passed": out.counters.edge_ok,
-            "degenerate_samples": out.counters.degenerate,
-            "distance_check_passed": out.counters.scored,
-            "best_trial_fitness": best.count as f64 / n,
-            "best_trial_rmse": best.rmse,
-            "trials_needed": ransac::trials_needed(p.confidence, best.count as f64 / n),
-            "inliers_before_refit": fin.inliers_before_refit,
-            "inliers": fin.inliers.len(),
-            "fitness": fin.inliers.len() as f64 / n,
-            "params": p,
+        EstimateStats::Ransac(RansacStats {
+            rank,
+            correspondences: s.len(),
+            trials: out.trials,
+            waves: out.waves,
+            edge_check_passed: out.counters.edge_ok,
+            degenerate_samples: out.counters.degenerate,
+            distance_check_passed: out.counters.scored,
+            best_trial_fitness: best.count as f64 / n,
+            best_trial_rmse: best.rmse,
+            trials_needed: Some(ransac::trials_needed(p.confidence, best.count as f64 / n))
+                .filter(|k| k.is_finite()),
+            inliers_before_refit: fin.inliers_before_refit,
+            inliers: fin.inliers.len(),
+            fitness: fin.inliers.len() as f64 / n,
+            params: p.clone(),
         })
     });
     match (estimates.is_empty(), first_failure) {
@@ -456,19 +458,18 @@ pub fn estimate_seed_cliques(
         )));
     }
     let (estimates, first_failure) = refit_each(&s, &g, &out.top.list, nb, out.seeds, |rank, h, fin| {
-        json!({
-            "estimator": "seed_cliques",
-            "rank": rank,
-            "correspondences": s.len(),
-            "edges": graph.edges(),
-            "graph_vertices": out.vertices,
-            "seeds": out.seeds,
-            "seeds_grown": out.grown,
-            "seeds_collinear": out.collinear,
-            "best_seed_inliers": h.count,
-            "inliers_before_refit": fin.inliers_before_refit,
-            "inliers": fin.inliers.len(),
-            "params": p,
+        EstimateStats::SeedCliques(SeedCliqueStats {
+            rank,
+            correspondences: s.len(),
+            edges: graph.edges(),
+            graph_vertices: out.vertices,
+            seeds: out.seeds,
+            seeds_grown: out.grown,
+            seeds_collinear: out.collinear,
+            best_seed_inliers: h.count,
+            inliers_before_refit: fin.inliers_before_refit,
+            inliers: fin.inliers.len(),
+            params: p.clone(),
         })
     });
     match (estimates.is_empty(), first_failure) {

@@ -254,7 +254,7 @@ pub(crate) fn no_hypothesis(o: &Outcome) -> Failure {
 #[cfg(test)]
 mod tests {
     use super::super::synth::{errors, line_scene, scene, with_threads};
-    use super::super::{Failure, RansacParams, estimate_ransac};
+    use super::super::{Estimate, EstimateStats, Failure, RansacParams, estimate_ransac};
 
     fn params(seed: u64) -> RansacParams {
         RansacParams { max_correspondence_distance: 0.05, ..RansacParams::for_voxel(0.05 / 1.5, seed) }
@@ -286,7 +286,11 @@ mod tests {
         assert_eq!((a.iterations, &a.inliers), (b.iterations, &b.inliers));
         let d = estimate_ransac(&sc.src, &sc.tgt, &params(52)).unwrap();
         // The refit on the same inlier set may coincide; the sampled hypotheses do not.
-        assert_ne!(a.stats["best_trial_rmse"], d.stats["best_trial_rmse"], "another seed, other samples");
+        let rmse = |e: &Estimate| match &e.stats {
+            EstimateStats::Ransac(r) => r.best_trial_rmse,
+            other => panic!("RANSAC stats expected, got {other:?}"),
+        };
+        assert_ne!(rmse(&a), rmse(&d), "another seed, other samples");
     }
 
     #[test]

@@ -63,8 +63,8 @@ pub struct DiffusionFlags {
     #[arg(long)]
     pub steps: Option<usize>,
     /// Classifier-free guidance scale (1 or less: no guidance; default 7.5).
-    #[arg(long)]
-    pub guidance: Option<f64>,
+    #[arg(long, visible_alias = "guidance")]
+    pub guidance_scale: Option<f64>,
     /// ControlNet conditioning scale (multiplies every residual; default 1).
     #[arg(long)]
     pub controlnet_scale: Option<f64>,
@@ -89,7 +89,7 @@ impl DiffusionFlags {
         o.prompt = self.prompt.clone();
         o.negative_prompt = self.negative_prompt.clone();
         o.steps = self.steps;
-        o.guidance = self.guidance;
+        o.guidance_scale = self.guidance_scale;
         o.controlnet_scale = self.controlnet_scale;
         o.scheduler = self.scheduler;
     }

@@ -105,10 +105,11 @@ pub struct QueueSettings {
 pub struct ResultSettings {
     pub ttl_s: u64,
     pub memory_budget_mib: u64,
-    pub default_correspondences: usize,
 }
 
+/// What the options a request leaves out become (`[registration]`).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct RegistrationDefaults {
     pub voxel: f32,
@@ -150,7 +151,8 @@ pub struct ModelSettings {
 #[serde(deny_unknown_fields)]
 pub struct GenerationDefaults {
     pub steps: usize,
-    pub guidance: f64,
+    /// Classifier-free guidance scale.
+    pub guidance_scale: f64,
     pub controlnet_scale: f64,
     pub scheduler: SamplerKind,
     pub width: u32,

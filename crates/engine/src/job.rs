@@ -14,7 +14,9 @@ use std::time::SystemTime;
 pub type JobId = String;
 pub type BatchId = String;
 
+/// A job's status.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum JobStatus {
     Queued,
@@ -70,7 +72,11 @@ impl From<Stage> for JobStage {
 
 /// Where a job is. `step`/`total` count pipeline stages, or denoising steps while generating.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct Progress {
+    /// queued, generating, downsampling, normals, features, matching, estimating, refining,
+    /// rendering, done, succeeded, failed or canceled.
+    #[cfg_attr(feature = "schema", schema(value_type = String))]
     pub stage: JobStage,
     pub step: usize,
     pub total: usize,
@@ -85,6 +91,7 @@ impl Progress {
 
 /// What generation did for a job, always reported (off, and why, when it did not run).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct GenerationReport {
     /// Whether the plan generates.
     pub requested: bool,

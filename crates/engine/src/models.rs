@@ -44,44 +44,59 @@ pub struct ModelConfig {
 
 /// One model as `/v1/models` shows it.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct ModelInfo {
     pub name: String,
     pub kind: String,
     pub loaded: bool,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub path: Option<String>,
+    /// Why it is not loaded, when it is not.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
-    /// Licence of the weights, when known.
+    /// Licence of the weights (SPDX identifier), when known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub licence: Option<String>,
     /// Parameters of the loaded network (tensor elements in its weights).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub parameters: Option<usize>,
     /// Where a loaded model runs (`cpu`, `cuda:N`).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub device: Option<String>,
-    /// The precision it runs in (`f32`, `f16`, `bf16`): the CPU runs the image-feature nets in
-    /// f32 whatever `models.dtype` says.
-    #[serde(default)]
+    /// The precision it runs in (`f32`, `f16`, `bf16`; `f64` for the geometry): the CPU runs
+    /// the image-feature nets in f32 whatever `models.dtype` says.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub dtype: Option<String>,
 }
 
 /// What the loaded models allow (worker replicas advertise it to api replicas through the
 /// shared store, hence serde).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct Capabilities {
     pub generation: bool,
     /// Why generation is off, when it is.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub generation_reason: Option<String>,
     /// Why the `dinov2` backend is off, when it is.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub dinov2_reason: Option<String>,
     /// Why the `alike` / `xfeat` backends are off, when they are.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub alike_reason: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub xfeat_reason: Option<String>,
-    /// Image-feature backends these models can run.
+    /// Image-feature backends these models can run ("color", "keypoints", and "sd" / "dinov2" /
+    /// "alike" / "xfeat" when their weights are loaded).
+    #[cfg_attr(feature = "schema", schema(value_type = Vec<String>))]
     pub image_features: Vec<ImageBackend>,
     pub models: Vec<ModelInfo>,
-    /// The device of `models.device` (`cpu`, `cuda:N`) and the diffusion models' precision.
+    /// The device of `models.device` resolved (`cpu`, `cuda:N`) and the diffusion models'
+    /// precision (`models.dtype`).
     #[serde(default)]
     pub device: String,
     #[serde(default)]
+    #[cfg_attr(feature = "schema", schema(value_type = String))]
     pub dtype: Precision,
     /// That device's name and memory: when the models had loaded, and (`Engine::capabilities`)
     /// now, in the process that holds them.

@@ -68,39 +68,85 @@ impl ImageName {
         [ImageName::Preview, ImageName::Condition, ImageName::Source, ImageName::Target, ImageName::Canvas];
 }
 
-/// A request's choices; `None` or empty takes the default.
+/// A request's choices; `None` or empty takes the default. One type for every caller: the CLI
+/// fills it from flags, the server reads it from an upload's `options` part (unknown fields
+/// refused, so a typo never falls back to a default silently) and documents it from here.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
+#[serde(default, deny_unknown_fields)]
 pub struct RequestOptions {
-    /// Voxel size in the clouds' units; 0 = automatic.
+    /// Voxel size in the clouds' units (0 or absent: automatic).
     pub voxel: Option<f32>,
+    /// "auto", "kcore", "ransac" or "seed_cliques".
+    #[cfg_attr(feature = "schema", schema(value_type = Option<String>))]
     pub method: Option<Method>,
+    /// "auto" (GICP on sensor frames, point-to-plane on fused clouds), "gicp", "point_to_plane"
+    /// or "none"; absent: the server's default (`capabilities.defaults` in `/readyz`).
+    #[cfg_attr(feature = "schema", schema(value_type = Option<String>))]
     pub refine: Option<RefineMethod>,
     pub seed: Option<u64>,
-    /// Supporting correspondences kept in the result.
+    /// Supporting correspondences kept in the result (default `registration.correspondences`).
     pub correspondences: Option<usize>,
-    /// Any registration parameter by name (dotted for nested ones), as in a result's `params`.
+    /// Any registration parameter by name (dotted for nested ones), as in a result's `params`
+    /// (advanced).
+    #[cfg_attr(feature = "schema", schema(value_type = Object))]
     pub params: Map<String, Value>,
-    /// Generate (true) or not (false); `None` decides from the image source and the models.
+    /// Run Match-ControlNet generation (true/false); absent: decided from the image source and
+    /// the models loaded.
     pub generation: Option<bool>,
     pub prompt: Option<String>,
     pub negative_prompt: Option<String>,
     pub steps: Option<usize>,
-    pub guidance: Option<f64>,
+    /// Classifier-free guidance scale (1 or less: no guidance); `guidance` is read as well.
+    #[serde(alias = "guidance")]
+    pub guidance_scale: Option<f64>,
     pub controlnet_scale: Option<f64>,
+    /// "ddim" or "dpm-solver++".
+    #[cfg_attr(feature = "schema", schema(value_type = Option<String>))]
     pub scheduler: Option<SamplerKind>,
-    /// Size of one generated view.
+    /// Size of one generated view in pixels (a caller may keep it to its settings: the server
+    /// refuses it per request).
     pub width: Option<u32>,
     pub height: Option<u32>,
+    /// Image source for feature fusion: "auto" (uploaded colour when both views have it),
+    /// "color", "generated" or "none".
+    #[cfg_attr(feature = "schema", schema(value_type = Option<String>))]
     pub image_source: Option<ImageSource>,
+    /// Image feature backends: "color", "keypoints" ("dinov2", "sd", "alike", "xfeat" need
+    /// weights).
+    #[cfg_attr(feature = "schema", schema(value_type = Option<Vec<String>>))]
     pub image_features: Option<Vec<ImageBackend>>,
+    /// Fusion strategies: "noisy_and" (or "noisy-and"), "concat", "none" (one name or a list).
+    #[cfg_attr(feature = "schema", schema(value_type = Object))]
+    #[serde(deserialize_with = "one_or_many")]
     pub fusion: Option<Vec<FusionStrategy>>,
+    /// Weight of the FPFH block in concat fusion (0..1).
     pub fusion_weight: Option<f32>,
     /// Keep geometry when a fused estimate disagrees with it on fewer inliers (default true).
     pub fallback: Option<bool>,
-    /// Any fusion option by name (dotted for nested ones), as in `FusionOptions`.
+    /// Any fusion option by name (dotted for nested ones), as in the fusion options (advanced).
+    #[cfg_attr(feature = "schema", schema(value_type = Object))]
     pub fusion_options: Map<String, Value>,
-    /// Images to make besides the result (the server always asks for the preview).
+    /// Images to make besides the result: condition, source, target, canvas (the server always
+    /// makes the preview).
+    #[cfg_attr(feature = "schema", schema(value_type = Vec<String>))]
     pub images: Vec<ImageName>,
+}
+
+/// A strategy or a list of them.
+fn one_or_many<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<Option<Vec<FusionStrategy>>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum OneOrMany {
+        One(FusionStrategy),
+        Many(Vec<FusionStrategy>),
+    }
+    Ok(Option::<OneOrMany>::deserialize(d)?.map(|v| match v {
+        OneOrMany::One(f) => vec![f],
+        OneOrMany::Many(v) => v,
+    }))
 }
 
 /// The request defaults: `config/default.toml`'s `[registration]` and `[generation]` sections
@@ -128,7 +174,7 @@ impl RequestDefaults {
                 prompt: g.prompt.clone(),
                 negative_prompt: g.negative_prompt.clone(),
                 steps: g.steps,
-                guidance_scale: g.guidance,
+                guidance_scale: g.guidance_scale,
                 controlnet_scale: g.controlnet_scale,
                 scheduler: g.scheduler,
                 width: g.width,
@@ -174,7 +220,7 @@ impl RequestOptions {
             prompt: self.prompt.clone().unwrap_or_else(|| g.prompt.clone()),
             negative_prompt: self.negative_prompt.clone().unwrap_or_else(|| g.negative_prompt.clone()),
             steps: self.steps.unwrap_or(g.steps),
-            guidance_scale: self.guidance.unwrap_or(g.guidance_scale),
+            guidance_scale: self.guidance_scale.unwrap_or(g.guidance_scale),
             controlnet_scale: self.controlnet_scale.unwrap_or(g.controlnet_scale),
             scheduler: self.scheduler.unwrap_or(g.scheduler),
             width: self.width.unwrap_or(g.width),
@@ -274,7 +320,7 @@ mod tests {
             RequestOptions { voxel: Some(-1.0), ..Default::default() }.registration(&defaults()).unwrap_err();
         assert!(e.message.contains("voxel"), "{}", e.message);
         // The generator's own range, refused at submission instead of when the job runs.
-        let e = RequestOptions { guidance: Some(150.0), ..Default::default() }
+        let e = RequestOptions { guidance_scale: Some(150.0), ..Default::default() }
             .generation_params(&defaults())
             .unwrap_err();
         assert_eq!(e.code, ErrorCode::ValidationFailed);

@@ -174,7 +174,7 @@ fn generation_job(e: &Engine, steps: usize) -> Plan {
     let o = RequestOptions {
         generation: Some(true),
         steps: Some(steps),
-        guidance: Some(1.0),
+        guidance_scale: Some(1.0),
         width: Some(32),
         height: Some(32),
         ..options()

@@ -121,6 +121,7 @@ pub fn device_name(d: &Device) -> String {
 
 /// A device's name and memory, as `/readyz` and `/v1/models` show them.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 pub struct DeviceMemory {
     /// `NVIDIA H100 80GB HBM3`, or the CPU's model name.
     pub name: String,

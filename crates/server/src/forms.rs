@@ -20,7 +20,7 @@ pub struct RegistrationUpload {
     /// The same for the target.
     #[schema(value_type = Option<String>, format = Binary)]
     pub target_color: Option<Vec<u8>>,
-    /// `RequestOptions` as a JSON text part.
+    /// `UploadOptions` as a JSON text part.
     #[schema(value_type = Option<String>, example = json!("{\"intrinsics\": [585, 585, 320, 240], \"depth_scale\": 1000}"))]
     pub options: Option<String>,
 }
@@ -37,7 +37,7 @@ pub struct BatchUpload {
     /// The first pair's target cloud.
     #[schema(value_type = String, format = Binary)]
     pub target_0: Vec<u8>,
-    /// `RequestOptions` shared by every pair without its own `options_K`, as JSON text.
+    /// `UploadOptions` shared by every pair without its own `options_K`, as JSON text.
     #[schema(value_type = Option<String>)]
     pub options: Option<String>,
 }

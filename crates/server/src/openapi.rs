@@ -13,7 +13,7 @@ use utoipa::OpenApi;
         batches::submit, batches::get,
         system::healthz, system::readyz, system::models, system::metrics, system::openapi,
     ),
-    components(schemas(crate::options::RequestOptions)),
+    components(schemas(crate::options::UploadOptions)),
     modifiers(&BearerAuth),
     tags(
         (name = "registrations", description = "One pair at a time"),

@@ -1,7 +1,7 @@
 //! Reading multipart uploads into job inputs: parts collected, clouds parsed off the async
 //! runtime (a bounded number at a time), options validated. Errors name the part.
 
-use super::options::RequestOptions;
+use super::options::UploadOptions;
 use super::state::AppState;
 use crate::cloud::io::{
     COLOR_PIXELS_PER_POINT, ReadOptions, color_footprint, decode_color_image, parse_cloud, parse_footprint,
@@ -161,7 +161,7 @@ pub async fn job_from_parts(
     state: &AppState,
     parts: &mut BTreeMap<String, Part>,
     suffix: &str,
-    options: &RequestOptions,
+    options: &UploadOptions,
 ) -> Result<Plan> {
     let depth_scale = options.depth_scale()?;
     let (source_k, target_k) = (options.intrinsics(true)?, options.intrinsics(false)?);
@@ -220,8 +220,8 @@ pub async fn job_from_parts(
 }
 
 /// The shared `options` part, if any.
-pub fn options_part(parts: &mut BTreeMap<String, Part>, name: &str) -> Result<Option<RequestOptions>> {
-    parts.remove(name).map(|p| RequestOptions::parse(&p.bytes)).transpose()
+pub fn options_part(parts: &mut BTreeMap<String, Part>, name: &str) -> Result<Option<UploadOptions>> {
+    parts.remove(name).map(|p| UploadOptions::parse(&p.bytes)).transpose()
 }
 
 #[cfg(test)]

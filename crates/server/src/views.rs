@@ -1,10 +1,14 @@
-//! What clients see of jobs, batches and models: the server's own response types (JSON,
-//! described in the OpenAPI document), built from copies of the engine's records.
+//! What clients see of jobs, batches and models. One policy: a type the engine already has is
+//! sent as it is, describing its own schema behind the engine's `schema` feature (the result,
+//! a job's status and progress, its generation report, the models and their device, the
+//! defaults); the server adds a type only where it composes one (a job view with its links, the
+//! capabilities with this server's defaults, a batch's counts).
 
 use crate::api_error::ErrorDetail;
 use crate::cloud::io::LoadReport;
-use crate::engine::job::{GenerationReport, JobRecord, JobStage, JobStatus, Progress};
-use crate::engine::{Capabilities, ModelInfo};
+use crate::config::RegistrationDefaults;
+use crate::engine::Capabilities;
+use crate::engine::job::{GenerationReport, JobRecord, JobStatus, Progress};
 use crate::register::result::RegistrationResult;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -18,56 +22,14 @@ pub struct CloudView {
     pub load: LoadReport,
 }
 
-/// A job's status.
-#[derive(Serialize, ToSchema, Clone, Copy, PartialEq, Eq, Debug)]
-#[schema(as = JobStatus)]
-#[serde(rename_all = "snake_case")]
-pub enum StatusView {
-    Queued,
-    Running,
-    Succeeded,
-    Failed,
-    Canceled,
-}
-
-impl From<JobStatus> for StatusView {
-    fn from(s: JobStatus) -> StatusView {
-        match s {
-            JobStatus::Queued => StatusView::Queued,
-            JobStatus::Running => StatusView::Running,
-            JobStatus::Succeeded => StatusView::Succeeded,
-            JobStatus::Failed => StatusView::Failed,
-            JobStatus::Canceled => StatusView::Canceled,
-        }
-    }
-}
-
-impl StatusView {
-    pub fn is_terminal(self) -> bool {
-        matches!(self, StatusView::Succeeded | StatusView::Failed | StatusView::Canceled)
-    }
-}
-
-/// Where a job is. `step`/`total` count pipeline stages, or denoising steps while generating.
+/// Where a job is, and while it waits, how many jobs are ahead of it.
 #[derive(Serialize, ToSchema)]
-#[schema(as = Progress)]
 pub struct ProgressView {
-    /// queued, generating, downsampling, normals, features, matching, estimating, refining,
-    /// rendering, done, succeeded, failed or canceled.
-    #[schema(value_type = String)]
-    pub stage: JobStage,
-    pub step: usize,
-    pub total: usize,
-    pub percent: f64,
+    #[serde(flatten)]
+    pub progress: Progress,
     /// Jobs ahead of this one while queued (0 = next).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub queue_position: Option<usize>,
-}
-
-impl ProgressView {
-    fn of(p: &Progress, queue_position: Option<usize>) -> ProgressView {
-        ProgressView { stage: p.stage, step: p.step, total: p.total, percent: p.percent, queue_position }
-    }
 }
 
 /// What generation did for a job, and whether this server can generate.
@@ -75,142 +37,24 @@ impl ProgressView {
 pub struct GenerationView {
     /// Whether this server can generate at all.
     pub available: bool,
-    /// Whether the job's plan generates.
-    pub requested: bool,
-    pub ran: bool,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub reason: Option<String>,
-    /// Seed of the initial noise (the registration seed).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub seed: Option<u64>,
-    /// Pairs denoised together in this job's lockstep batch.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub batch_size: Option<usize>,
-    /// Seconds the batch's generation took (all its pairs together).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub seconds: Option<f64>,
+    #[serde(flatten)]
+    pub report: GenerationReport,
 }
 
-impl GenerationView {
-    fn of(available: bool, g: &GenerationReport) -> GenerationView {
-        GenerationView {
-            available,
-            requested: g.requested,
-            ran: g.ran,
-            reason: g.reason.clone(),
-            seed: g.seed,
-            batch_size: g.batch_size,
-            seconds: g.seconds,
-        }
-    }
-}
-
-/// One model as `/v1/models` shows it.
+/// What the loaded models allow, and what this server's defaults are.
 #[derive(Serialize, ToSchema)]
-#[schema(as = ModelInfo)]
-pub struct ModelView {
-    pub name: String,
-    pub kind: String,
-    pub loaded: bool,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub path: Option<String>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub reason: Option<String>,
-    /// Licence of the weights (SPDX identifier), when known.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub licence: Option<String>,
-    /// Parameters of the loaded network.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub parameters: Option<usize>,
-    /// Where the loaded model runs: `cpu` or `cuda:N`.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub device: Option<String>,
-    /// The precision it runs in: `f32`, `f16`, `bf16` (`f64` for the geometry).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub dtype: Option<String>,
-}
-
-/// The models' device and its memory.
-#[derive(Serialize, ToSchema)]
-pub struct DeviceMemoryView {
-    /// The GPU's name (`NVIDIA H100 80GB HBM3`) or the CPU's model.
-    pub name: String,
-    pub total_bytes: u64,
-    /// Free on the GPU (every process counted), available on the host; read at each request
-    /// where this process holds the models, at the workers' model load behind an api replica.
-    pub free_bytes: u64,
-}
-
-/// What the loaded models allow.
-#[derive(Serialize, ToSchema)]
-#[schema(as = Capabilities)]
-#[schema(examples(json!({"generation": false, "generation_reason": "no diffusion weights configured: set models.sd and models.controlnet", "image_features": ["color", "keypoints"], "models": [{"name": "fpfh-kcore-ransac-gicp", "kind": "geometric registration", "loaded": true, "device": "cpu", "dtype": "f64"}], "device": "cpu", "dtype": "f32", "device_memory": {"name": "AMD EPYC", "total_bytes": 25769803776_i64, "free_bytes": 21474836480_i64}, "defaults": {"method": "auto", "refine": "auto", "voxel": 0.0, "seed": 0, "correspondences": 1000}})))]
+#[schema(examples(json!({"generation": false, "generation_reason": "no diffusion weights configured: set models.sd and models.controlnet", "image_features": ["color", "keypoints"], "models": [{"name": "fpfh-kcore-ransac-gicp", "kind": "geometric registration", "loaded": true, "device": "cpu", "dtype": "f64"}], "device": "cpu", "dtype": "f32", "device_memory": {"name": "AMD EPYC", "total_bytes": 25769803776_i64, "free_bytes": 21474836480_i64}, "defaults": {"method": "auto", "refine": "auto", "voxel": 0.0, "seed": 0, "correspondences": 100}})))]
 pub struct CapabilitiesView {
-    pub generation: bool,
-    /// Why generation is off, when it is.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub generation_reason: Option<String>,
-    /// Image-feature backends this server can run ("color", "keypoints", and "sd" / "dinov2" /
-    /// "alike" / "xfeat" when their weights are loaded).
-    #[schema(value_type = Vec<String>)]
-    pub image_features: Vec<crate::engine::choices::ImageBackend>,
-    pub models: Vec<ModelView>,
-    /// `models.device` resolved: `cpu` or `cuda:N`.
-    pub device: String,
-    /// Precision of the diffusion models (`models.dtype`).
-    #[schema(value_type = String)]
-    pub dtype: crate::engine::choices::Precision,
-    /// The device's name and memory (absent where it cannot be read).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub device_memory: Option<DeviceMemoryView>,
-    /// What the options a request leaves out become on this server (`[registration]`).
-    pub defaults: DefaultsView,
-}
-
-/// The server's registration defaults, so that clients (the page's selectors) show what an
-/// unset option really means here instead of a constant of their own.
-#[derive(Serialize, ToSchema)]
-pub struct DefaultsView {
-    pub method: crate::register::params::Method,
-    pub refine: crate::register::refine::RefineMethod,
-    pub voxel: f32,
-    pub seed: u64,
-    pub correspondences: usize,
+    #[serde(flatten)]
+    pub capabilities: Capabilities,
+    /// What the options a request leaves out become on this server, so that clients (the
+    /// page's selectors) show what an unset option really means here.
+    pub defaults: RegistrationDefaults,
 }
 
 impl CapabilitiesView {
-    pub fn of(c: &Capabilities, d: &crate::config::RegistrationDefaults) -> CapabilitiesView {
-        let model = |m: &ModelInfo| ModelView {
-            name: m.name.to_string(),
-            kind: m.kind.to_string(),
-            loaded: m.loaded,
-            path: m.path.clone(),
-            reason: m.reason.clone(),
-            licence: m.licence.clone(),
-            parameters: m.parameters,
-            device: m.device.clone(),
-            dtype: m.dtype.clone(),
-        };
-        CapabilitiesView {
-            generation: c.generation,
-            generation_reason: c.generation_reason.clone(),
-            image_features: c.image_features.clone(),
-            models: c.models.iter().map(model).collect(),
-            device: c.device.clone(),
-            dtype: c.dtype,
-            device_memory: c.device_memory.as_ref().map(|m| DeviceMemoryView {
-                name: m.name.clone(),
-                total_bytes: m.total_bytes,
-                free_bytes: m.free_bytes,
-            }),
-            defaults: DefaultsView {
-                method: d.method,
-                refine: d.refine,
-                voxel: d.voxel,
-                seed: d.seed,
-                correspondences: d.correspondences,
-            },
-        }
+    pub fn of(c: &Capabilities, d: &RegistrationDefaults) -> CapabilitiesView {
+        CapabilitiesView { capabilities: c.clone(), defaults: d.clone() }
     }
 }
 
@@ -229,7 +73,7 @@ pub struct Links {
 #[schema(examples(json!({"id": "823af17c-1cc0-48a2-bf1b-8923ed8e2094", "status": "queued", "created_at": "2026-12-20T22:58:22.502Z", "progress": {"stage": "queued", "step": 0, "total": 7, "percent": 0.0, "queue_position": 0}, "queued_seconds": 0.00005, "running_seconds": 0.0, "generation": {"available": false, "requested": false, "ran": false, "reason": "no diffusion weights configured"}, "source": {"name": "source (source.depth.png)", "load": {"format": "depth_png", "has_normals": false, "has_colors": false, "sanitize": {"points_in": 307063, "dropped_non_finite": 0, "points_out": 307063, "normals_dropped": false}}}, "attempts": 0, "links": {"self": "/v1/registrations/823af17c-1cc0-48a2-bf1b-8923ed8e2094", "events": "/v1/registrations/823af17c-1cc0-48a2-bf1b-8923ed8e2094/events", "images": {}}})))]
 pub struct JobView {
     pub id: String,
-    pub status: StatusView,
+    pub status: JobStatus,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub batch_id: Option<String>,
     /// RFC 3339 UTC times.
@@ -328,10 +172,9 @@ pub fn job_view(
         res.correspondences.truncate(correspondences);
         res
     });
-    let generation = match output {
-        Some(o) => GenerationView::of(generation_available, &o.generation),
-        None => GenerationView {
-            available: generation_available,
+    let report = match output {
+        Some(o) => o.generation.clone(),
+        None => GenerationReport {
             requested: r.summary.generates,
             ran: false,
             reason: (!generation_available).then(|| generation_reason.unwrap_or("").to_string()),
@@ -340,15 +183,19 @@ pub fn job_view(
             seconds: None,
         },
     };
+    let generation = GenerationView { available: generation_available, report };
     let queued_until = r.started.or(r.finished);
     JobView {
         id: r.id.clone(),
-        status: r.status.into(),
+        status: r.status,
         batch_id: r.batch.clone(),
         created_at: rfc3339(r.created),
         started_at: r.started.map(rfc3339),
         finished_at: r.finished.map(rfc3339),
-        progress: ProgressView::of(&r.progress, queued.then(|| queue_position.unwrap_or(0))),
+        progress: ProgressView {
+            progress: r.progress.clone(),
+            queue_position: queued.then(|| queue_position.unwrap_or(0)),
+        },
         queued_seconds: seconds_between(r.created, queued_until),
         running_seconds: r.started.map_or(0.0, |s| seconds_between(s, r.finished)),
         generation,

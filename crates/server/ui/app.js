@@ -228,7 +228,7 @@
       const g = $("#opt-generation").value;
       if (g) o.generation = g === "true";
       set("steps", num("#opt-steps"));
-      set("guidance", num("#opt-guidance"));
+      set("guidance_scale", num("#opt-guidance"));
       set("controlnet_scale", num("#opt-controlnet-scale"));
       set("scheduler", $("#opt-scheduler").value);
       set("prompt", $("#opt-prompt").value.trim());

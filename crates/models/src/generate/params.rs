@@ -57,7 +57,9 @@ impl GenerationParams {
         if self.steps == 0 || self.steps > 1000 {
             return Err(Error::invalid_argument("steps", self.steps, "must be between 1 and 1000"));
         }
-        for (field, v) in [("guidance", self.guidance_scale), ("controlnet-scale", self.controlnet_scale)] {
+        for (field, v) in
+            [("guidance_scale", self.guidance_scale), ("controlnet_scale", self.controlnet_scale)]
+        {
             if !v.is_finite() || !(0.0..=100.0).contains(&v) {
                 return Err(Error::invalid_argument(field, v, "must be a finite number in [0, 100]"));
             }

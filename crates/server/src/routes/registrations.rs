@@ -33,12 +33,13 @@ pub struct SubmitQuery {
 #[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
 pub struct ViewQuery {
-    /// Correspondences listed (default from results.default_correspondences).
+    /// Correspondences listed (default: all the result kept, `registration.correspondences`
+    /// unless the request's `correspondences` option asked for more).
     pub correspondences: Option<usize>,
 }
 
 pub async fn view_of(state: &AppState, id: &str, correspondences: Option<usize>) -> Result<JobView, Error> {
-    let n = correspondences.unwrap_or(state.settings.results.default_correspondences);
+    let n = correspondences.unwrap_or(usize::MAX);
     let caps = state.engine.capabilities();
     let record = state.engine.job(id).await?;
     let pos = if record.status == JobStatus::Queued { state.engine.queue_position(id).await? } else { None };
@@ -85,7 +86,7 @@ fn wait_seconds(state: &AppState, wait: Option<f64>) -> Result<Option<f64>, Erro
 #[utoipa::path(
     post, path = "/v1/registrations", tag = "registrations", operation_id = "submitRegistration",
     params(SubmitQuery),
-    request_body(content = crate::forms::RegistrationUpload, content_type = "multipart/form-data", description = "Parts `source` and `target` (PLY, PCD, XYZ/CSV, NPY or 16-bit depth PNG), optional `source_color`/`target_color` images and an `options` JSON part (RequestOptions)."),
+    request_body(content = crate::forms::RegistrationUpload, content_type = "multipart/form-data", description = "Parts `source` and `target` (PLY, PCD, XYZ/CSV, NPY or 16-bit depth PNG), optional `source_color`/`target_color` images and an `options` JSON part (UploadOptions)."),
     responses(
         (status = 202, description = "Queued (or still running after ?wait)", body = JobView, headers(("Location" = String, description = "The job's URL"))),
         (status = 200, description = "Finished within ?wait", body = JobView),

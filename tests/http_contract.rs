@@ -79,8 +79,10 @@ async fn request_errors_carry_their_exact_status_code_and_detail() {
     .await;
     assert_eq!((s, c.as_str()), (400, "invalid_argument"), "{body}");
     assert!(body["error"]["message"].as_str().unwrap().contains("multipart"), "{body}");
-    // A query that does not parse.
-    let resp = http.post(srv.url("/v1/registrations?wait=soon")).multipart(sample_form(1)).send().await;
+    // A query that does not parse. It is refused before the body is read, so the body is small:
+    // a client still writing a large one when the answer comes may see a broken pipe instead.
+    let small = Form::new().part("source", Part::bytes(b"0 0 0\n".to_vec()).file_name("a.xyz"));
+    let resp = http.post(srv.url("/v1/registrations?wait=soon")).multipart(small).send().await;
     let (s, c, body) = answer(resp.unwrap()).await;
     assert_eq!((s, c.as_str()), (400, "invalid_argument"), "{body}");
     assert!(body["error"]["message"].as_str().unwrap().contains("wait"), "{body}");

@@ -218,12 +218,7 @@ impl Settings {
             s.server.auth_token = "***".into();
         }
         // A password in the store URL is as secret as the token.
-        if let Some(at) = s.store.url.rfind('@')
-            && let Some(scheme) = s.store.url.find("://")
-            && at > scheme
-        {
-            s.store.url = format!("{}***{}", &s.store.url[..scheme + 3], &s.store.url[at..]);
-        }
+        s.store.url = mask_password(&s.store.url);
         s
     }
 
@@ -402,6 +397,22 @@ fn insert_path(
     }
 }
 
+/// A URL with its password masked, the user kept: `redis://user:secret@host` shown as
+/// `redis://user:***@host` (a user alone, `redis://secret@host`, is masked whole). The one
+/// masker for messages and printed settings.
+pub fn mask_password(url: &str) -> String {
+    match (url.find("://"), url.rfind('@')) {
+        (Some(s), Some(at)) if at > s => {
+            let cred = &url[s + 3..at];
+            match cred.find(':') {
+                Some(c) => format!("{}{}:***{}", &url[..s + 3], &cred[..c], &url[at..]),
+                None => format!("{}***{}", &url[..s + 3], &url[at..]),
+            }
+        }
+        _ => url.to_string(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -498,6 +509,14 @@ mod tests {
         )
         .unwrap();
         let shown = toml::to_string(&s.printable()).unwrap();
-        assert!(!shown.contains("hunter2") && shown.contains("redis://***@db:6379/0"), "{shown}");
+        assert!(!shown.contains("hunter2") && shown.contains("redis://:***@db:6379/0"), "{shown}");
+    }
+
+    #[test]
+    fn passwords_never_appear_in_messages() {
+        assert_eq!(mask_password("redis://:hunter2@db:6379/0"), "redis://:***@db:6379/0");
+        assert_eq!(mask_password("rediss://app:hunter2@db/1"), "rediss://app:***@db/1");
+        assert_eq!(mask_password("redis://hunter2@db/1"), "redis://***@db/1");
+        assert_eq!(mask_password("redis://127.0.0.1:6379"), "redis://127.0.0.1:6379");
     }
 }

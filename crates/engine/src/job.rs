@@ -1,14 +1,12 @@
 //! What a job is: its plan, lifecycle and products, as the store keeps them.
 
-use crate::error::Error;
+use crate::error::{Error, ErrorCode};
 use crate::register::pipeline::Stage;
 use crate::register::result::RegistrationResult;
 use crate::registrar::Plan;
 use crate::request::ImageName;
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
 use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
 use std::time::SystemTime;
 
 pub type JobId = String;
@@ -167,8 +165,10 @@ impl JobSummary {
     }
 }
 
-/// The lifecycle record of one job. Cloning is cheap (the plan and the products are shared):
-/// readers take a copy and build their views outside the store's lock.
+/// The lifecycle record of one job, as every store keeps it and every view reads it. Cloning is
+/// cheap (the products are shared): readers take a copy and build their views outside the
+/// store's lock. What only one store holds (the in-memory store's plan, images and cancel flag,
+/// Redis's encoded request) stays in that store.
 #[derive(Debug, Clone)]
 pub struct JobRecord {
     pub id: JobId,
@@ -183,11 +183,19 @@ pub struct JobRecord {
     pub error: Option<Error>,
     /// Workers that took the job (more than one when a worker was lost and another took over).
     pub attempts: u32,
-    /// Incremented on every change, so waiters can tell news from old state.
-    pub version: u64,
-    /// The plan, held by the in-memory store only (the Redis store keeps the request apart).
-    pub(crate) input: Option<Arc<Plan>>,
-    /// The images' bytes, held by the in-memory store only.
-    pub(crate) image_data: BTreeMap<ImageName, Arc<Vec<u8>>>,
-    pub(crate) cancel: Arc<AtomicBool>,
+}
+
+/// The answer for a job id a store does not hold: 410 when it held it and evicted it (`gone`),
+/// else 404. The one rule both stores apply.
+pub fn missing(id: &str, gone: bool) -> Error {
+    if gone {
+        Error::new(ErrorCode::Expired, format!("job {id} finished and its result was evicted")).with("id", id)
+    } else {
+        Error::new(ErrorCode::NotFound, format!("no job with id {id}")).with("id", id)
+    }
+}
+
+/// The answer for a batch id a store does not hold (batches are not tombstoned).
+pub fn no_batch(id: &str) -> Error {
+    Error::new(ErrorCode::NotFound, format!("no batch with id {id}")).with("id", id)
 }

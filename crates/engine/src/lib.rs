@@ -4,6 +4,7 @@
 //! [`config`] holds the settings whose `[registration]` and `[generation]` sections are every
 //! request's defaults. No HTTP here and no API description: the server has its own views.
 
+mod access;
 pub mod config;
 pub mod finetune;
 mod generation;

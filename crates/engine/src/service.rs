@@ -5,23 +5,26 @@
 //! [`crate::worker`] loop; geometry runs on the rayon pool, never on the async runtime's threads.
 //! The server submits plans, reads copies of job records, cancels and shuts down; nothing else.
 
+use crate::access::JobAccess;
+use crate::access::memory::MemoryJobs;
+use crate::access::shared::SharedJobs;
 use crate::cloud::PointCloud;
 use crate::config::Role;
 use crate::error::{Error, ErrorCode, Result};
-use crate::job::{BatchId, JobId, JobRecord, JobStage, JobStatus, JobSummary};
+use crate::job::{BatchId, JobId, JobRecord, JobStage, JobStatus};
 use crate::models::{Capabilities, LoadedModels, ModelConfig};
-use crate::queue::{JobQueue, PushError};
-use crate::registrar::{BatchKey, Plan, Registrar};
+use crate::queue::JobQueue;
+use crate::registrar::{Plan, Registrar};
 use crate::request::{ImageName, Request, RequestDefaults};
 use crate::shared_store::worker::SharedBook;
-use crate::shared_store::{SharedStore, SharedStoreConfig, codec, queued_progress};
-use crate::store::{JobStore, MemoryBook, mark_canceled};
+use crate::shared_store::{SharedStore, SharedStoreConfig};
+use crate::store::{JobStore, MemoryBook};
 use crate::worker;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant, SystemTime};
+use std::time::{Duration, Instant};
 use tokio::sync::watch;
 
 /// What the engine reports to whoever keeps metrics (the server's Prometheus registry).
@@ -59,14 +62,9 @@ pub struct EngineConfig {
     pub defaults: RequestDefaults,
 }
 
-/// The store behind the engine.
-enum Jobs {
-    Memory { store: Arc<JobStore>, queue: Arc<JobQueue<BatchKey>>, avg_job_us: Arc<AtomicU64> },
-    Shared { store: Arc<SharedStore>, book: Option<Arc<SharedBook>> },
-}
-
 pub struct Engine {
-    jobs: Jobs,
+    /// The store behind the engine, in memory or shared.
+    jobs: Box<dyn JobAccess>,
     /// Replaced when an api replica learns what its workers can do.
     registrar: RwLock<Arc<Registrar>>,
     accepting: AtomicBool,
@@ -76,21 +74,6 @@ pub struct Engine {
 
 fn spawn_failed(what: &str, e: std::io::Error) -> Error {
     Error::internal(format!("cannot start the {what} thread: {e}"))
-}
-
-/// The queue's refusal, with when to come back.
-fn queue_full(depth: usize, capacity: usize, retry_after: u64) -> Error {
-    Error::new(
-        ErrorCode::QueueFull,
-        format!("the job queue is full ({depth} of {capacity} waiting); retry later"),
-    )
-    .with("retry_after_s", retry_after)
-    .with("queue_depth", depth)
-}
-
-/// Seconds a refused client should wait: the queue ahead at the recent pace of the workers.
-fn retry_after(depth: usize, seconds_per_job: f64, workers: usize) -> u64 {
-    ((depth as f64 + 1.0) * seconds_per_job / workers.max(1) as f64).ceil().clamp(1.0, 3600.0) as u64
 }
 
 impl Engine {
@@ -119,7 +102,8 @@ impl Engine {
         let running = Arc::new(AtomicU64::new(0));
         let idle = Arc::new(AtomicBool::new(true));
         let mut threads = Vec::new();
-        let (jobs, book): (Jobs, Option<Arc<dyn worker::JobBook>>) = match &cfg.store {
+        let mut shared_store = None;
+        let (jobs, book): (Box<dyn JobAccess>, Option<Arc<dyn worker::JobBook>>) = match &cfg.store {
             StoreConfig::Memory { budget_bytes } => {
                 let store = Arc::new(JobStore::new(cfg.result_ttl, *budget_bytes));
                 let queue = Arc::new(JobQueue::new(cfg.queue_capacity));
@@ -147,7 +131,9 @@ impl Engine {
                     batches: Mutex::new(rx),
                     avg_job_us: avg_job_us.clone(),
                 });
-                (Jobs::Memory { store, queue, avg_job_us }, Some(book as Arc<dyn worker::JobBook>))
+                let jobs = MemoryJobs { store, queue, avg_job_us };
+                jobs.spawn_evictor().map_err(|e| spawn_failed("evictor", e))?;
+                (Box::new(jobs), Some(book as Arc<dyn worker::JobBook>))
             }
             StoreConfig::Shared { url, key_prefix, visibility_timeout, max_attempts } => {
                 let handle = tokio::runtime::Handle::try_current().map_err(|_| {
@@ -176,7 +162,8 @@ impl Engine {
                     )
                 });
                 let as_book = book.clone().map(|b| b as Arc<dyn worker::JobBook>);
-                (Jobs::Shared { store, book }, as_book)
+                shared_store = Some(store.clone());
+                (Box::new(SharedJobs { store, book }), as_book)
             }
         };
         if let Some(book) = book {
@@ -199,28 +186,8 @@ impl Engine {
             threads: Mutex::new(threads),
             running,
         });
-        match &engine.jobs {
-            Jobs::Memory { .. } => {
-                // Eviction of expired and over-budget results, off the request path.
-                let weak = Arc::downgrade(&engine);
-                std::thread::Builder::new()
-                    .name("gpcr-evictor".into())
-                    .spawn(move || {
-                        while let Some(e) = weak.upgrade() {
-                            if let Jobs::Memory { store, .. } = &e.jobs {
-                                store.evict(SystemTime::now());
-                            }
-                            drop(e);
-                            std::thread::sleep(Duration::from_secs(1));
-                        }
-                    })
-                    .map_err(|e| spawn_failed("evictor", e))?;
-            }
-            Jobs::Shared { .. } => {
-                if let Some(caps) = before_workers {
-                    tokio::spawn(learn_capabilities(Arc::downgrade(&engine), cfg.defaults.clone(), caps));
-                }
-            }
+        if let (Some(store), Some(caps)) = (shared_store, before_workers) {
+            tokio::spawn(learn_capabilities(Arc::downgrade(&engine), store, cfg.defaults.clone(), caps));
         }
         Ok(engine)
     }
@@ -246,25 +213,16 @@ impl Engine {
 
     /// Whether the store answers: `Err` says why not (readiness).
     pub async fn store_ready(&self) -> Result<()> {
-        match &self.jobs {
-            Jobs::Memory { .. } => Ok(()),
-            Jobs::Shared { store, .. } => store.probe().await,
-        }
+        self.jobs.ready().await
     }
 
     /// Jobs waiting, across every replica when the queue is shared.
     pub async fn queue_depth(&self) -> Result<usize> {
-        match &self.jobs {
-            Jobs::Memory { queue, .. } => Ok(queue.len()),
-            Jobs::Shared { store, .. } => store.depth().await,
-        }
+        self.jobs.depth().await
     }
 
     pub fn queue_capacity(&self) -> usize {
-        match &self.jobs {
-            Jobs::Memory { queue, .. } => queue.capacity,
-            Jobs::Shared { store, .. } => store.capacity(),
-        }
+        self.jobs.capacity()
     }
 
     /// Jobs this replica's worker is running now.
@@ -274,16 +232,7 @@ impl Engine {
 
     /// Seconds a refused client should wait.
     pub async fn retry_after_secs(&self) -> u64 {
-        match &self.jobs {
-            Jobs::Memory { queue, avg_job_us, .. } => {
-                retry_after(queue.len(), avg_job_us.load(Ordering::Relaxed) as f64 / 1e6, 1)
-            }
-            Jobs::Shared { store, .. } => {
-                let depth = store.depth().await.unwrap_or(0);
-                let (pace, workers) = store.pace().await.unwrap_or((0.5, 1));
-                retry_after(depth, pace, workers)
-            }
-        }
+        self.jobs.retry_after().await
     }
 
     /// Queue planned jobs, all or nothing; several at once (`as_batch`) form a batch for
@@ -297,174 +246,58 @@ impl Engine {
         }
         let batch = as_batch.then(|| uuid::Uuid::new_v4().to_string());
         let ids: Vec<JobId> = plans.iter().map(|_| uuid::Uuid::new_v4().to_string()).collect();
-        match &self.jobs {
-            Jobs::Memory { store, queue, .. } => {
-                let now = SystemTime::now();
-                let mut records = Vec::with_capacity(plans.len());
-                let mut queued = Vec::with_capacity(plans.len());
-                for (id, plan) in ids.iter().zip(plans) {
-                    queued.push((id.clone(), plan.batch_key()));
-                    records.push(JobRecord {
-                        id: id.clone(),
-                        batch: batch.clone(),
-                        status: JobStatus::Queued,
-                        progress: queued_progress(),
-                        created: now,
-                        started: None,
-                        finished: None,
-                        summary: JobSummary::of(&plan),
-                        output: None,
-                        error: None,
-                        attempts: 0,
-                        version: 0,
-                        input: Some(Arc::new(plan)),
-                        image_data: Default::default(),
-                        cancel: Arc::new(AtomicBool::new(false)),
-                    });
-                }
-                // In the store first, so the worker finds every job it is handed.
-                store.insert_all(records, batch.clone());
-                match queue.push_all(queued) {
-                    Ok(()) => Ok((ids, batch)),
-                    Err(e) => {
-                        store.withdraw(&ids, batch.as_deref());
-                        Err(match e {
-                            PushError::Full { len } => {
-                                queue_full(len, queue.capacity, self.retry_after_secs().await)
-                            }
-                            PushError::Closed => {
-                                Error::new(ErrorCode::ShuttingDown, "the server is shutting down")
-                            }
-                        })
-                    }
-                }
-            }
-            Jobs::Shared { store, .. } => {
-                // Encoding a pair of large clouds is CPU work: off the async threads.
-                let jobs = tokio::task::spawn_blocking({
-                    let ids = ids.clone();
-                    move || {
-                        ids.into_iter()
-                            .zip(plans)
-                            .map(|(id, plan)| {
-                                let key =
-                                    plan.batch_key().map(|k| serde_json::to_string(&k).unwrap_or_default());
-                                (id, key, JobSummary::of(&plan), codec::encode(&plan))
-                            })
-                            .collect::<Vec<_>>()
-                    }
-                })
-                .await
-                .map_err(|e| Error::internal(format!("encoding the jobs failed: {e}")))?;
-                match store.submit(jobs, batch.as_deref(), &queued_progress()).await? {
-                    Ok(_) => Ok((ids, batch)),
-                    Err(depth) => Err(queue_full(depth, store.capacity(), self.retry_after_secs().await)),
-                }
-            }
-        }
+        self.jobs.submit(ids.clone(), plans, batch.clone()).await?;
+        Ok((ids, batch))
     }
 
     /// A copy of a job's record (404 unknown, 410 evicted), to build views from.
     pub async fn job(&self, id: &str) -> Result<JobRecord> {
-        match &self.jobs {
-            Jobs::Memory { store, .. } => store.get(id),
-            Jobs::Shared { store, .. } => store.get(id).await,
-        }
+        self.jobs.job(id).await
     }
 
     /// A job's status alone, for loops that only wait for it to end.
     pub async fn status(&self, id: &str) -> Result<JobStatus> {
-        match &self.jobs {
-            Jobs::Memory { store, .. } => store.read(id, |r| r.status),
-            Jobs::Shared { store, .. } => store.status(id).await,
-        }
+        self.jobs.status(id).await
     }
 
     /// One PNG image of a job, when it has it.
     pub async fn image(&self, id: &str, name: ImageName) -> Result<Option<Arc<Vec<u8>>>> {
-        match &self.jobs {
-            Jobs::Memory { store, .. } => store.read(id, |r| r.image_data.get(&name).cloned()),
-            Jobs::Shared { store, .. } => store.image(id, name).await,
-        }
+        self.jobs.image(id, name).await
     }
 
     /// The source and target clouds a job was submitted with.
     pub async fn clouds(&self, id: &str) -> Result<(PointCloud, PointCloud)> {
-        match &self.jobs {
-            Jobs::Memory { store, .. } => {
-                let plan = store.read(id, |r| r.input.clone())?;
-                let plan = plan.ok_or_else(|| Error::internal(format!("job {id} has no input")))?;
-                Ok((plan.source.cloud.clone(), plan.target.cloud.clone()))
-            }
-            Jobs::Shared { store, .. } => {
-                let r = store.input(id).await?;
-                Ok((r.source.cloud, r.target.cloud))
-            }
-        }
+        self.jobs.clouds(id).await
     }
 
     /// A batch's jobs in submission order.
     pub async fn batch(&self, id: &str) -> Result<Vec<JobId>> {
-        match &self.jobs {
-            Jobs::Memory { store, .. } => store.batch(id),
-            Jobs::Shared { store, .. } => store.batch(id).await,
-        }
+        self.jobs.batch(id).await
     }
 
     /// A receiver that wakes on every change of the job.
     pub async fn subscribe(&self, id: &str) -> Result<watch::Receiver<u64>> {
-        match &self.jobs {
-            Jobs::Memory { store, .. } => store.subscribe(id),
-            Jobs::Shared { store, .. } => store.subscribe(id).await,
-        }
+        self.jobs.subscribe(id).await
     }
 
     /// Jobs ahead of `id` while it waits.
     pub async fn queue_position(&self, id: &str) -> Result<Option<usize>> {
-        match &self.jobs {
-            Jobs::Memory { queue, .. } => Ok(queue.position(id)),
-            Jobs::Shared { store, .. } => store.position(id).await,
-        }
+        self.jobs.position(id).await
     }
 
-    /// Jobs by status: every kept job in memory; the shared store counts the waiting and the
-    /// claimed ones (finished jobs are not enumerated there).
+    /// Jobs by status (see [`JobAccess::by_status`]).
     pub async fn jobs_by_status(&self) -> Result<HashMap<JobStatus, usize>> {
-        match &self.jobs {
-            Jobs::Memory { store, .. } => Ok(store.count_by_status()),
-            Jobs::Shared { store, .. } => Ok(HashMap::from([
-                (JobStatus::Queued, store.depth().await?),
-                (JobStatus::Running, store.in_flight().await?),
-            ])),
-        }
+        self.jobs.by_status().await
     }
 
     /// Bytes held by kept jobs, approximately (Redis: its used memory).
     pub async fn results_bytes(&self) -> Result<usize> {
-        match &self.jobs {
-            Jobs::Memory { store, .. } => Ok(store.bytes()),
-            Jobs::Shared { store, .. } => store.used_memory().await,
-        }
+        self.jobs.bytes().await
     }
 
-    /// Cancel: a queued job leaves the queue at once, a running one stops at its next step
-    /// (the shared store: at its worker's next heartbeat). Finished jobs are left as they are.
-    /// Returns the status after the call.
+    /// Cancel (see [`JobAccess::cancel`]); returns the status after the call.
     pub async fn cancel(&self, id: &str, reason: &str) -> Result<JobStatus> {
-        let (store, queue) = match &self.jobs {
-            Jobs::Memory { store, queue, .. } => (store, queue),
-            Jobs::Shared { store, .. } => return store.cancel(id, reason).await,
-        };
-        let (status, flag) = store.read(id, |r| (r.status, r.cancel.clone()))?;
-        if status.is_terminal() {
-            return Ok(status);
-        }
-        flag.store(true, Ordering::Release);
-        if queue.remove(id) || status == JobStatus::Queued {
-            store.update(id, |r| mark_canceled(r, ErrorCode::Canceled, reason))?;
-            return Ok(JobStatus::Canceled);
-        }
-        Ok(status)
+        self.jobs.cancel(id, reason).await
     }
 
     /// Stop taking jobs and give running ones `grace` to finish. In memory, queued jobs are
@@ -478,25 +311,7 @@ impl Engine {
                 std::thread::sleep(Duration::from_millis(20));
             }
         };
-        match &self.jobs {
-            Jobs::Memory { store, queue, .. } => {
-                queue.close();
-                // Queued jobs, including a batch already formed but not started, are canceled now.
-                store.cancel_where(|r| r.status == JobStatus::Queued, "server shutting down");
-                wait_running();
-                // Anything still running (or formed into a batch but not started) is asked to stop.
-                store.cancel_where(
-                    |r| !r.status.is_terminal(),
-                    "server shutting down before the job finished",
-                );
-            }
-            Jobs::Shared { book: Some(book), .. } => {
-                book.close(false);
-                wait_running();
-                book.close(true);
-            }
-            Jobs::Shared { book: None, .. } => {}
-        }
+        self.jobs.shut_down(&wait_running);
         let threads: Vec<JoinHandle<()>> =
             std::mem::take(&mut *self.threads.lock().unwrap_or_else(|p| p.into_inner()));
         for t in threads {
@@ -527,14 +342,13 @@ fn no_worker_yet(models: &ModelConfig) -> Result<Capabilities> {
 /// every few seconds.
 async fn learn_capabilities(
     engine: std::sync::Weak<Engine>,
+    store: Arc<SharedStore>,
     defaults: RequestDefaults,
     before_workers: Capabilities,
 ) {
     loop {
         let Some(e) = engine.upgrade() else { return };
-        if let Jobs::Shared { store, .. } = &e.jobs
-            && let Ok(workers) = store.live_workers().await
-        {
+        if let Ok(workers) = store.live_workers().await {
             let best = workers
                 .into_iter()
                 .max_by_key(|c| (c.generation, c.image_features.len()))

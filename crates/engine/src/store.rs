@@ -3,11 +3,13 @@
 //! Readers take a copy of a record (cheap: the plan and the products are shared) and build
 //! their views outside the lock.
 
-use super::job::{BatchId, JobId, JobRecord, JobStage, JobStatus, Progress};
+use super::job::{BatchId, JobId, JobRecord, JobStage, JobStatus, Progress, missing, no_batch};
 use crate::error::{Error, ErrorCode, Result};
+use crate::registrar::Plan;
+use crate::request::ImageName;
 use crate::worker::{Claimed, Ending, JobBook};
-use std::collections::{HashMap, VecDeque};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::Receiver;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime};
@@ -15,7 +17,43 @@ use tokio::sync::watch;
 
 struct Entry {
     record: JobRecord,
+    /// The plan the worker runs (and `aligned.ply` reads the clouds of).
+    plan: Arc<Plan>,
+    /// The images' PNG bytes, once the job succeeded.
+    images: BTreeMap<ImageName, Arc<Vec<u8>>>,
+    /// Set to stop the job: polled by the running job, checked before it starts.
+    cancel: Arc<AtomicBool>,
+    /// Incremented on every change, so waiters can tell news from old state.
+    version: u64,
     changed: watch::Sender<u64>,
+}
+
+impl Entry {
+    fn touched(&mut self) {
+        self.version += 1;
+        let _ = self.changed.send(self.version);
+    }
+
+    /// Cancel a job that has not finished: status, time, the error (`code` says by whom: the
+    /// client, `canceled`, or the server's shutdown), and the flag a running job polls.
+    fn cancel(&mut self, code: ErrorCode, reason: &str) {
+        let r = &mut self.record;
+        if r.status.is_terminal() {
+            return;
+        }
+        self.cancel.store(true, Ordering::Release);
+        r.status = JobStatus::Canceled;
+        r.finished = Some(SystemTime::now());
+        r.error = Some(Error::new(code, format!("canceled: {reason}")));
+        r.progress.stage = JobStage::Canceled;
+    }
+
+    fn bytes(&self) -> usize {
+        self.plan.approx_bytes()
+            + self.record.output.as_ref().map_or(0, |o| o.approx_bytes())
+            + self.images.values().map(|i| i.len()).sum::<usize>()
+            + 512
+    }
 }
 
 struct State {
@@ -59,13 +97,15 @@ impl JobStore {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Add jobs, and their batch when they form one, at once.
-    pub fn insert_all(&self, records: Vec<JobRecord>, batch: Option<BatchId>) {
+    /// Add jobs with their plans, and their batch when they form one, at once.
+    pub fn insert_all(&self, jobs: Vec<(JobRecord, Arc<Plan>)>, batch: Option<BatchId>) {
         let mut st = self.lock();
-        let ids: Vec<JobId> = records.iter().map(|r| r.id.clone()).collect();
-        for record in records {
-            let (tx, _) = watch::channel(record.version);
-            st.jobs.insert(record.id.clone(), Entry { record, changed: tx });
+        let ids: Vec<JobId> = jobs.iter().map(|(r, _)| r.id.clone()).collect();
+        for (record, plan) in jobs {
+            let (changed, _) = watch::channel(0);
+            let cancel = Arc::new(AtomicBool::new(false));
+            let entry = Entry { record, plan, images: BTreeMap::new(), cancel, version: 0, changed };
+            st.jobs.insert(entry.record.id.clone(), entry);
         }
         if let Some(b) = batch {
             st.batch_order.push_back(b.clone());
@@ -93,11 +133,7 @@ impl JobStore {
 
     /// A batch's jobs in submission order; 404 for unknown batches.
     pub fn batch(&self, id: &str) -> Result<Vec<JobId>> {
-        self.lock()
-            .batches
-            .get(id)
-            .cloned()
-            .ok_or_else(|| Error::new(ErrorCode::NotFound, format!("no batch with id {id}")).with("id", id))
+        self.lock().batches.get(id).cloned().ok_or_else(|| no_batch(id))
     }
 
     /// A copy of the record (cheap), to build views from outside the lock.
@@ -107,31 +143,59 @@ impl JobStore {
 
     /// 404 for ids never seen, 410 for evicted ones.
     fn missing(st: &State, id: &str) -> Error {
-        if st.evicted_set.contains(id) {
-            Error::new(ErrorCode::Expired, format!("job {id} finished and its result was evicted"))
-                .with("id", id)
-        } else {
-            Error::new(ErrorCode::NotFound, format!("no job with id {id}")).with("id", id)
-        }
+        missing(id, st.evicted_set.contains(id))
     }
 
-    /// Read a record through `f`.
-    pub fn read<T>(&self, id: &str, f: impl FnOnce(&JobRecord) -> T) -> Result<T> {
+    fn read_entry<T>(&self, id: &str, f: impl FnOnce(&Entry) -> T) -> Result<T> {
         let st = self.lock();
         match st.jobs.get(id) {
-            Some(e) => Ok(f(&e.record)),
+            Some(e) => Ok(f(e)),
             None => Err(Self::missing(&st, id)),
         }
     }
 
-    /// Change a record through `f` and notify watchers.
-    pub fn update<T>(&self, id: &str, f: impl FnOnce(&mut JobRecord) -> T) -> Result<T> {
+    /// Change an entry through `f` and notify watchers.
+    fn update_entry<T>(&self, id: &str, f: impl FnOnce(&mut Entry) -> T) -> Result<T> {
         let mut st = self.lock();
         let Some(e) = st.jobs.get_mut(id) else { return Err(Self::missing(&st, id)) };
-        let out = f(&mut e.record);
-        e.record.version += 1;
-        let _ = e.changed.send(e.record.version);
+        let out = f(e);
+        e.touched();
         Ok(out)
+    }
+
+    /// Read a record through `f`.
+    pub fn read<T>(&self, id: &str, f: impl FnOnce(&JobRecord) -> T) -> Result<T> {
+        self.read_entry(id, |e| f(&e.record))
+    }
+
+    /// Change a record through `f` and notify watchers.
+    pub fn update<T>(&self, id: &str, f: impl FnOnce(&mut JobRecord) -> T) -> Result<T> {
+        self.update_entry(id, |e| f(&mut e.record))
+    }
+
+    /// The plan a job was submitted with.
+    pub fn plan(&self, id: &str) -> Result<Arc<Plan>> {
+        self.read_entry(id, |e| e.plan.clone())
+    }
+
+    /// One image's PNG bytes, when the job has it.
+    pub fn image(&self, id: &str, name: ImageName) -> Result<Option<Arc<Vec<u8>>>> {
+        self.read_entry(id, |e| e.images.get(&name).cloned())
+    }
+
+    /// Cancel a job: a queued one ends at once (`still_queued`), a running one is asked to stop
+    /// and ends at its next step. Returns the status after the call.
+    pub fn cancel(&self, id: &str, reason: &str, still_queued: impl FnOnce() -> bool) -> Result<JobStatus> {
+        self.update_entry(id, |e| {
+            if e.record.status.is_terminal() {
+                return e.record.status;
+            }
+            e.cancel.store(true, Ordering::Release);
+            if still_queued() || e.record.status == JobStatus::Queued {
+                e.cancel(ErrorCode::Canceled, reason);
+            }
+            e.record.status
+        })
     }
 
     pub fn set_progress(&self, id: &str, progress: Progress) {
@@ -154,9 +218,8 @@ impl JobStore {
         let mut st = self.lock();
         for e in st.jobs.values_mut() {
             if pred(&e.record) {
-                mark_canceled(&mut e.record, ErrorCode::ShuttingDown, reason);
-                e.record.version += 1;
-                let _ = e.changed.send(e.record.version);
+                e.cancel(ErrorCode::ShuttingDown, reason);
+                e.touched();
             }
         }
     }
@@ -171,7 +234,7 @@ impl JobStore {
 
     /// Bytes held by kept jobs (clouds, results, images), approximately.
     pub fn bytes(&self) -> usize {
-        self.lock().jobs.values().map(|e| record_bytes(&e.record)).sum()
+        self.lock().jobs.values().map(Entry::bytes).sum()
     }
 
     /// Drop finished jobs past their TTL, then the oldest finished ones while over budget.
@@ -182,12 +245,10 @@ impl JobStore {
             .jobs
             .values()
             .filter(|e| e.record.status.is_terminal())
-            .map(|e| {
-                (e.record.finished.unwrap_or(e.record.created), e.record.id.clone(), record_bytes(&e.record))
-            })
+            .map(|e| (e.record.finished.unwrap_or(e.record.created), e.record.id.clone(), e.bytes()))
             .collect();
         finished.sort();
-        let mut total: usize = st.jobs.values().map(|e| record_bytes(&e.record)).sum();
+        let mut total: usize = st.jobs.values().map(Entry::bytes).sum();
         let mut gone = Vec::new();
         for (when, id, bytes) in finished {
             let expired = now.duration_since(when).unwrap_or_default() >= self.ttl;
@@ -211,26 +272,6 @@ impl JobStore {
     }
 }
 
-/// Cancel a job that has not finished: status, time, the error (`code` says by whom: the
-/// client, `canceled`, or the server's shutdown), and the flag a running job polls.
-pub fn mark_canceled(r: &mut JobRecord, code: ErrorCode, reason: &str) {
-    if r.status.is_terminal() {
-        return;
-    }
-    r.cancel.store(true, std::sync::atomic::Ordering::Release);
-    r.status = JobStatus::Canceled;
-    r.finished = Some(SystemTime::now());
-    r.error = Some(Error::new(code, format!("canceled: {reason}")));
-    r.progress.stage = JobStage::Canceled;
-}
-
-fn record_bytes(r: &JobRecord) -> usize {
-    r.input.as_ref().map_or(0, |i| i.approx_bytes())
-        + r.output.as_ref().map_or(0, |o| o.approx_bytes())
-        + r.image_data.values().map(|i| i.len()).sum::<usize>()
-        + 512
-}
-
 /// The in-memory store as the worker's job book: batches come from the batcher thread.
 pub struct MemoryBook {
     pub store: Arc<JobStore>,
@@ -246,9 +287,8 @@ impl JobBook for MemoryBook {
             ids.into_iter()
                 .filter_map(|id| {
                     let (plan, cancel) =
-                        self.store.read(&id, |r| (r.input.clone(), r.cancel.clone())).ok()?;
-                    let plan = plan.ok_or_else(|| Error::internal(format!("job {id} has no plan")));
-                    Some(Claimed { id, plan, cancel })
+                        self.store.read_entry(&id, |e| (e.plan.clone(), e.cancel.clone())).ok()?;
+                    Some(Claimed { id, plan: Ok(plan), cancel })
                 })
                 .collect(),
         )
@@ -256,8 +296,9 @@ impl JobBook for MemoryBook {
 
     fn begin(&self, id: &str) -> bool {
         self.store
-            .update(id, |r| {
-                let go = r.status == JobStatus::Queued && !r.cancel.load(Ordering::Acquire);
+            .update_entry(id, |e| {
+                let go = e.record.status == JobStatus::Queued && !e.cancel.load(Ordering::Acquire);
+                let r = &mut e.record;
                 if go {
                     r.status = JobStatus::Running;
                     r.started = Some(SystemTime::now());
@@ -278,25 +319,27 @@ impl JobBook for MemoryBook {
         self.avg_job_us.store((0.9 * prev + 0.1 * seconds * 1e6) as u64, Ordering::Relaxed);
         // A job evicted meanwhile has nobody left to tell: "not found" is ignored.
         self.store
-            .update(id, |r| {
+            .update_entry(id, |e| {
                 match ending {
-                    Ending::Canceled(why) => mark_canceled(r, ErrorCode::Canceled, &why),
-                    _ if r.status.is_terminal() => {}
-                    Ending::Failed(e) => {
+                    Ending::Canceled(why) => e.cancel(ErrorCode::Canceled, &why),
+                    _ if e.record.status.is_terminal() => {}
+                    Ending::Failed(error) => {
+                        let r = &mut e.record;
                         r.finished = Some(SystemTime::now());
                         r.status = JobStatus::Failed;
-                        r.error = Some(e);
+                        r.error = Some(error);
                         r.progress.stage = JobStage::Failed;
                     }
                     Ending::Succeeded(output, images) => {
+                        let r = &mut e.record;
                         r.finished = Some(SystemTime::now());
                         r.status = JobStatus::Succeeded;
                         r.output = Some(Arc::new(*output));
-                        r.image_data = images;
                         r.progress.stage = JobStage::Succeeded;
+                        e.images = images;
                     }
                 }
-                r.status
+                e.record.status
             })
             .unwrap_or(JobStatus::Failed)
     }
@@ -305,11 +348,41 @@ impl JobBook for MemoryBook {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cloud::PointCloud;
+    use crate::cloud::io::{Format, LoadReport};
+    use crate::config::Settings;
     use crate::job::JobSummary;
-    use std::sync::atomic::AtomicBool;
+    use crate::models::{LoadedModels, ModelConfig};
+    use crate::registrar::Registrar;
+    use crate::request::{CloudInput, Request, RequestDefaults};
 
-    fn record(id: &str, status: JobStatus, finished: Option<SystemTime>) -> JobRecord {
-        JobRecord {
+    /// A real plan of two ten-point clouds (what the store holds beside each record).
+    fn plan() -> Arc<Plan> {
+        let models = LoadedModels::load(&ModelConfig::default()).unwrap();
+        let registrar = Registrar::new(models, RequestDefaults::from_settings(&Settings::defaults()));
+        let cloud = |name: &str| CloudInput {
+            name: name.into(),
+            cloud: PointCloud::from_points((0..10).map(|i| [i as f32 * 0.1, 0.0, 1.0]).collect()),
+            load: LoadReport {
+                format: Format::Xyz,
+                has_normals: false,
+                has_colors: false,
+                sanitize: Default::default(),
+            },
+            upload: None,
+        };
+        let request = Request {
+            source: cloud("s"),
+            target: cloud("t"),
+            source_image: None,
+            target_image: None,
+            options: Default::default(),
+        };
+        Arc::new(registrar.plan(request).unwrap())
+    }
+
+    fn job(id: &str, status: JobStatus, finished: Option<SystemTime>) -> (JobRecord, Arc<Plan>) {
+        let record = JobRecord {
             id: id.into(),
             batch: None,
             status,
@@ -321,19 +394,16 @@ mod tests {
             output: None,
             error: None,
             attempts: 0,
-            version: 0,
-            input: None,
-            image_data: Default::default(),
-            cancel: Arc::new(AtomicBool::new(false)),
-        }
+        };
+        (record, plan())
     }
 
     #[test]
     fn unknown_is_404_and_evicted_is_410() {
         let s = JobStore::new(Duration::from_secs(10), 1 << 30);
         let t0 = SystemTime::UNIX_EPOCH + Duration::from_secs(1000);
-        s.insert_all(vec![record("a", JobStatus::Succeeded, Some(t0))], None);
-        s.insert_all(vec![record("b", JobStatus::Running, None)], None);
+        s.insert_all(vec![job("a", JobStatus::Succeeded, Some(t0))], None);
+        s.insert_all(vec![job("b", JobStatus::Running, None)], None);
         assert_eq!(s.evict(t0 + Duration::from_secs(5)), 0);
         assert_eq!(s.evict(t0 + Duration::from_secs(11)), 1, "only the finished job expires");
         assert_eq!(s.read("a", |_| ()).unwrap_err().code, ErrorCode::Expired);
@@ -343,11 +413,17 @@ mod tests {
 
     #[test]
     fn over_budget_drops_oldest_finished_first() {
-        let s = JobStore::new(Duration::from_secs(1 << 30), 1200);
+        let one = {
+            let probe = JobStore::new(Duration::from_secs(1), usize::MAX);
+            probe.insert_all(vec![job("x", JobStatus::Queued, None)], None);
+            probe.bytes()
+        };
+        // Room for two and a half jobs: three are one too many.
+        let s = JobStore::new(Duration::from_secs(1 << 30), 5 * one / 2);
         let t = |k: u64| Some(SystemTime::UNIX_EPOCH + Duration::from_secs(k));
-        s.insert_all(vec![record("old", JobStatus::Succeeded, t(1))], None);
-        s.insert_all(vec![record("new", JobStatus::Failed, t(2))], None);
-        s.insert_all(vec![record("live", JobStatus::Queued, None)], None);
+        s.insert_all(vec![job("old", JobStatus::Succeeded, t(1))], None);
+        s.insert_all(vec![job("new", JobStatus::Failed, t(2))], None);
+        s.insert_all(vec![job("live", JobStatus::Queued, None)], None);
         s.evict(SystemTime::UNIX_EPOCH + Duration::from_secs(3));
         assert_eq!(s.read("old", |_| ()).unwrap_err().code, ErrorCode::Expired);
         assert!(s.read("new", |_| ()).is_ok() && s.read("live", |_| ()).is_ok());
@@ -355,8 +431,8 @@ mod tests {
 
     #[test]
     fn updates_notify_subscribers() {
-        let s = JobStore::new(Duration::from_secs(10), 1 << 20);
-        s.insert_all(vec![record("a", JobStatus::Queued, None)], None);
+        let s = JobStore::new(Duration::from_secs(10), 1 << 30);
+        s.insert_all(vec![job("a", JobStatus::Queued, None)], None);
         let mut rx = s.subscribe("a").unwrap();
         s.update("a", |r| r.status = JobStatus::Running).unwrap();
         assert!(rx.has_changed().unwrap());
@@ -364,12 +440,25 @@ mod tests {
     }
 
     #[test]
+    fn canceling_ends_a_queued_job_and_flags_a_running_one() {
+        let s = JobStore::new(Duration::from_secs(10), 1 << 30);
+        s.insert_all(vec![job("q", JobStatus::Queued, None), job("r", JobStatus::Running, None)], None);
+        assert_eq!(s.cancel("q", "asked", || true).unwrap(), JobStatus::Canceled);
+        assert_eq!(s.read("q", |r| r.error.clone()).unwrap().unwrap().code, ErrorCode::Canceled);
+        // Running: it stays running until its next step sees the flag.
+        assert_eq!(s.cancel("r", "asked", || false).unwrap(), JobStatus::Running);
+        assert!(s.read_entry("r", |e| e.cancel.load(Ordering::Acquire)).unwrap());
+        // Finished jobs are left as they are.
+        assert_eq!(s.cancel("q", "again", || false).unwrap(), JobStatus::Canceled);
+    }
+
+    #[test]
     fn a_withdrawn_submission_leaves_no_trace_and_touches_nothing_else() {
         let s = JobStore::new(Duration::from_secs(10), 1 << 30);
         let t0 = SystemTime::UNIX_EPOCH + Duration::from_secs(1000);
-        s.insert_all(vec![record("done", JobStatus::Succeeded, Some(t0))], None);
+        s.insert_all(vec![job("done", JobStatus::Succeeded, Some(t0))], None);
         s.insert_all(
-            vec![record("x", JobStatus::Queued, None), record("y", JobStatus::Queued, None)],
+            vec![job("x", JobStatus::Queued, None), job("y", JobStatus::Queued, None)],
             Some("b".into()),
         );
         assert_eq!(s.batch("b").unwrap(), vec!["x", "y"]);

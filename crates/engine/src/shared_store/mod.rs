@@ -8,13 +8,13 @@ mod scripts;
 pub mod worker;
 
 use crate::error::{Error, ErrorCode, Result};
-use crate::job::{JobId, JobOutput, JobRecord, JobStage, JobStatus, JobSummary, Progress};
+use crate::job::{JobId, JobOutput, JobRecord, JobStage, JobStatus, JobSummary, Progress, missing, no_batch};
 use crate::models::Capabilities;
 use crate::request::ImageName;
 use redis::AsyncCommands;
 use redis::aio::{ConnectionManager, ConnectionManagerConfig};
 use scripts::{Op, Scripts};
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
@@ -50,20 +50,6 @@ pub struct SharedStore {
     reachable: AtomicBool,
 }
 
-/// `redis://user:secret@host` shown as `redis://user:***@host`.
-fn mask_password(url: &str) -> String {
-    match (url.find("://"), url.rfind('@')) {
-        (Some(s), Some(at)) if at > s => {
-            let cred = &url[s + 3..at];
-            match cred.find(':') {
-                Some(c) => format!("{}{}:***{}", &url[..s + 3], &cred[..c], &url[at..]),
-                None => format!("{}***{}", &url[..s + 3], &url[at..]),
-            }
-        }
-        _ => url.to_string(),
-    }
-}
-
 fn ms_to_time(ms: u64) -> SystemTime {
     UNIX_EPOCH + Duration::from_millis(ms)
 }
@@ -78,7 +64,7 @@ impl SharedStore {
     /// Connect lazily: a Redis that is down at start is not an error (the replica starts, says
     /// it is not ready, and recovers by itself); a URL that cannot be parsed is.
     pub fn connect(cfg: SharedStoreConfig) -> Result<Arc<SharedStore>> {
-        let shown_url = mask_password(&cfg.url);
+        let shown_url = crate::config::mask_password(&cfg.url);
         let bad_url = |e: redis::RedisError| {
             Error::new(
                 ErrorCode::InvalidArgument,
@@ -212,15 +198,6 @@ impl SharedStore {
         Ok(if ok == 1 { Ok(depth) } else { Err(depth) })
     }
 
-    fn missing(&self, id: &str, gone: bool) -> Error {
-        if gone {
-            Error::new(ErrorCode::Expired, format!("job {id} finished and its result was evicted"))
-                .with("id", id)
-        } else {
-            Error::new(ErrorCode::NotFound, format!("no job with id {id}")).with("id", id)
-        }
-    }
-
     async fn gone(&self, id: &str) -> Result<bool> {
         self.conn().exists(self.key(&["gone", id])).await.map_err(|e| self.unavailable(e))
     }
@@ -235,7 +212,7 @@ impl SharedStore {
             VIEW_FIELDS.iter().position(|f| *f == name).and_then(|i| values.get(i)?.as_deref())
         };
         if field("status").is_none() {
-            return Err(self.missing(id, self.gone(id).await?));
+            return Err(missing(id, self.gone(id).await?));
         }
         let text = |name: &str| field(name).and_then(|b| std::str::from_utf8(b).ok());
         let number = |name: &str| text(name).and_then(|t| t.parse::<u64>().ok());
@@ -257,10 +234,6 @@ impl SharedStore {
             output: output.map(Arc::new),
             error: field("error").map(|b| stored(id, "error", b)).transpose()?,
             attempts: number("attempts").unwrap_or(0) as u32,
-            version: 0,
-            input: None,
-            image_data: BTreeMap::new(),
-            cancel: Arc::new(AtomicBool::new(false)),
         })
     }
 
@@ -269,7 +242,7 @@ impl SharedStore {
             self.conn().hget(self.key(&["job", id]), "status").await.map_err(|e| self.unavailable(e))?;
         match s {
             Some(s) => s.parse().map_err(|e: String| Error::internal(format!("job {id}: {e}"))),
-            None => Err(self.missing(id, self.gone(id).await?)),
+            None => Err(missing(id, self.gone(id).await?)),
         }
     }
 
@@ -289,7 +262,7 @@ impl SharedStore {
             self.conn().hget(self.key(&["job", id]), "input").await.map_err(|e| self.unavailable(e))?;
         match bytes {
             Some(b) => codec::decode(&b),
-            None => Err(self.missing(id, self.gone(id).await?)),
+            None => Err(missing(id, self.gone(id).await?)),
         }
     }
 
@@ -297,7 +270,7 @@ impl SharedStore {
         let ids: Vec<JobId> =
             self.conn().lrange(self.key(&["batch", id]), 0, -1).await.map_err(|e| self.unavailable(e))?;
         if ids.is_empty() {
-            return Err(Error::new(ErrorCode::NotFound, format!("no batch with id {id}")).with("id", id));
+            return Err(no_batch(id));
         }
         Ok(ids)
     }
@@ -352,8 +325,8 @@ impl SharedStore {
             )
             .await?;
         match answer.as_str() {
-            "gone" => Err(self.missing(id, true)),
-            "unknown" => Err(self.missing(id, false)),
+            "gone" => Err(missing(id, true)),
+            "unknown" => Err(missing(id, false)),
             s => s.parse().map_err(|e: String| Error::internal(e)),
         }
     }
@@ -450,16 +423,4 @@ async fn keep_watching(store: std::sync::Weak<SharedStore>, mut push: Connection
 /// A stage of a job for the scripts' progress arguments.
 pub fn queued_progress() -> Progress {
     Progress::at(JobStage::Queued, 0, crate::worker::TOTAL_STEPS)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::mask_password;
-
-    #[test]
-    fn passwords_never_appear_in_messages() {
-        assert_eq!(mask_password("redis://:hunter2@db:6379/0"), "redis://:***@db:6379/0");
-        assert_eq!(mask_password("rediss://app:hunter2@db/1"), "rediss://app:***@db/1");
-        assert_eq!(mask_password("redis://127.0.0.1:6379"), "redis://127.0.0.1:6379");
-    }
 }

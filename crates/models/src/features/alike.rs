@@ -18,7 +18,7 @@ use super::cnn::{self, Axis, Conv, Planes, Weights, unavailable};
 use super::cnn_tensors::Placement;
 use super::lift::{FeatureMap, View};
 use crate::error::{Error, Result};
-use crate::generate::cpu::SendPtr;
+use crate::kernels::SendPtr;
 use image::RgbImage;
 use rayon::prelude::*;
 use std::collections::HashMap;

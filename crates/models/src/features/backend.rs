@@ -76,7 +76,7 @@ impl DenseBackend for SdBackend {
 
 /// A channel-major `(C, H, W)` map as L2-normalised per-cell rows (up-block channels differ in
 /// scale by orders of magnitude; the cosine of the rows is what matching compares).
-fn cells_from_channels(m: &crate::generate::FeatureMap, stride: f64) -> FeatureMap {
+fn cells_from_channels(m: &crate::generate::DecoderActivations, stride: f64) -> FeatureMap {
     let (c, hw) = (m.channels, m.height * m.width);
     let mut data = vec![0f32; hw * c];
     let mut valid = vec![false; hw];
@@ -177,8 +177,12 @@ mod tests {
 
     #[test]
     fn channel_major_maps_become_unit_rows() {
-        let m =
-            crate::generate::FeatureMap { channels: 2, height: 1, width: 2, data: vec![3.0, 0.0, 4.0, 0.0] };
+        let m = crate::generate::DecoderActivations {
+            channels: 2,
+            height: 1,
+            width: 2,
+            data: vec![3.0, 0.0, 4.0, 0.0],
+        };
         let f = cells_from_channels(&m, 8.0);
         assert_eq!((f.width, f.height, f.dim), (2, 1, 2));
         assert_eq!(&f.data[..2], &[0.6, 0.8]);

@@ -5,12 +5,12 @@
 //!
 //! Why not candle's own ops: on 640x480 inputs with 8-64 channels candle 0.11's CPU conv2d re-lays
 //! weights and input on one thread per call, and its upsampling has no align-corners variant;
-//! these run in parallel on the project's conv kernels (`generate::cpu::direct` for 3x3,
-//! `generate::cpu::conv`'s im2col + gemm for the rest).
+//! these run in parallel on the project's conv kernels (`kernels::direct` for 3x3,
+//! `kernels::conv`'s im2col + gemm for the rest).
 
 use crate::error::{Error, ErrorCode, Result};
-use crate::generate::cpu::conv::Conv2dOp;
-use crate::generate::cpu::direct::Direct3x3;
+use crate::kernels::conv::Conv2dOp;
+use crate::kernels::direct::Direct3x3;
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::Path;

@@ -1,4 +1,4 @@
-//! DINOv2's ViT forward on the CPU with the project's own kernels (`generate::cpu`: gemm-backed
+//! DINOv2's ViT forward on the CPU with the project's own kernels (`kernels`: gemm-backed
 //! matmuls, the fused attention, vectorised GELU), for [`super::dinov2`].
 //!
 //! Why not candle-transformers' blocks: at 518x518 (1370 tokens) they spend much of a view in
@@ -13,9 +13,9 @@
 //! `(ls W) x + ls b`): one rounding per weight, far below the parity tolerance.
 
 use super::dinov2::{Arch, GRID, Gelu, PATCH_SIZE};
-use crate::generate::cpu::attention::{Rows, attend};
-use crate::generate::cpu::linear::matmul_acc;
-use crate::generate::cpu::math::gelu;
+use crate::kernels::attention::{Rows, attend};
+use crate::kernels::linear::matmul_acc;
+use crate::kernels::math::gelu;
 use candle_core::Tensor;
 use rayon::prelude::*;
 use std::collections::HashMap;

@@ -113,7 +113,7 @@ impl Attention {
         let ctx = context.unwrap_or(x);
         if nn::fast(x) {
             let (q, k, v) = (self.to_q.forward(x)?, self.to_k.forward(ctx)?, self.to_v.forward(ctx)?);
-            let op = super::cpu::attention::AttentionOp { heads: self.heads, scale: self.scale as f32 };
+            let op = crate::kernels::attention::AttentionOp { heads: self.heads, scale: self.scale as f32 };
             let o = profile::time(Op::Attention, || q.apply_op3_no_bwd(&k, &v, &op))?;
             return self.to_out.forward(&o);
         }
@@ -150,7 +150,7 @@ impl Module for GegluFeedForward {
         let hg = self.proj.forward(x)?;
         let gated = profile::time(Op::Geglu, || {
             if nn::fast(&hg) {
-                return hg.contiguous()?.apply_op1_no_bwd(&super::cpu::math::GegluOp);
+                return hg.contiguous()?.apply_op1_no_bwd(&crate::kernels::math::GegluOp);
             }
             let last = hg.rank() - 1;
             let h = hg.narrow(last, 0, self.inner)?;

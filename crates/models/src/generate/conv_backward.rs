@@ -3,12 +3,12 @@
 //! times slower than a convolution, and a convolution of the transposed input for the weight's.
 //! Here the input gradient of a stride-1 convolution is itself a convolution (of the gradient with
 //! the weight flipped in space, channel axes swapped, padded by `k - 1 - padding`) on the im2col +
-//! gemm kernel of `cpu::conv`, and the weight gradient is one gemm per tile of that kernel's
+//! gemm kernel of `kernels::conv`, and the weight gradient is one gemm per tile of that kernel's
 //! im2col. Used by the frozen UNet's layers (input gradient only, `frozen.rs`) and by the trained
 //! ControlNet's 3x3 convolutions ([`TrainedConv2d`]).
 
-use super::cpu::conv::Conv2dOp;
-use super::cpu::{cpu_storage, slice};
+use crate::kernels::conv::Conv2dOp;
+use crate::kernels::{cpu_storage, slice};
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 

@@ -18,9 +18,10 @@ use image::RgbImage;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
-/// What was loaded, for `/v1/models`, logs and results.
+/// What was loaded, for logs and the engine's model list (`/v1/models` shows the engine's
+/// `ModelInfo`, made from this and the other models).
 #[derive(Debug, Clone, Serialize)]
-pub struct ModelInfo {
+pub struct GeneratorInfo {
     pub sd_dir: PathBuf,
     pub controlnet_dir: PathBuf,
     /// The LoRA file adapting the UNet, when one was loaded.
@@ -44,7 +45,7 @@ pub struct Generator {
     pub(super) schedule: SchedulerConfig,
     pub(super) device: Device,
     pub(super) dtype: DType,
-    pub info: ModelInfo,
+    pub info: GeneratorInfo,
 }
 
 fn mismatch(what: String) -> Error {
@@ -112,7 +113,7 @@ impl Generator {
                 vae.config.latent_channels, u.in_channels, c.in_channels
             )));
         }
-        let info = ModelInfo {
+        let info = GeneratorInfo {
             sd_dir: sd_dir.to_path_buf(),
             controlnet_dir: controlnet_dir.to_path_buf(),
             unet_lora,

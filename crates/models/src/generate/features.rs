@@ -30,9 +30,10 @@ impl Default for FeatureParams {
     }
 }
 
-/// One feature map of one image, channel-major `(channels, height, width)`.
+/// One up block's activations for one image, channel-major `(channels, height, width)`: what
+/// the `sd` backend turns into a [`crate::features::lift::FeatureMap`] over the view.
 #[derive(Debug, Clone)]
-pub struct FeatureMap {
+pub struct DecoderActivations {
     pub channels: usize,
     pub height: usize,
     pub width: usize,
@@ -42,7 +43,7 @@ pub struct FeatureMap {
 impl Generator {
     /// The up-block activations of `image` (sides multiples of the latent cell), coarsest
     /// first, one map per up block up to `last_block`.
-    pub fn decoder_features(&self, image: &RgbImage, p: &FeatureParams) -> Result<Vec<FeatureMap>> {
+    pub fn decoder_features(&self, image: &RgbImage, p: &FeatureParams) -> Result<Vec<DecoderActivations>> {
         let cell = self.latent_cell();
         let (w, h) = image.dimensions();
         if w == 0 || h == 0 || !w.is_multiple_of(cell) || !h.is_multiple_of(cell) {
@@ -90,7 +91,7 @@ impl Generator {
             .map(|f| {
                 let (_, c, fh, fw) = f.dims4()?;
                 let data = f.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1()?;
-                Ok(FeatureMap { channels: c, height: fh, width: fw, data })
+                Ok(DecoderActivations { channels: c, height: fh, width: fw, data })
             })
             .collect::<candle_core::Result<Vec<_>>>()
             .map_err(run_err("features"))

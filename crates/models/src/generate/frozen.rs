@@ -5,9 +5,9 @@
 //! the project's CPU kernels and give `backward` the input's gradient alone.
 
 use super::conv_backward::input_gradient;
-use super::cpu::conv::Conv2dOp;
-use super::cpu::cpu_storage;
-use super::cpu::linear::LinearOp;
+use crate::kernels::conv::Conv2dOp;
+use crate::kernels::cpu_storage;
+use crate::kernels::linear::LinearOp;
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 
 /// Whether a layer of weight `w` takes the frozen path for input `x`: under autograd, on the

@@ -33,7 +33,7 @@ pub mod config;
 pub mod controlnet;
 pub mod conv_backward;
 pub mod coupled;
-pub mod cpu;
+
 pub mod features;
 #[cfg(feature = "fetch")]
 pub mod fetch;
@@ -57,8 +57,8 @@ pub mod weights;
 pub use condition::{
     CameraKind, DepthNormalization, ViewCamera, condition_image, read_depth_png, render_view,
 };
-pub use coupled::{Generator, ModelInfo, split_canvas};
-pub use features::{FeatureMap, FeatureParams};
+pub use coupled::{Generator, GeneratorInfo, split_canvas};
+pub use features::{DecoderActivations, FeatureParams};
 pub use params::{
     Callbacks, DEFAULT_PROMPT, GenerationParams, Latents, NoProgress, PairOutput, PairRequest, Progress,
 };

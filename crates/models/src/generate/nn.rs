@@ -6,7 +6,7 @@ use candle_core::{CpuStorage, CustomOp1, D, DType, Layout, Module, Result, Shape
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-/// Whether the CPU kernels of `super::cpu` apply: contiguous-able f32 on the CPU, outside
+/// Whether the CPU kernels of `crate::kernels` apply: contiguous-able f32 on the CPU, outside
 /// [`with_autograd`] (those kernels have no backward).
 pub fn fast(x: &Tensor) -> bool {
     x.device().is_cpu() && x.dtype() == DType::F32 && !autograd()
@@ -89,7 +89,7 @@ impl Conv2d {
     fn run(&self, x: &Tensor) -> Result<Tensor> {
         let (c_out, c_in, kh, kw) = self.weight.dims4()?;
         if let (true, Some(bias)) = (fast(x), &self.bias) {
-            let op = super::cpu::conv::Conv2dOp { stride: self.stride, padding: self.padding };
+            let op = crate::kernels::conv::Conv2dOp { stride: self.stride, padding: self.padding };
             return x.contiguous()?.apply_op3_no_bwd(&self.weight, bias, &op);
         }
         if let (true, Some(bias)) = (super::frozen::applies(x, &self.weight), &self.bias) {
@@ -210,7 +210,7 @@ impl Linear {
     fn run(&self, x: &Tensor) -> Result<Tensor> {
         if fast(x) {
             let x = x.contiguous()?;
-            let op = super::cpu::linear::LinearOp;
+            let op = crate::kernels::linear::LinearOp;
             let wt = self.transposed()?;
             return match &self.bias {
                 Some(b) => x.apply_op3_no_bwd(&wt, b, &op),
@@ -336,7 +336,7 @@ impl GroupNorm {
 }
 
 /// Group norm on the CPU: one parallel task per (image, group) region, each contiguous in NCHW;
-/// two-pass statistics with f64 block sums (see `cpu::math::mean_var`) so large groups do not
+/// two-pass statistics with f64 block sums (see `kernels::math::mean_var`) so large groups do not
 /// lose precision, then one vectorised affine (+SiLU) pass.
 struct GroupNormOp {
     groups: usize,
@@ -372,7 +372,7 @@ impl CustomOp1 for GroupNormOp {
         let mut out = vec![0f32; src.len()];
         out.par_chunks_mut(region).zip(src.par_chunks(region)).enumerate().for_each(|(i, (dst, x))| {
             let g = i % self.groups;
-            let (mean, var) = super::cpu::math::mean_var(x);
+            let (mean, var) = crate::kernels::math::mean_var(x);
             let inv = 1.0 / (var + self.eps).sqrt();
             for ch in 0..cpg {
                 let cc = g * cpg + ch;
@@ -380,7 +380,7 @@ impl CustomOp1 for GroupNormOp {
                 let shift = (self.bias[cc] as f64 - mean * inv * self.weight[cc] as f64) as f32;
                 let (d, s) =
                     (&mut dst[ch * spatial..(ch + 1) * spatial], &x[ch * spatial..(ch + 1) * spatial]);
-                super::cpu::math::affine(s, d, scale, shift, self.silu);
+                crate::kernels::math::affine(s, d, scale, shift, self.silu);
             }
         });
         Ok((CpuStorage::F32(out), layout.shape().clone()))

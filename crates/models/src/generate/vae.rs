@@ -60,7 +60,7 @@ impl VaeAttention {
         let (q, k, v) = (self.q.forward(&t)?, self.k.forward(&t)?, self.v.forward(&t)?);
         let scale = 1.0 / (self.channels as f64).sqrt();
         let o = if nn::fast(&q) {
-            let op = super::cpu::attention::AttentionOp { heads: 1, scale: scale as f32 };
+            let op = crate::kernels::attention::AttentionOp { heads: 1, scale: scale as f32 };
             q.apply_op3_no_bwd(&k, &v, &op)?
         } else {
             chunked_attention(&q, &k, &v, scale)?

@@ -248,7 +248,7 @@ unsafe fn row_strided<const FUSED: bool, const S: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::generate::cpu::conv::Conv2dOp;
+    use crate::kernels::conv::Conv2dOp;
 
     fn filled(n: usize, seed: usize) -> Vec<f32> {
         (0..n).map(|i| ((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0 - 1.0).collect()

@@ -7,11 +7,11 @@ use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::{ReadOptions, read_cloud};
 use gpcr::cloud::voxel::downsample;
 use gpcr::eval::pose_errors;
+use gpcr::register::free_space_check::{FreeSpaceCheck, Viewer};
 use gpcr::register::params::{Method, RegistrationParams, Sensor};
 use gpcr::register::pipeline::{Quiet, register};
 use gpcr::register::refine::Residual;
 use gpcr::register::refine_plan::RefineReason;
-use gpcr::register::visibility::{Viewer, VisibilityCheck};
 
 #[test]
 fn kinect_frames_fifty_apart_match_ground_truth() {
@@ -156,7 +156,7 @@ fn lidar_sweeps_get_a_spherical_free_space_check() {
     // sweep saw; the same pose 1.5 m sideways puts surfaces where the other sweep saw through.
     let (s, t) = (downsample(&source, 0.1).cloud.points, downsample(&target, 0.1).cloud.points);
     let origin = Viewer::Spherical { origin: [0.0; 3] };
-    let check = VisibilityCheck::new(&s, origin, &t, origin, 0.1);
+    let check = FreeSpaceCheck::new(&s, origin, &t, origin, 0.1);
     let right = check.check(&reference);
     let mut slid = reference;
     slid[(1, 3)] += 1.5;

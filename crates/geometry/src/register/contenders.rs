@@ -4,10 +4,10 @@
 //! the verdict picks one; clients see each as a [`Candidate`], made at the end.
 
 use super::Transform;
+use super::free_space_check::Visibility;
 use super::result::{Candidate, Estimator, matrix_rows};
 use super::sets::MatchSetLabel;
 use super::stats::CandidateStats;
-use super::visibility::Visibility;
 
 #[derive(Debug, Clone)]
 pub struct Contender {

@@ -9,7 +9,8 @@ use super::constraint;
 use super::contenders::Contender;
 use super::final_polish;
 use super::fine::Fine;
-use super::freespace::FreeSpaceScene;
+use super::free_space_check::FreeSpaceCheck;
+use super::free_space_search::FreeSpaceScene;
 use super::hypotheses::{self, Proposal};
 use super::params::RegistrationParams;
 use super::poses::Positions;
@@ -20,7 +21,6 @@ use super::refine_plan::RefinePlan;
 use super::selection::{self, Fallback};
 use super::sets::MatchSetLabel;
 use super::slide;
-use super::visibility::VisibilityCheck;
 use std::time::Instant;
 
 /// The first round's proposals: every estimator the method asks for, on every match set, each
@@ -57,8 +57,8 @@ pub struct Arena<'a> {
     source: &'a [[f32; 3]],
     coarse_target: RefineTarget<'a>,
     fine: &'a (Fine, Fine),
-    visibility: Option<VisibilityCheck>,
-    best_view_check: Option<VisibilityCheck>,
+    visibility: Option<FreeSpaceCheck>,
+    best_view_check: Option<FreeSpaceCheck>,
     scene: Option<FreeSpaceScene>,
     labels: Vec<MatchSetLabel>,
     sets: &'a [Positions],
@@ -84,7 +84,7 @@ impl<'a> Arena<'a> {
         let viewers = pair.sensing.viewers().filter(|_| p.visibility);
         let tolerance = (p.visibility_tolerance_factor * v) as f32;
         let visibility = viewers
-            .map(|(sv, tv)| VisibilityCheck::new(&fine_src.points, sv, &fine_tgt.points, tv, tolerance));
+            .map(|(sv, tv)| FreeSpaceCheck::new(&fine_src.points, sv, &fine_tgt.points, tv, tolerance));
         let scene = viewers.filter(|_| p.free_space_search).map(|(sv, tv)| {
             FreeSpaceScene::new(
                 &fine_src.points,
@@ -102,7 +102,7 @@ impl<'a> Arena<'a> {
             .sensing
             .best_views()
             .filter(|_| p.visibility)
-            .map(|(sv, tv)| VisibilityCheck::new(&fine_src.points, sv, &fine_tgt.points, tv, tolerance));
+            .map(|(sv, tv)| FreeSpaceCheck::new(&fine_src.points, sv, &fine_tgt.points, tv, tolerance));
         let (src, tgt) = (&pair.source, &pair.target);
         let pool =
             (sets.len() > 1).then(|| common_pool(&src.down.cloud.points, &tgt.down.cloud.points, sets));

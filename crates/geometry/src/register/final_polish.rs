@@ -8,11 +8,11 @@
 //! start as well, and the result the free space prefers is kept.
 
 use super::Transform;
+use super::free_space_check::FreeSpaceCheck;
 use super::params::RegistrationParams;
 use super::quality::Polished;
 use super::refine::{IcpParams, RefineTarget, refine};
 use super::refine_plan::RefinePlan;
-use super::visibility::VisibilityCheck;
 use nalgebra::Matrix3;
 
 /// Fraction of the starting pose's agreeing points the refinement may lose in free-space score
@@ -25,7 +25,7 @@ pub type Source<'a> = (&'a [[f32; 3]], Option<&'a [Matrix3<f64>]>);
 pub fn polish(
     source: Source,
     target: &RefineTarget,
-    visibility: Option<&VisibilityCheck>,
+    visibility: Option<&FreeSpaceCheck>,
     start: &Transform,
     voxel: f64,
     plan: &RefinePlan,

@@ -3,6 +3,7 @@
 
 use super::Transform;
 use super::contenders::Contender;
+use super::free_space_check::{FreeSpaceCheck, Visibility};
 use super::params::{Method, RegistrationParams};
 use super::poses::pose_difference;
 use super::refine::{IcpParams, RefineMethod, RefineTarget, Residual, refine};
@@ -10,7 +11,6 @@ use super::result::Estimator;
 use super::robust::{self, Estimate, Failure, KcoreParams, RansacParams};
 use super::sets::MatchSetLabel;
 use super::stats::CandidateStats;
-use super::visibility::{Visibility, VisibilityCheck};
 use crate::cloud::centroid;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -148,7 +148,7 @@ pub fn score_all(
     labels: &[MatchSetLabel],
     source_points: &[[f32; 3]],
     target: &RefineTarget,
-    visibility: Option<&VisibilityCheck>,
+    visibility: Option<&FreeSpaceCheck>,
     voxel: f64,
     p: &RegistrationParams,
 ) -> Vec<Contender> {
@@ -218,7 +218,7 @@ pub fn score_pose(
     pose: &Transform,
     source_points: &[[f32; 3]],
     target: &RefineTarget,
-    visibility: Option<&VisibilityCheck>,
+    visibility: Option<&FreeSpaceCheck>,
     icp: &IcpParams,
 ) -> Scored {
     let r = refine(source_points, None, target, pose, icp);

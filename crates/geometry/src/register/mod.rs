@@ -6,7 +6,8 @@ pub mod contest;
 pub mod final_polish;
 pub mod fine;
 pub mod fpfh;
-pub mod freespace;
+pub mod free_space_check;
+pub mod free_space_search;
 pub mod hypotheses;
 pub mod matching;
 pub mod params;
@@ -24,7 +25,6 @@ pub mod sensing;
 pub mod sets;
 pub mod slide;
 pub mod stats;
-pub mod visibility;
 
 use nalgebra::Matrix4;
 

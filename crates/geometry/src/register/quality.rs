@@ -4,12 +4,12 @@
 use super::Transform;
 use super::constraint::TranslationConstraint;
 use super::contenders::Contender;
+use super::free_space_check::Visibility;
 use super::params::RegistrationParams;
 use super::poses::{Positions, inliers_under};
 use super::refine_plan::RefineEffect;
 use super::result::Estimator;
 use super::selection::{agrees_strongly, best, disagree, inlier_floor, rank_key, reaches_floor};
-use super::visibility::Visibility;
 use crate::cloud::normals::covariance;
 use nalgebra::SymmetricEigen;
 

@@ -67,7 +67,7 @@ pub struct Candidate {
     pub inlier_rmse: f64,
     /// Free-space check of the polished pose (clouds with cameras only).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub visibility: Option<super::visibility::Visibility>,
+    pub visibility: Option<super::free_space_check::Visibility>,
     pub seconds: f64,
     pub stats: CandidateStats,
     pub transform: [[f64; 4]; 4],
@@ -106,11 +106,11 @@ pub struct RegistrationResult {
     pub inlier_rmse: f64,
     /// Free-space check of the chosen pose, when both clouds have a camera.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub visibility: Option<super::visibility::Visibility>,
+    pub visibility: Option<super::free_space_check::Visibility>,
     /// Without both sensors: the same check from each fused cloud's best viewpoint (and the
     /// other's sensor), which can refuse a pose but never vouches for one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub best_view_visibility: Option<super::visibility::Visibility>,
+    pub best_view_visibility: Option<super::free_space_check::Visibility>,
     pub correspondences: Vec<SupportingPair>,
     pub candidates: Vec<Candidate>,
     pub voxel: VoxelChoice,

@@ -8,12 +8,12 @@
 
 use super::Transform;
 use super::contenders::Contender;
-use super::freespace::SearchOutcome;
+use super::free_space_check::Visibility;
+use super::free_space_search::SearchOutcome;
 use super::params::RegistrationParams;
 use super::poses::{Positions, inliers_under, pose_difference};
 use super::result::Estimator;
 use super::sets::MatchSetLabel;
-use super::visibility::Visibility;
 
 /// Supporting matches a pose needs to be called a success: fewer when the free-space check
 /// agrees strongly (independent evidence; low-overlap pairs rarely keep a dozen right matches).

@@ -10,8 +10,8 @@
 //! cloud no single viewpoint explains (a fused model, a merged scan) is left without a sensor,
 //! and then nothing depends on where its coordinate origin happens to be.
 
+use super::free_space_check::Viewer;
 use super::params::{RegistrationParams, Sensor};
-use super::visibility::Viewer;
 use crate::camera::PosedCamera;
 use crate::cloud::index::SpatialIndex;
 use crate::cloud::normals::estimate_normals;

@@ -2,7 +2,8 @@
 //! registration, and what its offers do to the candidate list.
 
 use super::contenders::Contender;
-use super::freespace::FreeSpaceScene;
+use super::free_space_check::FreeSpaceCheck;
+use super::free_space_search::FreeSpaceScene;
 use super::hypotheses;
 use super::params::RegistrationParams;
 use super::poses::{Positions, inliers_under};
@@ -10,7 +11,6 @@ use super::refine::RefineTarget;
 use super::result::Estimator;
 use super::selection;
 use super::stats::{CandidateStats, FreeSpaceOffer, FreeSpaceSearch};
-use super::visibility::VisibilityCheck;
 use std::time::Instant;
 
 /// What the free-space search works with.
@@ -32,7 +32,7 @@ pub fn slide_back(
     ctx: &SearchContext,
     contenders: &mut Vec<Contender>,
     sets: &[Positions],
-    visibility: Option<&VisibilityCheck>,
+    visibility: Option<&FreeSpaceCheck>,
     v: f64,
     p: &RegistrationParams,
 ) {

@@ -1,5 +1,7 @@
-//! Free-space verification of a pose hypothesis for clouds seen from one viewpoint each
-//! (depth frames, range scans).
+//! The free-space check: verification of a pose hypothesis for clouds seen from one viewpoint
+//! each (depth frames, range scans). Results and parameters call its counts `visibility`
+//! (`visibility`, `min_visibility_ratio`, ...); the translation search that uses the same free
+//! space is `free_space_search`.
 //!
 //! A camera that saw a surface at depth z along a ray also saw that the ray is empty in front
 //! of it. Under a correct pose, source points that land inside the target's view lie on the
@@ -59,7 +61,7 @@ impl Visibility {
 }
 
 /// Both clouds' range images, prepared once per registration, scoring any number of poses.
-pub struct VisibilityCheck {
+pub struct FreeSpaceCheck {
     source_points: Vec<[f32; 3]>,
     target_points: Vec<[f32; 3]>,
     source_depth: RangeImage,
@@ -72,11 +74,11 @@ pub struct VisibilityCheck {
 /// covers its pixels, fine enough to see objects.
 const DOWNSCALE: u32 = 4;
 
-impl VisibilityCheck {
+impl FreeSpaceCheck {
     pub fn new(source: &[[f32; 3]], sv: Viewer, target: &[[f32; 3]], tv: Viewer, tolerance: f32) -> Self {
         let (source_depth, target_depth) =
             rayon::join(|| RangeImage::new(source, sv, tolerance), || RangeImage::new(target, tv, tolerance));
-        VisibilityCheck {
+        FreeSpaceCheck {
             source_points: source.to_vec(),
             target_points: target.to_vec(),
             source_depth,
@@ -245,7 +247,7 @@ mod tests {
     fn right_pose_agrees_and_wrong_pose_violates() {
         let k = Intrinsics { fx: 200.0, fy: 200.0, cx: 160.0, cy: 120.0, width: 320, height: 240 };
         let pts = scene();
-        let check = VisibilityCheck::new(&pts, Viewer::Pinhole(k), &pts, Viewer::Pinhole(k), 0.05);
+        let check = FreeSpaceCheck::new(&pts, Viewer::Pinhole(k), &pts, Viewer::Pinhole(k), 0.05);
         let right = check.check(&Transform::identity());
         assert!(right.ratio > 0.99 && right.agree > 1000, "{right:?}");
         // Moving the source 0.6 m toward the camera puts the back wall in front of the target's.

@@ -3,7 +3,7 @@
 //! change.
 
 use crate::error::{Error, ErrorCode, Result};
-use crate::generate::{Precision, SamplerKind};
+use crate::generate::{GenerationParams, Precision};
 use crate::register::params::Method;
 use crate::register::refine::RefineMethod;
 use figment::Figment;
@@ -26,7 +26,8 @@ pub struct Settings {
     pub results: ResultSettings,
     pub registration: RegistrationDefaults,
     pub models: ModelSettings,
-    pub generation: GenerationDefaults,
+    /// The generator's settings for requests that leave them out: the generator's own type.
+    pub generation: GenerationParams,
     pub store: StoreSettings,
 }
 
@@ -145,20 +146,6 @@ pub struct ModelSettings {
     pub alike_size: crate::features::alike::AlikeSize,
     /// XFeat ONNX file.
     pub xfeat: String,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct GenerationDefaults {
-    pub steps: usize,
-    /// Classifier-free guidance scale.
-    pub guidance_scale: f64,
-    pub controlnet_scale: f64,
-    pub scheduler: SamplerKind,
-    pub width: u32,
-    pub height: u32,
-    pub prompt: String,
-    pub negative_prompt: String,
 }
 
 /// Command-line flags that override everything else (None = not given).

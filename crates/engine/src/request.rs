@@ -170,16 +170,7 @@ impl RequestDefaults {
             refine: r.refine,
             seed: r.seed,
             correspondences: r.correspondences,
-            generation: GenerationParams {
-                prompt: g.prompt.clone(),
-                negative_prompt: g.negative_prompt.clone(),
-                steps: g.steps,
-                guidance_scale: g.guidance_scale,
-                controlnet_scale: g.controlnet_scale,
-                scheduler: g.scheduler,
-                width: g.width,
-                height: g.height,
-            },
+            generation: g.clone(),
         }
     }
 }

@@ -12,7 +12,7 @@ consistent in objects, layout, lighting and style, photorealistic, high quality"
 
 /// Settings shared by every pair of a batch (rows of one UNet call share timestep and text).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct GenerationParams {
     pub prompt: String,
     pub negative_prompt: String,

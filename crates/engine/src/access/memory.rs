@@ -1,7 +1,7 @@
 //! The in-memory store as the engine's clients see it: records in [`JobStore`], waiting ids in
 //! a bounded [`JobQueue`] that the batcher thread drains.
 
-use super::{JobAccess, Reply, queue_full, retry_after};
+use super::{JobAccess, Later, Reply, queue_full, retry_after};
 use crate::cloud::PointCloud;
 use crate::error::{Error, ErrorCode};
 use crate::job::{BatchId, JobId, JobRecord, JobStatus, JobSummary};
@@ -11,8 +11,7 @@ use crate::request::ImageName;
 use crate::shared_store::queued_progress;
 use crate::store::JobStore;
 use std::collections::HashMap;
-use std::future::{Future, ready};
-use std::pin::Pin;
+use std::future::ready;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, SystemTime};
@@ -58,7 +57,7 @@ impl JobAccess for MemoryJobs {
         self.queue.capacity
     }
 
-    fn retry_after(&self) -> Pin<Box<dyn Future<Output = u64> + Send + '_>> {
+    fn retry_after(&self) -> Later<'_, u64> {
         Box::pin(ready(self.retry_after_now()))
     }
 

@@ -16,8 +16,10 @@ use std::future::Future;
 use std::pin::Pin;
 use tokio::sync::watch;
 
-/// An answer that may wait on the store (Redis), boxed so the engine can hold either store.
-pub type Reply<'a, T> = Pin<Box<dyn Future<Output = Result<T>> + Send + 'a>>;
+/// A value that may wait on the store (Redis), boxed so the engine can hold either store.
+pub type Later<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
+/// A store's answer, or why it has none.
+pub type Reply<'a, T> = Later<'a, Result<T>>;
 
 /// Jobs as the engine's clients see them. Unknown ids answer 404 and evicted ones 410
 /// ([`crate::job::missing`]), in both stores.
@@ -28,7 +30,7 @@ pub trait JobAccess: Send + Sync {
     fn depth(&self) -> Reply<'_, usize>;
     fn capacity(&self) -> usize;
     /// Seconds a refused client should wait: the queue ahead at the recent pace of the workers.
-    fn retry_after(&self) -> Pin<Box<dyn Future<Output = u64> + Send + '_>>;
+    fn retry_after(&self) -> Later<'_, u64>;
     /// Queue planned jobs under the ids given, all or nothing (a full queue: 503 with when to
     /// come back).
     fn submit(&self, ids: Vec<JobId>, plans: Vec<Plan>, batch: Option<BatchId>) -> Reply<'_, ()>;

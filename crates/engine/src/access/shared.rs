@@ -1,7 +1,7 @@
 //! The Redis store as the engine's clients see it: any replica submits and reads any job; a
 //! worker replica also holds the book its worker claims from.
 
-use super::{JobAccess, Reply, queue_full, retry_after};
+use super::{JobAccess, Later, Reply, queue_full, retry_after};
 use crate::cloud::PointCloud;
 use crate::error::Error;
 use crate::job::{BatchId, JobId, JobRecord, JobStatus, JobSummary};
@@ -10,8 +10,6 @@ use crate::request::ImageName;
 use crate::shared_store::worker::SharedBook;
 use crate::shared_store::{SharedStore, codec, queued_progress};
 use std::collections::HashMap;
-use std::future::Future;
-use std::pin::Pin;
 use std::sync::Arc;
 use tokio::sync::watch;
 
@@ -42,7 +40,7 @@ impl JobAccess for SharedJobs {
         self.store.capacity()
     }
 
-    fn retry_after(&self) -> Pin<Box<dyn Future<Output = u64> + Send + '_>> {
+    fn retry_after(&self) -> Later<'_, u64> {
         Box::pin(self.retry_after_now())
     }
 

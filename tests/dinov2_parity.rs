@@ -15,8 +15,8 @@ mod common;
 use candle_core::{Device, IndexOp, Tensor};
 use common::rel_l2;
 use gpcr::camera::{DepthImage, Intrinsics};
-use gpcr::features::backend::DenseBackend;
-use gpcr::features::dinov2::{self, Dinov2, Dinov2Backend, Gelu};
+use gpcr::features::dense::DenseBackend;
+use gpcr::features::dinov2::{self, Dinov2, Gelu};
 use gpcr::features::lift::{ImageOrigin, View};
 use image::RgbImage;
 use std::collections::HashMap;
@@ -121,7 +121,7 @@ fn view(image: RgbImage) -> View {
 fn backend_maps_the_square_patch_grid_onto_a_non_square_view() {
     // 259 x 777 (1:3): the model sees it squashed to 518 x 518.
     let img = image::imageops::resize(&image(), 259, 777, image::imageops::FilterType::Triangle);
-    let backend = Dinov2Backend(model());
+    let backend = model();
     let map = backend.feature_map(&view(img.clone()), 0.01, &[]).unwrap();
     let s = dinov2::CELL_STRIDE;
     assert_eq!((map.width, map.height, map.dim), (259u32.div_ceil(s), 777u32.div_ceil(s), 32));

@@ -8,6 +8,7 @@ use gpcr::cloud::PointCloud;
 use gpcr::cloud::io::{ReadOptions, read_cloud};
 use gpcr::engine::{CloudInput, LoadedModels, ModelConfig, Registrar, Request, RequestOptions};
 use gpcr::eval::pose_errors;
+use gpcr::features::backends::WeightsPath;
 use gpcr::features::{FusionStrategy, ImageBackend, ImageSource};
 use gpcr::register::params::RegistrationParams;
 use gpcr::register::pipeline::{Quiet, register};
@@ -37,7 +38,10 @@ fn options(b: &[ImageBackend], f: FusionStrategy) -> RequestOptions {
 /// A registrar with no models, or with the tiny random DINOv2 of the parity fixture.
 fn registrar(dinov2: bool) -> Registrar {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dinov2/tiny");
-    let cfg = ModelConfig { dinov2: dinov2.then_some(dir), ..Default::default() };
+    let cfg = match dinov2 {
+        true => ModelConfig::default().with_weights(ImageBackend::Dinov2, WeightsPath::new(dir)),
+        false => ModelConfig::default(),
+    };
     let defaults = gpcr::engine::RequestDefaults::from_settings(&gpcr::config::Settings::defaults());
     Registrar::new(LoadedModels::load(&cfg).unwrap(), defaults)
 }

@@ -7,6 +7,7 @@ use common::*;
 use gpcr::cloud::PointCloud;
 use gpcr::engine::{CloudInput, LoadedModels, ModelConfig, Registrar, Request, RequestOptions};
 use gpcr::eval::pose_errors;
+use gpcr::features::backends::WeightsPath;
 use gpcr::features::{FusionStrategy, ImageBackend, ImageSource};
 use gpcr::register::pipeline::Quiet;
 use std::process::Command;
@@ -22,10 +23,11 @@ fn registrar(models: bool) -> Registrar {
 /// The registrar with the trained weights (when `models`) loaded as `base` says (device, dtype).
 fn registrar_on(models: bool, base: ModelConfig) -> Registrar {
     let m = shared_models();
-    let cfg = ModelConfig {
-        alike: models.then(|| m.join("alike")),
-        xfeat: models.then(|| m.join("xfeat/xfeat_2048_640x360.onnx")),
-        ..base
+    let cfg = match models {
+        true => base
+            .with_weights(ImageBackend::Alike, WeightsPath::new(m.join("alike")))
+            .with_weights(ImageBackend::Xfeat, WeightsPath::new(m.join("xfeat/xfeat_2048_640x360.onnx"))),
+        false => base,
     };
     let defaults = gpcr::engine::RequestDefaults::from_settings(&gpcr::config::Settings::defaults());
     Registrar::new(LoadedModels::load(&cfg).unwrap(), defaults)

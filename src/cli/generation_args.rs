@@ -1,8 +1,10 @@
 //! Model and generation flags of `gpcr register` and `gpcr eval`: with `--sd` and `--controlnet`
 //! the clouds are rendered to depth, a Match-ControlNet image pair is generated when the fusion
-//! will use it, and `--dinov2`, `--alike`, `--xfeat` load those image features. Unset generation settings take
-//! `config/default.toml`'s `[generation]` defaults, the same as the server's.
+//! will use it, and `--dinov2`, `--alike`, `--xfeat` (`weight_flags.rs`) load those image features.
+//! Unset generation settings take `config/default.toml`'s `[generation]` defaults, the same as
+//! the server's.
 
+use super::weight_flags::{WeightFlags, weights_flag_hint};
 use clap::Args;
 use gpcr::config::Settings;
 use gpcr::engine::choices::DeviceChoice;
@@ -30,20 +32,9 @@ pub struct GenerationFlags {
     pub gen_height: Option<u32>,
     #[command(flatten)]
     pub diffusion: DiffusionFlags,
-    /// DINOv2 weights folder (config.json + model.safetensors, as facebook/dinov2-small ships)
-    /// for --image-features dinov2.
-    #[arg(long)]
-    pub dinov2: Option<PathBuf>,
-    /// ALIKE weights: the authors' folder of alike-{t,s,n,l}.pth (or one file) for
-    /// --image-features alike (see `gpcr models`).
-    #[arg(long)]
-    pub alike: Option<PathBuf>,
-    /// ALIKE size loaded from the --alike folder: t, s, n or l.
-    #[arg(long, default_value = "t")]
-    pub alike_size: gpcr::features::alike::AlikeSize,
-    /// XFeat ONNX file (an export of the authors' weights) for --image-features xfeat.
-    #[arg(long)]
-    pub xfeat: Option<PathBuf>,
+    /// `--dinov2`, `--alike`, `--alike-size`, `--xfeat`: the trained image features' weights.
+    #[command(flatten)]
+    pub weights: WeightFlags,
     /// Write condition.png, source.png, target.png and canvas.png here (`eval`: one sub-folder
     /// per pair).
     #[arg(long)]
@@ -109,19 +100,11 @@ impl GenerationFlags {
             unet_lora: self.diffusion.lora.clone(),
             precision: self.diffusion.dtype,
             device: self.diffusion.device,
-            dinov2: self.dinov2.clone(),
             generation_hint: "pass --sd SD_DIR --controlnet CN_DIR with diffusers-layout folders (e.g. from \
                               `gpcr models fetch`), or `gpcr models init-tiny DIR` for a tiny random model"
                 .into(),
-            dinov2_hint: "pass --dinov2 DIR, a folder with config.json and model.safetensors as \
-                          facebook/dinov2-small ships"
-                .into(),
-            alike: self.alike.clone(),
-            alike_size: self.alike_size,
-            xfeat: self.xfeat.clone(),
-            alike_hint: "pass --alike DIR, the authors' folder of alike-{t,s,n,l}.pth (see `gpcr models`)"
-                .into(),
-            xfeat_hint: "pass --xfeat FILE, an XFeat ONNX export (see `gpcr models`)".into(),
+            weights: self.weights.weights.clone(),
+            weights_hint: weights_flag_hint,
         };
         Ok(Registrar::new(LoadedModels::load(&cfg)?, defaults()))
     }

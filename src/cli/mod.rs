@@ -19,3 +19,4 @@ pub mod result_line;
 pub mod sample;
 pub mod serve;
 pub mod submit;
+pub mod weight_flags;

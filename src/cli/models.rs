@@ -52,19 +52,8 @@ pub enum ModelsCommand {
     Sources,
 }
 
-/// Where each weight file comes from, and the flag / setting that loads it.
-pub const SOURCES: &str = "\
-alike   ALIKE-T/S/N/L (Zhao et al., IEEE TMM 2022), BSD-3-Clause.
-        Files: alike-t.pth, alike-s.pth, alike-n.pth, alike-l.pth (PyTorch state dicts, 0.35-2.6 MB)
-        from the authors' GitHub repository Shiaoming/ALIKE, folder models/ (commit 4e61fc7).
-        Load: --alike DIR [--alike-size t|s|n|l]  |  models.alike = DIR, models.alike_size = \"t\"
-xfeat   XFeat (Potje et al., CVPR 2024), Apache-2.0.
-        File: xfeat_2048_640x360.onnx (2.7 MB), an ONNX export of the authors' weights/xfeat.pt
-        (GitHub: verlab/accelerated_features), from the GitHub fork noahzhy/xfeat_lightglue_onnx
-        at commit a6fbc72, path onnx/ (removed from that fork's later commits).
-        Load: --xfeat FILE  |  models.xfeat = FILE
-dinov2  DINOv2 ViT-S/14 (Oquab et al. 2023), Apache-2.0: facebook/dinov2-small on the Hugging
-        Face Hub (config.json + model.safetensors).  Load: --dinov2 DIR  |  models.dinov2 = DIR
+/// The generator's weights, beside the image features' (`weight_flags::sources`).
+const GENERATOR_SOURCES: &str = "\
 sd      Stable Diffusion 1.5 + a depth ControlNet (diffusers layout): `gpcr models fetch`.
         Load: --sd DIR --controlnet DIR  |  models.sd, models.controlnet
 ";
@@ -110,7 +99,7 @@ pub fn run(a: ModelsArgs) -> Result<i32> {
         }
         ModelsCommand::Fetch(f) => fetch(f),
         ModelsCommand::Sources => {
-            print!("{SOURCES}");
+            print!("{}{GENERATOR_SOURCES}", super::weight_flags::sources());
             Ok(0)
         }
     }

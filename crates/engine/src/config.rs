@@ -3,12 +3,15 @@
 //! change.
 
 use crate::error::{Error, ErrorCode, Result};
+use crate::features::ImageBackend;
+use crate::features::backends::{PathForm, WeightsPath, WeightsSpec, with_weights};
 use crate::generate::{GenerationParams, Precision};
 use crate::register::params::Method;
 use crate::register::refine::RefineMethod;
 use figment::Figment;
 use figment::providers::{Format, Serialized, Toml};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::Path;
 
@@ -127,8 +130,9 @@ pub enum LogFormat {
     Json,
 }
 
+// No `deny_unknown_fields` here: the flattened `weights` takes every other key, and `validate`
+// refuses those that are not in the table of backends.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
 pub struct ModelSettings {
     pub sd: String,
     pub controlnet: String,
@@ -140,12 +144,82 @@ pub struct ModelSettings {
     /// Where the models run: auto, cpu, cuda or cuda:N.
     #[serde(default)]
     pub device: crate::device::DeviceChoice,
-    pub dinov2: String,
-    /// ALIKE weights folder (or one `.pth`) and the size loaded from a folder.
-    pub alike: String,
-    pub alike_size: crate::features::alike::AlikeSize,
-    /// XFeat ONNX file.
-    pub xfeat: String,
+    /// The trained image-feature backends' weights, keyed as the table of backends says
+    /// (`features::backends`): `models.<backend>` is a path (empty = off), and a backend with a
+    /// variant has `models.<variant>` beside it (`alike_size`).
+    #[serde(flatten)]
+    pub weights: BTreeMap<String, String>,
+}
+
+impl ModelSettings {
+    /// The configured weights, for the model loader.
+    pub fn backend_weights(&self) -> Vec<(ImageBackend, WeightsPath)> {
+        let set = |k: &str| self.weights.get(k).filter(|v| !v.is_empty()).cloned();
+        with_weights()
+            .filter_map(|(s, w)| {
+                let path = set(&s.backend.to_string())?;
+                let variant = w.variant.as_ref().and_then(|v| set(v.key));
+                Some((s.backend, WeightsPath { path: path.into(), variant }))
+            })
+            .collect()
+    }
+
+    /// Each weights key is a backend with weights or its variant, each value of the right kind.
+    fn validate_weights(&self) -> Result<()> {
+        for (key, value) in &self.weights {
+            let row = with_weights().find_map(|(s, w)| {
+                let variant = w.variant.as_ref().filter(|v| v.key == key);
+                (s.backend.to_string() == *key || variant.is_some()).then_some((w, variant))
+            });
+            let Some((w, variant)) = row else {
+                let keys: Vec<String> = with_weights()
+                    .flat_map(|(s, w)| {
+                        std::iter::once(s.backend.to_string())
+                            .chain(w.variant.as_ref().map(|v| v.key.to_string()))
+                    })
+                    .collect();
+                return Err(config_error(format!(
+                    "models.{key} is not a setting: [models] has sd, controlnet, unet_lora, dtype, device and the image features' {}",
+                    keys.join(", ")
+                )));
+            };
+            if let Some(v) = variant {
+                if !v.choices.contains(&value.as_str()) {
+                    return Err(config_error(format!(
+                        "models.{key} = {value:?}: the {} is one of {}",
+                        v.what,
+                        v.choices.join(", ")
+                    )));
+                }
+                continue;
+            }
+            let path = Path::new(value);
+            let (exists, what) = match w.path {
+                PathForm::Folder => (path.is_dir(), "folder"),
+                PathForm::File => (path.is_file(), "file"),
+                PathForm::FileOrFolder => (path.exists(), "file or folder"),
+            };
+            if !value.is_empty() && !exists {
+                return Err(config_error(format!(
+                    "models.{key} = {value:?}: no such {what}: point it at {} (see `gpcr models sources`), or leave it empty",
+                    w.form
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// How a server operator turns on a backend whose weights are missing.
+pub fn weights_setting_hint(b: ImageBackend, w: &WeightsSpec) -> String {
+    let key = format!("models.{b}");
+    let variant = w.variant.as_ref().map(|v| format!(" and models.{} ({})", v.key, v.choices.join(", ")));
+    format!(
+        "set {key} ({}) to {}{} (see `gpcr models sources`)",
+        env_name(&key),
+        w.form,
+        variant.unwrap_or_default()
+    )
 }
 
 /// Command-line flags that override everything else (None = not given).
@@ -308,33 +382,25 @@ impl Settings {
                 "models.{set} is set but models.{unset} is empty: generation needs both (or neither)"
             )));
         }
-        for (name, dir) in [
-            ("models.sd", &self.models.sd),
-            ("models.controlnet", &self.models.controlnet),
-            ("models.dinov2", &self.models.dinov2),
-        ] {
+        for (name, dir) in [("models.sd", &self.models.sd), ("models.controlnet", &self.models.controlnet)] {
             if !dir.is_empty() && !Path::new(dir).is_dir() {
                 return Err(config_error(format!(
                     "{name} = {dir:?}: no such folder (point it at a diffusers-layout model folder, or leave it empty to serve without generation)"
                 )));
             }
         }
+        self.models.validate_weights()?;
         if !self.models.unet_lora.is_empty() && self.models.sd.is_empty() {
             return Err(config_error(format!(
                 "models.unet_lora = {:?} adapts the Stable Diffusion UNet, but models.sd is empty",
                 self.models.unet_lora
             )));
         }
-        for (name, path) in [
-            ("models.alike", &self.models.alike),
-            ("models.xfeat", &self.models.xfeat),
-            ("models.unet_lora", &self.models.unet_lora),
-        ] {
-            if !path.is_empty() && !Path::new(path).exists() {
-                return Err(config_error(format!(
-                    "{name} = {path:?}: no such file or folder (see `gpcr models` for where the weights come from, or leave it empty)"
-                )));
-            }
+        let lora = &self.models.unet_lora;
+        if !lora.is_empty() && !Path::new(lora).exists() {
+            return Err(config_error(format!(
+                "models.unet_lora = {lora:?}: no such file or folder (a folder with pytorch_lora_weights.safetensors, or that file), or leave it empty"
+            )));
         }
         Ok(())
     }
@@ -414,6 +480,51 @@ mod tests {
         assert_eq!(s.server.bind, "127.0.0.1:8080");
         assert_eq!(s.queue.capacity, 64);
         assert!(s.models.sd.is_empty());
+    }
+
+    #[test]
+    fn the_weights_settings_are_the_table_of_backends() {
+        // The embedded file documents every key of the table, empty: every backend off.
+        let s = Settings::defaults();
+        for (b, w) in with_weights() {
+            assert!(
+                s.models.weights.contains_key(&b.backend.to_string()),
+                "default.toml lacks models.{}",
+                b.backend
+            );
+            if let Some(v) = &w.variant {
+                assert_eq!(s.models.weights.get(v.key).map(String::as_str), Some(v.default));
+            }
+        }
+        assert!(s.models.backend_weights().is_empty());
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("xfeat.onnx");
+        std::fs::write(&file, b"").unwrap();
+        let at = |pairs: &[(&str, &str)]| Settings::load(None, env(pairs), &FlagOverrides::default());
+        let path = file.display().to_string();
+        let s = at(&[("GPCR_MODELS__XFEAT", &path), ("GPCR_MODELS__ALIKE_SIZE", "l")]).unwrap();
+        assert_eq!(s.models.backend_weights(), vec![(ImageBackend::Xfeat, WeightsPath::new(&file))]);
+        let folder = dir.path().display().to_string();
+        let s = at(&[("GPCR_MODELS__ALIKE", &folder), ("GPCR_MODELS__ALIKE_SIZE", "n")]).unwrap();
+        let alike = WeightsPath { path: dir.path().into(), variant: Some("n".into()) };
+        assert_eq!(s.models.backend_weights(), vec![(ImageBackend::Alike, alike)]);
+        // Each wrong value names its key and what it should be.
+        let e = at(&[("GPCR_MODELS__XFEAT", &folder)]).unwrap_err();
+        assert!(e.message.contains("models.xfeat") && e.message.contains("no such file"), "{}", e.message);
+        let e = at(&[("GPCR_MODELS__DINOV2", &path)]).unwrap_err();
+        assert!(e.message.contains("models.dinov2") && e.message.contains("no such folder"), "{}", e.message);
+        let e = at(&[("GPCR_MODELS__ALIKE_SIZE", "xl")]).unwrap_err();
+        assert!(
+            e.message.contains("models.alike_size = \"xl\"") && e.message.contains("t, s, n, l"),
+            "{}",
+            e.message
+        );
+        let e = at(&[("GPCR_MODELS__XFEET", &path)]).unwrap_err();
+        assert!(
+            e.message.contains("models.xfeet is not a setting") && e.message.contains("xfeat"),
+            "{}",
+            e.message
+        );
     }
 
     #[test]

@@ -19,7 +19,7 @@ mod shared_store;
 mod store;
 mod worker;
 
-pub use models::{Capabilities, LoadedModels, ModelConfig, ModelInfo};
+pub use models::{BackendStatus, Capabilities, LoadedModels, ModelConfig, ModelInfo};
 pub use registrar::{Outcome, Plan, Registrar};
 pub use request::{CloudInput, ImageName, Request, RequestDefaults, RequestOptions, Upload};
 pub use service::{Engine, EngineConfig, NoTelemetry, StoreConfig, Telemetry};

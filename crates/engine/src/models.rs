@@ -3,10 +3,9 @@
 
 use crate::device::{DeviceChoice, DeviceMemory, device_name};
 use crate::error::{Error, ErrorCode, Result};
-use crate::features::alike::{Alike, AlikeSize};
-use crate::features::dinov2::Dinov2;
-use crate::features::xfeat::Xfeat;
-use crate::features::{FeatureModels, ImageBackend, backend::available};
+use crate::features::backends::{BACKENDS, Source, WeightsPath, WeightsSpec, available};
+use crate::features::dense::LoadedFeatures;
+use crate::features::{FeatureModels, ImageBackend};
 use crate::generate::{Generator, Precision};
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -15,7 +14,7 @@ use std::time::Instant;
 /// Where the weights are. Each caller also says, in its own words, how a user configures a
 /// model that is missing (settings and environment for the server, flags for the CLI): the
 /// engine reports it and does not know about either.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct ModelConfig {
     /// Diffusers-layout Stable Diffusion 1.5 folder and a depth ControlNet folder; both or none.
     pub sd: Option<PathBuf>,
@@ -25,21 +24,40 @@ pub struct ModelConfig {
     pub precision: Precision,
     /// Where the models run: `models.device` / `--device`.
     pub device: DeviceChoice,
-    /// DINOv2 weights folder (transformers or torch-hub layout).
-    pub dinov2: Option<PathBuf>,
     /// How to turn generation on, e.g. "set models.sd and models.controlnet".
     pub generation_hint: String,
-    /// How to turn the `dinov2` features on.
-    pub dinov2_hint: String,
-    /// ALIKE weights: the authors' `models/` folder (`alike-{t,s,n,l}.pth`) or one file, and
-    /// the size to load from a folder.
-    pub alike: Option<PathBuf>,
-    pub alike_size: AlikeSize,
-    /// XFeat weights: an ONNX export of the authors' network.
-    pub xfeat: Option<PathBuf>,
-    /// How to turn the `alike` / `xfeat` features on.
-    pub alike_hint: String,
-    pub xfeat_hint: String,
+    /// The trained image-feature backends' weights (the table's rows with weights), by backend.
+    pub weights: Vec<(ImageBackend, WeightsPath)>,
+    /// How to configure a backend's weights, e.g. "pass --xfeat FILE, an ONNX export ...".
+    pub weights_hint: fn(ImageBackend, &WeightsSpec) -> String,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            sd: None,
+            controlnet: None,
+            unet_lora: None,
+            precision: Precision::default(),
+            device: DeviceChoice::default(),
+            generation_hint: String::new(),
+            weights: Vec::new(),
+            weights_hint: |_, w| format!("give the path of {}", w.form),
+        }
+    }
+}
+
+impl ModelConfig {
+    /// `self` with backend `b`'s weights at `w`.
+    pub fn with_weights(mut self, b: ImageBackend, w: WeightsPath) -> ModelConfig {
+        self.weights.retain(|(x, _)| *x != b);
+        self.weights.push((b, w));
+        self
+    }
+
+    fn weights_of(&self, b: ImageBackend) -> Option<&WeightsPath> {
+        self.weights.iter().find(|(x, _)| *x == b).map(|(_, w)| w)
+    }
 }
 
 /// One model as `/v1/models` shows it.
@@ -78,18 +96,8 @@ pub struct Capabilities {
     /// Why generation is off, when it is.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub generation_reason: Option<String>,
-    /// Why the `dinov2` backend is off, when it is.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub dinov2_reason: Option<String>,
-    /// Why the `alike` / `xfeat` backends are off, when they are.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub alike_reason: Option<String>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub xfeat_reason: Option<String>,
-    /// Image-feature backends these models can run ("color", "keypoints", and "sd" / "dinov2" /
-    /// "alike" / "xfeat" when their weights are loaded).
-    #[cfg_attr(feature = "schema", schema(value_type = Vec<String>))]
-    pub image_features: Vec<ImageBackend>,
+    /// Every image-feature backend: whether these models run it, and why not when they do not.
+    pub backends: Vec<BackendStatus>,
     pub models: Vec<ModelInfo>,
     /// The device of `models.device` resolved (`cpu`, `cuda:N`) and the diffusion models'
     /// precision (`models.dtype`).
@@ -102,6 +110,33 @@ pub struct Capabilities {
     /// now, in the process that holds them.
     #[serde(default)]
     pub device_memory: Option<DeviceMemory>,
+}
+
+/// One image-feature backend in the capabilities.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
+pub struct BackendStatus {
+    pub name: ImageBackend,
+    pub available: bool,
+    /// Why it is off, when it is.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+}
+
+impl Capabilities {
+    /// The backends these models run, in the table's order.
+    pub fn image_features(&self) -> Vec<ImageBackend> {
+        self.backends.iter().filter(|b| b.available).map(|b| b.name).collect()
+    }
+
+    pub fn runs(&self, b: ImageBackend) -> bool {
+        self.backends.iter().any(|s| s.name == b && s.available)
+    }
+
+    /// Why backend `b` is off, when it is.
+    pub fn why_not(&self, b: ImageBackend) -> Option<&str> {
+        self.backends.iter().find(|s| s.name == b).and_then(|s| s.reason.as_deref())
+    }
 }
 
 /// The models, loaded, with what they allow.
@@ -117,12 +152,6 @@ pub struct LoadedModels {
 }
 
 const GENERATOR_KIND: &str = "coupled image generation (SD 1.5 + depth ControlNet)";
-const DINOV2_KIND: &str = "image features (DINOv2 ViT, candle-transformers)";
-const ALIKE_KIND: &str = "image features (ALIKE dense descriptors, trained; Zhao et al. 2022)";
-const XFEAT_KIND: &str = "image features (XFeat descriptors, trained; Potje et al. 2024)";
-/// The licences the authors publish their weights under (copied beside the files).
-const ALIKE_LICENCE: &str = "BSD-3-Clause";
-const XFEAT_LICENCE: &str = "Apache-2.0";
 
 impl LoadedModels {
     /// Load the configured models. No weights configured is a normal state: registration then
@@ -180,102 +209,40 @@ impl LoadedModels {
                 ));
             }
         };
-        let dinov2_reason = match &cfg.dinov2 {
-            Some(dir) => {
-                let m = Dinov2::load_in(dir, &device, dtype)?;
-                let (on, precision) = m.placement();
-                features.dinov2 = Some(Arc::new(m));
-                models.push(ModelInfo {
-                    name: "dinov2".into(),
-                    kind: DINOV2_KIND.into(),
-                    loaded: true,
-                    path: Some(dir.display().to_string()),
-                    reason: None,
-                    licence: None,
-                    parameters: None,
-                    device: Some(on),
-                    dtype: Some(precision.into()),
-                });
-                None
-            }
-            None => {
-                let why = format!("no DINOv2 weights configured: {}", cfg.dinov2_hint);
-                models.push(not_loaded("dinov2", DINOV2_KIND, &why));
-                Some(why)
-            }
-        };
-        let alike_reason = match &cfg.alike {
-            Some(path) => {
-                let m = Alike::load(path, cfg.alike_size)?.place(&device, dtype)?;
-                tracing::info!(file = %m.path().display(), size = %cfg.alike_size, "ALIKE loaded");
-                models.push(ModelInfo {
-                    name: "alike".into(),
-                    kind: ALIKE_KIND.into(),
-                    loaded: true,
-                    path: Some(m.path().display().to_string()),
-                    reason: None,
-                    licence: Some(ALIKE_LICENCE.into()),
-                    parameters: Some(m.parameters()),
-                    device: Some(m.placement().0),
-                    dtype: Some(m.placement().1.into()),
-                });
-                features.alike = Some(Arc::new(m));
-                None
-            }
-            None => {
-                let why = format!("no ALIKE weights configured: {}", cfg.alike_hint);
-                models.push(ModelInfo {
-                    licence: Some(ALIKE_LICENCE.into()),
-                    ..not_loaded("alike", ALIKE_KIND, &why)
-                });
-                Some(why)
-            }
-        };
-        let xfeat_reason = match &cfg.xfeat {
-            Some(file) => {
-                let m = Xfeat::load(file)?.place(&device, dtype)?;
-                tracing::info!(file = %file.display(), "XFeat loaded");
-                models.push(ModelInfo {
-                    name: "xfeat".into(),
-                    kind: XFEAT_KIND.into(),
-                    loaded: true,
-                    path: Some(file.display().to_string()),
-                    reason: None,
-                    licence: Some(XFEAT_LICENCE.into()),
-                    parameters: Some(m.parameters()),
-                    device: Some(m.placement().0),
-                    dtype: Some(m.placement().1.into()),
-                });
-                features.xfeat = Some(Arc::new(m));
-                None
-            }
-            None => {
-                let why = format!("no XFeat weights configured: {}", cfg.xfeat_hint);
-                models.push(ModelInfo {
-                    licence: Some(XFEAT_LICENCE.into()),
-                    ..not_loaded("xfeat", XFEAT_KIND, &why)
-                });
-                Some(why)
-            }
-        };
-        let image_features = [
-            ImageBackend::Color,
-            ImageBackend::Keypoints,
-            ImageBackend::Sd,
-            ImageBackend::Dinov2,
-            ImageBackend::Alike,
-            ImageBackend::Xfeat,
-        ]
-        .into_iter()
-        .filter(|b| available(*b, &features))
-        .collect();
+        let mut backends = Vec::new();
+        for spec in BACKENDS {
+            let b = spec.backend;
+            let reason = match &spec.source {
+                Source::WeightFree { .. } => None,
+                Source::Generator { .. } => generation_reason.clone(),
+                Source::Weights(w) => match cfg.weights_of(b) {
+                    Some(at) => {
+                        let m = w.load_from(at, &device, dtype)?;
+                        models.push(loaded(b, w, &*m));
+                        features.learned.push((b, m));
+                        None
+                    }
+                    None => {
+                        let why = format!("no {} weights configured: {}", w.title, (cfg.weights_hint)(b, w));
+                        models.push(ModelInfo {
+                            licence: Some(w.licence.into()),
+                            ..not_loaded(&b.to_string(), w.kind, &why)
+                        });
+                        Some(why)
+                    }
+                },
+            };
+            let available = available(b, &features);
+            backends.push(BackendStatus {
+                name: b,
+                available,
+                reason: (!available).then_some(reason).flatten(),
+            });
+        }
         let capabilities = Capabilities {
             generation: features.sd.is_some(),
             generation_reason,
-            dinov2_reason,
-            alike_reason,
-            xfeat_reason,
-            image_features,
+            backends,
             models,
             device: device_name(&device),
             dtype: cfg.precision,
@@ -283,6 +250,22 @@ impl LoadedModels {
         };
         let load_seconds = t0.elapsed().as_secs_f64();
         Ok(LoadedModels { features, capabilities, load_seconds, device: Some(device) })
+    }
+}
+
+/// A trained backend as `/v1/models` shows it once loaded.
+fn loaded(b: ImageBackend, w: &WeightsSpec, m: &dyn LoadedFeatures) -> ModelInfo {
+    let at = m.loaded();
+    ModelInfo {
+        name: b.to_string(),
+        kind: w.kind.into(),
+        loaded: true,
+        path: Some(at.path.display().to_string()),
+        reason: None,
+        licence: Some(w.licence.into()),
+        parameters: Some(at.parameters),
+        device: Some(at.device),
+        dtype: Some(at.dtype.into()),
     }
 }
 

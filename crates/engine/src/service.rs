@@ -326,14 +326,12 @@ impl Engine {
 /// and generation off with the reason.
 fn no_worker_yet(models: &ModelConfig) -> Result<Capabilities> {
     // Every weight off (none is read), the hints kept for the messages.
-    let none =
-        ModelConfig { sd: None, controlnet: None, dinov2: None, alike: None, xfeat: None, ..models.clone() };
+    let none = ModelConfig { sd: None, controlnet: None, weights: Vec::new(), ..models.clone() };
     let mut caps = LoadedModels::load(&none)?.capabilities;
     let why = "no worker replica with these models has registered with the job store yet".to_string();
-    for reason in
-        [&mut caps.generation_reason, &mut caps.dinov2_reason, &mut caps.alike_reason, &mut caps.xfeat_reason]
-    {
-        *reason = Some(why.clone());
+    caps.generation_reason = Some(why.clone());
+    for b in caps.backends.iter_mut().filter(|b| !b.available) {
+        b.reason = Some(why.clone());
     }
     Ok(caps)
 }
@@ -351,7 +349,7 @@ async fn learn_capabilities(
         if let Ok(workers) = store.live_workers().await {
             let best = workers
                 .into_iter()
-                .max_by_key(|c| (c.generation, c.image_features.len()))
+                .max_by_key(|c| (c.generation, c.image_features().len()))
                 .or_else(|| Some(before_workers.clone()));
             if let Some(caps) = best
                 && caps != *e.registrar().capabilities()

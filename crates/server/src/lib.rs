@@ -83,21 +83,11 @@ fn model_config(s: &Settings) -> ModelConfig {
         unet_lora: dir(&s.models.unet_lora),
         precision: s.models.dtype,
         device: s.models.device,
-        dinov2: dir(&s.models.dinov2),
         generation_hint: "set models.sd and models.controlnet (GPCR_MODELS__SD, GPCR_MODELS__CONTROLNET) to \
                           diffusers-layout folders of Stable Diffusion 1.5 and a depth ControlNet"
             .into(),
-        dinov2_hint: "set models.dinov2 (GPCR_MODELS__DINOV2) to a folder with config.json and \
-                      model.safetensors, as facebook/dinov2-small ships"
-            .into(),
-        alike: dir(&s.models.alike),
-        alike_size: s.models.alike_size,
-        xfeat: dir(&s.models.xfeat),
-        alike_hint: "set models.alike (GPCR_MODELS__ALIKE) to the authors' folder of alike-{t,s,n,l}.pth \
-                     and models.alike_size (see `gpcr models`)"
-            .into(),
-        xfeat_hint: "set models.xfeat (GPCR_MODELS__XFEAT) to an XFeat ONNX export (see `gpcr models`)"
-            .into(),
+        weights: s.models.backend_weights(),
+        weights_hint: crate::engine::config::weights_setting_hint,
     }
 }
 

@@ -8,6 +8,7 @@ use crate::api_error::ErrorDetail;
 use crate::cloud::io::LoadReport;
 use crate::config::RegistrationDefaults;
 use crate::engine::Capabilities;
+use crate::engine::choices::ImageBackend;
 use crate::engine::job::{GenerationReport, JobRecord, JobStatus, Progress};
 use crate::register::result::RegistrationResult;
 use serde::Serialize;
@@ -43,10 +44,13 @@ pub struct GenerationView {
 
 /// What the loaded models allow, and what this server's defaults are.
 #[derive(Serialize, ToSchema)]
-#[schema(examples(json!({"generation": false, "generation_reason": "no diffusion weights configured: set models.sd and models.controlnet", "image_features": ["color", "keypoints"], "models": [{"name": "fpfh-kcore-ransac-gicp", "kind": "geometric registration", "loaded": true, "device": "cpu", "dtype": "f64"}], "device": "cpu", "dtype": "f32", "device_memory": {"name": "AMD EPYC", "total_bytes": 25769803776_i64, "free_bytes": 21474836480_i64}, "defaults": {"method": "auto", "refine": "auto", "voxel": 0.0, "seed": 0, "correspondences": 100}})))]
+#[schema(examples(json!({"generation": false, "generation_reason": "no diffusion weights configured: set models.sd and models.controlnet", "backends": [{"name": "color", "available": true}, {"name": "keypoints", "available": true}, {"name": "sd", "available": false, "reason": "no diffusion weights configured: set models.sd and models.controlnet"}, {"name": "xfeat", "available": false, "reason": "no XFeat weights configured: set models.xfeat (GPCR_MODELS__XFEAT) to an ONNX export of the authors' weights (see `gpcr models sources`)"}], "image_features": ["color", "keypoints"], "models": [{"name": "fpfh-kcore-ransac-gicp", "kind": "geometric registration", "loaded": true, "device": "cpu", "dtype": "f64"}], "device": "cpu", "dtype": "f32", "device_memory": {"name": "AMD EPYC", "total_bytes": 25769803776_i64, "free_bytes": 21474836480_i64}, "defaults": {"method": "auto", "refine": "auto", "voxel": 0.0, "seed": 0, "correspondences": 100}})))]
 pub struct CapabilitiesView {
     #[serde(flatten)]
     pub capabilities: Capabilities,
+    /// The names of the `backends` that are available: what `image_features` may ask for.
+    #[schema(value_type = Vec<String>)]
+    pub image_features: Vec<ImageBackend>,
     /// What the options a request leaves out become on this server, so that clients (the
     /// page's selectors) show what an unset option really means here.
     pub defaults: RegistrationDefaults,
@@ -54,7 +58,7 @@ pub struct CapabilitiesView {
 
 impl CapabilitiesView {
     pub fn of(c: &Capabilities, d: &RegistrationDefaults) -> CapabilitiesView {
-        CapabilitiesView { capabilities: c.clone(), defaults: d.clone() }
+        CapabilitiesView { capabilities: c.clone(), image_features: c.image_features(), defaults: d.clone() }
     }
 }
 

@@ -109,13 +109,8 @@ impl Registrar {
         let caps = self.capabilities();
         let default_features = r.options.image_features.is_none() && r.options.fusion.is_none();
         for b in &fusion.image_features {
-            if !caps.image_features.contains(b) {
-                let why = match b {
-                    ImageBackend::Dinov2 => caps.dinov2_reason.as_deref(),
-                    ImageBackend::Alike => caps.alike_reason.as_deref(),
-                    ImageBackend::Xfeat => caps.xfeat_reason.as_deref(),
-                    _ => caps.generation_reason.as_deref(),
-                };
+            if !caps.runs(*b) {
+                let why = caps.why_not(*b);
                 return Err(Error::new(
                     ErrorCode::ModelUnavailable,
                     format!(
@@ -145,7 +140,7 @@ impl Registrar {
         if default_features
             && colour
             && matches!(plan.fusion.image_source, ImageSource::Auto | ImageSource::Color)
-            && caps.image_features.contains(&ImageBackend::Alike)
+            && caps.runs(ImageBackend::Alike)
         {
             plan.fusion.image_features = vec![ImageBackend::Alike];
             plan.fusion.fusion = vec![FusionStrategy::Concat];

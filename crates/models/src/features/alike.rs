@@ -13,9 +13,9 @@
 //! test, a grid of `stride` for the backend (the encoder always runs at full resolution).
 //! Batch norms are folded into their convolutions at load (rounding-level differences).
 
-use super::backend::DenseBackend;
 use super::cnn::{self, Axis, Conv, Planes, Weights, unavailable};
 use super::cnn_tensors::Placement;
+use super::dense::{DenseBackend, LoadedFeatures, LoadedFrom};
 use super::lift::{FeatureMap, View};
 use crate::error::{Error, Result};
 use crate::kernels::SendPtr;
@@ -438,10 +438,31 @@ fn matmul(w: &[f32], m: usize, k: usize, x: &[f32], n: usize, out: &mut [f32], r
 pub const CELL_STRIDE: usize = 2;
 
 /// ALIKE as a dense backend: descriptors of the view's image on a [`CELL_STRIDE`] grid.
-pub struct AlikeBackend(pub std::sync::Arc<Alike>);
-
-impl DenseBackend for AlikeBackend {
+impl DenseBackend for Alike {
     fn feature_map(&self, view: &View, _voxel: f32, _at: &[(f64, f64)]) -> Result<FeatureMap> {
-        Ok(self.0.dense(&view.image, CELL_STRIDE)?.feature_map(CELL_STRIDE))
+        Ok(self.dense(&view.image, CELL_STRIDE)?.feature_map(CELL_STRIDE))
     }
+}
+
+impl LoadedFeatures for Alike {
+    fn loaded(&self) -> LoadedFrom {
+        let (device, dtype) = self.placement();
+        LoadedFrom { path: self.path.clone(), parameters: self.parameters, device, dtype }
+    }
+}
+
+/// The loader of the table's row: one size from the folder (or the file), placed on `device`.
+pub fn load_backend(
+    path: &Path,
+    size: Option<&str>,
+    device: &candle_core::Device,
+    dtype: candle_core::DType,
+) -> Result<Arc<dyn LoadedFeatures>> {
+    let size: AlikeSize = match size {
+        Some(s) => s.parse().map_err(|why| Error::invalid_argument("alike_size", s, why))?,
+        None => AlikeSize::T,
+    };
+    let m = Alike::load(path, size)?.place(device, dtype)?;
+    tracing::info!(file = %m.path().display(), %size, "ALIKE loaded");
+    Ok(Arc::new(m))
 }

@@ -14,6 +14,8 @@
 //! Then the patch contrast and brightness relative to the view's (log ratios) and its mean
 //! chromaticity.
 
+use super::FusionOptions;
+use super::dense::DenseBackend;
 use super::lift::{FeatureMap, View, cells_read};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -89,6 +91,20 @@ fn pixels(view: &View) -> Pixels {
 const NOISE: f32 = 4.0;
 /// Fewer neighbourhood samples than this: no descriptor.
 const MIN_SAMPLES: usize = 16;
+
+/// The backend: colour statistics of the cells the lifting reads.
+pub struct ColorBackend(pub ColorParams);
+
+impl DenseBackend for ColorBackend {
+    fn feature_map(&self, view: &View, voxel: f32, at: &[(f64, f64)]) -> crate::error::Result<FeatureMap> {
+        Ok(feature_map(view, voxel, &self.0, Some(at)))
+    }
+}
+
+/// The table's constructor (`backends.rs`): the request's colour parameters.
+pub fn dense_backend(o: &FusionOptions) -> Box<dyn DenseBackend> {
+    Box::new(ColorBackend(o.color.clone()))
+}
 
 /// The dense colour descriptor map of a view; `voxel` sets the neighbourhood radius. With `at`
 /// (the pixels the map will be sampled at) only the cells those samples read are described, the

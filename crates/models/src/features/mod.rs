@@ -9,20 +9,22 @@
 //! the fallback to geometry. What to run for a request is the engine's plan; this module builds
 //! the sets (`sets.rs`).
 //!
-//! Everything here is weight-free except the `dinov2`/`sd`/`alike`/`xfeat` backends, which need
-//! model weights and say so instead of producing features (`backend.rs`).
+//! The backends are one table (`backends.rs`): the weight-free ones, the generator's, and the
+//! trained ones, which need model weights and say so instead of producing features.
 
 pub mod alike;
-pub mod backend;
+pub mod backends;
 pub mod cnn;
 pub mod cnn_tensors;
 pub mod color;
+pub mod dense;
 pub mod dinov2;
 pub mod fuse;
 pub mod keypoints;
 pub mod lift;
 pub mod onnx;
 pub mod pca;
+pub mod sd_features;
 pub mod sets;
 pub mod softmax;
 mod vit;
@@ -195,27 +197,26 @@ pub struct GeneratedViews {
     pub target: GeneratedView,
 }
 
-/// Loaded models the learned backends run on (`None`: that backend is unavailable).
+/// Loaded models the learned backends run on (absent: that backend is unavailable).
 #[derive(Clone, Default)]
 pub struct FeatureModels {
     /// The generator, whose UNet gives the `sd` backend's decoder features.
     pub sd: Option<std::sync::Arc<crate::generate::Generator>>,
-    /// DINOv2 ViT (candle-transformers) for the `dinov2` backend.
-    pub dinov2: Option<std::sync::Arc<dinov2::Dinov2>>,
-    /// ALIKE (one size) for the `alike` backend.
-    pub alike: Option<std::sync::Arc<alike::Alike>>,
-    /// XFeat for the `xfeat` backend.
-    pub xfeat: Option<std::sync::Arc<xfeat::Xfeat>>,
+    /// The trained backends whose weights loaded (rows of `backends::BACKENDS` with weights).
+    pub learned: Vec<(ImageBackend, std::sync::Arc<dyn dense::LoadedFeatures>)>,
+}
+
+impl FeatureModels {
+    pub fn learned(&self, b: ImageBackend) -> Option<&std::sync::Arc<dyn dense::LoadedFeatures>> {
+        self.learned.iter().find(|(l, _)| *l == b).map(|(_, m)| m)
+    }
 }
 
 impl std::fmt::Debug for FeatureModels {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FeatureModels")
-            .field("sd", &self.sd.is_some())
-            .field("dinov2", &self.dinov2.is_some())
-            .field("alike", &self.alike.as_ref().map(|a| a.size))
-            .field("xfeat", &self.xfeat.is_some())
-            .finish()
+        let learned: Vec<String> =
+            self.learned.iter().map(|(b, m)| format!("{b}: {:?}", m.loaded().path)).collect();
+        f.debug_struct("FeatureModels").field("sd", &self.sd.is_some()).field("learned", &learned).finish()
     }
 }
 

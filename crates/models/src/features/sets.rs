@@ -2,7 +2,7 @@
 //! dense image features fused with FPFH (one set per strategy). What to run is decided by the
 //! caller (the engine's plan); these functions only build sets.
 
-use super::backend::dense_backend;
+use super::backends::dense_backend;
 use super::fuse::{NoisyAndParams, concat, noisy_and_matches};
 use super::keypoints::{detect, match_keypoints};
 use super::lift::{Lifted, View, lift, visible_pixels};

@@ -14,9 +14,9 @@
 //! a fusion block gives the descriptors (L2-normalised), a 1x1 head the reliability (sigmoid);
 //! the keypoint head reads the normalised image's 8x8 cells as 64 channels.
 
-use super::backend::DenseBackend;
 use super::cnn::{self, Axis, Conv, Planes, Weights, unavailable};
 use super::cnn_tensors::Placement;
+use super::dense::{DenseBackend, LoadedFeatures, LoadedFrom};
 use super::lift::{FeatureMap, View};
 use super::onnx::{NodeProto, OnnxModel};
 use crate::error::{Error, Result};
@@ -362,13 +362,30 @@ pub fn descriptor_map(m: &XfeatMaps, w: usize, h: usize, stride: usize) -> Featu
     maps.feature_map(stride)
 }
 
-/// XFeat as a dense backend.
-pub struct XfeatBackend(pub std::sync::Arc<Xfeat>);
-
-impl DenseBackend for XfeatBackend {
+/// XFeat as a dense backend: its descriptors upsampled onto a [`CELL_STRIDE`] grid.
+impl DenseBackend for Xfeat {
     fn feature_map(&self, view: &View, _voxel: f32, _at: &[(f64, f64)]) -> Result<FeatureMap> {
         let (w, h) = (view.image.width() as usize, view.image.height() as usize);
-        let m = self.0.dense(&view.image)?;
+        let m = self.dense(&view.image)?;
         Ok(descriptor_map(&m, w, h, CELL_STRIDE))
     }
+}
+
+impl LoadedFeatures for Xfeat {
+    fn loaded(&self) -> LoadedFrom {
+        let (device, dtype) = self.placement();
+        LoadedFrom { path: self.path().to_path_buf(), parameters: self.parameters(), device, dtype }
+    }
+}
+
+/// The loader of the table's row: the ONNX file, placed on `device` (XFeat has no variant).
+pub fn load_backend(
+    path: &Path,
+    _variant: Option<&str>,
+    device: &candle_core::Device,
+    dtype: candle_core::DType,
+) -> Result<std::sync::Arc<dyn LoadedFeatures>> {
+    let m = Xfeat::load(path)?.place(device, dtype)?;
+    tracing::info!(file = %path.display(), "XFeat loaded");
+    Ok(std::sync::Arc::new(m))
 }

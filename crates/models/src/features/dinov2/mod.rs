@@ -33,8 +33,8 @@ mod checkpoint;
 mod config;
 mod upsample;
 
-use super::backend::DenseBackend;
 use super::cnn::{refuse_leftovers, unavailable};
+use super::dense::{DenseBackend, LoadedFeatures, LoadedFrom};
 use super::lift::{FeatureMap, View};
 use super::vit::Vit;
 use crate::error::{Error, Result};
@@ -51,7 +51,7 @@ use std::sync::Arc;
 use checkpoint::*;
 use config::*;
 pub use config::{Arch, Gelu};
-pub use upsample::{Dinov2Backend, upsample};
+pub use upsample::upsample;
 
 /// Side of the square the model sees: candle-transformers builds exactly 518/14 = 37x37 position
 /// embeddings, and at 518 neither it nor transformers interpolates them.
@@ -116,6 +116,8 @@ pub struct Dinov2 {
     device: Device,
     dtype: DType,
     path: PathBuf,
+    /// Tensor elements in the checkpoint.
+    parameters: usize,
 }
 
 impl std::fmt::Debug for Dinov2 {
@@ -166,6 +168,7 @@ impl Dinov2 {
         let tensors: HashMap<String, Tensor> = candle_core::safetensors::load(&file, &Device::Cpu)
             .and_then(|m| m.into_iter().map(|(k, v)| Ok((k, v.to_dtype(DType::F32)?))).collect())
             .map_err(|e| unavailable(&file, format!("cannot read safetensors: {e}")))?;
+        let parameters = tensors.values().map(Tensor::elem_count).sum();
         let (arch, mapped) = if tensors.contains_key("pos_embed") {
             let arch = hub_arch(&tensors, &file)?;
             (arch, from_hub(tensors, &arch, &file)?)
@@ -182,6 +185,7 @@ impl Dinov2 {
                 device: device.clone(),
                 dtype: DType::F32,
                 path: dir.to_path_buf(),
+                parameters,
             });
         }
         if arch.gelu == Gelu::Erf {
@@ -195,7 +199,8 @@ impl Dinov2 {
         let vb = VarBuilder::from_tensors(mapped, dtype, device);
         let model = DinoVisionTransformer::new(vb, arch.depth, arch.dim, arch.heads)
             .map_err(|e| unavailable(&file, format!("building the DINOv2 model: {e}")))?;
-        Ok(Dinov2 { model: Net::Candle(model), arch, device: device.clone(), dtype, path: dir.to_path_buf() })
+        let path = dir.to_path_buf();
+        Ok(Dinov2 { model: Net::Candle(model), arch, device: device.clone(), dtype, path, parameters })
     }
 
     pub fn arch(&self) -> &Arch {
@@ -205,6 +210,11 @@ impl Dinov2 {
     /// Where the network runs (`cpu`, `cuda:N`) and in which precision.
     pub fn placement(&self) -> (String, &'static str) {
         (crate::device::device_name(&self.device), self.dtype.as_str())
+    }
+
+    /// Tensor elements in the checkpoint.
+    pub fn parameters(&self) -> usize {
+        self.parameters
     }
 
     /// The model input for an image: resized to 518x518 (bicubic; skipped when already that
@@ -272,6 +282,25 @@ impl Dinov2 {
             .map_err(|e| Error::internal(format!("dinov2 output: {e}")))?;
         Ok(PatchGrid { grid_h: GRID, grid_w: GRID, dim: self.arch.dim, data })
     }
+}
+
+impl LoadedFeatures for Dinov2 {
+    fn loaded(&self) -> LoadedFrom {
+        let (device, dtype) = self.placement();
+        LoadedFrom { path: self.path.clone(), parameters: self.parameters, device, dtype }
+    }
+}
+
+/// The loader of the table's row: the weights folder on `device` (DINOv2 has no variant).
+pub fn load_backend(
+    dir: &Path,
+    _variant: Option<&str>,
+    device: &Device,
+    dtype: DType,
+) -> Result<Arc<dyn LoadedFeatures>> {
+    let m = Dinov2::load_in(dir, device, dtype)?;
+    tracing::info!(folder = %dir.display(), "DINOv2 loaded");
+    Ok(Arc::new(m))
 }
 
 #[cfg(test)]

@@ -60,15 +60,13 @@ pub fn upsample(grid: &PatchGrid, width: u32, height: u32, stride: u32) -> Featu
 
 /// DINOv2 as a dense backend: patch features of the view's image, upsampled onto the camera's
 /// pixel grid (the view keeps its image on that grid) at [`CELL_STRIDE`].
-pub struct Dinov2Backend(pub Arc<Dinov2>);
-
-impl DenseBackend for Dinov2Backend {
+impl DenseBackend for Dinov2 {
     fn feature_map(&self, view: &View, _voxel: f32, _at: &[(f64, f64)]) -> Result<FeatureMap> {
         let (w, h) = (view.camera.width, view.camera.height);
         if w == 0 || h == 0 {
             return Err(Error::invalid_argument("camera", format!("{w}x{h}"), "has no pixels"));
         }
-        let grid = self.0.patch_features(&view.image)?;
+        let grid = self.patch_features(&view.image)?;
         Ok(upsample(&grid, w, h, CELL_STRIDE))
     }
 }

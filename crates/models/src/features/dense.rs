@@ -1,0 +1,41 @@
+//! What a dense image-feature backend is: a view in, a feature map out. The weight-free
+//! backends implement it in their own files, the trained ones on their loaded networks; the
+//! table of backends (`backends.rs`) says which is which and how each loads.
+
+use super::lift::{FeatureMap, View};
+use crate::error::Result;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// A backend that turns a view into a dense feature map.
+pub trait DenseBackend: Sync {
+    /// `voxel` is the registration's voxel size (metres), for backends with metric windows.
+    /// `at` holds the pixels the map will be sampled at: a backend that pays per cell may
+    /// describe only the cells those samples read and leave the rest invalid.
+    fn feature_map(&self, view: &View, voxel: f32, at: &[(f64, f64)]) -> Result<FeatureMap>;
+}
+
+/// A loaded model is shared by every registration: the shared handle is the backend.
+impl<T: DenseBackend + Send + ?Sized> DenseBackend for Arc<T> {
+    fn feature_map(&self, view: &View, voxel: f32, at: &[(f64, f64)]) -> Result<FeatureMap> {
+        (**self).feature_map(view, voxel, at)
+    }
+}
+
+/// A trained backend, loaded from its weights, that says what it is for `/v1/models`.
+pub trait LoadedFeatures: DenseBackend + Send {
+    fn loaded(&self) -> LoadedFrom;
+}
+
+/// Where a trained backend's weights came from and where it runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoadedFrom {
+    /// The file or folder read.
+    pub path: PathBuf,
+    /// Tensor elements in the weights.
+    pub parameters: usize,
+    /// `cpu`, `cuda:N`.
+    pub device: String,
+    /// The precision it computes in.
+    pub dtype: &'static str,
+}

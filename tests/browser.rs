@@ -232,6 +232,22 @@ async fn real_pair(c: &Client, base: &str) -> Step<()> {
     if refine.as_str() != Some("default (auto)") {
         return Err(format!("the Refine selector's default reads {refine}, the server's is auto"));
     }
+    // The image-feature boxes are the server's backends: those without weights are disabled and
+    // say why.
+    let boxes = eval(
+        c,
+        "return [...document.querySelectorAll('#features-box label')].map(l => \
+         [l.textContent.trim(), l.querySelector('input').disabled, l.title]);",
+    )
+    .await?;
+    let names: Vec<&str> = boxes.as_array().into_iter().flatten().filter_map(|b| b[0].as_str()).collect();
+    if names != ["color", "keypoints", "sd", "dinov2", "alike", "xfeat"] {
+        return Err(format!("the image-feature boxes are {boxes}, not the server's six backends"));
+    }
+    let xfeat = &boxes[5];
+    if xfeat[1] != true || !xfeat[2].as_str().unwrap_or("").contains("models.xfeat") {
+        return Err(format!("xfeat (no weights) should be disabled with the setting to change: {xfeat}"));
+    }
     upload(c, "#pair0-source", &frame_path(100, "depth.png")).await?;
     upload(c, "#pair0-target", &frame_path(150, "depth.png")).await?;
     click(c, "#kinect-preset").await?;

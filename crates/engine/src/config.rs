@@ -213,10 +213,11 @@ impl ModelSettings {
 /// How a server operator turns on a backend whose weights are missing.
 pub fn weights_setting_hint(b: ImageBackend, w: &WeightsSpec) -> String {
     let key = format!("models.{b}");
-    let variant = w.variant.as_ref().map(|v| format!(" and models.{} ({})", v.key, v.choices.join(", ")));
+    let variant =
+        w.variant.as_ref().map(|v| format!(" and models.{} to one of {}", v.key, v.choices.join(", ")));
+    let env = env_name(&key);
     format!(
-        "set {key} ({}) to {}{} (see `gpcr models sources`)",
-        env_name(&key),
+        "set {key} ({env}) to {}{}; `gpcr models sources` says where to get them",
         w.form,
         variant.unwrap_or_default()
     )

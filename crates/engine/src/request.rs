@@ -112,8 +112,8 @@ pub struct RequestOptions {
     /// "color", "generated" or "none".
     #[cfg_attr(feature = "schema", schema(value_type = Option<String>))]
     pub image_source: Option<ImageSource>,
-    /// Image feature backends: "color", "keypoints" ("dinov2", "sd", "alike", "xfeat" need
-    /// weights).
+    /// Image feature backends by name, as `/v1/models` lists them under `backends`: "color" and
+    /// "keypoints" everywhere, the others where their weights are loaded.
     #[cfg_attr(feature = "schema", schema(value_type = Option<Vec<String>>))]
     pub image_features: Option<Vec<ImageBackend>>,
     /// Fusion strategies: "noisy_and" (or "noisy-and"), "concat", "none" (one name or a list).

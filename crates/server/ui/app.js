@@ -655,6 +655,21 @@
 
   // ---------- start ----------
 
+  // One checkbox per backend the server has, the ones it cannot run disabled with the reason
+  // (weights not configured, no worker yet) as their tooltip.
+  function showBackends(backends) {
+    const box = $("#features-box");
+    for (const l of $$("#features-box label")) l.remove();
+    for (const b of backends) {
+      const input = document.createElement("input");
+      Object.assign(input, { type: "checkbox", name: "feature", value: b.name, disabled: !b.available });
+      const label = document.createElement("label");
+      label.append(input, " " + b.name);
+      if (b.reason) label.title = b.reason;
+      box.append(label);
+    }
+  }
+
   async function loadCaps() {
     try {
       const caps = await apiJson("/v1/models");
@@ -662,7 +677,7 @@
       const gen = caps.generation ? "generation on" : "generation off" + (caps.generation_reason ? ` (${caps.generation_reason})` : "");
       $("#server-status").textContent = `Connected · ${gen} · image features: ${caps.image_features.join(", ")}`;
       $("#generation-box").hidden = !caps.generation;
-      for (const c of $$('input[name=feature]')) c.disabled = !caps.image_features.includes(c.value);
+      showBackends(caps.backends || []);
       // The unset choices are whatever this server defaults to: say which, from the server.
       if (caps.defaults) {
         for (const name of ["method", "refine"]) {

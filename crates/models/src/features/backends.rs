@@ -232,18 +232,16 @@ mod tests {
 
     #[test]
     fn every_backend_has_one_row() {
-        let all = [
-            ImageBackend::Color,
-            ImageBackend::Keypoints,
-            ImageBackend::Dinov2,
-            ImageBackend::Sd,
-            ImageBackend::Alike,
-            ImageBackend::Xfeat,
-        ];
-        for b in all {
+        // Every variant, read from the names serde expects (a new variant is checked unlisted).
+        let e = "?".parse::<ImageBackend>().unwrap_err();
+        let list = e.rsplit("expected ").next().unwrap().trim_start_matches("one of ");
+        let names: Vec<&str> = list.split([',', ' ']).filter(|n| !n.is_empty() && *n != "or").collect();
+        assert!(names.len() >= 6, "{e}");
+        for name in &names {
+            let b: ImageBackend = name.parse().unwrap();
             assert_eq!(BACKENDS.iter().filter(|s| s.backend == b).count(), 1, "{b}");
         }
-        assert_eq!(BACKENDS.len(), all.len());
+        assert_eq!(BACKENDS.len(), names.len());
     }
 
     #[test]

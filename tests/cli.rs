@@ -304,6 +304,36 @@ fn a_voxel_that_keeps_too_many_descriptor_points_is_refused_before_matching() {
     );
 }
 
+/// Every trained backend of the table has its flag, its setting and its source; asked for
+/// without weights, the refusal says which flag loads it.
+#[test]
+fn the_weight_flags_are_the_table_of_backends() {
+    let out = gpcr().args(["models", "sources"]).output().unwrap();
+    let sources = String::from_utf8_lossy(&out.stdout);
+    let help =
+        String::from_utf8_lossy(&gpcr().args(["register", "--help"]).output().unwrap().stdout).to_string();
+    for (s, w) in gpcr::features::backends::with_weights() {
+        let (name, flag) = (s.backend.to_string(), format!("--{}", s.backend.to_string().replace('_', "-")));
+        assert!(
+            sources.contains(&format!("Load: {flag} ")) && sources.contains(&format!("models.{name} = ")),
+            "{sources}"
+        );
+        assert!(sources.contains(w.provenance.split_whitespace().next().unwrap()), "{sources}");
+        assert!(help.contains(&format!("{flag} <")), "{flag} missing from register --help");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (s, t, k) = sample_pngs(dir.path(), 6);
+    let out = gpcr()
+        .args(["register", "--intrinsics", &k, "--image-source", "color", "--image-features", "xfeat"])
+        .arg(&s)
+        .arg(&t)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_ne!(out.status.code(), Some(0), "{err}");
+    assert!(err.contains("no XFeat weights configured: pass --xfeat FILE"), "{err}");
+}
+
 /// A GPU asked of a binary built without CUDA stops the start (server) or the run (CLI) with a
 /// message naming the setting and how to get a CUDA build; an unknown device names the choices.
 #[test]

@@ -405,6 +405,7 @@ async fn configured_generator_batches_pairs_in_lockstep_and_serves_the_images() 
     )
     .await;
     assert_eq!((s, c.as_str()), (503, "model_unavailable"), "{body}");
+    assert!(body.to_string().contains("set models.dinov2 (GPCR_MODELS__DINOV2)"), "{body}");
     srv.stop().await;
 }
 

@@ -430,8 +430,16 @@ async fn a_stopping_worker_hands_back_what_it_holds() {
     let mut env = env_of(&gen_env);
     env.push(("GPCR_SERVER__SHUTDOWN_GRACE_S", "0"));
     let api = Gpcr::start("api", &redis, &[]);
-    let w1 = Gpcr::start("worker", &redis, &env);
     let http = reqwest::Client::new();
+    // Before any worker: the weight-free backends run, every other one says why not.
+    let m: Value = http.get(api.url("/v1/models")).send().await.unwrap().json().await.unwrap();
+    for b in m["backends"].as_array().unwrap() {
+        let weight_free = b["name"] == "color" || b["name"] == "keypoints";
+        assert_eq!(b["available"], weight_free, "{b}");
+        let why = b["reason"].as_str().unwrap_or("");
+        assert!(weight_free || why.contains("no worker replica"), "{b}");
+    }
+    let w1 = Gpcr::start("worker", &redis, &env);
     let deadline = Instant::now() + Duration::from_secs(20);
     while http.get(api.url("/v1/models")).send().await.unwrap().json::<Value>().await.unwrap()["generation"]
         != true

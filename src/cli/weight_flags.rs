@@ -22,7 +22,7 @@ fn value_name(w: &WeightsSpec) -> &'static str {
     }
 }
 
-/// `alike_size` is `--alike-size`.
+/// A setting's flag: `alike_size` is `--alike-size`.
 fn flag(key: &str) -> String {
     key.replace('_', "-")
 }
@@ -83,7 +83,7 @@ impl Args for WeightFlags {
             let name = s.backend.to_string();
             cmd = cmd.arg(
                 Arg::new(name.clone())
-                    .long(name.clone())
+                    .long(flag(&name))
                     .value_name(value_name(w))
                     .value_parser(clap::value_parser!(PathBuf))
                     .help(format!(

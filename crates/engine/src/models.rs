@@ -264,7 +264,7 @@ fn loaded(b: ImageBackend, w: &WeightsSpec, m: &dyn LoadedFeatures) -> ModelInfo
         reason: None,
         licence: Some(w.licence.into()),
         parameters: Some(at.parameters),
-        device: Some(at.device),
+        device: Some(at.device.clone()),
         dtype: Some(at.dtype.into()),
     }
 }

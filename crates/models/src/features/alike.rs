@@ -15,7 +15,7 @@
 
 use super::cnn::{self, Axis, Conv, Planes, Weights, unavailable};
 use super::cnn_tensors::Placement;
-use super::dense::{DenseBackend, LoadedFeatures, LoadedFrom};
+use super::dense::{DenseBackend, LoadRequest, Loaded, LoadedFeatures};
 use super::lift::{FeatureMap, View};
 use crate::error::{Error, Result};
 use crate::kernels::SendPtr;
@@ -444,25 +444,14 @@ impl DenseBackend for Alike {
     }
 }
 
-impl LoadedFeatures for Alike {
-    fn loaded(&self) -> LoadedFrom {
-        let (device, dtype) = self.placement();
-        LoadedFrom { path: self.path.clone(), parameters: self.parameters, device, dtype }
-    }
-}
-
 /// The loader of the table's row: one size from the folder (or the file), placed on `device`.
-pub fn load_backend(
-    path: &Path,
-    size: Option<&str>,
-    device: &candle_core::Device,
-    dtype: candle_core::DType,
-) -> Result<Arc<dyn LoadedFeatures>> {
-    let size: AlikeSize = match size {
+pub fn load_backend(at: &LoadRequest) -> Result<Arc<dyn LoadedFeatures>> {
+    let size: AlikeSize = match at.variant {
         Some(s) => s.parse().map_err(|why| Error::invalid_argument("alike_size", s, why))?,
         None => AlikeSize::T,
     };
-    let m = Alike::load(path, size)?.place(device, dtype)?;
+    let m = Alike::load(at.path, size)?.place(at.device, at.dtype)?;
     tracing::info!(file = %m.path().display(), %size, "ALIKE loaded");
-    Ok(Arc::new(m))
+    let (file, parameters, placed) = (m.path().to_path_buf(), m.parameters(), m.placement());
+    Ok(Loaded::shared(m, &file, parameters, placed))
 }

@@ -7,11 +7,11 @@
 //! Every backend that needs weights refuses without them, with an error that says what it
 //! needs, instead of producing features: a caller never mistakes a placeholder for a result.
 
-use super::dense::{DenseBackend, LoadedFeatures};
+use super::dense::{DenseBackend, LoadRequest, LoadedFeatures};
 use super::{FeatureModels, FusionOptions, ImageBackend, alike, color, dinov2, sd_features, xfeat};
 use crate::error::{Error, ErrorCode, Result};
 use candle_core::{DType, Device};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 /// One backend.
@@ -34,8 +34,8 @@ pub enum Source {
 /// Builds a weight-free dense backend from the request's options.
 pub type MakeDense = fn(&FusionOptions) -> Box<dyn DenseBackend>;
 
-/// Loads trained weights from a path and a variant onto a device, in a precision.
-pub type LoadWeights = fn(&Path, Option<&str>, &Device, DType) -> Result<Arc<dyn LoadedFeatures>>;
+/// Loads trained weights onto a device, in a precision.
+pub type LoadWeights = fn(&LoadRequest) -> Result<Arc<dyn LoadedFeatures>>;
 
 /// A backend's own weights.
 pub struct WeightsSpec {
@@ -174,7 +174,7 @@ impl WeightsSpec {
         dtype: DType,
     ) -> Result<Arc<dyn LoadedFeatures>> {
         let variant = w.variant.as_deref().or(self.variant.as_ref().map(|v| v.default));
-        (self.load)(&w.path, variant, device, dtype)
+        (self.load)(&LoadRequest { path: &w.path, variant, device, dtype })
     }
 }
 

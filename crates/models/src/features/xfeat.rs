@@ -16,7 +16,7 @@
 
 use super::cnn::{self, Axis, Conv, Planes, Weights, unavailable};
 use super::cnn_tensors::Placement;
-use super::dense::{DenseBackend, LoadedFeatures, LoadedFrom};
+use super::dense::{DenseBackend, LoadRequest, Loaded, LoadedFeatures};
 use super::lift::{FeatureMap, View};
 use super::onnx::{NodeProto, OnnxModel};
 use crate::error::{Error, Result};
@@ -371,21 +371,10 @@ impl DenseBackend for Xfeat {
     }
 }
 
-impl LoadedFeatures for Xfeat {
-    fn loaded(&self) -> LoadedFrom {
-        let (device, dtype) = self.placement();
-        LoadedFrom { path: self.path().to_path_buf(), parameters: self.parameters(), device, dtype }
-    }
-}
-
 /// The loader of the table's row: the ONNX file, placed on `device` (XFeat has no variant).
-pub fn load_backend(
-    path: &Path,
-    _variant: Option<&str>,
-    device: &candle_core::Device,
-    dtype: candle_core::DType,
-) -> Result<std::sync::Arc<dyn LoadedFeatures>> {
-    let m = Xfeat::load(path)?.place(device, dtype)?;
-    tracing::info!(file = %path.display(), "XFeat loaded");
-    Ok(std::sync::Arc::new(m))
+pub fn load_backend(at: &LoadRequest) -> Result<Arc<dyn LoadedFeatures>> {
+    let m = Xfeat::load(at.path)?.place(at.device, at.dtype)?;
+    tracing::info!(file = %at.path.display(), "XFeat loaded");
+    let (parameters, placed) = (m.parameters(), m.placement());
+    Ok(Loaded::shared(m, at.path, parameters, placed))
 }

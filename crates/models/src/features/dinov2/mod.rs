@@ -34,7 +34,7 @@ mod config;
 mod upsample;
 
 use super::cnn::{refuse_leftovers, unavailable};
-use super::dense::{DenseBackend, LoadedFeatures, LoadedFrom};
+use super::dense::{DenseBackend, LoadRequest, Loaded, LoadedFeatures};
 use super::lift::{FeatureMap, View};
 use super::vit::Vit;
 use crate::error::{Error, Result};
@@ -284,23 +284,12 @@ impl Dinov2 {
     }
 }
 
-impl LoadedFeatures for Dinov2 {
-    fn loaded(&self) -> LoadedFrom {
-        let (device, dtype) = self.placement();
-        LoadedFrom { path: self.path.clone(), parameters: self.parameters, device, dtype }
-    }
-}
-
 /// The loader of the table's row: the weights folder on `device` (DINOv2 has no variant).
-pub fn load_backend(
-    dir: &Path,
-    _variant: Option<&str>,
-    device: &Device,
-    dtype: DType,
-) -> Result<Arc<dyn LoadedFeatures>> {
-    let m = Dinov2::load_in(dir, device, dtype)?;
-    tracing::info!(folder = %dir.display(), "DINOv2 loaded");
-    Ok(Arc::new(m))
+pub fn load_backend(at: &LoadRequest) -> Result<Arc<dyn LoadedFeatures>> {
+    let m = Dinov2::load_in(at.path, at.device, at.dtype)?;
+    tracing::info!(folder = %at.path.display(), "DINOv2 loaded");
+    let (parameters, placed) = (m.parameters, m.placement());
+    Ok(Loaded::shared(m, at.path, parameters, placed))
 }
 
 #[cfg(test)]

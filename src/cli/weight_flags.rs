@@ -22,20 +22,20 @@ fn value_name(w: &WeightsSpec) -> &'static str {
     }
 }
 
-/// A setting's flag: `alike_size` is `--alike-size`.
-fn flag(key: &str) -> String {
+/// A setting's long flag: `alike_size` is `--alike-size`.
+fn long(key: &str) -> String {
     key.replace('_', "-")
+}
+
+/// How the flags load a backend's weights: `--alike PATH [--alike-size t|s|n|l]`.
+fn usage(b: ImageBackend, w: &WeightsSpec) -> String {
+    let variant = w.variant.as_ref().map(|v| format!(" [--{} {}]", long(v.key), v.choices.join("|")));
+    format!("--{} {}{}", long(&b.to_string()), value_name(w), variant.unwrap_or_default())
 }
 
 /// How a command-line user turns on a backend whose weights are missing.
 pub fn weights_flag_hint(b: ImageBackend, w: &WeightsSpec) -> String {
-    let variant = w.variant.as_ref().map(|v| format!(" [--{} {}]", flag(v.key), v.choices.join("|")));
-    format!(
-        "pass --{b} {}{}, {} (see `gpcr models sources`)",
-        value_name(w),
-        variant.unwrap_or_default(),
-        w.form
-    )
+    format!("pass {}, {}; `gpcr models sources` says where to get them", usage(b, w), w.form)
 }
 
 /// Where each backend's weights come from and the flag and setting that load them, for
@@ -44,18 +44,14 @@ pub fn sources() -> String {
     let mut out = String::new();
     for (s, w) in with_weights() {
         let name = s.backend.to_string();
-        let value = value_name(w);
-        let (flag_variant, setting_variant) = match &w.variant {
-            Some(v) => (
-                format!(" [--{} {}]", flag(v.key), v.choices.join("|")),
-                format!(", models.{} = {:?}", v.key, v.default),
-            ),
-            None => (String::new(), String::new()),
-        };
-        let load =
-            format!("Load: --{name} {value}{flag_variant}  |  models.{name} = {value}{setting_variant}");
+        let variant = w.variant.as_ref().map(|v| format!(", models.{} = {:?}", v.key, v.default));
         out += &wrapped(&format!("{name:<8}"), w.provenance);
-        out += &format!("        {load}\n");
+        out += &format!(
+            "        Load: {}  |  models.{name} = {}{}\n",
+            usage(s.backend, w),
+            value_name(w),
+            variant.unwrap_or_default()
+        );
     }
     out
 }
@@ -83,7 +79,7 @@ impl Args for WeightFlags {
             let name = s.backend.to_string();
             cmd = cmd.arg(
                 Arg::new(name.clone())
-                    .long(flag(&name))
+                    .long(long(&name))
                     .value_name(value_name(w))
                     .value_parser(clap::value_parser!(PathBuf))
                     .help(format!(
@@ -94,7 +90,7 @@ impl Args for WeightFlags {
             if let Some(v) = &w.variant {
                 cmd = cmd.arg(
                     Arg::new(v.key)
-                        .long(flag(v.key))
+                        .long(long(v.key))
                         .value_name(v.key.to_uppercase())
                         .value_parser(PossibleValuesParser::new(v.choices))
                         .default_value(v.default)

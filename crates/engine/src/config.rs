@@ -4,7 +4,7 @@
 
 use crate::error::{Error, ErrorCode, Result};
 use crate::features::ImageBackend;
-use crate::features::backends::{PathForm, WeightsPath, WeightsSpec, with_weights};
+use crate::features::backends::{PathForm, VariantSpec, WeightsPath, WeightsSpec, with_weights};
 use crate::generate::{GenerationParams, Precision};
 use crate::register::params::Method;
 use crate::register::refine::RefineMethod;
@@ -166,21 +166,13 @@ impl ModelSettings {
 
     /// Each weights key is a backend with weights or its variant, each value of the right kind.
     fn validate_weights(&self) -> Result<()> {
+        let keys = weights_keys();
         for (key, value) in &self.weights {
-            let row = with_weights().find_map(|(s, w)| {
-                let variant = w.variant.as_ref().filter(|v| v.key == key);
-                (s.backend.to_string() == *key || variant.is_some()).then_some((w, variant))
-            });
-            let Some((w, variant)) = row else {
-                let keys: Vec<String> = with_weights()
-                    .flat_map(|(s, w)| {
-                        std::iter::once(s.backend.to_string())
-                            .chain(w.variant.as_ref().map(|v| v.key.to_string()))
-                    })
-                    .collect();
+            let Some((_, w, variant)) = keys.iter().find(|(k, ..)| k == key) else {
+                let known: Vec<&str> = keys.iter().map(|(k, ..)| k.as_str()).collect();
                 return Err(config_error(format!(
                     "models.{key} is not a setting: [models] has sd, controlnet, unet_lora, dtype, device and the image features' {}",
-                    keys.join(", ")
+                    known.join(", ")
                 )));
             };
             if let Some(v) = variant {
@@ -208,6 +200,17 @@ impl ModelSettings {
         }
         Ok(())
     }
+}
+
+/// The `[models]` keys the table of backends adds: each backend's path, and its variant's key
+/// beside it (with the variant).
+fn weights_keys() -> Vec<(String, &'static WeightsSpec, Option<&'static VariantSpec>)> {
+    with_weights()
+        .flat_map(|(s, w)| {
+            let variant = w.variant.as_ref().map(|v| (v.key.to_string(), w, Some(v)));
+            std::iter::once((s.backend.to_string(), w, None)).chain(variant)
+        })
+        .collect()
 }
 
 /// How a server operator turns on a backend whose weights are missing.

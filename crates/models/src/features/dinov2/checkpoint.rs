@@ -6,10 +6,13 @@
 use super::config::{Arch, Gelu};
 use super::*;
 
+/// A checkpoint's tensors by name.
+pub(super) type Tensors = HashMap<String, Tensor>;
+
 /// The tensors of a weight file, taken one by one with their expected shapes so that a missing
 /// or misshapen tensor is reported by its name in the file.
 pub(super) struct Take<'a> {
-    tensors: HashMap<String, Tensor>,
+    tensors: Tensors,
     file: &'a Path,
     what: &'static str,
 }
@@ -128,11 +131,7 @@ pub(super) fn transformers_source(candle: &str) -> Option<Source> {
 }
 
 /// transformers `Dinov2Model` tensors renamed onto candle's layout, query/key/value fused.
-pub(super) fn from_transformers(
-    tensors: HashMap<String, Tensor>,
-    a: &Arch,
-    file: &Path,
-) -> Result<HashMap<String, Tensor>> {
+pub(super) fn from_transformers(tensors: Tensors, a: &Arch, file: &Path) -> Result<Tensors> {
     let mut t = Take { tensors, file, what: "transformers Dinov2Model" };
     let mut out = HashMap::new();
     for (name, shape) in candle_shapes(a) {
@@ -153,11 +152,7 @@ pub(super) fn from_transformers(
 }
 
 /// A torch-hub checkpoint already has candle's names: only checked.
-pub(super) fn from_hub(
-    tensors: HashMap<String, Tensor>,
-    a: &Arch,
-    file: &Path,
-) -> Result<HashMap<String, Tensor>> {
+pub(super) fn from_hub(tensors: Tensors, a: &Arch, file: &Path) -> Result<Tensors> {
     let mut t = Take { tensors, file, what: "torch-hub DINOv2" };
     let mut out = HashMap::new();
     for (name, shape) in candle_shapes(a) {
@@ -170,7 +165,7 @@ pub(super) fn from_hub(
 
 /// A hub checkpoint's architecture from its shapes (it ships no config): width from the cls
 /// token, depth from the blocks present, heads from DINOv2's 64-wide heads.
-pub(super) fn hub_arch(tensors: &HashMap<String, Tensor>, file: &Path) -> Result<Arch> {
+pub(super) fn hub_arch(tensors: &Tensors, file: &Path) -> Result<Arch> {
     let dims = tensors.get("cls_token").map(|t| t.dims().to_vec());
     let dim = match dims.as_deref() {
         Some([1, 1, d]) if *d > 0 && d % HUB_HEAD_DIM == 0 => *d,
@@ -191,10 +186,7 @@ pub(super) fn hub_arch(tensors: &HashMap<String, Tensor>, file: &Path) -> Result
 /// Run candle's eps-1e-5 LayerNorms as the checkpoint's eps (see the module note): scale the
 /// residual stream by s = sqrt(1e-5 / eps) at its sources (embeddings) and at every update
 /// (layer scales). Adds the never-run zero head candle's constructor asks for.
-pub(super) fn adapt_to_candle(
-    mut t: HashMap<String, Tensor>,
-    a: &Arch,
-) -> candle_core::Result<HashMap<String, Tensor>> {
+pub(super) fn adapt_to_candle(mut t: Tensors, a: &Arch) -> candle_core::Result<Tensors> {
     let s = (CANDLE_EPS / a.eps).sqrt();
     let mut scaled = vec!["cls_token".to_string(), "pos_embed".into()];
     scaled.extend(["patch_embed.proj.weight".into(), "patch_embed.proj.bias".into()]);

@@ -5,7 +5,7 @@
 
 use clap::Args;
 use gpcr::error::{Error, Result};
-use gpcr::generate::train::{AdamWParams, Trainer};
+use gpcr::generate::train::{AdamWParams, StepSeconds, Trainer};
 use gpcr::generate::{Generator, tiny};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -72,17 +72,23 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
         let ex = g.training_example(&canvas, &cond, "two views of one room")?;
         trainer.step(&g, &[&ex], 0, 0, Some(1.0), 1e-5)?;
         let mut steps = Vec::new();
+        let mut best: Option<(f64, StepSeconds)> = None;
         for i in 0..b.repeat.max(1) {
             let t0 = Instant::now();
-            trainer.step(&g, &[&ex], 0, 1 + i as u64, Some(1.0), 1e-5)?;
-            steps.push(t0.elapsed().as_secs_f64());
+            let stats = trainer.step(&g, &[&ex], 0, 1 + i as u64, Some(1.0), 1e-5)?;
+            let s = t0.elapsed().as_secs_f64();
+            steps.push(s);
+            if best.is_none_or(|(b, _)| s < b) {
+                best = Some((s, stats.seconds));
+            }
         }
-        let best = steps.iter().copied().fold(f64::INFINITY, f64::min);
+        let (best, phases) = best.unwrap_or_default();
         Ok(serde_json::json!({
             "impl": "gpcr (candle 0.11.1)", "device": gpcr::device::device_name(&device), "model": model,
             "dtype": b.dtype.dtype().as_str(),
             "canvas": [h, w], "trainable_parameters": trainer.controlnet.parameters(),
-            "threads": rayon::current_num_threads(), "seconds": best, "step_seconds": steps, "peak_rss_bytes": super::bench_generation::rss().1,
+            "threads": rayon::current_num_threads(), "seconds": best, "step_seconds": steps,
+            "best_step_phases": {"forward": phases.forward, "backward": phases.backward, "optimizer": phases.optimizer}, "peak_rss_bytes": super::bench_generation::rss().1,
         }))
     })();
     let torch = match (&result, &b.python) {
@@ -105,14 +111,18 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
             .unwrap_or_default();
         all.join(", ")
     };
+    let phase = |k: &str| ours["best_step_phases"][k].as_f64().unwrap_or(f64::NAN);
     println!(
-        "one training step (batch 1, {}x{} canvas, {model}, {}, {} threads): gpcr {:.2} s (steps {}), peak RSS {:.2} GiB",
+        "one training step (batch 1, {}x{} canvas, {model}, {}, {} threads): gpcr {:.2} s (steps {}; best: forward {:.2}, backward {:.2}, optimizer {:.2}), peak RSS {:.2} GiB",
         2 * b.view,
         b.view,
         b.dtype.dtype().as_str(),
         ours["threads"],
         ours["seconds"].as_f64().unwrap_or(f64::NAN),
         steps(&ours),
+        phase("forward"),
+        phase("backward"),
+        phase("optimizer"),
         gb(&ours)
     );
     if let Some(t) = &torch {

@@ -1,9 +1,15 @@
 //! AdamW's per-variable arithmetic in place on the CPU: one pass over each tensor instead of the
 //! fifteen weight-sized temporaries the composite tensor ops allocate (and the kernel zeroes) for
 //! every variable every step. Measured on SD 1.5 shapes at a 128x64 canvas: page clearing and
-//! faults were a quarter of a training step's CPU time, matrix products 5 %.
+//! faults were a quarter of a training step's CPU time, matrix products 5 %. Each pass runs on
+//! all threads in fixed-size chunks (the same result for any thread count): SD 1.5's ControlNet
+//! has 361 M parameters, a single-threaded pass over them takes a tenth of a second.
 
 use candle_core::{CpuStorage, InplaceOp1, InplaceOp2, InplaceOp3, Layout, Result, Storage, Tensor};
+use rayon::prelude::*;
+
+/// Values per parallel task: large enough to amortise the task, small enough to balance.
+const CHUNK: usize = 1 << 16;
 
 /// Whether the in-place path applies: f32 tensors on the CPU, contiguous.
 pub fn applies(ts: &[&Tensor]) -> bool {
@@ -25,10 +31,12 @@ fn slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout) -> Result<&'a mut [f32]> {
 }
 
 /// A moment `m <- beta m + (1 - beta) g` (or `g^2` for the second), in the composite ops'
-/// order of operations.
+/// order of operations, of the gradient scaled by `grad_scale` first (gradient clipping's
+/// factor, applied here rather than in a pass of its own over the gradients).
 pub struct Moment {
     pub beta: f64,
     pub square: bool,
+    pub grad_scale: f32,
 }
 
 impl InplaceOp2 for Moment {
@@ -42,11 +50,14 @@ impl InplaceOp2 for Moment {
         if m.len() != g.len() {
             candle_core::bail!("moment of {} values, gradient of {}", m.len(), g.len());
         }
-        let (keep, take) = (self.beta as f32, (1.0 - self.beta) as f32);
-        for (m, &g) in m.iter_mut().zip(g) {
-            let g = if self.square { g * g } else { g };
-            *m = *m * keep + g * take;
-        }
+        let (keep, take, k) = (self.beta as f32, (1.0 - self.beta) as f32, self.grad_scale);
+        m.par_chunks_mut(CHUNK).zip(g.par_chunks(CHUNK)).for_each(|(m, g)| {
+            for (m, &g) in m.iter_mut().zip(g) {
+                let g = g * k;
+                let g = if self.square { g * g } else { g };
+                *m = *m * keep + g * take;
+            }
+        });
         Ok(())
     }
 }
@@ -83,10 +94,12 @@ impl InplaceOp3 for Step {
         let decay = (1.0 - self.lr * self.weight_decay) as f32;
         let (r1, r2) = ((1.0 / self.c1) as f32, (1.0 / self.c2) as f32);
         let (lr, eps) = (self.lr as f32, self.eps as f32);
-        for ((p, &m), &v) in p.iter_mut().zip(m).zip(v) {
-            let step = (m * r1) / ((v * r2).sqrt() + eps);
-            *p = *p * decay - step * lr;
-        }
+        p.par_chunks_mut(CHUNK).zip(m.par_chunks(CHUNK)).zip(v.par_chunks(CHUNK)).for_each(|((p, m), v)| {
+            for ((p, &m), &v) in p.iter_mut().zip(m).zip(v) {
+                let step = (m * r1) / ((v * r2).sqrt() + eps);
+                *p = *p * decay - step * lr;
+            }
+        });
         Ok(())
     }
 }
@@ -101,16 +114,28 @@ impl InplaceOp1 for Scale {
 
     fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> Result<()> {
         let k = self.0 as f32;
-        slice_mut(s, l)?.iter_mut().for_each(|x| *x *= k);
+        slice_mut(s, l)?.par_chunks_mut(CHUNK).for_each(|c| c.iter_mut().for_each(|x| *x *= k));
         Ok(())
     }
 }
 
-/// The sum of squares of a contiguous f32 CPU tensor, accumulated in f64.
+/// The sum of squares of a contiguous f32 CPU tensor, accumulated in f64: per chunk in eight
+/// lanes (so it vectorises), the chunks' sums added in order (the same for any thread count).
 pub fn sum_of_squares(t: &Tensor) -> Result<f64> {
     let (s, l) = t.storage_and_layout();
-    match &*s {
-        Storage::Cpu(c) => Ok(slice(c, l)?.iter().map(|&x| (x as f64) * (x as f64)).sum()),
-        _ => candle_core::bail!("sum of squares wants an f32 CPU tensor"),
+    let Storage::Cpu(c) = &*s else { candle_core::bail!("sum of squares wants an f32 CPU tensor") };
+    let partial: Vec<f64> = slice(c, l)?.par_chunks(CHUNK).map(chunk_sum_of_squares).collect();
+    Ok(partial.iter().sum())
+}
+
+fn chunk_sum_of_squares(x: &[f32]) -> f64 {
+    let mut lanes = [0f64; 8];
+    let blocks = x.chunks_exact(8);
+    let tail: f64 = blocks.remainder().iter().map(|&v| (v as f64) * (v as f64)).sum();
+    for b in blocks {
+        for (acc, &v) in lanes.iter_mut().zip(b) {
+            *acc += (v as f64) * (v as f64);
+        }
     }
+    lanes.iter().sum::<f64>() + tail
 }

@@ -1,19 +1,18 @@
 //! Convolution backward on the project's CPU kernels (fine-tuning). candle 0.11 differentiates
 //! `conv2d` with a `conv_transpose2d` for the input's gradient, a direct loop on the CPU several
 //! times slower than a convolution, and a convolution of the transposed input for the weight's.
-//! Here the input gradient of a stride-1 convolution is itself a convolution (of the gradient with
-//! the weight flipped in space, channel axes swapped, padded by `k - 1 - padding`) on the im2col +
-//! gemm kernel of `kernels::conv`, and the weight gradient is one gemm per tile of that kernel's
-//! im2col. Used by the frozen UNet's layers (input gradient only, `frozen.rs`) and by the trained
+//! Here both are gemms on the im2col tiles of `kernels::conv` (`kernels::conv_grad`): the weight
+//! gradient against the input's im2col, the input gradient as `W^T . grad` added back by col2im.
+//! Used by the frozen UNet's layers (input gradient only, `frozen.rs`) and by the trained
 //! ControlNet's 3x3 convolutions ([`TrainedConv2d`]).
 
+use super::weight_grads;
 use crate::kernels::conv::Conv2dOp;
 use crate::kernels::{cpu_storage, slice};
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 /// The gradient for the input of `conv2d(x, weight)` (`x` shaped `x_dims`) from the output's
-/// gradient `grad`.
+/// gradient `grad`, on the CPU kernel (`kernels::conv_grad`).
 pub fn input_gradient(
     weight: &Tensor,
     x_dims: &[usize],
@@ -21,49 +20,17 @@ pub fn input_gradient(
     stride: usize,
     padding: usize,
 ) -> Result<Tensor> {
-    let k = weight.dim(2)?;
-    if stride == 1 && weight.dim(3)? == k && padding < k && weight.dtype() == DType::F32 {
-        return input_gradient_stride1(weight, grad, padding);
-    }
-    let out_size = (grad.dim(2)? - 1) * stride + (k - 1) + 1 - 2 * padding;
-    let out_padding = x_dims[2] - out_size;
-    let g = grad.conv_transpose2d(weight, padding, out_padding, stride, 1)?;
-    // One output padding serves both axes; where the width's differs, the columns no window
-    // read get zero gradient (or the transposed convolution's extra column is dropped).
-    let (w, gw) = (x_dims[3], g.dim(3)?);
-    if gw < w {
-        g.pad_with_zeros(3, 0, w - gw)
-    } else if gw > w {
-        g.narrow(3, 0, w)
-    } else {
-        Ok(g)
-    }
-}
-
-/// The flipped-weight convolution of [`input_gradient`]. The flipped copy is made per call (one
-/// pass over the weight) rather than kept: SD 1.5's UNet would hold 2 GB more.
-fn input_gradient_stride1(weight: &Tensor, grad: &Tensor, padding: usize) -> Result<Tensor> {
-    let (c_out, c_in, k, _) = weight.dims4()?;
-    let w = weight.contiguous()?;
-    let flipped = {
-        let (ws, wl) = w.storage_and_layout();
-        let src = slice(cpu_storage(&ws, "conv weight")?, wl, "conv weight")?;
-        let kk = k * k;
-        let mut dst = vec![0f32; src.len()];
-        // dst[i][o][y][x] = src[o][i][k-1-y][k-1-x]
-        dst.par_chunks_mut(c_out * kk).enumerate().for_each(|(i, row)| {
-            for o in 0..c_out {
-                let s = &src[(o * c_in + i) * kk..(o * c_in + i + 1) * kk];
-                for (j, d) in row[o * kk..(o + 1) * kk].iter_mut().enumerate() {
-                    *d = s[kk - 1 - j];
-                }
-            }
-        });
-        Tensor::from_vec(dst, (c_in, c_out, k, k), weight.device())?
+    let (c_out, _, kh, kw) = weight.dims4()?;
+    let [b, c_in, h, w] = x_dims else { candle_core::bail!("conv input gradient: input is {x_dims:?}") };
+    let (weight, grad) = (weight.contiguous()?, grad.contiguous()?);
+    let gx = {
+        let (ws, wl) = weight.storage_and_layout();
+        let (gs, gl) = grad.storage_and_layout();
+        let wv = slice(cpu_storage(&ws, "conv weight")?, wl, "conv weight")?;
+        let gv = slice(cpu_storage(&gs, "conv gradient")?, gl, "conv gradient")?;
+        Conv2dOp { stride, padding }.input_gradient(gv, wv, (*b, *c_in, *h, *w), (c_out, kh, kw))?
     };
-    let zero = Tensor::zeros(c_in, DType::F32, weight.device())?;
-    let op = Conv2dOp { stride: 1, padding: k - 1 - padding };
-    grad.contiguous()?.apply_op3_no_bwd(&flipped, &zero, &op)
+    Tensor::from_vec(gx, x_dims, grad.device())
 }
 
 /// Whether a convolution of weight `w` takes [`TrainedConv2d`] for input `x`: under autograd, on
@@ -99,12 +66,17 @@ impl CustomOp3 for TrainedConv2d {
         &self,
         x: &Tensor,
         weight: &Tensor,
-        _bias: &Tensor,
+        bias: &Tensor,
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
-        let gx = input_gradient(weight, x.dims(), &grad, self.stride, self.padding)?;
+        // The first convolutions read the inputs (latents, the control image): no gradient.
+        let gx = if x.track_op() {
+            Some(input_gradient(weight, x.dims(), &grad, self.stride, self.padding)?)
+        } else {
+            None
+        };
         let (c_out, _, kh, kw) = weight.dims4()?;
         let x = x.contiguous()?;
         let gw = {
@@ -115,9 +87,9 @@ impl CustomOp3 for TrainedConv2d {
             let op = Conv2dOp { stride: self.stride, padding: self.padding };
             op.weight_gradient(xv, x.dims4()?, gv, (c_out, kh, kw))?
         };
-        let gw = Tensor::from_vec(gw, weight.shape(), weight.device())?;
-        let gb = grad.sum((0, 2, 3))?;
-        Ok((Some(gx), Some(gw), Some(gb)))
+        let gw = weight_grads::deposit(weight, Tensor::from_vec(gw, weight.shape(), weight.device())?)?;
+        let gb = weight_grads::deposit(bias, grad.sum((0, 2, 3))?)?;
+        Ok((gx, gw, gb))
     }
 }
 

@@ -38,9 +38,11 @@ pub mod features;
 #[cfg(feature = "fetch")]
 pub mod fetch;
 pub mod frozen;
+pub mod linear_backward;
 pub mod lora;
 pub mod nn;
 pub mod noise;
+pub mod norm_ops;
 /// Latents in and out as `.npy` files: the geometry layer's one NPY reader and writer.
 pub use crate::cloud::io::npy;
 pub mod params;
@@ -52,6 +54,7 @@ pub mod tiny;
 pub mod train;
 pub mod unet;
 pub mod vae;
+pub mod weight_grads;
 pub mod weights;
 
 pub use condition::{

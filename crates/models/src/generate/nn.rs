@@ -1,10 +1,10 @@
 //! The few layers the models are built from, owned here so the hot paths (group norm, 1x1
 //! convolutions, linear layers) can be made fast in one place without touching model code.
 
+use super::norm_ops;
 use super::profile::{self, Op};
-use candle_core::{CpuStorage, CustomOp1, D, DType, Layout, Module, Result, Shape, Tensor};
+use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use rayon::prelude::*;
 
 /// Whether the CPU kernels of `crate::kernels` apply: contiguous-able f32 on the CPU, outside
 /// [`with_autograd`] (those kernels have no backward).
@@ -225,6 +225,13 @@ impl Linear {
             };
             return x.contiguous()?.apply_op1(op);
         }
+        if super::linear_backward::applies(x, &self.weight) {
+            let (x, op) = (x.contiguous()?, super::linear_backward::TrainedLinear);
+            return match &self.bias {
+                Some(b) => x.apply_op3(&self.weight, b, op),
+                None => x.apply_op2(&self.weight, op),
+            };
+        }
         let dims = x.dims().to_vec();
         let d_in = *dims.last().unwrap_or(&0);
         let rows = x.elem_count() / d_in.max(1);
@@ -262,6 +269,11 @@ pub fn layer_norm(vb: VarBuilder, dim: usize, eps: f64) -> Result<LayerNorm> {
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         profile::time(Op::LayerNorm, || {
+            if autograd() && norm_ops::applies(x) && self.weight.dtype() == DType::F32 {
+                // Training on the CPU: the fused op with its fused backward.
+                let op = norm_ops::LayerNormOp { eps: self.eps as f64 };
+                return x.contiguous()?.apply_op3(&self.weight, &self.bias, op);
+            }
             if autograd() {
                 // candle's fused layer norm has no backward: the same maths in plain ops.
                 let dtype = x.dtype();
@@ -306,15 +318,15 @@ impl GroupNorm {
     }
 
     fn run_inner(&self, x: &Tensor, silu: bool) -> Result<Tensor> {
-        if fast(x) {
-            let op = GroupNormOp {
-                groups: self.groups,
-                eps: self.eps,
-                silu,
-                weight: self.weight.to_dtype(DType::F32)?.to_vec1()?,
-                bias: self.bias.to_dtype(DType::F32)?.to_vec1()?,
+        if norm_ops::applies(x) && self.weight.dtype() == DType::F32 {
+            let op = norm_ops::GroupNormOp { groups: self.groups, eps: self.eps, silu };
+            let x = x.contiguous()?;
+            // Under autograd the op records its fused backward; inference records nothing.
+            return if autograd() {
+                x.apply_op3(&self.weight, &self.bias, op)
+            } else {
+                x.apply_op3_no_bwd(&self.weight, &self.bias, &op)
             };
-            return x.contiguous()?.apply_op1_no_bwd(&op);
         }
         // Other devices: the same maths with tensor ops, statistics in F32.
         let dims = x.dims().to_vec();
@@ -332,58 +344,6 @@ impl GroupNorm {
         let y = xn.broadcast_mul(&w)?.broadcast_add(&bb)?;
         let y = if silu { y.silu()? } else { y };
         y.to_dtype(dtype)
-    }
-}
-
-/// Group norm on the CPU: one parallel task per (image, group) region, each contiguous in NCHW;
-/// two-pass statistics with f64 block sums (see `kernels::math::mean_var`) so large groups do not
-/// lose precision, then one vectorised affine (+SiLU) pass.
-struct GroupNormOp {
-    groups: usize,
-    eps: f64,
-    silu: bool,
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-}
-
-impl CustomOp1 for GroupNormOp {
-    fn name(&self) -> &'static str {
-        "group-norm"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(data) = storage else { candle_core::bail!("group-norm: f32 only") };
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("group-norm: input must be contiguous")
-        };
-        let src = &data[start..end];
-        let dims = layout.shape().dims();
-        let c = dims[1];
-        let spatial: usize = dims[2..].iter().product();
-        if !c.is_multiple_of(self.groups) || self.weight.len() != c {
-            candle_core::bail!(
-                "group-norm: {c} channels, {} groups, {} weights",
-                self.groups,
-                self.weight.len()
-            );
-        }
-        let cpg = c / self.groups;
-        let region = cpg * spatial;
-        let mut out = vec![0f32; src.len()];
-        out.par_chunks_mut(region).zip(src.par_chunks(region)).enumerate().for_each(|(i, (dst, x))| {
-            let g = i % self.groups;
-            let (mean, var) = crate::kernels::math::mean_var(x);
-            let inv = 1.0 / (var + self.eps).sqrt();
-            for ch in 0..cpg {
-                let cc = g * cpg + ch;
-                let scale = (inv * self.weight[cc] as f64) as f32;
-                let shift = (self.bias[cc] as f64 - mean * inv * self.weight[cc] as f64) as f32;
-                let (d, s) =
-                    (&mut dst[ch * spatial..(ch + 1) * spatial], &x[ch * spatial..(ch + 1) * spatial]);
-                crate::kernels::math::affine(s, d, scale, shift, self.silu);
-            }
-        });
-        Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
 }
 

@@ -18,6 +18,7 @@ use super::nn;
 use super::noise::SplitMix;
 use super::scheduler::add_noise;
 use super::unet::UNet;
+use super::weight_grads;
 use super::weights::{WeightFile, model_err, run_err, save_tensors, weight_file};
 use crate::error::{Error, ErrorCode, Result};
 use candle_core::{DType, Device, Shape, Tensor, Var};
@@ -27,6 +28,7 @@ use gpcr_geometry::files::{replace_file, replace_file_bytes};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 /// The weight file a checkpoint's ControlNet is written to (diffusers' name).
 pub const WEIGHTS: &str = "diffusion_pytorch_model.safetensors";
@@ -259,6 +261,18 @@ impl AdamW {
         grads: &BTreeMap<String, Tensor>,
         lr: f64,
     ) -> Result<()> {
+        self.update_scaled(vars, grads, lr, 1.0)
+    }
+
+    /// [`Optimizer::update`] with every gradient multiplied by `grad_scale` first (clipping's
+    /// factor: on the CPU folded into the moments' pass, elsewhere one tensor op).
+    pub fn update_scaled(
+        &mut self,
+        vars: &BTreeMap<String, Var>,
+        grads: &BTreeMap<String, Tensor>,
+        lr: f64,
+        grad_scale: f64,
+    ) -> Result<()> {
         self.step += 1;
         let p = self.params;
         let (c1, c2) = (1.0 - p.beta1.powi(self.step as i32), 1.0 - p.beta2.powi(self.step as i32));
@@ -266,6 +280,13 @@ impl AdamW {
                    g: &Tensor,
                    prev: Option<&(Tensor, Tensor)>|
          -> candle_core::Result<(Tensor, Tensor)> {
+            let scaled;
+            let g = if grad_scale == 1.0 {
+                g
+            } else {
+                scaled = (g * grad_scale)?;
+                &scaled
+            };
             let (m, v) = match prev {
                 Some((m, v)) => (
                     ((m * p.beta1)? + (g * (1.0 - p.beta1))?)?,
@@ -287,8 +308,9 @@ impl AdamW {
                 Some(mv) => mv,
                 None => (g.zeros_like()?, g.zeros_like()?),
             };
-            m.inplace_op2(g, &adamw_cpu::Moment { beta: p.beta1, square: false })?;
-            v.inplace_op2(g, &adamw_cpu::Moment { beta: p.beta2, square: true })?;
+            let k = grad_scale as f32;
+            m.inplace_op2(g, &adamw_cpu::Moment { beta: p.beta1, square: false, grad_scale: k })?;
+            v.inplace_op2(g, &adamw_cpu::Moment { beta: p.beta2, square: true, grad_scale: k })?;
             let step = adamw_cpu::Step { lr, weight_decay: p.weight_decay, c1, c2, eps: p.eps };
             var.as_tensor().inplace_op3(&m, &v, &step)?;
             Ok((m, v))
@@ -349,8 +371,22 @@ pub fn gradients(loss: &Tensor, controlnet: &TrainableControlNet) -> Result<BTre
 
 /// [`gradients`] for any set of variables by name.
 pub fn gradients_of(loss: &Tensor, vars: &BTreeMap<String, Var>) -> Result<BTreeMap<String, Tensor>> {
-    let store = loss.backward().map_err(run_err("backward"))?;
-    Ok(vars.iter().filter_map(|(k, v)| store.get(v.as_tensor()).map(|g| (k.clone(), g.detach()))).collect())
+    // The project's trained layers hand their weight gradients to `weight_grads` rather than
+    // to candle's store; a variable may have both (a weight also used through candle's ops).
+    let (store, mut sunk) = weight_grads::collect(|| loss.backward());
+    let store = store.map_err(run_err("backward"))?;
+    let mut grads = BTreeMap::new();
+    for (k, v) in vars {
+        let g = match (store.get(v.as_tensor()), sunk.remove(&v.as_tensor().id())) {
+            (Some(a), Some(b)) => Some((a.detach() + b).map_err(run_err("gradient"))?),
+            (Some(a), None) => Some(a.detach()),
+            (None, b) => b,
+        };
+        if let Some(g) = g {
+            grads.insert(k.clone(), g);
+        }
+    }
+    Ok(grads)
 }
 
 /// The min-SNR loss weight of timestep `t` (Hang et al. 2023, as diffusers' `--snr_gamma` for
@@ -387,10 +423,17 @@ impl TrainableLora {
 /// `torch.nn.utils.clip_grad_norm_`); returns the norm before clipping.
 pub fn clip_gradients(grads: &mut BTreeMap<String, Tensor>, max_norm: f64) -> Result<f64> {
     let norm = total_norm(grads)?;
-    if norm > max_norm && norm > 0.0 {
-        scale_gradients(grads, max_norm / (norm + 1e-6))?;
+    let k = clip_factor(norm, max_norm);
+    if k != 1.0 {
+        scale_gradients(grads, k)?;
     }
     Ok(norm)
+}
+
+/// What clipping multiplies the gradients by: `max_norm / (norm + 1e-6)` above `max_norm`
+/// (`torch.nn.utils.clip_grad_norm_`'s coefficient), else 1.
+pub fn clip_factor(norm: f64, max_norm: f64) -> f64 {
+    if norm > max_norm && norm > 0.0 { max_norm / (norm + 1e-6) } else { 1.0 }
 }
 
 /// The global L2 norm of `grads` (accumulated in f64).
@@ -452,6 +495,19 @@ pub struct StepStats {
     pub grad_norm: f64,
     /// The update was skipped: the scaled f16 gradient overflowed ([`LossScale`]).
     pub skipped: bool,
+    /// Wall seconds of the step's phases (for `gpcr bench finetune`).
+    pub seconds: StepSeconds,
+}
+
+/// Where a training step's time went, in wall seconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepSeconds {
+    /// The ControlNet and UNet forward and the loss, all examples.
+    pub forward: f64,
+    /// Backward, all examples (and the gradients' accumulation).
+    pub backward: f64,
+    /// Unscaling, the norm, clipping and AdamW.
+    pub optimizer: f64,
 }
 
 /// Dynamic loss scaling for f16 compute, `torch.cuda.amp.GradScaler`'s rule: the loss is
@@ -585,14 +641,18 @@ impl Trainer {
         let vars = self.vars();
         let mut total: BTreeMap<String, Tensor> = BTreeMap::new();
         let mut loss_sum = 0.0;
+        let mut seconds = StepSeconds::default();
         for (i, ex) in examples.iter().enumerate() {
             let (t, noise) = draw(seed, step, i, &ex.latents, self.alphas_cumprod.len())?;
+            let clock = Instant::now();
             let l = loss(g.unet(), &self.controlnet, &self.alphas_cumprod, ex, &noise, t)?;
+            seconds.forward += clock.elapsed().as_secs_f64();
             // The reported loss stays the plain MSE (comparable with the validation loss and
             // across settings); the weight scales what it teaches.
             loss_sum += scalar(&l)?;
             let w = self.snr_gamma.map_or(1.0, |gamma| min_snr_weight(self.alphas_cumprod[t], gamma));
             let s = self.loss_scale.map_or(1.0, |l| l.scale);
+            let clock = Instant::now();
             let grads = gradients_of(&(l * (w * s / n)).map_err(run_err("loss"))?, &vars)?;
             for (k, v) in grads {
                 let sum = match total.remove(&k) {
@@ -601,19 +661,24 @@ impl Trainer {
                 };
                 total.insert(k, sum);
             }
+            seconds.backward += clock.elapsed().as_secs_f64();
         }
+        let clock = Instant::now();
         let loss = loss_sum / n;
         if let Some(scaler) = self.loss_scale.as_mut() {
             scale_gradients(&mut total, 1.0 / scaler.scale)?;
             let overflowed = !total_norm(&total)?.is_finite();
             scaler.after_step(overflowed);
             if overflowed {
-                return Ok(StepStats { loss, grad_norm: f64::INFINITY, skipped: true });
+                seconds.optimizer = clock.elapsed().as_secs_f64();
+                return Ok(StepStats { loss, grad_norm: f64::INFINITY, skipped: true, seconds });
             }
         }
-        let grad_norm = clip_gradients(&mut total, clip.unwrap_or(f64::INFINITY))?;
-        self.optimizer.update(&vars, &total, lr)?;
-        Ok(StepStats { loss, grad_norm, skipped: false })
+        let grad_norm = total_norm(&total)?;
+        let factor = clip_factor(grad_norm, clip.unwrap_or(f64::INFINITY));
+        self.optimizer.update_scaled(&vars, &total, lr, factor)?;
+        seconds.optimizer = clock.elapsed().as_secs_f64();
+        Ok(StepStats { loss, grad_norm, skipped: false, seconds })
     }
 
     /// Mean loss over `examples` with draws that do not depend on the step (comparable from

@@ -43,10 +43,16 @@ impl CustomOp3 for Conv2dOp {
     }
 }
 
+/// Output positions per gemm: all of them for a direct 1x1 (no im2col buffer), else as many
+/// as keep a `k`-row im2col block under `COL_BUDGET`.
+pub(super) fn tile_for(k: usize, npos: usize, direct: bool) -> usize {
+    if direct { npos } else { (COL_BUDGET / (4 * k)).clamp(64, npos.max(64)).min(npos) }
+}
+
 thread_local! {
     /// The im2col buffer, kept per thread between calls (at most `COL_BUDGET` bytes): a fresh
     /// 32 MiB allocation per convolution costs page faults every time.
-    static COL: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    pub(super) static COL: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// Sizes of one convolution call.
@@ -110,7 +116,7 @@ impl Conv2dOp {
         let mut out = vec![0f32; b * c_out * npos];
         out.par_chunks_mut(npos).enumerate().for_each(|(i, row)| row.fill(bias[i % c_out]));
         let direct = kh == 1 && kw == 1 && s == 1 && p == 0;
-        let tile = if direct { npos } else { (COL_BUDGET / (4 * k)).clamp(64, npos.max(64)).min(npos) };
+        let tile = tile_for(k, npos, direct);
         let g = Geometry { b, c_in, h, w: wd, c_out, kh, kw, ow, npos, k, tile, direct, tall };
         COL.with_borrow_mut(|col| {
             if col.len() < k * tile {
@@ -197,84 +203,8 @@ impl Conv2dOp {
     }
 }
 
-impl Conv2dOp {
-    /// The weight gradient of this convolution, `(c_out, c_in * kh * kw)` row-major: for each
-    /// image and tile of output positions, `grad[:, tile] . im2col(x)[:, tile]^T` accumulated by
-    /// one gemm (the same im2col and tiling as the forward). `x` is `(b, c_in, h, w)`, `grad`
-    /// `(b, c_out, oh, ow)`, both contiguous.
-    pub fn weight_gradient(
-        &self,
-        x: &[f32],
-        (b, c_in, h, wd): (usize, usize, usize, usize),
-        grad: &[f32],
-        (c_out, kh, kw): (usize, usize, usize),
-    ) -> Result<Vec<f32>> {
-        let (s, p) = (self.stride, self.padding);
-        if h + 2 * p < kh || wd + 2 * p < kw {
-            candle_core::bail!("conv: {h}x{wd} input too small for a {kh}x{kw} kernel");
-        }
-        let (oh, ow) = ((h + 2 * p - kh) / s + 1, (wd + 2 * p - kw) / s + 1);
-        let (npos, k) = (oh * ow, c_in * kh * kw);
-        if x.len() != b * c_in * h * wd || grad.len() != b * c_out * npos {
-            candle_core::bail!("conv weight gradient: input or gradient length does not match its shape");
-        }
-        let direct = kh == 1 && kw == 1 && s == 1 && p == 0;
-        let tile = if direct { npos } else { (COL_BUDGET / (4 * k)).clamp(64, npos.max(64)).min(npos) };
-        let mut gw = vec![0f32; c_out * k];
-        COL.with_borrow_mut(|col| {
-            if !direct && col.len() < k * tile {
-                col.resize(k * tile, 0.0);
-            }
-            for bi in 0..b {
-                let xb = &x[bi * c_in * h * wd..(bi + 1) * c_in * h * wd];
-                let gb = &grad[bi * c_out * npos..(bi + 1) * c_out * npos];
-                let mut t0 = 0;
-                while t0 < npos {
-                    let tl = tile.min(npos - t0);
-                    // The im2col block: k rows, `cols` apart (a direct 1x1 reads the image).
-                    let (rhs, cols): (&[f32], usize) = if direct {
-                        (xb, npos)
-                    } else {
-                        im2col(xb, &mut col[..k * tl], (c_in, h, wd), (kh, kw, s, p), (ow, t0, tl));
-                        (&col[..k * tl], tl)
-                    };
-                    let first = if direct { t0 } else { 0 };
-                    // SAFETY: dst is gw (c_out x k, row-major); lhs the tile of grad (c_out x tl,
-                    // rows npos apart, from column t0); rhs the block transposed (tl x k: element
-                    // (t, r) at r * cols + first + t), all in range.
-                    unsafe {
-                        gemm::gemm(
-                            c_out,
-                            k,
-                            tl,
-                            gw.as_mut_ptr(),
-                            1,
-                            k as isize,
-                            true,
-                            gb.as_ptr().add(t0),
-                            1,
-                            npos as isize,
-                            rhs.as_ptr().add(first),
-                            cols as isize,
-                            1,
-                            1.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            gemm_par(),
-                        );
-                    }
-                    t0 += tl;
-                }
-            }
-        });
-        Ok(gw)
-    }
-}
-
 /// Fill `col` (k rows x `tl` columns) for output positions `t0..t0+tl` of one image.
-fn im2col(
+pub(super) fn im2col(
     x: &[f32],
     col: &mut [f32],
     (_c_in, h, w): (usize, usize, usize),

@@ -107,3 +107,137 @@ impl CustomOp3 for LinearOp {
         )
     }
 }
+
+/// A trained linear layer's products on the untransposed weight `w` `(d_out, d_in)` row-major
+/// (it is updated in place every step, so no transposed copy is kept): `x (rows x d_in)`.
+pub struct TrainedShape {
+    pub rows: usize,
+    pub d_in: usize,
+    pub d_out: usize,
+}
+
+/// One gemm `dst (m x n) = lhs (m x k) . rhs (k x n)`, each operand given by its pointer and
+/// (column, row) strides, on gemm's threads.
+///
+/// # Safety
+/// Every operand must hold the elements its strides address.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_strided(
+    (m, n, k): (usize, usize, usize),
+    dst: *mut f32,
+    (dcs, drs): (isize, isize),
+    accumulate: bool,
+    lhs: *const f32,
+    (lcs, lrs): (isize, isize),
+    rhs: *const f32,
+    (rcs, rrs): (isize, isize),
+) {
+    // SAFETY: as the caller guarantees.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            dcs,
+            drs,
+            accumulate,
+            lhs,
+            lcs,
+            lrs,
+            rhs,
+            rcs,
+            rrs,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm_par(),
+        )
+    }
+}
+
+impl TrainedShape {
+    /// That `a` holds `a_len` values (the first operand) and `w` the weight's.
+    fn check(&self, a: usize, a_len: usize, w: usize, what: &str) -> Result<()> {
+        if a != a_len || w != self.d_out * self.d_in {
+            candle_core::bail!("{what}: operands do not match {}x{} by {}", self.rows, self.d_in, self.d_out);
+        }
+        Ok(())
+    }
+
+    /// `x W^T (+ b)`, `(rows, d_out)`.
+    pub fn forward(&self, x: &[f32], w: &[f32], bias: Option<&[f32]>) -> Result<Vec<f32>> {
+        self.check(x.len(), self.rows * self.d_in, w.len(), "linear")?;
+        let TrainedShape { rows, d_in, d_out } = *self;
+        let mut out = vec![0f32; rows * d_out];
+        if let Some(b) = bias {
+            out.par_chunks_mut(d_out).for_each(|r| r.copy_from_slice(b));
+        }
+        // SAFETY: out rows x d_out row-major; x rows x d_in row-major; W^T (d_in x d_out) read
+        // from W (d_out x d_in) row-major: element (i, o) at o * d_in + i. Lengths checked.
+        unsafe {
+            gemm_strided(
+                (rows, d_out, d_in),
+                out.as_mut_ptr(),
+                (1, d_out as isize),
+                bias.is_some(),
+                x.as_ptr(),
+                (1, d_in as isize),
+                w.as_ptr(),
+                (d_in as isize, 1),
+            );
+        }
+        Ok(out)
+    }
+
+    /// The input's gradient `g W` `(rows, d_in)` from the output's gradient `g (rows, d_out)`.
+    pub fn input_gradient(&self, g: &[f32], w: &[f32]) -> Result<Vec<f32>> {
+        let TrainedShape { rows, d_in, d_out } = *self;
+        self.check(g.len(), rows * d_out, w.len(), "linear input gradient")?;
+        let mut gx = vec![0f32; rows * d_in];
+        // SAFETY: gx rows x d_in, g rows x d_out, W d_out x d_in, all row-major (checked).
+        unsafe {
+            gemm_strided(
+                (rows, d_in, d_out),
+                gx.as_mut_ptr(),
+                (1, d_in as isize),
+                false,
+                g.as_ptr(),
+                (1, d_out as isize),
+                w.as_ptr(),
+                (1, d_in as isize),
+            );
+        }
+        Ok(gx)
+    }
+
+    /// The weight's gradient `g^T x` `(d_out, d_in)` and the bias's (column sums of `g`, added
+    /// row by row in order).
+    pub fn weight_gradients(&self, x: &[f32], g: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
+        let TrainedShape { rows, d_in, d_out } = *self;
+        self.check(x.len(), rows * d_in, d_out * d_in, "linear weight gradient")?;
+        self.check(g.len(), rows * d_out, d_out * d_in, "linear weight gradient")?;
+        let mut gw = vec![0f32; d_out * d_in];
+        // SAFETY: gw d_out x d_in row-major; g^T (d_out x rows) read from g (rows x d_out):
+        // element (o, r) at r * d_out + o; x rows x d_in row-major (checked).
+        unsafe {
+            gemm_strided(
+                (d_out, d_in, rows),
+                gw.as_mut_ptr(),
+                (1, d_in as isize),
+                false,
+                g.as_ptr(),
+                (d_out as isize, 1),
+                x.as_ptr(),
+                (1, d_in as isize),
+            );
+        }
+        let mut gb = vec![0f32; d_out];
+        for row in g.chunks(d_out) {
+            gb.iter_mut().zip(row).for_each(|(s, v)| *s += v);
+        }
+        Ok((gw, gb))
+    }
+}

@@ -6,9 +6,11 @@
 
 pub mod attention;
 pub mod conv;
+pub mod conv_grad;
 pub mod direct;
 pub mod linear;
 pub mod math;
+pub mod norm;
 
 use candle_core::{CpuStorage, Layout, Result, Storage};
 

@@ -152,6 +152,9 @@ impl Module for GegluFeedForward {
             if nn::fast(&hg) {
                 return hg.contiguous()?.apply_op1_no_bwd(&crate::kernels::math::GegluOp);
             }
+            if super::activation_ops::applies(&hg) {
+                return hg.contiguous()?.apply_op1(super::activation_ops::Geglu);
+            }
             let last = hg.rank() - 1;
             let h = hg.narrow(last, 0, self.inner)?;
             let g = hg.narrow(last, self.inner, self.inner)?.gelu_erf()?;

@@ -25,6 +25,7 @@
 //! Numerics follow diffusers exactly (see `tests/generate_parity.rs`); on the CPU the hot paths
 //! run in the kernels of [`cpu`] (f32), elsewhere in candle's ops (`cuda` feature).
 
+pub mod activation_ops;
 pub mod adamw_cpu;
 pub mod attention;
 pub mod blocks;

@@ -36,8 +36,12 @@ pub fn with_autograd<T>(f: impl FnOnce() -> T) -> T {
 }
 
 /// Softmax over the last dimension: candle's fused kernel, or under [`with_autograd`] the
-/// composite one (the fused kernel has no backward).
+/// project's op with its backward on the CPU (`activation_ops`) and the composite one
+/// elsewhere (the fused kernel has no backward).
 pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    if super::activation_ops::applies(x) {
+        return x.contiguous()?.apply_op1(super::activation_ops::SoftmaxLast);
+    }
     if autograd() { candle_nn::ops::softmax(x, D::Minus1) } else { candle_nn::ops::softmax_last_dim(x) }
 }
 

@@ -115,7 +115,15 @@ impl Upsample2D {
     pub fn forward(&self, x: &Tensor, size: Option<(usize, usize)>) -> Result<Tensor> {
         let (_, _, h, w) = x.dims4()?;
         let (th, tw) = size.unwrap_or((2 * h, 2 * w));
-        let up = profile::time(Op::Elementwise, || x.upsample_nearest2d(th, tw))?;
+        let up = profile::time(Op::Elementwise, || {
+            // Training on the CPU: an integer factor takes the op with a one-pass backward
+            // (candle differentiates its upsampling with a convolution of ones).
+            let f = th / h.max(1);
+            if super::activation_ops::applies(x) && th == f * h && tw == f * w {
+                return x.contiguous()?.apply_op1(super::activation_ops::UpsampleNearest { factor: f });
+            }
+            x.upsample_nearest2d(th, tw)
+        })?;
         self.conv.forward(&up)
     }
 }

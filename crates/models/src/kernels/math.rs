@@ -175,6 +175,16 @@ fn simd_level() -> u8 {
     })
 }
 
+/// `exp(x)` of one value, the vector kernels' polynomial (relative error under 3e-7).
+pub fn exp_scalar(x: f32) -> f32 {
+    exp1::<Plain>(x)
+}
+
+/// `erf(x)` of one value, the vector kernels' approximation (within 4e-7).
+pub fn erf_scalar(x: f32) -> f32 {
+    erf1::<Plain>(x)
+}
+
 /// `row = exp(row - max(row))`; returns the sum of the new row.
 pub fn softmax_unnormalised(row: &mut [f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]

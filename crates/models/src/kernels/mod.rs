@@ -4,6 +4,7 @@
 //! use scalar `exp`/`erf` on one thread. Each kernel takes contiguous f32 tensors on the CPU;
 //! callers fall back to candle's ops for other devices and dtypes.
 
+pub mod activations;
 pub mod attention;
 pub mod conv;
 pub mod conv_grad;

@@ -129,8 +129,9 @@ impl Conv2d {
 #[derive(Debug, Clone)]
 pub struct Linear {
     /// The weight transposed and contiguous, made once at load for a frozen weight, so every
-    /// call is a plain (rows, in) x (in, out) product. `None` for a weight being trained: it is
-    /// updated in place, and a copy made at load would go stale (and cost its size again).
+    /// call is a plain (rows, in) x (in, out) product; `weight` is then a transposed view of it.
+    /// `None` for a weight being trained: it is updated in place, and a copy made at load would
+    /// go stale (and cost its size again).
     weight_t: Option<Tensor>,
     weight: Tensor,
     bias: Option<Tensor>,
@@ -165,9 +166,17 @@ impl LoraAdapter {
 }
 
 pub fn linear(vb: VarBuilder, d_in: usize, d_out: usize, bias: bool) -> Result<Linear> {
-    let weight = vb.get((d_out, d_in), "weight")?;
+    let loaded = vb.get((d_out, d_in), "weight")?;
     let bias = if bias { Some(vb.get(d_out, "bias")?) } else { None };
-    let weight_t = if weight.is_variable() { None } else { Some(weight.t()?.contiguous()?) };
+    // A frozen weight is kept once, transposed: `weight` is then a view of that copy (the
+    // loaded layout would double SD 1.5's UNet linear layers, about 1 GB in f32).
+    let (weight_t, weight) = if loaded.is_variable() {
+        (None, loaded)
+    } else {
+        let t = loaded.t()?.contiguous()?;
+        let view = t.t()?;
+        (Some(t), view)
+    };
     Ok(Linear { weight_t, weight, bias, lora: lora_adapter(&vb, d_in, d_out)? })
 }
 

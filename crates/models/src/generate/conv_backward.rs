@@ -79,18 +79,35 @@ impl CustomOp3 for TrainedConv2d {
         };
         let (c_out, _, kh, kw) = weight.dims4()?;
         let x = x.contiguous()?;
-        let gw = {
+        let (gw, gb) = {
             let (xs, xl) = x.storage_and_layout();
             let (gs, gl) = grad.storage_and_layout();
             let xv = slice(cpu_storage(&xs, "conv input")?, xl, "conv input")?;
             let gv = slice(cpu_storage(&gs, "conv gradient")?, gl, "conv gradient")?;
             let op = Conv2dOp { stride: self.stride, padding: self.padding };
-            op.weight_gradient(xv, x.dims4()?, gv, (c_out, kh, kw))?
+            (
+                op.weight_gradient(xv, x.dims4()?, gv, (c_out, kh, kw))?,
+                channel_sums(gv, c_out, grad.dim(2)? * grad.dim(3)?),
+            )
         };
-        let gw = weight_grads::deposit(weight, Tensor::from_vec(gw, weight.shape(), weight.device())?)?;
-        let gb = weight_grads::deposit(bias, grad.sum((0, 2, 3))?)?;
+        let dev = weight.device();
+        let gw = weight_grads::deposit(weight, Tensor::from_vec(gw, weight.shape(), dev)?)?;
+        let gb = weight_grads::deposit(bias, Tensor::from_vec(gb, bias.shape(), dev)?)?;
         Ok((gx, gw, gb))
     }
+}
+
+/// The bias gradient: per channel, the sum of `grad` over images and positions, `grad` holding
+/// images of `c` planes of `plane` values (candle's `sum((0, 2, 3))` reduces over those
+/// strided axes one value at a time).
+fn channel_sums(grad: &[f32], c: usize, plane: usize) -> Vec<f32> {
+    let mut sums = vec![0f32; c];
+    for img in grad.chunks(c * plane) {
+        for (s, p) in sums.iter_mut().zip(img.chunks(plane)) {
+            *s += p.iter().sum::<f32>();
+        }
+    }
+    sums
 }
 
 #[cfg(test)]

@@ -117,6 +117,16 @@ impl Attention {
             let o = profile::time(Op::Attention, || q.apply_op3_no_bwd(&k, &v, &op))?;
             return self.to_out.forward(&o);
         }
+        if super::attention_backward::applies(x) {
+            // Training on the CPU: the fused attention with its block-recomputing backward.
+            let (q, k, v) = (self.to_q.forward(x)?, self.to_k.forward(ctx)?, self.to_v.forward(ctx)?);
+            let op =
+                super::attention_backward::TrainedAttention { heads: self.heads, scale: self.scale as f32 };
+            let o = profile::time(Op::Attention, || {
+                q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op)
+            })?;
+            return self.to_out.forward(&o);
+        }
         let q = split_heads(&self.to_q.forward(x)?, self.heads)?;
         let k = split_heads(&self.to_k.forward(ctx)?, self.heads)?;
         let v = split_heads(&self.to_v.forward(ctx)?, self.heads)?;

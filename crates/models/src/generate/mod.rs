@@ -28,6 +28,7 @@
 pub mod activation_ops;
 pub mod adamw_cpu;
 pub mod attention;
+pub mod attention_backward;
 pub mod blocks;
 pub mod condition;
 pub mod config;

@@ -61,7 +61,7 @@ impl CustomOp3 for AttentionOp {
 /// heads side by side from its first float: `(B, N, heads * d)` tensors have strides
 /// `heads * d`; a fused `[q | k | v]` projection output has `3 * heads * d` with `k` and `v`
 /// starting `heads * d` and `2 * heads * d` floats in.
-pub(crate) struct Rows<'a> {
+pub struct Rows<'a> {
     pub q: &'a [f32],
     pub q_stride: usize,
     pub k: &'a [f32],

@@ -6,6 +6,7 @@
 
 pub mod activations;
 pub mod attention;
+pub mod attention_grad;
 pub mod conv;
 pub mod conv_grad;
 pub mod direct;

@@ -91,6 +91,8 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
             "best_step_phases": {"forward": phases.forward, "backward": phases.backward, "optimizer": phases.optimizer}, "peak_rss_bytes": super::bench_generation::rss().1,
         }))
     })();
+    // gpcr's models and buffers are dropped; hand their memory back before PyTorch's side runs.
+    super::heap::release_freed_memory();
     let torch = match (&result, &b.python) {
         (Ok(_), Some(py)) => Some(run_torch(py, &b, &sd, &cn, &device)),
         _ => None,

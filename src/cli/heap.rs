@@ -25,6 +25,18 @@ pub fn keep_freed_memory() {
     }
 }
 
+/// Give what this process freed back to the kernel now (`malloc_trim`), for a benchmark that
+/// starts its peer after its own side: with [`keep_freed_memory`] the peak stays resident
+/// otherwise, and both sides' peaks together can exceed the machine (SD 1.5 shapes at a
+/// 1024x512 canvas: 14.8 GB kept while PyTorch's side grew, and the kernel killed gpcr).
+pub fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only returns free heap memory to the kernel; no live block moves.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
 #[cfg(all(test, target_os = "linux", target_env = "gnu"))]
 mod tests {
     /// Minor page faults of this thread so far (`/proc/thread-self/stat`, field 10: other

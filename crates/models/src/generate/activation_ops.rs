@@ -2,7 +2,7 @@
 //! backward (`kernels::activations`), for training on the CPU; inference keeps its kernels.
 
 use crate::kernels::activations as act;
-use crate::kernels::{cpu_storage, slice};
+use crate::kernels::{slice, with_slices};
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 
 /// Whether the training ops apply to `x`: under autograd, f32 on the CPU.
@@ -10,15 +10,9 @@ pub fn applies(x: &Tensor) -> bool {
     super::nn::autograd() && x.device().is_cpu() && x.dtype() == DType::F32
 }
 
-/// `f` on the f32 data of the contiguous tensors `ts`; the result shaped `shape`.
+/// `f` on the f32 data of `ts`; the result shaped `shape`.
 fn on_slices(ts: &[&Tensor], shape: &Shape, f: impl FnOnce(&[&[f32]]) -> Vec<f32>) -> Result<Tensor> {
-    let cs: Vec<Tensor> = ts.iter().map(|t| t.contiguous()).collect::<Result<_>>()?;
-    let guards: Vec<_> = cs.iter().map(|t| t.storage_and_layout()).collect();
-    let mut views = Vec::with_capacity(cs.len());
-    for (s, l) in &guards {
-        views.push(slice(cpu_storage(s, "activation")?, l, "activation")?);
-    }
-    let out = f(&views);
+    let out = with_slices(ts, "activation", |v| Ok(f(v)))?;
     Tensor::from_vec(out, shape, ts[0].device())
 }
 

@@ -6,7 +6,7 @@
 
 use crate::kernels::attention::{AttentionOp, Rows};
 use crate::kernels::attention_grad::{AttentionShape, Wanted, attention_backward};
-use crate::kernels::{cpu_storage, slice};
+use crate::kernels::with_slices;
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 
 /// Whether [`TrainedAttention`] applies to queries `x`: under autograd, f32 on the CPU.
@@ -49,16 +49,10 @@ impl CustomOp3 for TrainedAttention {
         let m = k.dim(1)?;
         let want = Wanted { q: q.track_op(), k: k.track_op(), v: v.track_op() };
         let shape = AttentionShape { b, n, m, heads: self.heads, d: c / self.heads };
-        let ts: Vec<Tensor> = [q, k, v, res, grad].iter().map(|t| t.contiguous()).collect::<Result<_>>()?;
-        let g = {
-            let guards: Vec<_> = ts.iter().map(|t| t.storage_and_layout()).collect();
-            let mut views = Vec::with_capacity(5);
-            for (s, l) in &guards {
-                views.push(slice(cpu_storage(s, "attention")?, l, "attention")?);
-            }
-            let rows = Rows { q: views[0], q_stride: c, k: views[1], v: views[2], kv_stride: c };
-            attention_backward(&rows, views[3], views[4], shape, self.scale, want)?
-        };
+        let g = with_slices(&[q, k, v, res, grad], "attention", |v| {
+            let rows = Rows { q: v[0], q_stride: c, k: v[1], v: v[2], kv_stride: c };
+            attention_backward(&rows, v[3], v[4], shape, self.scale, want)
+        })?;
         let dev = q.device();
         let wrap = |v: Option<Vec<f32>>, like: &Tensor| {
             v.map(|v| Tensor::from_vec(v, like.shape(), dev)).transpose()

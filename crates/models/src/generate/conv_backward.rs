@@ -8,7 +8,7 @@
 
 use super::weight_grads;
 use crate::kernels::conv::Conv2dOp;
-use crate::kernels::{cpu_storage, slice};
+use crate::kernels::with_slices;
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 
 /// The gradient for the input of `conv2d(x, weight)` (`x` shaped `x_dims`) from the output's
@@ -22,14 +22,9 @@ pub fn input_gradient(
 ) -> Result<Tensor> {
     let (c_out, _, kh, kw) = weight.dims4()?;
     let [b, c_in, h, w] = x_dims else { candle_core::bail!("conv input gradient: input is {x_dims:?}") };
-    let (weight, grad) = (weight.contiguous()?, grad.contiguous()?);
-    let gx = {
-        let (ws, wl) = weight.storage_and_layout();
-        let (gs, gl) = grad.storage_and_layout();
-        let wv = slice(cpu_storage(&ws, "conv weight")?, wl, "conv weight")?;
-        let gv = slice(cpu_storage(&gs, "conv gradient")?, gl, "conv gradient")?;
-        Conv2dOp { stride, padding }.input_gradient(gv, wv, (*b, *c_in, *h, *w), (c_out, kh, kw))?
-    };
+    let gx = with_slices(&[weight, grad], "conv", |v| {
+        Conv2dOp { stride, padding }.input_gradient(v[1], v[0], (*b, *c_in, *h, *w), (c_out, kh, kw))
+    })?;
     Tensor::from_vec(gx, x_dims, grad.device())
 }
 
@@ -78,18 +73,11 @@ impl CustomOp3 for TrainedConv2d {
             None
         };
         let (c_out, _, kh, kw) = weight.dims4()?;
-        let x = x.contiguous()?;
-        let (gw, gb) = {
-            let (xs, xl) = x.storage_and_layout();
-            let (gs, gl) = grad.storage_and_layout();
-            let xv = slice(cpu_storage(&xs, "conv input")?, xl, "conv input")?;
-            let gv = slice(cpu_storage(&gs, "conv gradient")?, gl, "conv gradient")?;
+        let (plane, x_dims) = (grad.dim(2)? * grad.dim(3)?, x.dims4()?);
+        let (gw, gb) = with_slices(&[x, &grad], "conv", |v| {
             let op = Conv2dOp { stride: self.stride, padding: self.padding };
-            (
-                op.weight_gradient(xv, x.dims4()?, gv, (c_out, kh, kw))?,
-                channel_sums(gv, c_out, grad.dim(2)? * grad.dim(3)?),
-            )
-        };
+            Ok((op.weight_gradient(v[0], x_dims, v[1], (c_out, kh, kw))?, channel_sums(v[1], c_out, plane)))
+        })?;
         let dev = weight.device();
         let gw = weight_grads::deposit(weight, Tensor::from_vec(gw, weight.shape(), dev)?)?;
         let gb = weight_grads::deposit(bias, Tensor::from_vec(gb, bias.shape(), dev)?)?;

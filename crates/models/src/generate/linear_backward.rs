@@ -4,7 +4,7 @@
 
 use super::weight_grads;
 use crate::kernels::linear::TrainedShape;
-use crate::kernels::{cpu_storage, slice};
+use crate::kernels::{slice, with_slices};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 
 /// Whether a linear layer of weight `w` takes [`TrainedLinear`] for input `x`: under autograd,
@@ -50,17 +50,12 @@ fn backward(
     grad: &Tensor,
 ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
     let (s, _) = shape(x.shape(), w.shape())?;
-    let (x, w_c, grad) = (x.contiguous()?, w.contiguous()?, grad.contiguous()?);
-    let (xs, xl) = x.storage_and_layout();
-    let (ws, wl) = w_c.storage_and_layout();
-    let (gs, gl) = grad.storage_and_layout();
-    let xv = slice(cpu_storage(&xs, "linear x")?, xl, "linear x")?;
-    let wv = slice(cpu_storage(&ws, "linear weight")?, wl, "linear weight")?;
-    let gv = slice(cpu_storage(&gs, "linear gradient")?, gl, "linear gradient")?;
     let dev = x.device();
-    let gx =
-        if x.track_op() { Some(Tensor::from_vec(s.input_gradient(gv, wv)?, x.shape(), dev)?) } else { None };
-    let (gw, gb) = s.weight_gradients(xv, gv)?;
+    let (gx, (gw, gb)) = with_slices(&[x, w, grad], "linear", |v| {
+        let gx = if x.track_op() { Some(s.input_gradient(v[2], v[1])?) } else { None };
+        Ok((gx, s.weight_gradients(v[0], v[2])?))
+    })?;
+    let gx = gx.map(|g| Tensor::from_vec(g, x.shape(), dev)).transpose()?;
     let gw = weight_grads::deposit(w, Tensor::from_vec(gw, w.shape(), dev)?)?;
     let gb = match b {
         Some(b) => weight_grads::deposit(b, Tensor::from_vec(gb, b.shape(), dev)?)?,

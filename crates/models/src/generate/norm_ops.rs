@@ -5,7 +5,7 @@
 
 use super::weight_grads;
 use crate::kernels::norm::{self, Affine, GroupShape, NormGrads};
-use crate::kernels::{cpu_storage, slice};
+use crate::kernels::{slice, with_slices};
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 
 /// Whether the CPU norm ops apply to `x`: f32 on the CPU (inference or training).
@@ -56,19 +56,9 @@ fn backward(
     eps: f64,
     silu: bool,
 ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-    let (x, grad) = (x.contiguous()?, grad.contiguous()?);
-    let (weight_c, bias_c) = (weight.contiguous()?, bias.contiguous()?);
-    let g = {
-        let (xs, xl) = x.storage_and_layout();
-        let (gs, gl) = grad.storage_and_layout();
-        let (ws, wl) = weight_c.storage_and_layout();
-        let (bs, bl) = bias_c.storage_and_layout();
-        let xv = slice(cpu_storage(&xs, "norm input")?, xl, "norm input")?;
-        let gv = slice(cpu_storage(&gs, "norm gradient")?, gl, "norm gradient")?;
-        let wv = slice(cpu_storage(&ws, "norm weight")?, wl, "norm weight")?;
-        let bv = slice(cpu_storage(&bs, "norm bias")?, bl, "norm bias")?;
-        f(xv, gv, Affine { weight: wv, bias: bv, eps, silu })?
-    };
+    let g = with_slices(&[x, grad, weight, bias], "norm", |v| {
+        f(v[0], v[1], Affine { weight: v[2], bias: v[3], eps, silu })
+    })?;
     let dev = x.device();
     let gx = Tensor::from_vec(g.x, x.shape(), dev)?;
     let gw = weight_grads::deposit(weight, Tensor::from_vec(g.weight, weight.shape(), dev)?)?;

@@ -34,6 +34,22 @@ pub(crate) fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a
     }
 }
 
+/// Run `f` on the f32 data of `ts`, each made contiguous first (`what` names them in errors):
+/// how the training ops' backward passes read their operands.
+pub(crate) fn with_slices<T>(
+    ts: &[&candle_core::Tensor],
+    what: &str,
+    f: impl FnOnce(&[&[f32]]) -> Result<T>,
+) -> Result<T> {
+    let owned: Vec<candle_core::Tensor> = ts.iter().map(|t| t.contiguous()).collect::<Result<_>>()?;
+    let guards: Vec<_> = owned.iter().map(|t| t.storage_and_layout()).collect();
+    let mut views = Vec::with_capacity(guards.len());
+    for (s, l) in &guards {
+        views.push(slice(cpu_storage(s, what)?, l, what)?);
+    }
+    f(&views)
+}
+
 /// Threads for gemm's own parallel loops (rayon's pool size).
 pub(crate) fn gemm_par() -> gemm::Parallelism {
     let n = rayon::current_num_threads();

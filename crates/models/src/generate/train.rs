@@ -327,6 +327,25 @@ impl AdamW {
         Ok(())
     }
 
+    /// Zero moments for every variable that has none yet, before the first forward. The
+    /// moments (two copies of the trained weights: 2.9 GB for SD 1.5's ControlNet) would
+    /// otherwise be allocated after the first backward, into the heap the freed activations
+    /// left, so that the second step's activations no longer fit there and the heap grows
+    /// once more (SD 1.5 shapes at a 1024x512 canvas: 0.65 M page faults in that step, 26.7 s
+    /// against 22.5 s for the step after it).
+    /// Starting from zeros is the update's first step exactly (`beta * 0 + (1 - beta) * g`).
+    pub fn reserve(&mut self, vars: &BTreeMap<String, Var>) -> Result<()> {
+        for (name, var) in vars {
+            if self.moments.contains_key(name) {
+                continue;
+            }
+            let zeros = || var.as_tensor().zeros_like().map_err(run_err(format!("AdamW moments of {name}")));
+            let mv = (zeros()?, zeros()?);
+            self.moments.insert(name.clone(), mv);
+        }
+        Ok(())
+    }
+
     /// The moments as tensors named `m.NAME` / `v.NAME`, and the step (resume).
     pub fn state(&self) -> (std::collections::HashMap<String, Tensor>, u64) {
         let mut t = std::collections::HashMap::new();
@@ -639,6 +658,7 @@ impl Trainer {
     ) -> Result<StepStats> {
         let n = examples.len().max(1) as f64;
         let vars = self.vars();
+        self.optimizer.reserve(&vars)?;
         let mut total: BTreeMap<String, Tensor> = BTreeMap::new();
         let mut loss_sum = 0.0;
         let mut seconds = StepSeconds::default();

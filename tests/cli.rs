@@ -394,6 +394,16 @@ fn bench_generation_reports_its_device_and_precision() {
         let g = &doc["gpcr"];
         assert_eq!((g["device"].as_str(), g["dtype"].as_str()), (Some("cpu"), Some(dtype)), "{g}");
         assert!(g["seconds"].as_f64().unwrap() > 0.0, "{g}");
+        assert_reports_its_machine(&doc["machine"]);
+    }
+}
+
+/// A timing bench's `machine`: the CPU it ran on and the load average at its start and end.
+fn assert_reports_its_machine(m: &serde_json::Value) {
+    assert!(m["cpu"].as_str().is_some_and(|c| !c.is_empty()) && m["cores"].as_u64() >= Some(1), "{m}");
+    for k in ["start", "end"] {
+        let load = m["load_average"][k].as_array().unwrap_or_else(|| panic!("no {k} load: {m}"));
+        assert_eq!(load.len(), 3, "{m}");
     }
 }
 
@@ -541,4 +551,11 @@ fn bench_finetune_times_a_training_step_of_the_tiny_model() {
         "{g}"
     );
     assert_eq!((g["model"].as_str(), g["canvas"][0].as_u64()), (Some("tiny"), Some(128)));
+    assert_reports_its_machine(&doc["machine"]);
+    // In text the report's last line says what it ran on.
+    let out = gpcr().args(["bench", "finetune", "--tiny", "--view", "64", "--repeat", "1"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let last = text.lines().last().unwrap_or("");
+    assert!(last.starts_with("machine: ") && last.contains("load average"), "{text}");
 }

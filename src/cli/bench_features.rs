@@ -80,7 +80,7 @@ fn reference(py: &Path, script: &str, args: &[String]) -> Result<serde_json::Val
     super::bench_generation::script_json(py, &path, &args)
 }
 
-pub fn run(b: FeaturesBench) -> Result<i32> {
+pub fn run(b: FeaturesBench, machine: &super::bench_machine::Machine) -> Result<i32> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(b.threads.max(1))
         .build()
@@ -151,7 +151,9 @@ pub fn run(b: FeaturesBench) -> Result<i32> {
     }
     let precision = if device.is_cpu() { "f32".to_string() } else { b.dtype.to_string() };
     if b.json {
-        let out = serde_json::json!({"threads": b.threads, "device": on, "dtype": precision, "rows": rows});
+        let out = serde_json::json!({
+            "threads": b.threads, "device": on, "dtype": precision, "rows": rows, "machine": machine.record(),
+        });
         println!("{out}");
         return Ok(0);
     }

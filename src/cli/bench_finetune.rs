@@ -39,7 +39,7 @@ pub struct FinetuneBench {
     pub json: bool,
 }
 
-pub fn run(b: FinetuneBench) -> Result<i32> {
+pub fn run(b: FinetuneBench, machine: &super::bench_machine::Machine) -> Result<i32> {
     if b.view == 0 || !b.view.is_multiple_of(8) {
         return Err(Error::invalid_argument("view", b.view, "must be a positive multiple of 8"));
     }
@@ -101,7 +101,7 @@ pub fn run(b: FinetuneBench) -> Result<i32> {
     let ours = result?;
     let torch = torch.transpose()?;
     if b.json {
-        println!("{}", serde_json::json!({"gpcr": ours, "torch": torch}));
+        println!("{}", serde_json::json!({"gpcr": ours, "torch": torch, "machine": machine.record()}));
         return Ok(0);
     }
     let gb = |v: &serde_json::Value| v["peak_rss_bytes"].as_f64().unwrap_or(0.0) / (1u64 << 30) as f64;

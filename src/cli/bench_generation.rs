@@ -2,6 +2,7 @@
 //! batch 2) on a coupled canvas, report seconds, peak RSS and where the time goes, and run the
 //! PyTorch side (bench/generation/bench_torch.py) in the same run for comparison.
 
+use super::bench_machine::Machine;
 use candle_core::{DType, Device, Tensor};
 use clap::{Args, Subcommand};
 use gpcr::error::{Error, Result};
@@ -134,16 +135,29 @@ fn parse<T: serde::de::DeserializeOwned>(v: serde_json::Value) -> Result<T> {
 }
 
 pub fn run(a: BenchArgs) -> Result<i32> {
-    match a.what {
-        BenchWhat::Generation(b) => generation(b),
-        BenchWhat::Features(b) => super::bench_features::run(b),
+    let machine = Machine::start();
+    // A timing report in text ends with what it ran on (a JSON one holds it as `machine`).
+    let text_timing = match &a.what {
+        BenchWhat::Generation(b) => !b.json,
+        BenchWhat::Features(b) => !b.json,
+        BenchWhat::Pipeline(b) => !b.json,
+        BenchWhat::Finetune(b) => !b.json,
+        BenchWhat::Parity(_) => false,
+    };
+    let code = match a.what {
+        BenchWhat::Generation(b) => generation(b, &machine),
+        BenchWhat::Features(b) => super::bench_features::run(b, &machine),
         BenchWhat::Parity(b) => super::bench_parity::run(b),
-        BenchWhat::Pipeline(b) => super::bench_pipeline::run(b),
-        BenchWhat::Finetune(b) => super::bench_finetune::run(b),
+        BenchWhat::Pipeline(b) => super::bench_pipeline::run(b, &machine),
+        BenchWhat::Finetune(b) => super::bench_finetune::run(b, &machine),
+    }?;
+    if text_timing {
+        println!("{}", super::bench_machine::describe(&machine.record()));
     }
+    Ok(code)
 }
 
-fn generation(b: GenerationBench) -> Result<i32> {
+fn generation(b: GenerationBench, machine: &Machine) -> Result<i32> {
     if b.view == 0 || !b.view.is_multiple_of(8) {
         return Err(Error::invalid_argument("view", b.view, "must be a positive multiple of 8"));
     }
@@ -255,7 +269,7 @@ fn generation(b: GenerationBench) -> Result<i32> {
         None => None,
     };
     if b.json {
-        println!("{}", serde_json::json!({"gpcr": ours, "torch": torch}));
+        println!("{}", serde_json::json!({"gpcr": ours, "torch": torch, "machine": machine.record()}));
         return Ok(0);
     }
     let gb = |x: u64| x as f64 / (1u64 << 30) as f64;

@@ -67,7 +67,7 @@ fn pairs(b: &PipelineBench, n: usize) -> Vec<PairRequest> {
         .collect()
 }
 
-pub fn run(b: PipelineBench) -> Result<i32> {
+pub fn run(b: PipelineBench, machine: &super::bench_machine::Machine) -> Result<i32> {
     if b.view == 0 || !b.view.is_multiple_of(8) || b.batch.contains(&0) || b.steps == 0 {
         return Err(Error::invalid_argument(
             "view/batch/steps",
@@ -117,7 +117,7 @@ pub fn run(b: PipelineBench) -> Result<i32> {
     let _ = std::fs::remove_dir_all(&tmp);
     let torch = torch.transpose()?;
     if b.json {
-        println!("{}", serde_json::json!({"gpcr": ours, "diffusers": torch}));
+        println!("{}", serde_json::json!({"gpcr": ours, "diffusers": torch, "machine": machine.record()}));
         return Ok(0);
     }
     println!(

@@ -4,6 +4,7 @@ pub mod args;
 pub mod bench_features;
 pub mod bench_finetune;
 pub mod bench_generation;
+pub mod bench_machine;
 pub mod bench_parity;
 pub mod bench_pipeline;
 pub mod eval;

@@ -1,7 +1,8 @@
 //! What a benchmark ran on, reported beside its figures: the CPU's model, the cores, and the load
 //! average when the run started and when it ended. On a shared 2-core machine a build or another
-//! benchmark beside a run skews both sides' times and their ratio, and the same code measures
-//! 1.5x apart on two CPU models: a figure without these cannot be compared with another.
+//! benchmark beside a run skews both sides' times and their ratio, and the same code's ratio to
+//! PyTorch was 0.72-0.78 on one 2-core CPU model and 0.83-1.14 on another (`bench finetune`):
+//! a figure without these cannot be compared with another.
 
 /// The start of a benchmark run.
 pub struct Machine {

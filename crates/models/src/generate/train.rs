@@ -332,8 +332,8 @@ impl AdamW {
     /// otherwise be allocated after the first backward, into the heap the freed activations
     /// left, so that the second step's activations no longer fit there and the heap grows
     /// once more (SD 1.5 shapes at a 1024x512 canvas: 0.65 M page faults in that step, 26.7 s
-    /// against 22.5 s for the step after it).
-    /// Starting from zeros is the update's first step exactly (`beta * 0 + (1 - beta) * g`).
+    /// against 22.5 s for the step after it). Starting from zeros is the update's first step
+    /// exactly (`beta * 0 + (1 - beta) * g`).
     pub fn reserve(&mut self, vars: &BTreeMap<String, Var>) -> Result<()> {
         for (name, var) in vars {
             if self.moments.contains_key(name) {

@@ -2,7 +2,8 @@
 //! header, while the server's peak RSS (`VmHWM`) stays within a bound, eight at once included.
 //! The bombs are made here as an attacker makes them: a 1.7 MB PNG declaring 30000 x 30000
 //! 16-bit zeros (a real zlib stream, about 1000:1), a binary_compressed PCD whose LZF inflates
-//! 88:1, headers declaring billions of points.
+//! 88:1, headers declaring billions of points. And small clouds whose registration, not their
+//! parsing, once took all the memory there was.
 
 mod common;
 
@@ -278,6 +279,53 @@ async fn decompression_bombs_are_refused_from_their_headers_with_bounded_memory(
     let peak = srv.peak_rss_mib();
     eprintln!("gpcr serve peak RSS: {idle} MiB idle, {peak} MiB after the bombs");
     assert!(peak <= idle + PEAK_GROWTH_MIB, "peak RSS {peak} MiB, idle {idle} MiB");
+    // The server lives on and still takes real work.
+    let (s, _, body) = post(&http, &srv.base, "small.ply", small_ply()).await;
+    assert!(s == 202 || s == 200, "{s} {body}");
+}
+
+/// An XYZ file of `points`.
+fn xyz(points: impl Iterator<Item = [f32; 3]>) -> Vec<u8> {
+    points.map(|p| format!("{} {} {}\n", p[0], p[1], p[2])).collect::<String>().into_bytes()
+}
+
+/// Post a pair with the server's defaults and wait for its job to end: the finished view.
+async fn register(http: &reqwest::Client, base: &str, source: Vec<u8>, target: Vec<u8>) -> Value {
+    let form = Form::new()
+        .part("source", Part::bytes(source).file_name("s.xyz"))
+        .part("target", Part::bytes(target).file_name("t.xyz"));
+    let resp = http.post(format!("{base}/v1/registrations")).multipart(form).send().await.unwrap();
+    let job: Value = resp.json().await.unwrap();
+    let id = job["id"].as_str().unwrap_or_else(|| panic!("a job: {job}")).to_string();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    loop {
+        let view: Value =
+            http.get(format!("{base}/v1/registrations/{id}")).send().await.unwrap().json().await.unwrap();
+        if ["succeeded", "failed", "canceled"].contains(&view["status"].as_str().unwrap_or("")) {
+            return view;
+        }
+        assert!(std::time::Instant::now() < deadline, "job {id} still {} after 60 s", view["status"]);
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn clouds_far_larger_than_their_voxel_register_in_bounded_memory() {
+    // Each a few kB; before the free-space search counted its rays first, each took the
+    // server past 24 GiB (500 copies of a point get a 2.5e-10 voxel: 7e9 samples a ray; a frame
+    // 1e9 m from its sensor at 5 cm: 3e10).
+    let same = xyz(std::iter::repeat_n([1.0; 3], 500));
+    let far = xyz((0..40).flat_map(|i| (0..40).map(move |j| [i as f32 * 100.0, j as f32 * 100.0, 1e9])));
+    let srv = Serve::start(&[]);
+    let http = reqwest::Client::new();
+    let idle = srv.peak_rss_mib();
+    for (name, cloud) in [("500 copies of one point", &same), ("a frame 1e9 m away", &far)] {
+        let view = register(&http, &srv.base, cloud.clone(), cloud.clone()).await;
+        assert_eq!(view["status"], "succeeded", "{name}: {view}");
+        assert_eq!(view["result"]["success"], false, "{name}: nothing to trust: {}", view["result"]);
+        let peak = srv.peak_rss_mib();
+        assert!(peak <= idle + PEAK_GROWTH_MIB, "{name}: peak RSS {peak} MiB, idle {idle} MiB");
+    }
     // The server lives on and still takes real work.
     let (s, _, body) = post(&http, &srv.base, "small.ply", small_ply()).await;
     assert!(s == 202 || s == 200, "{s} {body}");

@@ -48,11 +48,12 @@ pub fn slide_back(
         }
         let t0 = Instant::now();
         let pose = *leader.admissible().expect("the leader is admissible");
-        let Some(out) = ctx.scene.search(&pose) else {
-            leader.stats.free_space_search = Some(FreeSpaceSearch::Skipped(
-                "skipped: the scene needs more grid cells than the search allows".into(),
-            ));
-            return;
+        let out = match ctx.scene.search(&pose) {
+            Ok(out) => out,
+            Err(skip) => {
+                leader.stats.free_space_search = Some(FreeSpaceSearch::Skipped(skip.to_string()));
+                return;
+            }
         };
         let taken = selection::take_offer(&out, v, p);
         let offer = FreeSpaceOffer {

@@ -13,27 +13,56 @@ pub struct ViewSpace {
     pub free: Vec<[f64; 3]>,
 }
 
+/// The most free-space samples one view may hold: as many as the largest correlation grid has
+/// cells ([`super::MAX_CELLS`]; 192 MB of samples). Real views take far fewer (7-Scenes frames
+/// at 5 cm 0.1-0.6 M, the LiDAR pair at 0.5 m 0.2 M). A view that needs more is far larger than
+/// its voxel (500 copies of one point get a voxel of 2.5e-10; a frame 1e9 m from its sensor gets
+/// rays of 3e10 samples), and sampling it would exhaust memory before the grid's own limit is
+/// even checked.
+pub const MAX_FREE_SAMPLES: u64 = super::MAX_CELLS as u64;
+
 impl ViewSpace {
-    /// Surface points seen from `origin`; free samples stop `margin` before each surface.
-    pub fn new(points: &[[f32; 3]], origin: [f32; 3], voxel: f64, margin: f64) -> Self {
+    /// Surface points seen from `origin`; free samples stop `margin` before each surface. `Err`
+    /// with the samples its rays would need when that is over [`MAX_FREE_SAMPLES`].
+    pub fn new(points: &[[f32; 3]], origin: [f32; 3], voxel: f64, margin: f64) -> Result<Self, u64> {
         let step = (0.7 * voxel) as f32;
         let margin = margin as f32;
-        let mut free = Vec::new();
+        // Counted before anything is sampled (an upper bound: one sample more per ray). Within
+        // the budget the loop below cannot stall either: `s += step` stops moving only past
+        // 2^24 steps along one ray.
+        let needed = samples_needed(points, origin, step, margin);
+        if needed > MAX_FREE_SAMPLES as f64 {
+            return Err(needed.min(u64::MAX as f64) as u64);
+        }
+        let mut free = Vec::with_capacity(needed as usize);
         for p in points {
-            let d = [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]];
-            let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            if !(r.is_finite() && r > margin) {
-                continue;
-            }
-            let u = [d[0] / r, d[1] / r, d[2] / r];
+            let Some((u, r)) = ray(p, origin, margin) else { continue };
             let mut s = 0.5 * step;
             while s < r - margin {
                 free.push([0, 1, 2].map(|k| (origin[k] + u[k] * s) as f64));
                 s += step;
             }
         }
-        ViewSpace { occupied: points.iter().map(|p| p.map(f64::from)).collect(), free }
+        Ok(ViewSpace { occupied: points.iter().map(|p| p.map(f64::from)).collect(), free })
     }
+}
+
+/// The unit direction from `origin` to `p` and its length, for points beyond `margin`.
+fn ray(p: &[f32; 3], origin: [f32; 3], margin: f32) -> Option<([f32; 3], f32)> {
+    let d = [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]];
+    let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    (r.is_finite() && r > margin).then(|| ([d[0] / r, d[1] / r, d[2] / r], r))
+}
+
+/// How many samples all the rays take together, at most (in f64: a degenerate voxel overflows
+/// any integer).
+fn samples_needed(points: &[[f32; 3]], origin: [f32; 3], step: f32, margin: f32) -> f64 {
+    let step = f64::from(step);
+    points
+        .iter()
+        .filter_map(|p| ray(p, origin, margin))
+        .map(|(_, r)| (f64::from(r - margin) / step).floor() + 1.0)
+        .sum()
 }
 
 /// An axis-aligned block of voxels: cell `i` spans `origin + i * voxel` onwards.
@@ -58,7 +87,8 @@ impl Block {
             return Block { origin: [0.0; 3], voxel, dims: [1; 3] };
         }
         let origin = [lo[0] - voxel, lo[1] - voxel, lo[2] - voxel];
-        let dims = [0, 1, 2].map(|k| ((hi[k] - origin[k]) / voxel).floor() as usize + 2);
+        // Saturating: a block too large to count is refused by the search, not wrapped to a small one.
+        let dims = [0, 1, 2].map(|k| (((hi[k] - origin[k]) / voxel).floor() as usize).saturating_add(2));
         Block { origin, voxel, dims }
     }
 
@@ -143,7 +173,7 @@ mod tests {
         let wall: Vec<[f32; 3]> = (0..11)
             .flat_map(|i| (0..11).map(move |j| [-0.5 + i as f32 * 0.1, -0.5 + j as f32 * 0.1, 2.0]))
             .collect();
-        let v = ViewSpace::new(&wall, [0.0; 3], 0.05, 0.1);
+        let v = ViewSpace::new(&wall, [0.0; 3], 0.05, 0.1).expect("a small wall is within the budget");
         assert!(v.free.iter().all(|p| p[2] < 1.95 && p[2] > 0.0), "free space stops before the wall");
         let (occ, free) = (&v.occupied, &v.free);
         let block = Block::around(occ.iter().chain(free), 0.05);

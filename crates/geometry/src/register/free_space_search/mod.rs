@@ -29,8 +29,8 @@ pub const MAX_CELLS: usize = 8_000_000;
 pub struct FreeSpaceScene {
     /// Where the source's sensor was, in its cloud's frame.
     origin: [f32; 3],
-    source: ViewSpace,
-    target: ViewSpace,
+    /// The views (source, target), or the samples the larger one would have needed.
+    views: Result<(ViewSpace, ViewSpace), u64>,
     voxel: f64,
     /// Half-width of the translation window, in voxels.
     window: usize,
@@ -54,6 +54,32 @@ pub struct SearchOutcome {
     pub cells: usize,
 }
 
+/// Why a pose was not searched: the scene is too large for its voxel size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SearchSkip {
+    /// A view's rays need more free-space samples than [`grid::MAX_FREE_SAMPLES`].
+    TooManySamples { samples: u64 },
+    /// The correlation grid needs more cells than [`MAX_CELLS`].
+    TooManyCells { cells: usize },
+}
+
+impl std::fmt::Display for SearchSkip {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SearchSkip::TooManySamples { samples } => write!(
+                f,
+                "skipped: the views' rays need {samples} free-space samples, more than the search allows \
+                 ({}): the scene is far larger than the voxel",
+                grid::MAX_FREE_SAMPLES
+            ),
+            SearchSkip::TooManyCells { cells } => write!(
+                f,
+                "skipped: the scene needs {cells} grid cells, more than the search allows ({MAX_CELLS})"
+            ),
+        }
+    }
+}
+
 impl FreeSpaceScene {
     /// The clouds with their sensors' positions (source, target), each in its cloud's frame;
     /// free space stops `margin`
@@ -72,19 +98,25 @@ impl FreeSpaceScene {
             || ViewSpace::new(source, origins.0, voxel, margin),
             || ViewSpace::new(target, origins.1, voxel, margin),
         );
+        let views = match (s, t) {
+            (Ok(s), Ok(t)) => Ok((s, t)),
+            (Err(a), Err(b)) => Err(a.max(b)),
+            (Err(n), _) | (_, Err(n)) => Err(n),
+        };
         FreeSpaceScene {
             origin: origins.0,
-            source: s,
-            target: t,
+            views,
             voxel,
             window: window_voxels.max(1.0).round() as usize,
             keep_agreement: keep_agreement as f32,
         }
     }
 
-    /// Score every translation within the window around `pose`'s, keeping its rotation; `None`
-    /// when the grid would exceed [`MAX_CELLS`] (a scene too large for the voxel size).
-    pub fn search(&self, pose: &Transform) -> Option<SearchOutcome> {
+    /// Score every translation within the window around `pose`'s, keeping its rotation, unless
+    /// the scene is too large for its voxel size ([`SearchSkip`]).
+    pub fn search(&self, pose: &Transform) -> Result<SearchOutcome, SearchSkip> {
+        let (source, target) =
+            self.views.as_ref().map_err(|&samples| SearchSkip::TooManySamples { samples })?;
         let v = self.voxel;
         let w = self.window;
         let rot = pose.fixed_view::<3, 3>(0, 0).into_owned();
@@ -94,16 +126,23 @@ impl FreeSpaceScene {
             [q.x, q.y, q.z]
         };
         let (s_occ, s_free): (Vec<[f64; 3]>, Vec<[f64; 3]>) =
-            (self.source.occupied.iter().map(turn).collect(), self.source.free.iter().map(turn).collect());
+            (source.occupied.iter().map(turn).collect(), source.free.iter().map(turn).collect());
         // The free space lies between the sensor and the surfaces, so surfaces and sensor bound it.
         let origin = self.origin.map(f64::from);
         let tight = Block::around_bulk(&s_occ, turn(&origin), v);
         // The source block, padded so that every offset in [0, 2w] stays clear of wrap-around:
         // source cell i meets target cell i + d with i + d < ns + 2w <= n.
-        let dims = tight.dims.map(|ns| fast_len(ns + 2 * w + 1));
+        // Checked before the 5-smooth lengths are sought: above the limit that search is slow,
+        // and the product can overflow.
+        let padded = tight.dims.map(|ns| ns.saturating_add(2 * w + 1));
+        let at_least = padded.iter().fold(1usize, |n, &d| n.saturating_mul(d));
+        if at_least > MAX_CELLS {
+            return Err(SearchSkip::TooManyCells { cells: at_least });
+        }
+        let dims = padded.map(fast_len);
         let cells = dims[0] * dims[1] * dims[2];
         if cells > MAX_CELLS {
-            return None;
+            return Err(SearchSkip::TooManyCells { cells });
         }
         let source_block = Block { dims, ..tight };
         // Target cell j sits where source cell j - w lands under the pose's own translation.
@@ -111,7 +150,7 @@ impl FreeSpaceScene {
             Block { origin: [0, 1, 2].map(|k| tight.origin[k] + t0[k] - w as f64 * v), voxel: v, dims };
         let (gs, gt) = rayon::join(
             || Grids::new(&source_block, &s_occ, &s_free),
-            || Grids::new(&target_block, &self.target.occupied, &self.target.free),
+            || Grids::new(&target_block, &target.occupied, &target.free),
         );
         drop((s_occ, s_free));
         let fft = Fft3::new(dims);
@@ -157,7 +196,7 @@ impl FreeSpaceScene {
         let translation = |d: [usize; 3]| [0, 1, 2].map(|k| t0[k] + (d[k] as f64 - w as f64) * v);
         let tb = translation(best);
         let shift = ((tb[0] - t0[0]).powi(2) + (tb[1] - t0[1]).powi(2) + (tb[2] - t0[2]).powi(2)).sqrt();
-        Some(SearchOutcome {
+        Ok(SearchOutcome {
             here: t0,
             best: tb,
             score_here: score[cell([w; 3])].round() as f64,

@@ -94,3 +94,31 @@ fn stray_far_returns_do_not_grow_the_grid() {
     let out = scene.search(&pose([0.35, 0.0, 0.2])).expect("the bulk of the room fits");
     assert!(out.cells < 2_000_000, "{} cells", out.cells);
 }
+
+#[test]
+fn a_scene_far_larger_than_its_voxel_is_skipped_before_its_rays_are_sampled() {
+    // 500 copies of one point: the voxel chooser's 2.5e-10 makes 7e9 samples a ray.
+    let same = vec![[1.0f32; 3]; 500];
+    let scene = FreeSpaceScene::new(&same, &same, ([0.0; 3], [0.0; 3]), 2.5e-10, 5e-10, 16.0, 0.5);
+    let skip = scene.search(&pose([0.0; 3])).expect_err("no grid holds those rays");
+    let SearchSkip::TooManySamples { samples } = skip else { panic!("{skip:?}") };
+    assert!(samples > 1_000_000_000_000, "{samples}");
+    assert!(skip.to_string().contains("far larger than the voxel"), "{skip}");
+    // A frame 1e9 m from its sensor at 5 cm: 3e10 samples a ray (and f32 steps that stall).
+    let far: Vec<[f32; 3]> = view([0.0; 3]).iter().map(|p| [p[0], p[1], p[2] + 1e9]).collect();
+    let scene = FreeSpaceScene::new(&far, &view([0.0; 3]), ([0.0; 3], [0.0; 3]), 0.05, 0.1, 16.0, 0.5);
+    assert!(matches!(scene.search(&pose([0.0; 3])), Err(SearchSkip::TooManySamples { .. })));
+}
+
+#[test]
+fn a_grid_over_the_cell_limit_is_refused_before_its_lengths_are_sought() {
+    // A 60 m x 60 m floor 2 m below the sensor, every 3 m: few samples, 1200 x 1200 cells across.
+    let floor: Vec<[f32; 3]> = (0..=20)
+        .flat_map(|i| (0..=20).map(move |j| [-30.0 + 3.0 * i as f32, 2.0, -30.0 + 3.0 * j as f32]))
+        .collect();
+    let scene = FreeSpaceScene::new(&floor, &floor, ([0.0; 3], [0.0; 3]), 0.05, 0.1, 16.0, 0.5);
+    let skip = scene.search(&pose([0.0; 3])).expect_err("1200 x 73 x 1200 cells");
+    let SearchSkip::TooManyCells { cells } = skip else { panic!("{skip:?}") };
+    assert!(cells > MAX_CELLS, "{cells}");
+    assert!(skip.to_string().contains("grid cells"), "{skip}");
+}

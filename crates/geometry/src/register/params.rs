@@ -106,7 +106,8 @@ pub struct RegistrationParams {
     pub free_space_search: bool,
     /// Half-width of the searched translation window, in voxels (16 at 5 cm: 0.8 m, a slide by
     /// one or two repeated elements such as cabinet doors; farther "better" translations were
-    /// wrong on the 7-Scenes suites).
+    /// wrong on the 7-Scenes suites). 1 to 99: the correlation grids, (2w + 1)^3 cells at
+    /// least, must fit the search's 8 M.
     pub free_space_window_voxels: f64,
     /// The search's translation replaces the candidate's only when its grid score is higher by
     /// more than this fraction of the candidate's agreeing voxels ...

@@ -5,6 +5,7 @@
 use super::contest::{self, Arena};
 use super::fine::{prepare_fine, refinement_voxel};
 use super::fpfh::compute_fpfh;
+use super::free_space_search::MAX_CELLS;
 use super::matching::{Features, nearest_table, select_matches};
 use super::params::RegistrationParams;
 use super::poses::Positions;
@@ -114,6 +115,45 @@ pub fn validate(p: &RegistrationParams) -> Result<()> {
             ));
         }
     }
+    // Thresholds on fractions: outside [0, 1] one either passes everything or nothing.
+    let fractions = [
+        ("matching.ratio", p.matching.ratio as f64),
+        ("free_space_keep_agreement", p.free_space_keep_agreement),
+        ("min_visibility_ratio", p.min_visibility_ratio),
+        ("strong_visibility_ratio", p.strong_visibility_ratio),
+        ("min_fitness", p.min_fitness),
+        ("refine_support_keep", p.refine_support_keep),
+    ];
+    for (name, f) in fractions {
+        if !(0.0..=1.0).contains(&f) {
+            return Err(Error::invalid_argument(name, f, "must be in [0, 1]"));
+        }
+    }
+    let non_negative = [
+        ("free_space_min_gain", p.free_space_min_gain),
+        ("max_hidden_per_agreeing", p.max_hidden_per_agreeing),
+        ("disagreement_degrees", p.disagreement_degrees),
+        ("disagreement_voxels", p.disagreement_voxels),
+    ];
+    for (name, f) in non_negative {
+        if !(f.is_finite() && f >= 0.0) {
+            return Err(Error::invalid_argument(name, f, "must be a number of at least 0"));
+        }
+    }
+    if !(p.visibility_tolerance_factor.is_finite() && p.visibility_tolerance_factor > 0.0) {
+        let f = p.visibility_tolerance_factor;
+        return Err(Error::invalid_argument("visibility_tolerance_factor", f, "must be a positive number"));
+    }
+    // A window of w voxels correlates grids of at least (2w + 1)^3 cells, which must fit the
+    // search's limit.
+    let widest = ((MAX_CELLS as f64).cbrt() - 1.0) / 2.0;
+    if !(1.0..=widest.floor()).contains(&p.free_space_window_voxels) {
+        return Err(Error::invalid_argument(
+            "free_space_window_voxels",
+            p.free_space_window_voxels,
+            format!("must be in [1, {}] (the search's grid holds at most {MAX_CELLS} cells)", widest.floor()),
+        ));
+    }
     if !(0.0..1.0).contains(&p.ransac_confidence) {
         return Err(Error::invalid_argument("ransac_confidence", p.ransac_confidence, "must be in [0, 1)"));
     }
@@ -170,11 +210,12 @@ fn too_many_descriptor_points(role: &str, n: usize, voxel: f32, p: &Registration
         return Ok(());
     }
     let fits = voxel as f64 * (n as f64 / max as f64).sqrt();
+    let shown = rounded_up(fits);
     Err(Error::new(
         ErrorCode::ValidationFailed,
         format!(
             "voxel {voxel} keeps {n} {role} points for the descriptors, more than max_descriptor_points = {max}: \
-             use a voxel of at least {fits:.3} (or 0, automatic)"
+             use a voxel of at least {shown} (or 0, automatic)"
         ),
     )
     .with("field", "voxel")
@@ -182,6 +223,14 @@ fn too_many_descriptor_points(role: &str, n: usize, voxel: f32, p: &Registration
     .with("points", n)
     .with("limit", max)
     .with("suggested_voxel", fits))
+}
+
+/// `x` to three significant digits, rounded up (a suggested lower bound still fits; "{:.3}" showed
+/// a 2.1e-9 voxel as "0.000").
+fn rounded_up(x: f64) -> String {
+    let digits = (2 - x.log10().floor() as i32).max(0);
+    let scale = 10f64.powi(digits);
+    format!("{:.*}", digits as usize, (x * scale).ceil() / scale)
 }
 
 /// Downsample, estimate normals and compute FPFH for both clouds.
@@ -291,4 +340,44 @@ pub fn finish(
     let fallback = outcome.fallback.take();
     let report = Report { source, target, pair: &pair, sets: &sets, refinement: plan, refine_points };
     Ok((report.result(outcome, p), fallback))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn suggested_sizes_keep_three_digits_and_round_up() {
+        assert_eq!(rounded_up(2.136753707943922e-9), "0.00000000214");
+        assert_eq!(rounded_up(0.0123), "0.0123");
+        assert_eq!(rounded_up(0.01231), "0.0124");
+        assert_eq!(rounded_up(7.2), "7.20");
+        assert_eq!(rounded_up(1234.5), "1235");
+    }
+
+    #[test]
+    fn thresholds_outside_their_ranges_are_refused_by_name() {
+        validate(&RegistrationParams::default()).expect("the defaults are valid");
+        let cases: [(&str, fn(&mut RegistrationParams)); 8] = [
+            ("matching.ratio", |p| p.matching.ratio = -1.0),
+            ("free_space_keep_agreement", |p| p.free_space_keep_agreement = 1.5),
+            ("min_visibility_ratio", |p| p.min_visibility_ratio = -0.1),
+            ("min_fitness", |p| p.min_fitness = f64::NAN),
+            ("free_space_min_gain", |p| p.free_space_min_gain = -1.0),
+            ("visibility_tolerance_factor", |p| p.visibility_tolerance_factor = 0.0),
+            // 1e30 voxels once wrapped the grid's size to a small one and indexed past it.
+            ("free_space_window_voxels", |p| p.free_space_window_voxels = 1e30),
+            ("free_space_window_voxels", |p| p.free_space_window_voxels = 0.0),
+        ];
+        for (field, spoil) in cases {
+            let mut p = RegistrationParams::default();
+            spoil(&mut p);
+            let e = validate(&p).expect_err(field);
+            assert_eq!(e.details["field"], field, "{}", e.message);
+        }
+        let mut p = RegistrationParams { free_space_window_voxels: 99.0, ..Default::default() };
+        validate(&p).expect("99 voxels fit the grid: 199^3 < 8 M cells");
+        p.free_space_window_voxels = 100.0;
+        assert!(validate(&p).is_err(), "201^3 cells do not");
+    }
 }

@@ -358,7 +358,8 @@ mod tests {
     #[test]
     fn thresholds_outside_their_ranges_are_refused_by_name() {
         validate(&RegistrationParams::default()).expect("the defaults are valid");
-        let cases: [(&str, fn(&mut RegistrationParams)); 8] = [
+        type Spoil = fn(&mut RegistrationParams);
+        let cases: [(&str, Spoil); 8] = [
             ("matching.ratio", |p| p.matching.ratio = -1.0),
             ("free_space_keep_agreement", |p| p.free_space_keep_agreement = 1.5),
             ("min_visibility_ratio", |p| p.min_visibility_ratio = -0.1),

@@ -86,6 +86,29 @@ impl Error {
             .with("value", value)
     }
 
+    /// `Ok` when `value` lies in `[lo, hi]` (NaN never does), else the `invalid_argument` that
+    /// names the field and its range.
+    pub fn check_range<T: PartialOrd + fmt::Display>(field: &str, value: T, lo: T, hi: T) -> Result<()> {
+        if value >= lo && value <= hi {
+            Ok(())
+        } else {
+            Err(Error::invalid_argument(field, &value, format!("must be in [{lo}, {hi}]")))
+        }
+    }
+
+    /// `Ok` when `0 < value <= hi` (NaN never is), else the `invalid_argument` naming the range.
+    pub fn check_positive<T: PartialOrd + fmt::Display + Default>(
+        field: &str,
+        value: T,
+        hi: T,
+    ) -> Result<()> {
+        if value > T::default() && value <= hi {
+            Ok(())
+        } else {
+            Err(Error::invalid_argument(field, &value, format!("must be in (0, {hi}]")))
+        }
+    }
+
     pub fn io(path: &std::path::Path, err: &std::io::Error) -> Self {
         let code =
             if err.kind() == std::io::ErrorKind::NotFound { ErrorCode::NotFound } else { ErrorCode::Io };

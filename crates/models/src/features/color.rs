@@ -49,6 +49,18 @@ impl Default for ColorParams {
 }
 
 impl ColorParams {
+    /// The ranges in which the descriptor is defined and its size stays small (at most 548
+    /// entries a cell): no shells or no bins left nothing to index; 1e12 of either, an
+    /// allocation no machine makes.
+    pub fn validate(&self) -> crate::Result<()> {
+        use crate::Error;
+        Error::check_positive("color.radius_factor", self.radius_factor, 1e3)?;
+        Error::check_range("color.shells", self.shells, 1, 16)?;
+        Error::check_range("color.intensity_bins", self.intensity_bins, 1, 32)?;
+        Error::check_range("color.samples_per_radius", self.samples_per_radius, 1.0, 64.0)?;
+        Error::check_range("color.chroma_scale", self.chroma_scale, 0.0, 1e3)
+    }
+
     pub fn dim(&self) -> usize {
         self.shells * (self.intensity_bins + 2) + 4
     }

@@ -49,6 +49,21 @@ impl Default for KeypointParams {
     }
 }
 
+impl KeypointParams {
+    /// The ranges ORB is defined in (1e12 levels or corners once aborted or hung the run). At
+    /// most 20 000 corners, ten times the default: matching is quadratic in them (100 000 took
+    /// 41 s on a 7-Scenes pair).
+    pub fn validate(&self) -> crate::Result<()> {
+        use crate::Error;
+        Error::check_range("keypoints.max_keypoints", self.max_keypoints, 1, 20_000)?;
+        Error::check_range("keypoints.levels", self.levels, 1, 16)?;
+        Error::check_range("keypoints.scale_factor", self.scale_factor, 1.01, 4.0)?;
+        Error::check_range("keypoints.max_hamming", self.max_hamming, 0, BITS as u32)?;
+        Error::check_range("keypoints.ratio", self.ratio, 0.0, 1.0)?;
+        Error::check_range("keypoints.depth_edge", self.depth_edge, 0.0, 1e3)
+    }
+}
+
 /// One keypoint: position on the full-size image, pyramid level, 256-bit descriptor.
 #[derive(Debug, Clone, Copy)]
 pub struct Keypoint {

@@ -174,7 +174,9 @@ impl FusionOptions {
         if temps.iter().any(|t| !(t.is_finite() && *t > 0.0)) {
             return Err(Error::invalid_argument("softmax_temperature", format!("{temps:?}"), "must be > 0"));
         }
-        Ok(())
+        Error::check_positive("visibility_tolerance_factor", self.visibility_tolerance_factor, 1e3)?;
+        self.color.validate()?;
+        self.keypoints.validate()
     }
 }
 
@@ -250,5 +252,28 @@ mod tests {
         let bad = FusionOptions { fusion_weight: 1.5, ..Default::default() };
         assert!(bad.validate().is_err());
         assert!(serde_json::from_str::<FusionOptions>(r#"{"nope":1}"#).is_err());
+    }
+
+    #[test]
+    fn nested_options_outside_their_ranges_are_refused_by_name() {
+        // Each of these once panicked (0 shells or bins), aborted on an allocation (1e12 levels)
+        // or ran past a minute (1e12 corners) on a 7-Scenes pair.
+        let cases = [
+            ("color.shells", r#"{"color":{"shells":0}}"#),
+            ("color.intensity_bins", r#"{"color":{"intensity_bins":0}}"#),
+            ("color.radius_factor", r#"{"color":{"radius_factor":-1}}"#),
+            ("color.samples_per_radius", r#"{"color":{"samples_per_radius":1e30}}"#),
+            ("keypoints.levels", r#"{"keypoints":{"levels":1000000000000}}"#),
+            ("keypoints.max_keypoints", r#"{"keypoints":{"max_keypoints":1000000000000}}"#),
+            ("keypoints.scale_factor", r#"{"keypoints":{"scale_factor":0}}"#),
+            ("keypoints.ratio", r#"{"keypoints":{"ratio":-1}}"#),
+            ("visibility_tolerance_factor", r#"{"visibility_tolerance_factor":-1}"#),
+        ];
+        for (field, json) in cases {
+            let o: FusionOptions = serde_json::from_str(json).unwrap();
+            let e = o.validate().expect_err(field);
+            assert_eq!(e.details["field"], field, "{}", e.message);
+            assert!(e.message.contains("must be in"), "{}", e.message);
+        }
     }
 }

@@ -172,19 +172,22 @@ pub fn validate(p: &RegistrationParams) -> Result<()> {
     Ok(())
 }
 
-/// The voxel size a registration of these two clouds uses.
-pub fn choose_voxel(source: &PointCloud, target: &PointCloud, p: &RegistrationParams) -> VoxelChoice {
+/// The voxel sizes a registration of these two clouds may use, in the order to try them: a
+/// given one alone; automatic, the denser cloud's first (so both get at least the target
+/// resolution), then the other's, for when the first leaves the other cloud more points than
+/// the descriptors allow (a degenerate cloud, a single point or a few sparse returns, gets a
+/// voxel of 2.5e-10 that no real frame fits).
+fn voxel_choices(source: &PointCloud, target: &PointCloud, p: &RegistrationParams) -> Vec<VoxelChoice> {
     match p.voxel {
         Some(v) => {
-            VoxelChoice { voxel: v, source: crate::cloud::voxel::VoxelSource::Given, target_points: 0 }
+            vec![VoxelChoice { voxel: v, source: crate::cloud::voxel::VoxelSource::Given, target_points: 0 }]
         }
         None => {
-            // The denser cloud decides, so both get at least the target resolution.
             let (a, b) = rayon::join(
                 || auto_voxel(source, p.auto_voxel_points),
                 || auto_voxel(target, p.auto_voxel_points),
             );
-            if a.voxel <= b.voxel { a } else { b }
+            if a.voxel <= b.voxel { vec![a, b] } else { vec![b, a] }
         }
     }
 }
@@ -246,24 +249,34 @@ pub fn prepare(
     }
     let started = Instant::now();
     let mut tm = Timings::default();
-    let voxel = timed(&mut tm.downsample, || choose_voxel(source, target, p));
-    let v = voxel.voxel;
+    let choices = timed(&mut tm.downsample, || voxel_choices(source, target, p));
 
     obs.stage(Stage::Downsampling);
-    let fine_voxel = refinement_voxel(v, p);
-    // The descriptor resolution is derived from the refinement resolution (weighted by counts):
-    // one pass over the full clouds instead of two.
-    let ((ds, fs), (dt, ft)) = timed(&mut tm.downsample, || {
-        let both = |c: &PointCloud| {
-            let fine = downsample(c, fine_voxel);
-            (downsample_again(&fine, v), fine)
-        };
-        rayon::join(|| both(source), || both(target))
-    });
-    check_canceled(obs)?;
-    for (role, d) in [("source", &ds), ("target", &dt)] {
-        too_many_descriptor_points(role, d.cloud.points.len(), v, p)?;
-    }
+    let mut tried = choices.iter().peekable();
+    let (voxel, fine_voxel, ((ds, fs), (dt, ft))) = loop {
+        let voxel = *tried.next().expect("at least one voxel choice");
+        let (v, fine_voxel) = (voxel.voxel, refinement_voxel(voxel.voxel, p));
+        // The descriptor resolution is derived from the refinement resolution (weighted by
+        // counts): one pass over the full clouds instead of two.
+        let clouds = timed(&mut tm.downsample, || {
+            let both = |c: &PointCloud| {
+                let fine = downsample(c, fine_voxel);
+                (downsample_again(&fine, v), fine)
+            };
+            rayon::join(|| both(source), || both(target))
+        });
+        check_canceled(obs)?;
+        let ((ds, _), (dt, _)) = &clouds;
+        let fits = [("source", ds), ("target", dt)]
+            .into_iter()
+            .try_for_each(|(role, d)| too_many_descriptor_points(role, d.cloud.points.len(), v, p));
+        match fits {
+            Ok(()) => break (voxel, fine_voxel, clouds),
+            Err(e) if tried.peek().is_none() => return Err(e),
+            Err(_) => continue,
+        }
+    };
+    let v = voxel.voxel;
 
     obs.stage(Stage::Normals);
     let sensing = timed(&mut tm.normals, || {
@@ -353,6 +366,26 @@ mod tests {
         assert_eq!(rounded_up(0.01231), "0.0124");
         assert_eq!(rounded_up(7.2), "7.20");
         assert_eq!(rounded_up(1234.5), "1235");
+    }
+
+    #[test]
+    fn a_degenerate_cloud_does_not_choose_a_voxel_the_other_cannot_take() {
+        // One point gets a 2.5e-10 voxel; at it, a 300 x 300 plane keeps 90 000 points, over
+        // max_descriptor_points. The automatic choice falls back to the plane's voxel and
+        // registers (nothing to trust), where it once refused the pair.
+        let one = PointCloud::from_points(vec![[0.1, 0.2, 1.0]]);
+        let plane = PointCloud::from_points(
+            (0..300).flat_map(|i| (0..300).map(move |j| [i as f32 * 0.01, j as f32 * 0.01, 2.0])).collect(),
+        );
+        let p = RegistrationParams::default();
+        let r = register(&one, &plane, &p, &Quiet).expect("a result, not a refusal");
+        assert!(!r.success);
+        let own = auto_voxel(&plane, p.auto_voxel_points).voxel;
+        assert_eq!(r.voxel.voxel, own, "the plane's own automatic voxel");
+        // A given voxel is the user's: still refused, with the size that would fit.
+        let given = RegistrationParams { voxel: Some(1e-4), ..Default::default() };
+        let e = register(&one, &plane, &given, &Quiet).expect_err("too many descriptor points");
+        assert_eq!(e.details["field"], "voxel", "{}", e.message);
     }
 
     #[test]

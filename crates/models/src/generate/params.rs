@@ -42,6 +42,9 @@ impl Default for GenerationParams {
     }
 }
 
+/// The longest prompt taken, in bytes.
+pub const MAX_PROMPT_BYTES: usize = 4096;
+
 impl GenerationParams {
     /// Check ranges; `cell` is the VAE's pixels per latent cell (8 for SD).
     pub fn validate(&self, cell: u32) -> Result<()> {
@@ -62,6 +65,17 @@ impl GenerationParams {
         {
             if !v.is_finite() || !(0.0..=100.0).contains(&v) {
                 return Err(Error::invalid_argument(field, v, "must be a finite number in [0, 100]"));
+            }
+        }
+        // CLIP reads 77 tokens, a few hundred characters: a longer text is a paste gone wrong,
+        // and it would be tokenised whole and kept with every job before being cut.
+        for (field, text) in [("prompt", &self.prompt), ("negative_prompt", &self.negative_prompt)] {
+            if text.len() > MAX_PROMPT_BYTES {
+                return Err(Error::invalid_argument(
+                    field,
+                    format!("{} bytes", text.len()),
+                    format!("must be at most {MAX_PROMPT_BYTES} bytes (CLIP reads the first 77 tokens)"),
+                ));
             }
         }
         Ok(())
@@ -127,5 +141,27 @@ impl Progress for Callbacks<'_> {
     }
     fn cancelled(&self) -> bool {
         self.cancel.load(Ordering::Relaxed)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_outside_the_generators_ranges_are_refused_by_name() {
+        GenerationParams::default().validate(8).expect("the defaults are valid");
+        let long = "a dining room, ".repeat(300);
+        let cases = [
+            ("width", GenerationParams { width: 516, ..Default::default() }),
+            ("steps", GenerationParams { steps: 0, ..Default::default() }),
+            ("guidance_scale", GenerationParams { guidance_scale: f64::NAN, ..Default::default() }),
+            ("prompt", GenerationParams { prompt: long.clone(), ..Default::default() }),
+            ("negative_prompt", GenerationParams { negative_prompt: long, ..Default::default() }),
+        ];
+        for (field, p) in cases {
+            let e = p.validate(8).expect_err(field);
+            assert_eq!(e.details["field"], field, "{}", e.message);
+        }
     }
 }

@@ -345,6 +345,17 @@ impl Settings {
                 )));
             }
         }
+        // The generation defaults must meet the generator's own ranges, or every request that
+        // leaves them as they are would be refused.
+        if let Err(e) = self.generation.validate(8) {
+            let field = e.details.get("field").and_then(|v| v.as_str()).unwrap_or("settings");
+            let name = format!("generation.{field}");
+            return Err(config_error(format!(
+                "{name}: {} (set it in the config file or as {})",
+                e.message,
+                env_name(&name)
+            )));
+        }
         if self.store.backend == StoreBackend::Memory && self.server.role != Role::All {
             return Err(config_error(format!(
                 "server.role = \"{}\" needs a shared job store: set store.backend = \"redis\" and store.url (GPCR_STORE__BACKEND, GPCR_STORE__URL), or use role \"all\"",
@@ -584,6 +595,13 @@ mod tests {
             Settings::load(None, env(&[("GPCR_REGISTRATION__REFINE", "gicpp")]), &FlagOverrides::default())
                 .unwrap_err();
         assert!(e.message.contains("refine") && e.message.contains("point_to_plane"), "{}", e.message);
+        let e = Settings::load(None, env(&[("GPCR_GENERATION__WIDTH", "500")]), &FlagOverrides::default())
+            .unwrap_err();
+        assert!(
+            e.message.contains("generation.width") && e.message.contains("GPCR_GENERATION__WIDTH"),
+            "{}",
+            e.message
+        );
         let e = Settings::load(None, env(&[("GPCR_SERVER__ROLE", "api")]), &FlagOverrides::default())
             .unwrap_err();
         assert!(e.message.contains("store.backend"), "{}", e.message);

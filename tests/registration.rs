@@ -192,6 +192,30 @@ fn lidar_scan_pair_agrees_with_reference() {
 }
 
 #[test]
+fn a_lidar_pair_far_from_its_frames_origin_registers_like_the_pair_at_it() {
+    require_test_data!();
+    // Georeferenced scans sit 1e5-1e6 m from their frame's origin. Refinement rotating about
+    // that origin diverged at 1e5 m (31 m off, "too few inliers"); about the cloud it converges.
+    let (source, target, reference) = lidar_pair();
+    for offset in [1e5f64, 1e6] {
+        let moved = |c: &PointCloud| {
+            let shift =
+                |p: &[f32; 3]| [p[0] as f64 + offset, p[1] as f64 + offset, p[2] as f64].map(|x| x as f32);
+            PointCloud::from_points(c.points.iter().map(shift).collect())
+        };
+        let r = register(&moved(&source), &moved(&target), &RegistrationParams::default(), &Quiet).unwrap();
+        assert!(r.success, "offset {offset}: {:?}", r.reason);
+        // The same motion in the original frame: T' = S T S^-1 with S the shift.
+        let mut s = gpcr::register::Transform::identity();
+        s[(0, 3)] = offset;
+        s[(1, 3)] = offset;
+        let back = s.try_inverse().unwrap() * as_matrix(&r.transform) * s;
+        let (re, te) = pose_errors(&back, &reference);
+        assert!(re < 2.0 && te < 0.3, "offset {offset}: rotation {re:.2} deg, translation {te:.3} m");
+    }
+}
+
+#[test]
 fn a_lidar_sweep_thinned_in_file_order_registers_like_the_whole_sweep() {
     require_test_data!();
     // Every 4th point in file order: the sweep interleaves its lasers, so this keeps some rings

@@ -107,15 +107,24 @@ fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
 }
 
-/// Compose a left update exp([omega, t]) with `t0`.
-fn apply_update(delta: &Vector6<f64>, t0: &Transform) -> Transform {
+/// Compose a left update with `t0`: the rotation exp(omega) about `pivot`, then the
+/// translation t (q -> R (q - pivot) + pivot + t).
+fn apply_update(delta: &Vector6<f64>, t0: &Transform, pivot: &Vector3<f64>) -> Transform {
     let rot = Rotation3::new(Vector3::new(delta[0], delta[1], delta[2]));
+    let shift = pivot - rot * pivot + Vector3::new(delta[3], delta[4], delta[5]);
     let mut up = Transform::identity();
     up.fixed_view_mut::<3, 3>(0, 0).copy_from(rot.matrix());
-    up[(0, 3)] = delta[3];
-    up[(1, 3)] = delta[4];
-    up[(2, 3)] = delta[5];
+    up[(0, 3)] = shift.x;
+    up[(1, 3)] = shift.y;
+    up[(2, 3)] = shift.z;
     up * t0
+}
+
+/// Where the updates rotate: the source's centroid under `t`. Rotating about the frame's
+/// origin instead makes the step's second-order error |omega|^2 |q| grow with the distance to
+/// it: clouds 1e5 m from their origin (georeferenced scans) diverged by 31 m.
+fn pivot_of(source: &[[f32; 3]], t: &Transform) -> Vector3<f64> {
+    v3(transform_point(t, crate::cloud::centroid(source)))
 }
 
 struct Accum {
@@ -151,14 +160,15 @@ pub fn refine(
     let mut converged = false;
     let d_max = p.max_correspondence_distance;
     if let Some(method) = p.method {
+        let pivot = pivot_of(source, init);
         for _ in 0..p.max_iterations {
             iterations += 1;
-            let acc = linearise(source, source_cov, target, &t, method, d_max);
+            let acc = linearise(source, source_cov, target, &t, method, d_max, &pivot);
             if acc.count < 6 {
                 break;
             }
             let Some(delta) = acc.h.cholesky().map(|c| c.solve(&(-acc.b))) else { break };
-            t = apply_update(&delta, &t);
+            t = apply_update(&delta, &t, &pivot);
             let rot = Vector3::new(delta[0], delta[1], delta[2]).norm();
             let trans = Vector3::new(delta[3], delta[4], delta[5]).norm();
             if rot < p.rotation_epsilon && trans < p.translation_epsilon {
@@ -178,6 +188,7 @@ fn linearise(
     t: &Transform,
     method: Residual,
     d_max: f64,
+    pivot: &Vector3<f64>,
 ) -> Accum {
     let rot = t.fixed_view::<3, 3>(0, 0).into_owned();
     let d2_max = (d_max * d_max) as f32;
@@ -190,7 +201,7 @@ fn linearise(
             let mut acc = Accum::zero();
             for (k, p) in chunk.iter().enumerate() {
                 let i = c * CHUNK + k;
-                accumulate(&mut acc, i, p, source_cov, target, t, &rot, method, d_max, d2_max);
+                accumulate(&mut acc, i, p, source_cov, target, t, &rot, method, (d_max, d2_max), pivot);
             }
             acc
         })
@@ -211,8 +222,8 @@ fn accumulate(
     t: &Transform,
     rot: &Matrix3<f64>,
     method: Residual,
-    d_max: f64,
-    d2_max: f32,
+    (d_max, d2_max): (f64, f32),
+    pivot: &Vector3<f64>,
 ) {
     let q = transform_point(t, *p);
     let Some(nn) = target.index.nearest_within(&q, d_max as f32) else { return };
@@ -230,7 +241,7 @@ fn accumulate(
             let n = v3(ns[j]);
             let r = (qv - tv).dot(&n);
             let mut jac = Vector6::zeros();
-            jac.fixed_rows_mut::<3>(0).copy_from(&qv.cross(&n));
+            jac.fixed_rows_mut::<3>(0).copy_from(&(qv - pivot).cross(&n));
             jac.fixed_rows_mut::<3>(3).copy_from(&n);
             acc.h += w * jac * jac.transpose();
             acc.b += w * r * jac;
@@ -240,9 +251,10 @@ fn accumulate(
             let c = tc[j] + rot * sc[i] * rot.transpose();
             let Some(m) = c.try_inverse() else { return };
             let e = qv - tv;
-            // e(delta) = q + omega x q + t - target: de/domega = -[q]x, de/dt = I.
+            // e(delta) = q + omega x (q - pivot) + t - target: de/domega = -[q - pivot]x,
+            // de/dt = I.
             let mut jac = nalgebra::Matrix3x6::zeros();
-            jac.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&qv)));
+            jac.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&(qv - pivot))));
             jac.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
             let jm = jac.transpose() * m;
             acc.h += w * jm * jac;

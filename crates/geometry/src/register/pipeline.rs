@@ -125,9 +125,7 @@ pub fn validate(p: &RegistrationParams) -> Result<()> {
         ("refine_support_keep", p.refine_support_keep),
     ];
     for (name, f) in fractions {
-        if !(0.0..=1.0).contains(&f) {
-            return Err(Error::invalid_argument(name, f, "must be in [0, 1]"));
-        }
+        Error::check_range(name, f, 0.0, 1.0)?;
     }
     let non_negative = [
         ("free_space_min_gain", p.free_space_min_gain),

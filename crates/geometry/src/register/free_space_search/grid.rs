@@ -27,16 +27,17 @@ impl ViewSpace {
     pub fn new(points: &[[f32; 3]], origin: [f32; 3], voxel: f64, margin: f64) -> Result<Self, u64> {
         let step = (0.7 * voxel) as f32;
         let margin = margin as f32;
-        // Counted before anything is sampled (an upper bound: one sample more per ray). Within
-        // the budget the loop below cannot stall either: `s += step` stops moving only past
-        // 2^24 steps along one ray.
-        let needed = samples_needed(points, origin, step, margin);
+        let rays: Vec<([f32; 3], f32)> = points.iter().filter_map(|p| ray(p, origin, margin)).collect();
+        // Counted before anything is sampled, in f64 (a degenerate voxel overflows any integer),
+        // as an upper bound: one sample more per ray. Within the budget the loop below cannot
+        // stall either: `s += step` stops moving only past 2^24 steps along one ray.
+        let needed: f64 =
+            rays.iter().map(|&(_, r)| (f64::from(r - margin) / f64::from(step)).floor() + 1.0).sum();
         if needed > MAX_FREE_SAMPLES as f64 {
             return Err(needed.min(u64::MAX as f64) as u64);
         }
         let mut free = Vec::with_capacity(needed as usize);
-        for p in points {
-            let Some((u, r)) = ray(p, origin, margin) else { continue };
+        for (u, r) in rays {
             let mut s = 0.5 * step;
             while s < r - margin {
                 free.push([0, 1, 2].map(|k| (origin[k] + u[k] * s) as f64));
@@ -52,17 +53,6 @@ fn ray(p: &[f32; 3], origin: [f32; 3], margin: f32) -> Option<([f32; 3], f32)> {
     let d = [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]];
     let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
     (r.is_finite() && r > margin).then(|| ([d[0] / r, d[1] / r, d[2] / r], r))
-}
-
-/// How many samples all the rays take together, at most (in f64: a degenerate voxel overflows
-/// any integer).
-fn samples_needed(points: &[[f32; 3]], origin: [f32; 3], step: f32, margin: f32) -> f64 {
-    let step = f64::from(step);
-    points
-        .iter()
-        .filter_map(|p| ray(p, origin, margin))
-        .map(|(_, r)| (f64::from(r - margin) / step).floor() + 1.0)
-        .sum()
 }
 
 /// An axis-aligned block of voxels: cell `i` spans `origin + i * voxel` onwards.
